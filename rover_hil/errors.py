@@ -1,0 +1,34 @@
+"""Error hierarchy of ``rover_hil``: one base, grouped by phase.
+
+Expected run-time failures (an infeasible QP, a stale node) are *values* (status enums in result
+objects), never exceptions. Exceptions are for misuse and for phases that cannot continue.
+"""
+
+from __future__ import annotations
+
+
+class RoverHilError(Exception):
+    """Base of every exception raised by ``rover_hil``."""
+
+
+class ConfigError(RoverHilError):
+    """A config or scenario file is invalid. The message names the field and the valid choices.
+
+    The CLI maps it to exit code 2.
+    """
+
+    def __init__(self, message: str, *, source: str | None = None) -> None:
+        self.source = source
+        super().__init__(f"{source}: {message}" if source else message)
+
+
+class ModelError(RoverHilError):
+    """The robot description cannot be turned into the controller's model (missing joint, frame...)."""
+
+
+class StartupError(RoverHilError):
+    """Bringing the drives up failed (SDO read-back, enable sequence timeout...). Exit code 1."""
+
+
+class SafetyStop(RoverHilError):
+    """The run ended in the latched ``safe`` state. The CLI maps it to exit code 3."""
