@@ -1,0 +1,386 @@
+"""Message schemas, field lists and key/topic naming for telemetry and logs (DESIGN.md §6).
+
+Everything here is constant data or a pure function: no I/O.
+
+* Zenoh keys are ``rover/<id>/<kind>/<part>/...`` (:func:`key`), the MCAP topic of a key is
+  ``"/" + key`` (:func:`topic`).
+* Every schema is a JSON Schema (draft 2020-12) given as a ``dict``; messages are JSON
+  (``message_encoding="json"``, ``schema_encoding="jsonschema"`` in MCAP) so that Foxglove and the
+  official ``mcap`` tools open the files.
+* Field lists (:data:`CYCLE_FIELDS`, :data:`TRUTH_FIELDS`) are ``(name, kind, length)`` tuples, where
+  ``kind`` is ``"int"``, ``"float"``, ``"str"`` or ``"float[]"`` and ``length`` is the array length
+  (0 for scalars). Units and frames are in :data:`FIELD_DOCS`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+__all__ = [
+    "TelemetryError",
+    "KINDS",
+    "CYCLE_FIELDS",
+    "TRUTH_FIELDS",
+    "FIELD_DOCS",
+    "CYCLE_SCHEMA",
+    "TRUTH_SCHEMA",
+    "RAW_CAN_SCHEMA",
+    "LOG_SCHEMA",
+    "FRAME_TRANSFORMS_SCHEMA",
+    "JOINT_STATE_SCHEMA",
+    "SCHEMA_NAMES",
+    "LOG_LEVELS",
+    "topic",
+    "key",
+    "topic_of_key",
+    "key_of_topic",
+    "flatten_record",
+    "flat_columns",
+    "log_record",
+]
+
+
+class TelemetryError(ValueError):
+    """Base error of the telemetry, recorder and log-tool modules (misuse, bad arguments)."""
+
+
+#: Valid second-level kinds of a key/topic (contract: tlm, evt, cmd; raw and sim for logs).
+KINDS: tuple[str, ...] = ("tlm", "evt", "cmd", "raw", "sim")
+
+#: Fields of one control cycle record on ``/rover/<id>/tlm/cycle`` (contract, DESIGN.md §6).
+CYCLE_FIELDS: tuple[tuple[str, str, int], ...] = (
+    ("cycle", "int", 0),
+    ("t", "float", 0),
+    ("mode", "str", 0),
+    ("q_arm", "float[]", 6),
+    ("dq_arm", "float[]", 6),
+    ("steer", "float[]", 4),
+    ("wheel_vel", "float[]", 4),
+    ("base_xytheta", "float[]", 3),
+    ("tcp_pos", "float[]", 3),
+    ("tcp_quat", "float[]", 4),
+    ("tcp_des_pos", "float[]", 3),
+    ("tcp_des_quat", "float[]", 4),
+    ("F_imp", "float[]", 6),
+    ("F", "float[]", 6),
+    ("tau_N", "float[]", 7),
+    ("u", "float[]", 10),
+    ("u_min", "float[]", 10),
+    ("u_max", "float[]", 10),
+    ("J_u", "float", 0),
+    ("J_R", "float", 0),
+    ("J_N", "float", 0),
+    ("qp_status", "str", 0),
+    ("qp_iter", "int", 0),
+    ("qp_us", "float", 0),
+    ("compute_us", "float", 0),
+    ("period_us", "float", 0),
+)
+
+#: Fields of the emulator's ground truth on ``/rover/<id>/sim/truth`` (contract, DESIGN.md §6).
+TRUTH_FIELDS: tuple[tuple[str, str, int], ...] = (
+    ("cycle", "int", 0),
+    ("t", "float", 0),
+    ("base_xytheta", "float[]", 3),
+    ("tcp_pos", "float[]", 3),
+    ("wheel_omega", "float[]", 4),
+    ("wheel_torque", "float[]", 4),
+    ("wheel_force", "float[]", 4),
+    ("wheel_slip", "float[]", 4),
+    ("ext_wrench", "float[]", 6),
+)
+
+#: Units and frames of every contract field (used as JSON Schema descriptions).
+FIELD_DOCS: dict[str, str] = {
+    "cycle": "control cycle counter since start",
+    "t": "control time since start [s]",
+    "mode": "daemon safety/operating state (init, configured, enabled, running, safe)",
+    "q_arm": "arm joint positions eta [rad]",
+    "dq_arm": "arm joint velocities [rad/s]",
+    "steer": "steering angles phi of wheels 1-4 [rad]",
+    "wheel_vel": "wheel angular velocities [rad/s]",
+    "base_xytheta": "planar base pose (x [m], y [m], theta [rad]) in the world frame W",
+    "tcp_pos": "TCP position in the world frame W [m]",
+    "tcp_quat": "TCP orientation in W, quaternion (w, x, y, z)",
+    "tcp_des_pos": "desired TCP position in W [m]",
+    "tcp_des_quat": "desired TCP orientation in W, quaternion (w, x, y, z)",
+    "F_imp": "impedance wrench at the TCP in W (force [N] x3, torque [Nm] x3)",
+    "F": "wrench achieved by the allocated command in W (force [N] x3, torque [Nm] x3)",
+    "tau_N": "null-space torque in reduced coordinates (1 base [N], 6 arm [Nm])",
+    "u": "total actuator command: 4 wheel forces [N], 6 arm torques [Nm]",
+    "u_min": "lower actuator bound, same layout as u",
+    "u_max": "upper actuator bound, same layout as u",
+    "J_u": "QP cost term of the actuator effort",
+    "J_R": "QP cost term of the task-space wrench error",
+    "J_N": "QP cost term of the null-space error",
+    "qp_status": "solver status (e.g. solved, max_iter, infeasible, non_finite, fallback)",
+    "qp_iter": "solver iterations",
+    "qp_us": "QP solve time [us]",
+    "compute_us": "model + impedance + allocation time of the cycle [us]",
+    "period_us": "measured period since the previous cycle [us]",
+    "wheel_omega": "wheel angular velocities [rad/s]",
+    "wheel_torque": "wheel torque applied by the drive [Nm]",
+    "wheel_force": "longitudinal contact force [N]",
+    "wheel_slip": "rim speed minus ground speed [m/s]",
+    "ext_wrench": "external wrench applied by the scenario in W (force [N] x3, torque [Nm] x3)",
+}
+
+#: foxglove.Log severity levels (name -> int).
+LOG_LEVELS: dict[str, int] = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+
+
+def _field_schema(name: str, kind: str, length: int) -> dict[str, Any]:
+    doc = FIELD_DOCS.get(name, "")
+    if kind == "int":
+        return {"type": "integer", "description": doc}
+    if kind == "float":
+        return {"type": "number", "description": doc}
+    if kind == "str":
+        return {"type": "string", "description": doc}
+    return {
+        "type": "array",
+        "items": {"type": "number"},
+        "minItems": length,
+        "maxItems": length,
+        "description": doc,
+    }
+
+
+def _object_schema(
+    title: str, description: str, fields: Sequence[tuple[str, str, int]]
+) -> dict[str, Any]:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": {n: _field_schema(n, k, ln) for n, k, ln in fields},
+        "required": [n for n, _, _ in fields],
+        "additionalProperties": True,
+    }
+
+
+CYCLE_SCHEMA: dict[str, Any] = _object_schema(
+    "rover_hil.Cycle",
+    "One control cycle of the rover_hil daemon (DESIGN.md section 6). Extra fields allowed.",
+    CYCLE_FIELDS,
+)
+
+TRUTH_SCHEMA: dict[str, Any] = _object_schema(
+    "rover_hil.Truth",
+    "Emulator ground truth of one control cycle (pybullet, world frame W).",
+    TRUTH_FIELDS,
+)
+
+RAW_CAN_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "rover_hil.RawCan",
+    "description": "All CAN frames of one bus in one control cycle, in wire order.",
+    "type": "object",
+    "properties": {
+        "cycle": {"type": "integer", "description": "control cycle counter"},
+        "frames": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "t_ns": {"type": "integer", "description": "frame time [ns, unix epoch]"},
+                    "dir": {"type": "string", "enum": ["rx", "tx"]},
+                    "id": {"type": "integer", "description": "11-bit arbitration id"},
+                    "dlc": {"type": "integer", "minimum": 0, "maximum": 8},
+                    "data": {"type": "string", "description": "payload as lowercase hex"},
+                },
+                "required": ["t_ns", "dir", "id", "dlc", "data"],
+            },
+        },
+    },
+    "required": ["cycle", "frames"],
+    "additionalProperties": True,
+}
+
+_TIME_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": "time",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+    },
+}
+
+#: foxglove.Log (JSON Schema as published in foxglove's schemas).
+LOG_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.Log",
+    "description": "A log message",
+    "$comment": "Generated by https://github.com/foxglove/schemas",
+    "type": "object",
+    "properties": {
+        "timestamp": {**_TIME_SCHEMA, "description": "Timestamp of log message"},
+        "level": {
+            "title": "foxglove.LogLevel",
+            "description": "Log level",
+            "oneOf": [
+                {"title": "UNKNOWN", "const": 0},
+                {"title": "DEBUG", "const": 1},
+                {"title": "INFO", "const": 2},
+                {"title": "WARNING", "const": 3},
+                {"title": "ERROR", "const": 4},
+                {"title": "FATAL", "const": 5},
+            ],
+        },
+        "message": {"type": "string", "description": "Log message"},
+        "name": {"type": "string", "description": "Process or node name"},
+        "file": {"type": "string", "description": "Filename"},
+        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
+    },
+}
+
+_FRAME_TRANSFORM_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.FrameTransform",
+    "description": "A transform between two reference frames in 3D space",
+    "type": "object",
+    "properties": {
+        "timestamp": {**_TIME_SCHEMA, "description": "Timestamp of transform"},
+        "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
+        "child_frame_id": {"type": "string", "description": "Name of the child frame"},
+        "translation": {
+            "title": "foxglove.Vector3",
+            "description": "Translation component of the transform [m]",
+            "type": "object",
+            "properties": {c: {"type": "number"} for c in ("x", "y", "z")},
+        },
+        "rotation": {
+            "title": "foxglove.Quaternion",
+            "description": "Rotation component of the transform",
+            "type": "object",
+            "properties": {c: {"type": "number"} for c in ("x", "y", "z", "w")},
+        },
+    },
+}
+
+#: foxglove.FrameTransforms (well-known: Foxglove's 3-D panel builds its TF tree from it).
+FRAME_TRANSFORMS_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.FrameTransforms",
+    "description": "An array of FrameTransform messages",
+    "$comment": "Generated by https://github.com/foxglove/schemas",
+    "type": "object",
+    "properties": {"transforms": {"type": "array", "items": _FRAME_TRANSFORM_SCHEMA}},
+}
+
+#: rover_hil.JointState (Foxglove has no well-known JSON joint state; shaped like
+#: sensor_msgs/JointState so Foxglove's plots and user scripts can read it).
+JOINT_STATE_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "rover_hil.JointState",
+    "description": "Joint positions [rad], velocities [rad/s] and efforts [Nm] by URDF joint name",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME_SCHEMA,
+        "name": {"type": "array", "items": {"type": "string"}},
+        "position": {"type": "array", "items": {"type": "number"}},
+        "velocity": {"type": "array", "items": {"type": "number"}},
+        "effort": {"type": "array", "items": {"type": "number"}},
+    },
+    "required": ["name", "position"],
+    "additionalProperties": True,
+}
+
+#: MCAP schema names of the schemas above.
+SCHEMA_NAMES: dict[str, dict[str, Any]] = {
+    "rover_hil.Cycle": CYCLE_SCHEMA,
+    "rover_hil.Truth": TRUTH_SCHEMA,
+    "rover_hil.RawCan": RAW_CAN_SCHEMA,
+    "foxglove.Log": LOG_SCHEMA,
+    "foxglove.FrameTransforms": FRAME_TRANSFORMS_SCHEMA,
+    "rover_hil.JointState": JOINT_STATE_SCHEMA,
+}
+
+
+def _check_part(what: str, value: str) -> None:
+    if not isinstance(value, str) or not value or "/" in value or any(c in value for c in "*$?#"):
+        raise TelemetryError(
+            f"{what} {value!r} is not a valid key segment: use a non-empty string without "
+            "'/', '*', '$', '?', '#'"
+        )
+
+
+def key(rover_id: str, kind: str, *parts: str) -> str:
+    """Zenoh key of ``rover/<rover_id>/<kind>/<parts...>``.
+
+    ``kind`` is one of :data:`KINDS`; each part is one key segment (no ``/``).
+    ``key("lru", "tlm", "cycle") == "rover/lru/tlm/cycle"``.
+    """
+    _check_part("rover_id", rover_id)
+    if kind not in KINDS:
+        raise TelemetryError(f"kind {kind!r} is not valid: choose one of {', '.join(KINDS)}")
+    for p in parts:
+        _check_part("key part", p)
+    return "/".join(("rover", rover_id, kind, *parts))
+
+
+def topic(rover_id: str, kind: str, *parts: str) -> str:
+    """MCAP topic of a key: ``"/" + key(...)``, e.g. ``"/rover/lru/tlm/cycle"``."""
+    return "/" + key(rover_id, kind, *parts)
+
+
+def topic_of_key(zenoh_key: str) -> str:
+    """MCAP topic of a zenoh key (``"rover/lru/tlm/cycle"`` -> ``"/rover/lru/tlm/cycle"``)."""
+    return "/" + zenoh_key.lstrip("/")
+
+
+def key_of_topic(mcap_topic: str) -> str:
+    """Zenoh key of an MCAP topic (inverse of :func:`topic_of_key`)."""
+    return mcap_topic.lstrip("/")
+
+
+def flat_columns(record: dict[str, Any]) -> list[str]:
+    """Column names of :func:`flatten_record` for ``record`` (arrays become ``name_0..name_k``)."""
+    return list(flatten_record(record).keys())
+
+
+def flatten_record(record: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Flatten nested lists/dicts of a JSON record: ``u[10]`` -> ``u_0 .. u_9``,
+    ``{"stage_us": {"qp": 1}}`` -> ``stage_us_qp``. Scalars are kept as they are.
+    """
+    out: dict[str, Any] = {}
+    for name, value in record.items():
+        col = f"{prefix}{name}"
+        if isinstance(value, dict):
+            out.update(flatten_record(value, prefix=f"{col}_"))
+        elif isinstance(value, (list, tuple)):
+            for i, v in enumerate(value):
+                if isinstance(v, dict):
+                    out.update(flatten_record(v, prefix=f"{col}_{i}_"))
+                elif isinstance(v, (list, tuple)):
+                    out.update(flatten_record({str(i): v}, prefix=f"{col}_"))
+                else:
+                    out[f"{col}_{i}"] = v
+        else:
+            out[col] = value
+    return out
+
+
+def log_record(
+    time_ns: int, level: str | int, message: str, *, name: str = "rover_hil", file: str = "",
+    line: int = 0,
+) -> dict[str, Any]:
+    """A ``foxglove.Log`` event record. ``level`` is a name of :data:`LOG_LEVELS` or its int."""
+    if isinstance(level, str):
+        if level not in LOG_LEVELS:
+            raise TelemetryError(
+                f"log level {level!r} is not valid: choose one of {', '.join(LOG_LEVELS)}"
+            )
+        level_i = LOG_LEVELS[level]
+    else:
+        level_i = int(level)
+        if level_i not in LOG_LEVELS.values():
+            raise TelemetryError(f"log level {level!r} is not valid: choose an int 0..5")
+    sec, nsec = divmod(int(time_ns), 1_000_000_000)
+    return {
+        "timestamp": {"sec": sec, "nsec": nsec},
+        "level": level_i,
+        "message": message,
+        "name": name,
+        "file": file,
+        "line": int(line),
+    }
