@@ -1,0 +1,312 @@
+"""Zenoh telemetry: non-blocking publisher of cycle records and events, and the command inbox.
+
+Keys (DESIGN.md §6, contract): ``rover/<id>/tlm/...`` telemetry, ``rover/<id>/evt/...`` events,
+``rover/<id>/cmd/...`` commands. Payloads are JSON (``application/json``), the same JSON the
+recorder writes to MCAP topic ``"/" + key``.
+
+The publisher declares every publisher with ``CongestionControl.DROP``: a congested or absent
+subscriber makes zenoh drop the sample instead of blocking ``put``, so the control loop never
+waits. Zenoh does not report such drops to the caller; ``stats`` counts what this side can see:
+``published``, ``decimated`` (cycles skipped by design), ``errors`` (``put`` raised) and the
+command inbox counters.
+
+Defaults: peer mode, listen on ``tcp/127.0.0.1:7447``, multicast scouting off (so nothing leaves
+the host unless endpoints say so). A zenoh JSON5 config file (``zenoh_config_path``) is the base
+(e.g. for TLS / access control, which DESIGN.md requires before commands are enabled); the keyword
+arguments then override ``mode``, ``listen/endpoints``, ``connect/endpoints`` and
+``scouting/multicast/enabled``, except that ``None`` keeps the file's value.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from types import TracebackType
+from typing import Any
+
+import zenoh
+
+from rover_hil.schemas import KINDS, TelemetryError, key
+
+__all__ = ["TelemetryPublisher", "CommandInbox", "open_session", "MODES", "Command"]
+
+_log = logging.getLogger(__name__)
+
+#: Valid zenoh session modes.
+MODES: tuple[str, ...] = ("peer", "client", "router")
+
+_JSON_SEPARATORS = (",", ":")
+
+#: One received command: (key, payload bytes, attachment bytes or None, receive time [ns, unix]).
+Command = tuple[str, bytes, "bytes | None", int]
+
+
+def open_session(
+    *,
+    mode: str = "peer",
+    listen: Sequence[str] | None = (),
+    connect: Sequence[str] | None = (),
+    multicast_scouting: bool | None = False,
+    zenoh_config_path: str | None = None,
+) -> zenoh.Session:
+    """Open a zenoh session (shared by the publisher and ``rover-hil monitor``).
+
+    :param mode: one of :data:`MODES`.
+    :param listen: endpoints to listen on (e.g. ``["tcp/127.0.0.1:7447"]``); ``()`` listens on
+        none; ``None`` keeps the config file's (or zenoh's default) value.
+    :param connect: endpoints to connect to; same conventions as ``listen``.
+    :param multicast_scouting: enable UDP multicast scouting (off by default); ``None`` keeps the
+        config file's value.
+    :param zenoh_config_path: optional zenoh JSON5 config file used as the base.
+    :raises TelemetryError: bad mode, bad endpoint, unreadable config file, or zenoh refuses to
+        open (e.g. the listen port is taken).
+    """
+    if mode not in MODES:
+        raise TelemetryError(f"zenoh mode {mode!r} is not valid: choose one of {', '.join(MODES)}")
+    for name, eps in (("listen", listen), ("connect", connect)):
+        if eps is None:
+            continue
+        if isinstance(eps, str):
+            raise TelemetryError(f"{name} must be a sequence of endpoints, not the string {eps!r}")
+        for ep in eps:
+            if not isinstance(ep, str) or "/" not in ep:
+                raise TelemetryError(
+                    f"{name} endpoint {ep!r} is not valid: use '<proto>/<address>', "
+                    "e.g. 'tcp/127.0.0.1:7447'"
+                )
+    try:
+        conf = zenoh.Config.from_file(zenoh_config_path) if zenoh_config_path else zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        if listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect is not None:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if multicast_scouting is not None:
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise TelemetryError(
+            f"cannot open zenoh session (mode={mode}, listen={listen}, connect={connect}, "
+            f"config={zenoh_config_path}): {exc}"
+        ) from exc
+
+
+class CommandInbox:
+    """Bounded inbox of commands received on ``rover/<id>/cmd/**``.
+
+    Zenoh's callback thread appends; the control loop calls :meth:`drain`. When full, the oldest
+    command is discarded and counted in ``dropped`` (the newest, e.g. an E-stop, is kept).
+    The inbox only transports bytes: parsing and authorisation are the daemon's.
+    """
+
+    def __init__(self, queue_size: int = 64) -> None:
+        if int(queue_size) < 1:
+            raise TelemetryError(f"queue_size={queue_size} is not valid: choose >= 1")
+        self._size = int(queue_size)
+        self._items: collections.deque[Command] = collections.deque()
+        self._lock = threading.Lock()
+        self.received = 0
+        self.dropped = 0
+        self._subscriber: Any = None
+
+    def put(self, key_str: str, payload: bytes, attachment: bytes | None, recv_ns: int) -> None:
+        """Append one command (called from zenoh's thread; never blocks for long)."""
+        with self._lock:
+            if len(self._items) >= self._size:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append((key_str, payload, attachment, recv_ns))
+            self.received += 1
+
+    def drain(self) -> list[Command]:
+        """All commands received since the last call, oldest first."""
+        with self._lock:
+            out = list(self._items)
+            self._items.clear()
+        return out
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        att = sample.attachment
+        self.put(
+            str(sample.key_expr),
+            sample.payload.to_bytes(),
+            att.to_bytes() if att is not None else None,
+            time.time_ns(),
+        )
+
+    def close(self) -> None:
+        """Undeclare the zenoh subscriber (idempotent)."""
+        sub, self._subscriber = self._subscriber, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except zenoh.ZError as exc:
+                _log.debug("command subscriber undeclare: %s", exc)
+
+
+class TelemetryPublisher:
+    """Publish per-cycle records (decimated) and events to zenoh without ever blocking.
+
+    :param rover_id: the ``<id>`` of the keys (default rover: ``"lru"``).
+    :param mode: zenoh mode, one of :data:`MODES`.
+    :param listen: endpoints to listen on (monitors connect there).
+    :param connect: endpoints to connect to.
+    :param multicast_scouting: zenoh multicast scouting (off by default; never on in tests).
+    :param decimation: publish every ``decimation``-th cycle (``cycle % decimation == 0``), >= 1.
+    :param zenoh_config_path: optional zenoh JSON5 config file (base for the options above).
+    """
+
+    def __init__(
+        self,
+        rover_id: str,
+        *,
+        mode: str = "peer",
+        listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
+        connect: Sequence[str] = (),
+        multicast_scouting: bool = False,
+        decimation: int = 10,
+        zenoh_config_path: str | None = None,
+    ) -> None:
+        if int(decimation) < 1:
+            raise TelemetryError(f"decimation={decimation} is not valid: choose an int >= 1")
+        self.rover_id = rover_id
+        self.decimation = int(decimation)
+        self._cycle_key = key(rover_id, "tlm", "cycle")
+        self._session = open_session(
+            mode=mode,
+            listen=listen,
+            connect=connect,
+            multicast_scouting=multicast_scouting,
+            zenoh_config_path=zenoh_config_path,
+        )
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._lock = threading.Lock()  # guards the publisher cache (publish() from any thread)
+        self._inboxes: list[CommandInbox] = []
+        self._closed = False
+        self._published = 0
+        self._decimated = 0
+        self._errors = 0
+        self._cycle_pub = self._publisher(self._cycle_key)
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The underlying zenoh session (e.g. for extra subscribers)."""
+        return self._session
+
+    def _publisher(self, key_str: str) -> zenoh.Publisher:
+        pub = self._publishers.get(key_str)
+        if pub is None:
+            with self._lock:
+                pub = self._publishers.get(key_str)
+                if pub is None:
+                    pub = self._session.declare_publisher(
+                        key_str,
+                        encoding=zenoh.Encoding.APPLICATION_JSON,
+                        congestion_control=zenoh.CongestionControl.DROP,
+                    )
+                    self._publishers[key_str] = pub
+        return pub
+
+    def _put(self, pub: zenoh.Publisher, record: dict[str, Any] | bytes) -> None:
+        data = (
+            record
+            if isinstance(record, bytes)
+            else json.dumps(record, separators=_JSON_SEPARATORS).encode()
+        )
+        try:
+            pub.put(data)
+        except zenoh.ZError as exc:
+            self._errors += 1
+            if self._errors == 1 or self._errors % 1000 == 0:
+                _log.warning("telemetry put failed (%d errors so far): %s", self._errors, exc)
+            return
+        self._published += 1
+
+    def publish_cycle(self, cycle: int, record: dict[str, Any] | bytes) -> None:
+        """Publish the cycle record on ``rover/<id>/tlm/cycle`` if ``cycle % decimation == 0``.
+
+        ``record`` holds plain JSON values (numpy arrays converted with ``.tolist()``) or is
+        ``bytes`` already encoded as JSON (e.g. the same bytes given to the recorder).
+        """
+        if self._closed:
+            raise TelemetryError("telemetry publisher is closed: publish before close()")
+        if cycle % self.decimation:
+            self._decimated += 1
+            return
+        self._put(self._cycle_pub, record)
+
+    def publish(self, kind_and_name: str, record: dict[str, Any] | bytes) -> None:
+        """Publish one record on ``rover/<id>/<kind_and_name>`` (e.g. ``"evt/safety"``,
+        ``"tlm/status"``); ``kind`` is one of :data:`rover_hil.schemas.KINDS`. Not decimated."""
+        if self._closed:
+            raise TelemetryError("telemetry publisher is closed: publish before close()")
+        kind, _, rest = kind_and_name.partition("/")
+        if kind not in KINDS or not rest:
+            raise TelemetryError(
+                f"{kind_and_name!r} is not valid: use '<kind>/<name>' with kind one of "
+                f"{', '.join(KINDS)}, e.g. 'evt/safety'"
+            )
+        self._put(self._publisher(key(self.rover_id, kind, *rest.split("/"))), record)
+
+    def subscribe_commands(self, queue_size: int = 64) -> CommandInbox:
+        """Subscribe to ``rover/<id>/cmd/**``; the returned inbox collects what arrives.
+
+        Commands must be enabled by configuration and authenticated at the session level
+        (zenoh config file); this method only transports them.
+        """
+        if self._closed:
+            raise TelemetryError("telemetry publisher is closed: subscribe before close()")
+        inbox = CommandInbox(queue_size)
+        inbox._subscriber = self._session.declare_subscriber(
+            key(self.rover_id, "cmd") + "/**", inbox._on_sample
+        )
+        self._inboxes.append(inbox)
+        return inbox
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters: ``published``, ``decimated``, ``errors``, ``commands_received``,
+        ``commands_dropped`` (inbox overflow)."""
+        return {
+            "published": self._published,
+            "decimated": self._decimated,
+            "errors": self._errors,
+            "commands_received": sum(i.received for i in self._inboxes),
+            "commands_dropped": sum(i.dropped for i in self._inboxes),
+        }
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        for inbox in self._inboxes:
+            inbox.close()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError as exc:
+                _log.debug("publisher undeclare: %s", exc)
+        self._publishers.clear()
+        try:
+            self._session.close()
+        except zenoh.ZError as exc:
+            _log.debug("zenoh session close: %s", exc)
+
+    def __enter__(self) -> TelemetryPublisher:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
