@@ -1,0 +1,127 @@
+"""State estimation from drive feedback (pure maths, no I/O).
+
+Arm joints come straight from the encoders. The base pose is wheel odometry under the static
+steering assumption of the paper (Sec. II-A): with the steering fixed, the platform has
+``n_xi = 3 - rank(A)`` feasible directions (one for an instantaneous centre of rotation common to
+all wheels), spanned by the columns of ``S_base``. Each wheel's rim speed ``v_i = omega_i * r``
+measures the feasible base velocity ``v`` through ``v_i = a_i^T S_base v`` with
+``a_i = (cos phi_i, sin phi_i, a_i sin phi_i - b_i cos phi_i)`` (the rolling direction applied to
+the contact point, base frame).
+
+Slip-aware choice: a wheel that spins (slips while driving) *over*-reads the ground speed. For one
+feasible direction we take the per-wheel estimate of smallest magnitude, i.e. the wheel that slips
+least. (A wheel that locks while braking under-reads; with torque-controlled wheels on a rover
+that is the rarer case. Documented in docs/daemon.md.) With several feasible directions the
+estimate is the least-squares solution over all wheels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def rolling_rows(wheel_positions_m: np.ndarray, steering_rad: np.ndarray) -> np.ndarray:
+    """Rows mapping the base twist ``(vx_b, vy_b, omega)`` to each wheel's rolling speed.
+
+    Args:
+        wheel_positions_m: (4, 2) contact points ``(a_i, b_i)`` in the base frame, m.
+        steering_rad: (4,) steering angles.
+    Returns:
+        (4, 3) matrix R with ``v_rim = R @ twist_base_b``.
+    """
+    c, s = np.cos(steering_rad), np.sin(steering_rad)
+    a, b = wheel_positions_m[:, 0], wheel_positions_m[:, 1]
+    return np.column_stack([c, s, a * s - b * c])
+
+
+def lateral_rows(wheel_positions_m: np.ndarray, steering_rad: np.ndarray) -> np.ndarray:
+    """The no-side-slip constraint rows A_base (2): ``A_base @ twist_base_b = 0``, shape (4, 3).
+
+    Row i: ``-sin(phi_i) (vx - omega b_i) + cos(phi_i) (vy + omega a_i) = 0``.
+    """
+    c, s = np.cos(steering_rad), np.sin(steering_rad)
+    a, b = wheel_positions_m[:, 0], wheel_positions_m[:, 1]
+    return np.column_stack([-s, c, a * c + b * s])
+
+
+@dataclass(frozen=True, slots=True)
+class RoverEstimate:
+    """Estimated state of one cycle. Arrays are fresh copies (safe to keep)."""
+
+    q_arm_rad: np.ndarray  # (6,)
+    dq_arm_rad_s: np.ndarray  # (6,)
+    steer_rad: np.ndarray  # (4,)
+    wheel_omega_rad_s: np.ndarray  # (4,)
+    wheel_rim_speed_m_s: np.ndarray  # (4,)
+    base_xytheta: np.ndarray  # (3,) world: x m, y m, theta rad
+    twist_base_b: np.ndarray  # (3,) base frame: vx m/s, vy m/s, omega rad/s
+
+
+class OdometryEstimator:
+    """Integrates the base pose from wheel speeds; holds the only changing state (the pose)."""
+
+    def __init__(self, wheel_positions_m: np.ndarray, wheel_radius_m: float,
+                 base_xytheta0: np.ndarray | None = None) -> None:
+        self._p = np.asarray(wheel_positions_m, dtype=float).reshape(4, 2)
+        self._r = float(wheel_radius_m)
+        self._pose = np.zeros(3) if base_xytheta0 is None else np.array(base_xytheta0, dtype=float)
+        self._rows_cache: tuple[tuple[float, ...], np.ndarray, np.ndarray] | None = None
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self._pose.copy()
+
+    def reset(self, base_xytheta: np.ndarray) -> None:
+        self._pose = np.array(base_xytheta, dtype=float)
+
+    def _basis(self, steering_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = tuple(np.round(steering_rad, 4))
+        if self._rows_cache is None or self._rows_cache[0] != key:
+            rows = rolling_rows(self._p, np.asarray(key))
+            # lateral no-slip constraints -> feasible base directions (null space of A_base)
+            A = lateral_rows(self._p, np.asarray(key))
+            _, sv, vt = np.linalg.svd(A)
+            rank = int(np.sum(sv > 1e-9 * max(1.0, sv[0])))
+            S_base = vt[rank:].T  # (3, n_xi)
+            for j in range(S_base.shape[1]):  # deterministic sign: first significant entry positive
+                col = S_base[:, j]
+                k = int(np.argmax(np.abs(col) > 1e-9))
+                if col[k] < 0:
+                    S_base[:, j] = -col
+            self._rows_cache = (key, rows, S_base)
+        return self._rows_cache[1], self._rows_cache[2]
+
+    def update(self, *, q_arm_rad: np.ndarray, dq_arm_rad_s: np.ndarray, steer_rad: np.ndarray,
+               wheel_omega_rad_s: np.ndarray, dt_s: float) -> RoverEstimate:
+        """One estimation step. ``dt_s`` is the measured period (s)."""
+        rim = np.asarray(wheel_omega_rad_s, dtype=float) * self._r
+        rows, S_base = self._basis(np.asarray(steer_rad, dtype=float))
+        G = rows @ S_base  # (4, n_xi)
+        if S_base.shape[1] == 0:
+            v = np.zeros(0)
+        elif S_base.shape[1] == 1:
+            g = G[:, 0]
+            usable = np.abs(g) > 0.1
+            if not np.any(usable):
+                v = np.zeros(1)
+            else:
+                per_wheel = rim[usable] / g[usable]
+                v = np.array([per_wheel[int(np.argmin(np.abs(per_wheel)))]])
+        else:
+            v = np.linalg.lstsq(G, rim, rcond=None)[0]
+        twist = S_base @ v if S_base.shape[1] else np.zeros(3)
+        if not np.all(np.isfinite(twist)):
+            twist = np.zeros(3)
+        th = self._pose[2]
+        mid = th + 0.5 * twist[2] * dt_s  # midpoint rule for the heading
+        self._pose = self._pose + dt_s * np.array(
+            [math.cos(mid) * twist[0] - math.sin(mid) * twist[1],
+             math.sin(mid) * twist[0] + math.cos(mid) * twist[1],
+             twist[2]])
+        return RoverEstimate(
+            q_arm_rad=np.array(q_arm_rad, dtype=float), dq_arm_rad_s=np.array(dq_arm_rad_s, dtype=float),
+            steer_rad=np.array(steer_rad, dtype=float), wheel_omega_rad_s=np.array(wheel_omega_rad_s, dtype=float),
+            wheel_rim_speed_m_s=rim, base_xytheta=self._pose.copy(), twist_base_b=twist)

@@ -1,0 +1,90 @@
+"""Loop timing statistics, like ros2_control's: per-stage execution time and the period.
+
+Pure bookkeeping, no clock of its own: the loop passes durations in ns. Windows are fixed-size
+ring buffers (no allocation per cycle); figures are median / p99 / max over the window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+STAGES = ("read", "estimate", "model", "impedance", "allocation", "write", "record", "compute", "cycle")
+
+
+@dataclass(frozen=True, slots=True)
+class StageFigures:
+    median_us: float
+    p99_us: float
+    max_us: float
+
+
+class RingStat:
+    """Fixed window of durations (us)."""
+
+    def __init__(self, window: int) -> None:
+        self._buf = np.zeros(window)
+        self._n = 0
+        self._i = 0
+        self.max_us = 0.0
+
+    def add(self, us: float) -> None:
+        self._buf[self._i] = us
+        self._i = (self._i + 1) % self._buf.size
+        self._n = min(self._n + 1, self._buf.size)
+        if us > self.max_us:
+            self.max_us = us
+
+    def figures(self) -> StageFigures:
+        if self._n == 0:
+            return StageFigures(0.0, 0.0, 0.0)
+        w = self._buf[: self._n] if self._n < self._buf.size else self._buf
+        med, p99 = np.percentile(w, [50.0, 99.0])
+        return StageFigures(float(med), float(p99), float(self.max_us))
+
+
+class LoopTiming:
+    """Stage times, the measured period, deadline overruns and consecutive misses."""
+
+    def __init__(self, period_ns: int, window: int = 1000) -> None:
+        self.period_ns = int(period_ns)
+        self.stages = {name: RingStat(window) for name in STAGES}
+        self.period = RingStat(window)
+        self.period_error = RingStat(window)
+        self.overruns = 0
+        self.consecutive_misses = 0
+        self.max_consecutive_misses = 0
+        self.cycles = 0
+
+    def add_stage(self, name: str, ns: int) -> None:
+        self.stages[name].add(ns / 1000.0)
+
+    def add_period(self, period_ns: int) -> None:
+        self.period.add(period_ns / 1000.0)
+        self.period_error.add(abs(period_ns - self.period_ns) / 1000.0)
+
+    def end_cycle(self, *, missed_deadline: bool) -> None:
+        self.cycles += 1
+        if missed_deadline:
+            self.overruns += 1
+            self.consecutive_misses += 1
+            self.max_consecutive_misses = max(self.max_consecutive_misses, self.consecutive_misses)
+        else:
+            self.consecutive_misses = 0
+
+    def summary(self) -> dict:
+        """Plain dict of all figures (JSON-able)."""
+        out = {name: vars_(st.figures()) for name, st in self.stages.items()}
+        return {
+            "cycles": self.cycles,
+            "overruns": self.overruns,
+            "max_consecutive_misses": self.max_consecutive_misses,
+            "period": vars_(self.period.figures()),
+            "period_error": vars_(self.period_error.figures()),
+            "stages": out,
+        }
+
+
+def vars_(f: StageFigures) -> dict[str, float]:
+    return {"median_us": round(f.median_us, 2), "p99_us": round(f.p99_us, 2), "max_us": round(f.max_us, 2)}
