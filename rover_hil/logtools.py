@@ -85,7 +85,8 @@ class _ScanState:
     header: Header | None = None
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
-    complete: bool = False  # footer reached
+    data_complete: bool = False  # DataEnd reached: every data record was read
+    complete: bool = False  # DataEnd reached and the file ends with a footer and magic
     good_end_offset: int = 0  # end of the last complete record kept [bytes]
     file_size: int = 0
     chunks: int = 0
@@ -140,12 +141,25 @@ def _scan(f: BinaryIO, state: _ScanState) -> Iterator[tuple[str, Any]]:
                 elif isinstance(rec, Channel):
                     state.channels[rec.id] = rec
         if kind == "end":
-            state.complete = True
-            state.stop_reason = "complete"
+            state.data_complete = True
+            state.complete = _has_footer(f, size)
+            state.stop_reason = "complete" if state.complete else "summary section truncated"
         if kind:
             yield kind, payload
         if kind == "end":
             return
+
+
+def _has_footer(f: BinaryIO, size: int) -> bool:
+    """True if the stream ends with a footer record and the closing magic."""
+    tail = 9 + 20 + len(MAGIC)
+    if size < len(MAGIC) + tail:
+        return False
+    here = f.tell()
+    f.seek(size - tail)
+    data = f.read(tail)
+    f.seek(here)
+    return data[0] == Opcode.FOOTER and data[-len(MAGIC):] == MAGIC
 
 
 def _parse(opcode: int, body: bytes, length: int) -> tuple[str, Any]:
@@ -427,7 +441,8 @@ def recover(src: str | Path, dst: str | Path) -> RecoverReport:
         status=status,
         messages_kept=kept,
         chunks_kept=chunks_kept,
-        bytes_discarded=0 if state.complete else max(0, state.file_size - state.good_end_offset),
+        bytes_discarded=max(0, state.file_size - state.good_end_offset) if not state.complete
+        else 0,
         last_time_ns=last_time,
         metadata_kept=meta_kept,
         attachments_kept=att_kept,

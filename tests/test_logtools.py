@@ -1,0 +1,298 @@
+"""Log tools: recover (truncation, corruption), candump / CSV export, info, read_messages."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+import tempfile
+from functools import cache
+from pathlib import Path
+
+import can
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from mcap.data_stream import ReadDataStream
+from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk
+
+from rover_hil import schemas as S
+from rover_hil.logtools import (
+    LogError,
+    export_candump,
+    export_csv,
+    format_candump_line,
+    info,
+    read_messages,
+    recover,
+)
+from rover_hil.recorder import Recorder
+
+CYCLE = S.topic("lru", "tlm", "cycle")
+EVT = S.topic("lru", "evt", "safety")
+T0 = 1_700_000_000_000_000_000
+
+
+def raw_topic(bus: str) -> str:
+    return S.topic("lru", "raw", "can", bus)
+
+
+@cache
+def reference_log() -> tuple[bytes, list[tuple[int, int, list[tuple[str, int, bytes]]]]]:
+    """A small multi-chunk log and, per chunk, (start, end offset, messages) from its index."""
+    tmp = Path(tempfile.mkdtemp(prefix="rover_hil_ref_"))
+    path = tmp / "ref.mcap"
+    with Recorder(
+        path,
+        metadata={"rover_hil": {"rover_id": "lru"}},
+        attachments={"lru.urdf": b"<robot name='lru'/>" * 20},
+        chunk_size_bytes=2048,
+    ) as r:
+        r.register(CYCLE, "rover_hil.Cycle", S.CYCLE_SCHEMA)
+        r.register(EVT, "foxglove.Log", S.LOG_SCHEMA)
+        for i in range(400):
+            t = T0 + i * 4_000_000
+            r.record(CYCLE, t, {"cycle": i, "t": i * 0.004, "u": [float(i)] * 10})
+            if i % 37 == 0:
+                r.record(EVT, t, S.log_record(t, "info", f"e{i}"))
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    topics = {c.id: c.topic for c in summary.channels.values()}
+    chunks = []
+    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        # decode this chunk record on its own with mcap's chunk decoder
+        body = data[ci.chunk_start_offset + 9: ci.chunk_start_offset + ci.chunk_length]
+        chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+        msgs = [(topics[m.channel_id], m.log_time, m.data) for m in breakup_chunk(chunk)
+                if isinstance(m, Message)]
+        chunks.append((ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length, msgs))
+    shutil.rmtree(tmp)
+    return data, chunks
+
+
+def recovered_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None  # complete, indexed
+        return [(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages(
+            log_time_order=False)]
+
+
+def test_reference_log_has_many_chunks() -> None:
+    _, chunks = reference_log()
+    assert len(chunks) >= 8
+    assert sum(len(m) for *_, m in chunks) == 400 + 11
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_recover_truncated_keeps_every_complete_chunk(data: st.DataObject) -> None:
+    blob, chunks = reference_log()
+    cut = data.draw(st.integers(0, len(blob)), label="cut")
+    with tempfile.TemporaryDirectory() as d:
+        src, dst = Path(d) / "cut.mcap", Path(d) / "rec.mcap"
+        src.write_bytes(blob[:cut])
+        rep = recover(src, dst)
+        got = recovered_messages(dst)
+    expected = [m for start, end, msgs in chunks if end <= cut for m in msgs]
+    assert got == expected
+    assert rep.messages_kept == len(expected)
+    assert rep.chunks_kept == sum(1 for _s, end, _m in chunks if end <= cut)
+    if cut < len(blob) - 8:
+        assert rep.status in ("recovered", "empty")
+    assert 0 <= rep.bytes_discarded <= cut
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_recover_corrupt_byte_never_crashes(data: st.DataObject) -> None:
+    """A flipped byte inside a chunk stops recovery at that chunk (CRC), keeping those before."""
+    blob, chunks = reference_log()
+    k = data.draw(st.integers(0, len(chunks) - 1), label="chunk")
+    start, end, _ = chunks[k]
+    pos = data.draw(st.integers(start + 9 + 28, end - 1), label="pos")  # inside the payload
+    bad = bytearray(blob)
+    bad[pos] ^= 0xFF
+    with tempfile.TemporaryDirectory() as d:
+        src, dst = Path(d) / "bad.mcap", Path(d) / "rec.mcap"
+        src.write_bytes(bytes(bad))
+        rep = recover(src, dst)
+        got = recovered_messages(dst)
+    before = [m for _s, _e, msgs in chunks[:k] for m in msgs]
+    assert got[: len(before)] == before
+    assert rep.chunks_kept >= k
+    assert rep.status in ("recovered", "complete")
+
+
+def test_recover_complete_file_is_a_copy(tmp_path: Path) -> None:
+    blob, chunks = reference_log()
+    src = tmp_path / "full.mcap"
+    src.write_bytes(blob)
+    rep = recover(src, tmp_path / "copy.mcap")
+    assert rep.status == "complete" and rep.bytes_discarded == 0
+    assert recovered_messages(tmp_path / "copy.mcap") == [m for *_, ms in chunks for m in ms]
+    with open(tmp_path / "copy.mcap", "rb") as f:
+        reader = make_reader(f)
+        assert [a.name for a in reader.iter_attachments()] == ["lru.urdf"]
+        assert "rover_hil" in {m.name for m in reader.iter_metadata()}
+    with pytest.raises(LogError, match="differ"):
+        recover(src, src)
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
+    with pytest.raises(LogError, match="not an MCAP"):
+        recover(tmp_path / "junk.mcap", tmp_path / "x.mcap")
+    with pytest.raises(LogError, match="does not exist"):
+        recover(tmp_path / "missing.mcap", tmp_path / "x.mcap")
+
+
+def test_info_counts_gaps_and_truncation(tmp_path: Path) -> None:
+    path = tmp_path / "gaps.mcap"
+    with Recorder(path, metadata={"rover_hil": {"rover_id": "lru", "rate_hz": "250"}}) as r:
+        r.register(CYCLE, "rover_hil.Cycle", S.CYCLE_SCHEMA)
+        r.register(raw_topic("arm"), "rover_hil.RawCan", S.RAW_CAN_SCHEMA)
+        for i in list(range(0, 50)) + list(range(53, 100)) + [110]:
+            r.record(CYCLE, T0 + i * 4_000_000, {"cycle": i})
+        r.record(raw_topic("arm"), T0, {"cycle": 0, "frames": []})
+    inf = info(path)
+    assert inf.complete
+    assert inf.topics == {CYCLE: 98, raw_topic("arm"): 1}
+    assert inf.schemas[CYCLE] == "rover_hil.Cycle"
+    assert inf.cycles == 98 and inf.cycles_missing == 3 + 10
+    assert [(g.after, g.missing) for g in inf.cycle_gaps] == [(49, 3), (99, 10)]
+    assert inf.duration_s == pytest.approx(110 * 0.004)
+    assert inf.start_ns == T0 and inf.end_ns == T0 + 110 * 4_000_000
+    assert inf.recorder_dropped == 0
+    assert inf.config_summary() == {"rover_id": "lru", "rate_hz": "250"}
+    # a truncated copy: info still works and says so
+    blob = path.read_bytes()
+    (tmp_path / "t.mcap").write_bytes(blob[: len(blob) // 2])
+    tinf = info(tmp_path / "t.mcap")
+    assert not tinf.complete and "truncated" in tinf.stop_reason
+    (tmp_path / "t2.mcap").write_bytes(blob[:200])  # inside the first chunk
+    t2 = info(tmp_path / "t2.mcap")
+    assert not t2.complete and t2.recorder_dropped is None and t2.message_count == 0
+
+
+frame_st = st.tuples(
+    st.integers(0, 0x7FF),
+    st.binary(min_size=0, max_size=8),
+    st.sampled_from(["rx", "tx"]),
+)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.lists(st.lists(frame_st, max_size=6), min_size=1, max_size=15),
+    st.lists(st.lists(frame_st, max_size=6), min_size=1, max_size=15),
+)
+def test_candump_roundtrips_through_python_can(wheels: list, arm: list) -> None:
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "can.mcap"
+        sent: dict[str, list[tuple[int, int, bytes]]] = {"wheels": [], "arm": []}
+        with Recorder(path, metadata={}) as r:
+            for bus, cycles in (("wheels", wheels), ("arm", arm)):
+                r.register(raw_topic(bus), "rover_hil.RawCan", S.RAW_CAN_SCHEMA)
+                for c, frames in enumerate(cycles):
+                    t_cycle = T0 + c * 4_000_000 + (1000 if bus == "arm" else 0)
+                    fr = []
+                    for j, (cid, payload, direction) in enumerate(frames):
+                        t_ns = t_cycle + j * 50_000 + 123  # sub-microsecond part is truncated
+                        fr.append({"t_ns": t_ns, "dir": direction, "id": cid,
+                                   "dlc": len(payload), "data": payload.hex()})
+                        sent[bus].append((t_ns, cid, payload))
+                    r.record(raw_topic(bus), t_cycle, {"cycle": c, "frames": fr})
+        # one file per bus, interface names mapped
+        outdir = Path(d) / "out"
+        outdir.mkdir()
+        files = export_candump(path, outdir, bus_to_iface={"wheels": "can0", "arm": "can1"})
+        assert sorted(f.name for f in files) == ["can_can0.log", "can_can1.log"]
+        for f, bus, iface in ((outdir / "can_can0.log", "wheels", "can0"),
+                              (outdir / "can_can1.log", "arm", "can1")):
+            got = list(can.CanutilsLogReader(f))
+            assert len(got) == len(sent[bus])
+            for msg, (t_ns, cid, payload) in zip(got, sent[bus], strict=True):
+                assert msg.arbitration_id == cid and not msg.is_extended_id
+                assert bytes(msg.data) == payload and msg.dlc == len(payload)
+                assert msg.channel == iface
+                assert round(msg.timestamp * 1e6) == t_ns // 1000
+        # one merged file, default interface names = bus names, time ordered
+        merged = export_candump(path, Path(d) / "all.log")
+        got = list(can.CanutilsLogReader(merged[0]))
+        assert len(got) == len(sent["wheels"]) + len(sent["arm"])
+        assert {m.channel for m in got} <= {"wheels", "arm"}
+        stamps = [m.timestamp for m in got]
+        assert stamps == sorted(stamps)
+
+
+def test_candump_line_format_and_errors(tmp_path: Path) -> None:
+    line = format_candump_line(1_699_999_999_123_456_789, "can0", 0x203, bytes.fromhex("0f00fa00"))
+    assert line == "(1699999999.123456) can0 203#0F00FA00"
+    assert format_candump_line(5_000, "can1", 0x80, b"") == "(0.000005) can1 080#"
+    path = tmp_path / "nocan.mcap"
+    with Recorder(path, metadata={}) as r:
+        r.register(CYCLE, "rover_hil.Cycle", S.CYCLE_SCHEMA)
+        r.record(CYCLE, 0, {"cycle": 0})
+    with pytest.raises(LogError, match="no raw CAN"):
+        export_candump(path, tmp_path / "x.log")
+
+
+def test_export_csv_flattens_arrays(tmp_path: Path) -> None:
+    path = tmp_path / "c.mcap"
+    with Recorder(path, metadata={}) as r:
+        r.register(CYCLE, "rover_hil.Cycle", S.CYCLE_SCHEMA)
+        for i in range(20):
+            rec = {"cycle": i, "t": i * 0.004, "mode": "running",
+                   "u": [i + k / 10 for k in range(10)], "tcp_pos": [1.0, 2.0, float(i)],
+                   "stage_us": {"qp": 3.5}}
+            if i == 5:
+                rec["late_extra"] = 7
+            r.record(CYCLE, T0 + i, rec)
+    out = export_csv(path, tmp_path / "c.csv")
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+        f.seek(0)
+        header = next(csv.reader(f))
+    assert header[:4] == ["log_time_ns", "cycle", "t", "mode"]
+    assert [f"u_{k}" for k in range(10)] == [h for h in header if h.startswith("u_")]
+    assert header.index("tcp_pos_0") < header.index("u_0")  # contract order
+    assert "stage_us_qp" in header and "late_extra" in header
+    assert len(rows) == 20
+    assert float(rows[3]["u_9"]) == pytest.approx(3.9)
+    assert int(rows[3]["log_time_ns"]) == T0 + 3
+    assert rows[5]["late_extra"] == "7" and rows[4]["late_extra"] == ""
+
+
+def test_read_messages_is_time_ordered(tmp_path: Path) -> None:
+    path = tmp_path / "o.mcap"
+    times = [50, 10, 30, 10, 20, 40]
+    with Recorder(path, metadata={}) as r:
+        r.register(CYCLE, "rover_hil.Cycle", S.CYCLE_SCHEMA)
+        r.register(EVT, "foxglove.Log", S.LOG_SCHEMA)
+        for k, t in enumerate(times):
+            r.record(CYCLE if k % 2 else EVT, t, {"k": k})
+    got = list(read_messages(path))
+    assert [lt for _, lt, _ in got] == sorted(times)
+    assert [m["k"] for _, lt, m in got if lt == 10] == [1, 3]
+    assert {t for t, _, _ in read_messages(path, topics=[CYCLE])} == {CYCLE}
+
+
+@given(st.dictionaries(
+    st.text(alphabet="abcxyz", min_size=1, max_size=4),
+    st.one_of(st.integers(), st.lists(st.integers(), max_size=5)),
+    max_size=5,
+))
+def test_flatten_record_property(rec: dict) -> None:
+    flat = S.flatten_record(rec)
+    n_expected = sum(len(v) if isinstance(v, list) else 1 for v in rec.values())
+    # names may collide only if a key looks like "<other>_<i>"; our alphabet has no "_"
+    assert len(flat) == n_expected
+    for k, v in rec.items():
+        if isinstance(v, list):
+            assert [flat[f"{k}_{i}"] for i in range(len(v))] == v
+        else:
+            assert flat[k] == v
+    json.dumps(flat)
