@@ -54,7 +54,7 @@ class MonitorState:
     last_cycle_recv_ns: int | None = None
     cycle_samples: int = 0
     other: dict[str, dict[str, Any]] = field(default_factory=dict)  # tlm/<name> -> last record
-    events: collections.deque[tuple[int, dict[str, Any]]] = field(
+    events: collections.deque[tuple[int, str, dict[str, Any]]] = field(
         default_factory=lambda: collections.deque(maxlen=6)
     )
     bad_payloads: int = 0
@@ -91,7 +91,7 @@ class MonitorState:
         elif kind == "tlm":
             self.other[name] = rec
         elif kind == "evt":
-            self.events.append((recv_ns, {"name": name, **rec}))
+            self.events.append((recv_ns, name, rec))
 
     def rate_hz(self) -> float | None:
         """Measured loop rate [Hz] from the cycle counter over the window, or ``None``."""
@@ -170,17 +170,21 @@ def render(state: MonitorState, rover_id: str, now_ns: int) -> Group:
     top = Table(title=f"rover_hil monitor - rover/{rover_id}", show_header=False, expand=False)
     top.add_column("field", style="bold")
     top.add_column("value")
+
+    def row(label: str, value: str | Text) -> None:
+        top.add_row(Text(label), value if isinstance(value, Text) else Text(value))
+
     stale = age is None or age > 1.0
-    top.add_row("mode", Text(str(rec.get("mode", "-")), style="red" if rec.get("mode") == "safe"
+    row("mode", Text(str(rec.get("mode", "-")), style="red" if rec.get("mode") == "safe"
                              else "green"))
-    top.add_row("cycle", _fmt(rec.get("cycle")))
-    top.add_row("rate [Hz]", _fmt(state.rate_hz(), ".1f"))
-    top.add_row("last sample [s ago]", Text(_fmt(age, ".2f"), style="red" if stale else ""))
-    top.add_row("overruns", _fmt(rec.get("overruns")))
-    top.add_row("TCP error [m]", _fmt(state.tcp_error_m(), ".4f"))
-    top.add_row("QP status", f"{_fmt(rec.get('qp_status'))} ({_fmt(rec.get('qp_iter'))} it, "
+    row("cycle", _fmt(rec.get("cycle")))
+    row("rate [Hz]", _fmt(state.rate_hz(), ".1f"))
+    row("last sample [s ago]", Text(_fmt(age, ".2f"), style="red" if stale else ""))
+    row("overruns", _fmt(rec.get("overruns")))
+    row("TCP error [m]", _fmt(state.tcp_error_m(), ".4f"))
+    row("QP status", f"{_fmt(rec.get('qp_status'))} ({_fmt(rec.get('qp_iter'))} it, "
                              f"{_fmt(rec.get('qp_us'), '.1f')} us)")
-    top.add_row("compute / period [us]",
+    row("compute / period [us]",
                 f"{_fmt(rec.get('compute_us'), '.1f')} / {_fmt(rec.get('period_us'), '.1f')}")
     parts: list[Any] = [top]
     drives = state.drives()
@@ -190,17 +194,18 @@ def render(state: MonitorState, rover_id: str, now_ns: int) -> Group:
         dt.add_column("state")
         dt.add_column("freshness")
         for name, st, fr in drives:
-            dt.add_row(name, st, Text(fr, style="red" if fr == "STALE" else ""))
+            dt.add_row(Text(name), Text(st), Text(fr, style="red" if fr == "STALE" else ""))
         parts.append(dt)
     if state.events:
         et = Table(title="events")
         et.add_column("key")
+        et.add_column("source")
         et.add_column("level")
         et.add_column("message")
-        for _t, ev in state.events:
+        for _t, name, ev in state.events:
             lvl = ev.get("level")
-            et.add_row(str(ev.get("name", "")), _LEVEL_NAMES.get(lvl, str(lvl)),
-                       str(ev.get("message", "")))
+            et.add_row(Text(f"evt/{name}"), Text(str(ev.get("name", ""))),
+                       Text(_LEVEL_NAMES.get(lvl, str(lvl))), Text(str(ev.get("message", ""))))
         parts.append(et)
     return Group(*parts)
 
