@@ -1,0 +1,363 @@
+"""Scenario files (``configs/scenarios/*.yaml``): terrain, pushes, setpoints, limits and faults.
+
+A scenario is pure configuration, validated like the rover config (pydantic v2, frozen, unknown
+keys forbidden). It is shared by the emulator (terrain, initial state, external wrenches, fault
+injections) and the daemon (setpoint trajectory, config overrides). Reading the file is the only
+I/O here; every helper is a pure function of its arguments.
+
+Frames and units:
+
+* ``initial.base_xytheta``: planar base pose in the world frame W (m, m, rad).
+* ``setpoint`` of kind ``tcp``: waypoints of the TCP *displacement* from the initial TCP pose,
+  position in W (m) and a rotation-vector offset in W (rad). Kind ``platform``: waypoints of the
+  *absolute* planar base pose ``xytheta`` in W (m, m, rad). Piecewise-linear in time, held before
+  the first and after the last waypoint.
+* ``terrain``: axis-aligned rectangles in W (m) with their own Coulomb friction coefficient.
+  pybullet multiplies the coefficients of the two touching bodies; the wheels carry 1.0, so the
+  number here is the effective wheel-ground coefficient.
+* ``wrenches``: external wrenches in W applied by the emulator (force N at the body origin,
+  torque Nm) on the ``tcp`` or the ``base`` during ``t_s = [start, end)``.
+* ``faults``: fault injections of the emulator, see :data:`FAULT_KINDS`.
+
+A bad file raises :class:`rover_hil.errors.ConfigError` whose message names the field (dotted
+path) and the allowed values.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from rover_hil.config import RoverConfig, _format_validation
+from rover_hil.errors import ConfigError
+
+__all__ = [
+    "DEFAULT_SCENARIO",
+    "FAULT_KINDS",
+    "Scenario",
+    "TerrainSpec",
+    "TerrainPatch",
+    "WrenchSpec",
+    "Initial",
+    "Setpoint",
+    "Waypoint",
+    "scenario_dir",
+    "list_scenarios",
+    "load_scenario",
+    "parse_scenario",
+]
+
+DEFAULT_SCENARIO = "tcp-regulation"
+FAULT_KINDS = ("node_silent", "drop_frames", "corrupt_frames", "delay_frames", "drive_fault", "bus_off")
+
+Vec3 = tuple[float, float, float]
+NonNegFloat = Annotated[float, Field(ge=0.0)]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+def _interval(v: tuple[float, float], what: str) -> tuple[float, float]:
+    if not (math.isfinite(v[0]) and math.isfinite(v[1])) or not v[0] < v[1]:
+        raise ValueError(f"{what} must be finite [start, end] with start < end, got {list(v)}")
+    return v
+
+
+# --- initial state ------------------------------------------------------------------------
+class Initial(_Frozen):
+    """Initial state of the emulated rover (the daemon reads it back from the drives)."""
+
+    base_xytheta: Vec3 = (0.0, 0.0, 0.0)  # W: m, m, rad
+    q_arm_rad: tuple[float, float, float, float, float, float] = (0.0, -0.35, 1.9, 0.0, 1.0, 0.0)
+    steering_rad: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+
+# --- setpoint -----------------------------------------------------------------------------
+class Waypoint(_Frozen):
+    """One waypoint. ``tcp``: ``pos_m`` (W, m) and ``rot_rad`` (rotation vector, rad) offsets;
+    ``platform``: ``xytheta`` absolute planar base pose (W: m, m, rad)."""
+
+    t_s: float = Field(ge=0.0)
+    pos_m: Vec3 | None = None
+    rot_rad: Vec3 | None = None
+    xytheta: Vec3 | None = None
+
+
+class Setpoint(_Frozen):
+    """Setpoint trajectory used by the daemon (the emulator ignores it)."""
+
+    kind: Literal["tcp", "platform"] = "tcp"
+    waypoints: tuple[Waypoint, ...] = (Waypoint(t_s=0.0, pos_m=(0.0, 0.0, 0.0)),)
+
+    @model_validator(mode="after")
+    def _check(self) -> Setpoint:
+        if not self.waypoints:
+            raise ValueError("waypoints: needs at least one waypoint")
+        ts = [w.t_s for w in self.waypoints]
+        if any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
+            raise ValueError(f"waypoints: t_s must be strictly increasing, got {ts}")
+        for i, w in enumerate(self.waypoints):
+            if self.kind == "tcp":
+                if w.xytheta is not None:
+                    raise ValueError(f"waypoints.{i}.xytheta: only for kind 'platform'; "
+                                     "kind 'tcp' takes pos_m and rot_rad")
+                if w.pos_m is None and w.rot_rad is None:
+                    raise ValueError(f"waypoints.{i}: kind 'tcp' needs pos_m and/or rot_rad")
+            else:
+                if w.pos_m is not None or w.rot_rad is not None:
+                    raise ValueError(f"waypoints.{i}: kind 'platform' takes xytheta, "
+                                     "not pos_m/rot_rad")
+                if w.xytheta is None:
+                    raise ValueError(f"waypoints.{i}.xytheta: required for kind 'platform'")
+        return self
+
+
+# --- terrain ------------------------------------------------------------------------------
+class TerrainPatch(_Frozen):
+    """Axis-aligned rectangle of the ground in W with its own friction coefficient."""
+
+    x_m: tuple[float, float]
+    y_m: tuple[float, float]
+    friction: NonNegFloat
+
+    @field_validator("x_m", "y_m")
+    @classmethod
+    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
+        return _interval(v, "range")
+
+    def contains(self, x_m: float, y_m: float) -> bool:
+        """Whether the world point (x, y) [m] lies in the patch (closed lower, open upper edge)."""
+        return self.x_m[0] <= x_m < self.x_m[1] and self.y_m[0] <= y_m < self.y_m[1]
+
+
+class TerrainSpec(_Frozen):
+    """Ground friction: ``default_friction`` everywhere except on the patches (the last listed
+    patch containing a point wins)."""
+
+    default_friction: NonNegFloat = 1.0
+    patches: tuple[TerrainPatch, ...] = ()
+
+    def friction_at(self, x_m: float, y_m: float) -> float:
+        """Effective friction coefficient at the world point (x, y) [m]."""
+        for p in reversed(self.patches):
+            if p.contains(x_m, y_m):
+                return p.friction
+        return self.default_friction
+
+
+# --- external wrenches ----------------------------------------------------------------------
+class WrenchSpec(_Frozen):
+    """An external wrench in W on the TCP or the base origin during ``t_s = [start, end)``.
+
+    ``profile``: ``constant`` (full value), ``ramp`` (0 at start rising linearly to the full value
+    at end), ``half_sine`` (``sin(pi (t - start) / (end - start))``, smooth push).
+    """
+
+    body: Literal["tcp", "base"]
+    t_s: tuple[float, float]
+    force_n: Vec3 = (0.0, 0.0, 0.0)
+    torque_nm: Vec3 = (0.0, 0.0, 0.0)
+    profile: Literal["constant", "ramp", "half_sine"] = "constant"
+
+    @field_validator("t_s")
+    @classmethod
+    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
+        return _interval(v, "t_s")
+
+    def scale_at(self, t_s: float) -> float:
+        """Profile factor in [0, 1] at time ``t_s`` [s]."""
+        a, b = self.t_s
+        if not a <= t_s < b:
+            return 0.0
+        s = (t_s - a) / (b - a)
+        if self.profile == "constant":
+            return 1.0
+        if self.profile == "ramp":
+            return s
+        return math.sin(math.pi * s)
+
+
+# --- faults -------------------------------------------------------------------------------
+class _FaultBase(_Frozen):
+    bus: str = Field(min_length=1)
+
+
+class NodeSilentFault(_FaultBase):
+    """Node ``node`` on ``bus`` sends nothing from ``t_s`` on (and ignores what it hears)."""
+
+    kind: Literal["node_silent"]
+    node: int = Field(ge=1, le=127)
+    t_s: float = Field(ge=0.0)
+
+
+class FrameFault(_FaultBase):
+    """Frames sent by the emulator on ``bus`` (only by ``node``, or by all nodes if null) during
+    ``t_s`` are dropped / corrupted (one byte XOR-ed with a random non-zero mask) / delayed by
+    ``delay_ms`` each with ``probability``; the random draws come from ``seed`` alone."""
+
+    kind: Literal["drop_frames", "corrupt_frames", "delay_frames"]
+    node: int | None = Field(default=None, ge=1, le=127)
+    t_s: tuple[float, float]
+    probability: float = Field(default=1.0, ge=0.0, le=1.0)
+    seed: int = Field(default=0, ge=0)
+    delay_ms: float = Field(default=5.0, ge=0.0)
+
+    @field_validator("t_s")
+    @classmethod
+    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
+        return _interval(v, "t_s")
+
+
+class DriveFaultInjection(_FaultBase):
+    """Drive ``node`` on ``bus`` faults at ``t_s`` with the CiA 301/402 ``error_code`` (EMCY)."""
+
+    kind: Literal["drive_fault"]
+    node: int = Field(ge=1, le=127)
+    t_s: float = Field(ge=0.0)
+    error_code: int = Field(ge=1, le=0xFFFF)
+
+
+class BusOffFault(_FaultBase):
+    """``bus`` goes bus-off at ``t_s``: an error frame, then silence from every node."""
+
+    kind: Literal["bus_off"]
+    t_s: float = Field(ge=0.0)
+
+
+Fault = Annotated[NodeSilentFault | FrameFault | DriveFaultInjection | BusOffFault,
+                  Field(discriminator="kind")]
+
+
+# --- the scenario -------------------------------------------------------------------------
+class Scenario(_Frozen):
+    """One scenario file. Immutable; :func:`load_scenario` builds it."""
+
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9.\-_]*$")
+    description: str = ""
+    duration_s: float = Field(default=10.0, gt=0.0)
+    config_overrides: dict[str, Any] = Field(default_factory=dict)
+    initial: Initial = Initial()
+    setpoint: Setpoint = Setpoint()
+    terrain: TerrainSpec = TerrainSpec()
+    wrenches: tuple[WrenchSpec, ...] = ()
+    faults: tuple[Fault, ...] = ()
+    source_yaml: str = Field(default="", exclude=True)
+
+    # --- pure helpers (daemon side) ------------------------------------------------------
+    def setpoint_offset(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """TCP setpoint displacement from the initial TCP pose at ``t_s`` [s].
+
+        Returns ``(pos_m (3,), rot_rad (3,))``: position offset in W [m] and rotation-vector
+        offset in W [rad]. Missing components of a waypoint are zero.
+        """
+        if self.setpoint.kind != "tcp":
+            raise ConfigError(f"scenario '{self.name}': setpoint_offset needs setpoint.kind 'tcp', "
+                              f"it is '{self.setpoint.kind}'; use platform_setpoint")
+        ts = [w.t_s for w in self.setpoint.waypoints]
+        pos = [w.pos_m or (0.0, 0.0, 0.0) for w in self.setpoint.waypoints]
+        rot = [w.rot_rad or (0.0, 0.0, 0.0) for w in self.setpoint.waypoints]
+        return _interp(ts, pos, t_s), _interp(ts, rot, t_s)
+
+    def platform_setpoint(self, t_s: float) -> np.ndarray:
+        """Absolute planar base setpoint ``(x_m, y_m, theta_rad)`` in W at ``t_s`` [s], shape (3,)."""
+        if self.setpoint.kind != "platform":
+            raise ConfigError(f"scenario '{self.name}': platform_setpoint needs setpoint.kind "
+                              f"'platform', it is '{self.setpoint.kind}'; use setpoint_offset")
+        ts = [w.t_s for w in self.setpoint.waypoints]
+        xyt = [w.xytheta for w in self.setpoint.waypoints]
+        return _interp(ts, xyt, t_s)  # type: ignore[arg-type]
+
+    def apply(self, cfg: RoverConfig) -> RoverConfig:
+        """The rover config with this scenario's ``config_overrides`` (dotted keys) applied."""
+        if not self.config_overrides:
+            return cfg
+        try:
+            return cfg.with_overrides(self.config_overrides)
+        except ConfigError as err:
+            raise ConfigError(f"config_overrides: {err}", source=f"scenario '{self.name}'") from None
+
+    # --- pure helpers (emulator side) ----------------------------------------------------
+    def wrenches_at(self, t_s: float) -> dict[str, np.ndarray]:
+        """Sum of the external wrenches per body at ``t_s`` [s]: ``{"tcp": (6,), "base": (6,)}``,
+        each ``(force N x3, torque Nm x3)`` in W."""
+        out = {"tcp": np.zeros(6), "base": np.zeros(6)}
+        for w in self.wrenches:
+            s = w.scale_at(t_s)
+            if s != 0.0:
+                out[w.body][:3] += s * np.asarray(w.force_n)
+                out[w.body][3:] += s * np.asarray(w.torque_nm)
+        return out
+
+    def check_against(self, cfg: RoverConfig) -> None:
+        """Raise :class:`ConfigError` if a fault names a bus or node the config does not have."""
+        for i, f in enumerate(self.faults):
+            if f.bus not in cfg.buses:
+                raise ConfigError(f"faults.{i}.bus: '{f.bus}' is not a bus; valid: {sorted(cfg.buses)}",
+                                  source=f"scenario '{self.name}'")
+            node = getattr(f, "node", None)
+            if node is not None:
+                nodes = sorted(a.node for a in cfg.actuators if a.bus == f.bus)
+                if node not in nodes:
+                    raise ConfigError(f"faults.{i}.node: {node} is not on bus '{f.bus}'; valid: {nodes}",
+                                      source=f"scenario '{self.name}'")
+
+
+def _interp(ts: Sequence[float], values: Sequence[Sequence[float]], t_s: float) -> np.ndarray:
+    v = np.asarray(values, dtype=float)
+    return np.array([np.interp(t_s, ts, v[:, k]) for k in range(v.shape[1])])
+
+
+# --- loading ------------------------------------------------------------------------------
+def scenario_dir() -> Path:
+    """The shipped scenario folder ``configs/scenarios``."""
+    here = Path(__file__).resolve().parent
+    for cand in (here.parent / "configs" / "scenarios", here / "_configs" / "scenarios"):
+        if cand.is_dir():
+            return cand
+    raise ConfigError("shipped scenario folder configs/scenarios not found next to the package")
+
+
+def list_scenarios() -> list[str]:
+    """Names of the shipped scenarios (file stems), sorted."""
+    return sorted(p.stem for p in scenario_dir().glob("*.yaml"))
+
+
+def parse_scenario(text: str, *, source: str = "<string>", stem: str | None = None) -> Scenario:
+    """Validate YAML text into a :class:`Scenario`; ``stem`` (the file stem) must equal ``name``."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"not valid YAML: {err}", source=source) from None
+    if not isinstance(data, dict):
+        raise ConfigError("the file must hold a mapping of keys", source=source)
+    try:
+        sc = Scenario.model_validate({**data, "source_yaml": text})
+    except ValidationError as err:
+        raise ConfigError(_format_validation(err), source=source) from None
+    if stem is not None and sc.name != stem:
+        raise ConfigError(f"name: '{sc.name}' must equal the file stem '{stem}'", source=source)
+    return sc
+
+
+def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO) -> Scenario:
+    """Load a scenario by bare name (looked up in ``configs/scenarios/``) or by file path."""
+    s = str(name_or_path)
+    if s.endswith((".yaml", ".yml")) or "/" in s:
+        p = Path(s)
+    else:
+        p = scenario_dir() / f"{s}.yaml"
+        if not p.exists():
+            raise ConfigError(f"unknown scenario '{s}'; valid: {', '.join(list_scenarios())}")
+    try:
+        text = p.read_text()
+    except OSError as err:
+        raise ConfigError(f"cannot read scenario: {err.strerror}", source=str(p)) from None
+    return parse_scenario(text, source=str(p), stem=p.stem)
+
