@@ -23,12 +23,13 @@ which Foxglove and the official ``mcap`` tools read.
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import queue
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import TracebackType
@@ -36,9 +37,17 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
+from rover_hil import schemas as S
 from rover_hil.schemas import TelemetryError
 
-__all__ = ["Recorder", "RecorderError", "RecorderStats", "COMPRESSIONS", "STATS_METADATA_NAME"]
+__all__ = [
+    "Recorder",
+    "RecorderError",
+    "RecorderStats",
+    "COMPRESSIONS",
+    "STATS_METADATA_NAME",
+    "register_rover_topics",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -130,8 +139,9 @@ class Recorder:
         self._max_chunk_ns = int(max_chunk_duration_ns)
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=int(queue_size))
         self._lock = threading.Lock()  # guards the mcap writer (writer thread vs register/close)
-        self._channels: dict[str, int] = {}
-        self._channel_schema: dict[str, str] = {}
+        self._topic_schema: dict[str, str] = {}  # caller side: topic -> schema name
+        self._pending: collections.deque[tuple[str, str, bytes]] = collections.deque()
+        self._channels: dict[str, int] = {}  # writer side: topic -> MCAP channel id
         self._count_lock = threading.Lock()  # record() may be called from several threads
         self._schemas: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
@@ -178,33 +188,28 @@ class Recorder:
     def register(self, topic: str, schema_name: str, schema: Mapping[str, Any]) -> None:
         """Declare ``topic`` with a JSON Schema named ``schema_name`` (e.g. ``"rover_hil.Cycle"``).
 
-        Call before recording on the topic (setup time: it takes the writer lock). Registering
-        the same topic again with the same schema name is a no-op; another name raises.
+        Never blocks on the disk (the writer thread writes the schema and channel records before
+        the topic's first message), so it may be called from the loop, e.g. for an event topic
+        on first use. Registering a topic again with the same schema name is a no-op; another
+        name raises.
         """
         if self._closed:
             raise RecorderError("recorder is closed: register() before close()")
         if not isinstance(topic, str) or not topic.startswith("/"):
             raise RecorderError(f"topic {topic!r} is not valid: use an MCAP topic such as "
                                 "'/rover/lru/tlm/cycle' (see rover_hil.schemas.topic)")
-        with self._lock:
-            if topic in self._channels:
-                if self._channel_schema[topic] != schema_name:
+        with self._count_lock:
+            known = self._topic_schema.get(topic)
+            if known is not None:
+                if known != schema_name:
                     raise RecorderError(
-                        f"topic {topic!r} is already registered with schema "
-                        f"{self._channel_schema[topic]!r}, not {schema_name!r}"
+                        f"topic {topic!r} is already registered with schema {known!r}, "
+                        f"not {schema_name!r}"
                     )
                 return
-            if schema_name not in self._schemas:
-                data = json.dumps(schema, separators=_JSON_SEPARATORS).encode()
-                sid = self._guarded_locked(self._writer.register_schema, schema_name,
-                                           "jsonschema", data)
-                self._schemas[schema_name] = sid if sid is not None else 0
-            cid = self._guarded_locked(
-                self._writer.register_channel, topic, "json", self._schemas[schema_name]
-            )
-            self._channels[topic] = cid if cid is not None else 0
-            self._channel_schema[topic] = schema_name
-            self._sequence[self._channels[topic]] = 0
+            data = json.dumps(schema, separators=_JSON_SEPARATORS).encode()
+            self._pending.append((topic, schema_name, data))
+            self._topic_schema[topic] = schema_name
 
     def record(self, topic: str, log_time_ns: int, message: dict[str, Any] | bytes) -> bool:
         """Queue one message; never blocks. Returns ``False`` if it was dropped (counted).
@@ -214,11 +219,10 @@ class Recorder:
         :param message: a dict of plain JSON values (convert numpy arrays with ``.tolist()``;
             NaN/inf are written as ``NaN``/``Infinity``), or ``bytes`` already encoded as JSON.
         """
-        channel_id = self._channels.get(topic)
-        if channel_id is None:
+        if topic not in self._topic_schema:
             raise RecorderError(
                 f"topic {topic!r} is not registered: registered topics are "
-                f"{', '.join(sorted(self._channels)) or '(none)'}"
+                f"{', '.join(sorted(self._topic_schema)) or '(none)'}"
             )
         if self._closed:
             raise RecorderError("recorder is closed: record() before close()")
@@ -232,7 +236,7 @@ class Recorder:
                 self._dropped_caller += 1
                 return False
             try:
-                self._queue.put_nowait((channel_id, int(log_time_ns), data))
+                self._queue.put_nowait((topic, int(log_time_ns), data))
             except queue.Full:
                 self._dropped_caller += 1
                 return False
@@ -255,7 +259,7 @@ class Recorder:
     @property
     def topics(self) -> tuple[str, ...]:
         """Registered topics."""
-        return tuple(self._channels)
+        return tuple(self._topic_schema)
 
     def close(self) -> None:
         """Drain the queue, write the statistics metadata, summary and index; idempotent."""
@@ -265,6 +269,7 @@ class Recorder:
         self._queue.put(_STOP)  # blocking put: the writer thread is draining
         self._thread.join()
         with self._lock:
+            self._apply_pending()
             self._guarded_locked(self._writer.flush)
             self._chunks_from_flush()
             self._guarded_locked(
@@ -304,14 +309,29 @@ class Recorder:
             if item is _STOP:
                 return
             with self._lock:
+                self._apply_pending()
                 if item is not None:
                     self._write_one(*item)
                 self._maybe_close_chunk()
 
-    def _write_one(self, channel_id: int, log_time_ns: int, data: bytes) -> None:
+    def _apply_pending(self) -> None:
+        while self._pending:
+            topic, schema_name, data = self._pending.popleft()
+            if schema_name not in self._schemas:
+                sid = self._guarded_locked(self._writer.register_schema, schema_name,
+                                           "jsonschema", data)
+                self._schemas[schema_name] = sid if sid is not None else 0
+            cid = self._guarded_locked(
+                self._writer.register_channel, topic, "json", self._schemas[schema_name]
+            )
+            self._channels[topic] = cid if cid is not None else 0
+            self._sequence[self._channels[topic]] = 0
+
+    def _write_one(self, topic: str, log_time_ns: int, data: bytes) -> None:
         if self._failed:
             self._dropped_writer += 1
             return
+        channel_id = self._channels[topic]
         seq = self._sequence.get(channel_id, 0)
         self._sequence[channel_id] = seq + 1
         self._guarded_locked(
@@ -379,3 +399,39 @@ def _media_type(name: str) -> str:
     if lower.endswith((".eds", ".dcf", ".ini", ".txt")):
         return "text/plain"
     return "application/octet-stream"
+
+
+def register_rover_topics(
+    recorder: Recorder,
+    rover_id: str,
+    *,
+    buses: Sequence[str] = ("wheels", "arm"),
+    truth: bool = False,
+    events: Sequence[str] = ("safety",),
+    transforms: bool = True,
+    joint_states: bool = True,
+) -> dict[str, str]:
+    """Register the DESIGN.md §6 topics of one rover and return them by role.
+
+    Roles: ``"cycle"``, ``"truth"`` (if ``truth``), ``"raw/<bus>"`` per bus, ``"evt/<name>"`` per
+    event name, ``"tf"`` (``/rover/<id>/tlm/tf``, foxglove.FrameTransforms) and
+    ``"joint_states"`` (``/rover/<id>/tlm/joint_states``, rover_hil.JointState).
+    """
+    topics: dict[str, str] = {"cycle": S.topic(rover_id, "tlm", "cycle")}
+    recorder.register(topics["cycle"], "rover_hil.Cycle", S.CYCLE_SCHEMA)
+    if truth:
+        topics["truth"] = S.topic(rover_id, "sim", "truth")
+        recorder.register(topics["truth"], "rover_hil.Truth", S.TRUTH_SCHEMA)
+    for bus in buses:
+        t = topics[f"raw/{bus}"] = S.topic(rover_id, "raw", "can", bus)
+        recorder.register(t, "rover_hil.RawCan", S.RAW_CAN_SCHEMA)
+    for name in events:
+        t = topics[f"evt/{name}"] = S.topic(rover_id, "evt", name)
+        recorder.register(t, "foxglove.Log", S.LOG_SCHEMA)
+    if transforms:
+        topics["tf"] = S.topic(rover_id, "tlm", "tf")
+        recorder.register(topics["tf"], "foxglove.FrameTransforms", S.FRAME_TRANSFORMS_SCHEMA)
+    if joint_states:
+        topics["joint_states"] = S.topic(rover_id, "tlm", "joint_states")
+        recorder.register(topics["joint_states"], "rover_hil.JointState", S.JOINT_STATE_SCHEMA)
+    return topics

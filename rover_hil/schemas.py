@@ -38,6 +38,8 @@ __all__ = [
     "flatten_record",
     "flat_columns",
     "log_record",
+    "frame_transforms_record",
+    "joint_state_record",
 ]
 
 
@@ -375,12 +377,68 @@ def log_record(
         level_i = int(level)
         if level_i not in LOG_LEVELS.values():
             raise TelemetryError(f"log level {level!r} is not valid: choose an int 0..5")
-    sec, nsec = divmod(int(time_ns), 1_000_000_000)
     return {
-        "timestamp": {"sec": sec, "nsec": nsec},
+        "timestamp": _stamp(time_ns),
         "level": level_i,
         "message": message,
         "name": name,
         "file": file,
         "line": int(line),
     }
+
+
+def _stamp(time_ns: int) -> dict[str, int]:
+    sec, nsec = divmod(int(time_ns), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def frame_transforms_record(
+    time_ns: int,
+    transforms: Sequence[tuple[str, str, Sequence[float], Sequence[float]]],
+) -> dict[str, Any]:
+    """A ``foxglove.FrameTransforms`` record.
+
+    :param time_ns: stamp [ns, unix epoch].
+    :param transforms: ``(parent_frame, child_frame, p_PC[3] [m], quat_PC (w, x, y, z))`` each:
+        the pose of the child frame C in the parent frame P (X_PC). Quaternions are given in our
+        (w, x, y, z) order and written in Foxglove's {x, y, z, w} fields.
+    """
+    stamp = _stamp(time_ns)
+    out = []
+    for parent, child, p, q in transforms:
+        if len(p) != 3 or len(q) != 4:
+            raise TelemetryError(
+                f"transform {parent}->{child}: need p[3] and quat[4] (w, x, y, z), got "
+                f"{len(p)} and {len(q)}"
+            )
+        out.append({
+            "timestamp": stamp,
+            "parent_frame_id": parent,
+            "child_frame_id": child,
+            "translation": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
+            "rotation": {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])},
+        })
+    return {"transforms": out}
+
+
+def joint_state_record(
+    time_ns: int,
+    names: Sequence[str],
+    position: Sequence[float],
+    velocity: Sequence[float] | None = None,
+    effort: Sequence[float] | None = None,
+) -> dict[str, Any]:
+    """A ``rover_hil.JointState`` record: URDF joint ``names``, ``position`` [rad],
+    ``velocity`` [rad/s], ``effort`` [Nm] (each as long as ``names``; optional ones may be
+    ``None``), stamped ``time_ns`` [ns, unix epoch]."""
+    rec: dict[str, Any] = {"timestamp": _stamp(time_ns), "name": list(names)}
+    for fname, vals in (("position", position), ("velocity", velocity), ("effort", effort)):
+        if vals is None:
+            rec[fname] = []
+            continue
+        if len(vals) != len(names):
+            raise TelemetryError(
+                f"joint state {fname} has {len(vals)} values for {len(names)} joint names"
+            )
+        rec[fname] = [float(v) for v in vals]
+    return rec

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 from rover_hil import schemas as S
 from rover_hil.logtools import info, recover
-from rover_hil.recorder import Recorder, RecorderError
+from rover_hil.recorder import Recorder, RecorderError, register_rover_topics
 
 CYCLE_TOPIC = S.topic("lru", "tlm", "cycle")
 RAW_TOPIC = S.topic("lru", "raw", "can", "wheels")
@@ -66,12 +66,9 @@ def check_against_fields(rec: dict, fields: tuple) -> None:
 
 
 def register_all(r: Recorder) -> None:
-    r.register(CYCLE_TOPIC, "rover_hil.Cycle", S.CYCLE_SCHEMA)
-    r.register(RAW_TOPIC, "rover_hil.RawCan", S.RAW_CAN_SCHEMA)
-    r.register(TRUTH_TOPIC, "rover_hil.Truth", S.TRUTH_SCHEMA)
-    r.register(EVT_TOPIC, "foxglove.Log", S.LOG_SCHEMA)
-    r.register(TF_TOPIC, "foxglove.FrameTransforms", S.FRAME_TRANSFORMS_SCHEMA)
-    r.register(JS_TOPIC, "rover_hil.JointState", S.JOINT_STATE_SCHEMA)
+    topics = register_rover_topics(r, "lru", buses=["wheels"], truth=True, events=["safety"])
+    assert topics == {"cycle": CYCLE_TOPIC, "truth": TRUTH_TOPIC, "raw/wheels": RAW_TOPIC,
+                      "evt/safety": EVT_TOPIC, "tf": TF_TOPIC, "joint_states": JS_TOPIC}
 
 
 def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
@@ -96,14 +93,11 @@ def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
             assert r.record(RAW_TOPIC, t, json.dumps({"cycle": i, "frames": frames}).encode())
             if i % 100 == 0:
                 assert r.record(EVT_TOPIC, t, S.log_record(t, "warning", f"event {i}"))
-            tf = {"transforms": [{
-                "timestamp": {"sec": t // 10**9, "nsec": t % 10**9},
-                "parent_frame_id": "world", "child_frame_id": "base_link",
-                "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
-                "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-            }]}
+            tf = S.frame_transforms_record(
+                t, [("world", "base_link", [0.01 * i, 0.0, 0.0], [0.5, 0.5, -0.5, 0.5])]
+            )
             assert r.record(TF_TOPIC, t, tf)
-            assert r.record(JS_TOPIC, t, {"name": ["arm_1"], "position": [0.1 * i]})
+            assert r.record(JS_TOPIC, t, S.joint_state_record(t, ["arm_1"], [0.1 * i]))
     st_ = r.stats
     assert st_.dropped == 0 and st_.write_errors == 0
     assert st_.recorded == st_.written == n * 5 + 3
@@ -138,6 +132,14 @@ def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
         ev = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[EVT_TOPIC])]
         assert [e["message"] for e in ev] == ["event 0", "event 100", "event 200"]
         assert ev[0]["level"] == 3 and set(ev[0]) == set(S.LOG_SCHEMA["properties"])
+        tfs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[TF_TOPIC])]
+        tf0 = tfs[3]["transforms"][0]
+        assert tf0["rotation"] == {"x": 0.5, "y": -0.5, "z": 0.5, "w": 0.5}  # (w,x,y,z) in
+        assert tf0["translation"]["x"] == pytest.approx(0.03)
+        assert tf0["timestamp"] == {"sec": (t0 + 12_000_000) // 10**9,
+                                    "nsec": (t0 + 12_000_000) % 10**9}
+        js = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[JS_TOPIC])]
+        assert js[2]["name"] == ["arm_1"] and js[2]["position"] == [pytest.approx(0.2)]
         atts = {a.name: a.data for a in reader.iter_attachments()}
         assert atts["lru.urdf"] == urdf and set(atts) == {"lru.yaml", "lru.urdf", "drive.eds"}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
@@ -319,3 +321,29 @@ def test_sigkilled_writer_recovers_losing_at_most_one_second(tmp_path: Path) -> 
     assert atts == ["lru.yaml"]
     inf = info(out)
     assert inf.complete and inf.cycle_gaps == [] and inf.recorder_dropped is None
+
+
+def test_record_helpers_reject_bad_shapes() -> None:
+    with pytest.raises(S.TelemetryError, match=r"p\[3\] and quat\[4\]"):
+        S.frame_transforms_record(0, [("a", "b", [0.0, 0.0], [1.0, 0.0, 0.0, 0.0])])
+    with pytest.raises(S.TelemetryError, match="2 joint names"):
+        S.joint_state_record(0, ["a", "b"], [0.0])
+
+
+def test_register_from_the_loop_needs_no_writer_lock(tmp_path: Path) -> None:
+    """register() only queues: a topic first used mid-run gets its channel before its data."""
+    path = tmp_path / "late.mcap"
+    with Recorder(path, metadata={}) as r:
+        r.register(CYCLE_TOPIC, "rover_hil.Cycle", S.CYCLE_SCHEMA)
+        for i in range(100):
+            r.record(CYCLE_TOPIC, i, {"cycle": i})
+            if i == 50:
+                r.register(EVT_TOPIC, "foxglove.Log", S.LOG_SCHEMA)
+                r.record(EVT_TOPIC, i, S.log_record(i, "info", "late"))
+        r.register(S.topic("lru", "evt", "unused"), "foxglove.Log", S.LOG_SCHEMA)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        evs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[EVT_TOPIC])]
+    assert topics == {CYCLE_TOPIC, EVT_TOPIC, "/rover/lru/evt/unused"}
+    assert [e["message"] for e in evs] == ["late"]
