@@ -22,29 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def rolling_rows(wheel_positions_m: np.ndarray, steering_rad: np.ndarray) -> np.ndarray:
-    """Rows mapping the base twist ``(vx_b, vy_b, omega)`` to each wheel's rolling speed.
-
-    Args:
-        wheel_positions_m: (4, 2) contact points ``(a_i, b_i)`` in the base frame, m.
-        steering_rad: (4,) steering angles.
-    Returns:
-        (4, 3) matrix R with ``v_rim = R @ twist_base_b``.
-    """
-    c, s = np.cos(steering_rad), np.sin(steering_rad)
-    a, b = wheel_positions_m[:, 0], wheel_positions_m[:, 1]
-    return np.column_stack([c, s, a * s - b * c])
-
-
-def lateral_rows(wheel_positions_m: np.ndarray, steering_rad: np.ndarray) -> np.ndarray:
-    """The no-side-slip constraint rows A_base (2): ``A_base @ twist_base_b = 0``, shape (4, 3).
-
-    Row i: ``-sin(phi_i) (vx - omega b_i) + cos(phi_i) (vy + omega a_i) = 0``.
-    """
-    c, s = np.cos(steering_rad), np.sin(steering_rad)
-    a, b = wheel_positions_m[:, 0], wheel_positions_m[:, 1]
-    return np.column_stack([-s, c, a * c + b * s])
+from rover_hil.model import N_BASE, N_WHEELS, constraint_matrix, input_matrix_bar, null_space_basis
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,19 +56,13 @@ class OdometryEstimator:
         self._pose = np.array(base_xytheta, dtype=float)
 
     def _basis(self, steering_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rolling rows (4, 3), S_base (3, n_xi)) for a steering set; cached while it is static."""
         key = tuple(np.round(steering_rad, 4))
         if self._rows_cache is None or self._rows_cache[0] != key:
-            rows = rolling_rows(self._p, np.asarray(key))
-            # lateral no-slip constraints -> feasible base directions (null space of A_base)
-            A = lateral_rows(self._p, np.asarray(key))
-            _, sv, vt = np.linalg.svd(A)
-            rank = int(np.sum(sv > 1e-9 * max(1.0, sv[0])))
-            S_base = vt[rank:].T  # (3, n_xi)
-            for j in range(S_base.shape[1]):  # deterministic sign: first significant entry positive
-                col = S_base[:, j]
-                k = int(np.argmax(np.abs(col) > 1e-9))
-                if col[k] < 0:
-                    S_base[:, j] = -col
+            phi = np.asarray(key)
+            # rim speed of wheel i = (column i of the base block of B-bar)^T twist
+            rows = input_matrix_bar(self._p, phi)[:N_BASE, :N_WHEELS].T
+            _, S_base = null_space_basis(constraint_matrix(self._p, phi))
             self._rows_cache = (key, rows, S_base)
         return self._rows_cache[1], self._rows_cache[2]
 

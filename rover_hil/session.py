@@ -1,0 +1,185 @@
+"""Wiring of one daemon run: config + scenario -> recorder, telemetry, daemon; used by the CLI.
+
+This is glue, no maths: it builds the parts from the validated config, runs the daemon with an
+orderly stop on SIGTERM/SIGINT, and returns the summary with the exit code of DESIGN.md section 5
+(0 ok, 1 runtime failure, 3 safety stop).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rover_hil import __version__
+from rover_hil.config import RoverConfig
+from rover_hil.errors import StartupError
+from rover_hil.safety import Mode
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFE = 0, 1, 2, 3
+
+
+@dataclass
+class RunResult:
+    exit_code: int
+    summary: Any | None
+    log_path: Path | None
+    message: str = ""
+
+
+def log_metadata(cfg: RoverConfig, scenario: Any | None, clock: str, base_config_yaml: str) -> dict[str, dict[str, str]]:
+    """MCAP metadata of a run: what ran, with which config (the exact text) and scenario."""
+    return {
+        "rover_hil": {
+            "version": __version__, "rover_id": cfg.rover_id, "config_hash": cfg.config_hash,
+            "scenario": scenario.name if scenario is not None else "", "clock": clock,
+            "rate_hz": str(cfg.rate_hz), "controller_mode": cfg.controller.mode,
+        },
+        "config": {"yaml": base_config_yaml},
+        "scenario": {"yaml": getattr(scenario, "source_yaml", "") if scenario is not None else ""},
+    }
+
+
+def log_attachments(cfg: RoverConfig) -> dict[str, bytes]:
+    """The files a log must carry to be understood later: config, URDF, EDS."""
+    out = {"config.yaml": cfg.source_yaml.encode()}
+    for rel in (cfg.urdf, cfg.eds.cst, cfg.eds.csp):
+        p = cfg.resolve(rel)
+        if p.exists():
+            out[Path(rel).name] = p.read_bytes()
+    return out
+
+
+def open_recorder(cfg: RoverConfig, path: Path, scenario: Any | None, clock: str, base_yaml: str) -> Any:
+    from rover_hil.recorder import Recorder
+
+    return Recorder(path, metadata=log_metadata(cfg, scenario, clock, base_yaml),
+                    attachments=log_attachments(cfg), chunk_size_bytes=cfg.recorder.chunk_size_bytes,
+                    max_chunk_duration_ns=int(cfg.recorder.max_chunk_duration_s * 1e9),
+                    queue_size=cfg.recorder.queue_size)
+
+
+def open_telemetry(cfg: RoverConfig) -> Any | None:
+    if not cfg.telemetry.enabled:
+        return None
+    from rover_hil.telemetry import TelemetryPublisher
+
+    t = cfg.telemetry
+    return TelemetryPublisher(cfg.rover_id, mode=t.mode, listen=t.listen, connect=t.connect,
+                              multicast_scouting=t.multicast_scouting, decimation=t.decimation,
+                              zenoh_config_path=str(cfg.resolve(t.zenoh_config)) if t.zenoh_config else None)
+
+
+def make_validator(cfg: RoverConfig) -> Any | None:
+    if not cfg.telemetry.commands.enabled:
+        return None
+    from rover_hil.commands import CommandValidator
+
+    return CommandValidator(rover_id=cfg.rover_id, ttl_max_s=cfg.safety.setpoint_ttl_max_s,
+                            workspace_center_m=(0.0, 0.0, 0.6), workspace_radius_m=cfg.safety.workspace_radius_m)
+
+
+class StopFlag:
+    """Set by SIGTERM/SIGINT; the loop polls it once per cycle (orderly stop)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self._old: dict[int, Any] = {}
+
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._old[sig] = signal.signal(sig, lambda *_: self.event.set())
+
+    def restore(self) -> None:
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
+        self._old.clear()
+
+    def __call__(self) -> bool:
+        return self.event.is_set()
+
+
+def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: str, duration_s: float | None,
+               log_path: Path | None, base_yaml: str, bus_factory: Callable[[str], Any] | None = None,
+               progress: Callable[[int], None] | None = None, startup_wait_s: float = 20.0,
+               telemetry: bool = True) -> RunResult:
+    """Start the daemon, run it, stop it in order. Never leaves a drive enabled on error."""
+    from rover_hil.daemon import Daemon, apply_realtime_settings
+
+    for w in apply_realtime_settings(cfg.loop.cpu, cfg.loop.sched_fifo, cfg.loop.sched_priority):
+        log.warning(w)
+    recorder = open_recorder(cfg, log_path, scenario, clock, base_yaml) if (log_path and cfg.recorder.enabled) else None
+    tel = open_telemetry(cfg) if telemetry else None
+    stop = StopFlag()
+    stop.install()
+    daemon = None
+    try:
+        daemon = Daemon(cfg, scenario=scenario, clock=clock, bus_factory=bus_factory, recorder=recorder,
+                        telemetry=tel, command_validator=make_validator(cfg))
+        deadline = time.monotonic() + startup_wait_s
+        while True:
+            try:
+                daemon.start()
+                break
+            except StartupError as err:
+                if time.monotonic() > deadline or stop():
+                    raise
+                log.info("drives not ready yet (%s); retrying", err)
+                daemon.supervisor.mode = Mode.INIT
+                time.sleep(0.5)
+        summary = daemon.run(duration_s=duration_s, should_stop=stop, progress=progress)
+        daemon.stop()
+        if recorder is not None:
+            recorder.close()
+            summary.recorder = _stats_dict(recorder.stats)
+        summary.log_path = str(log_path) if log_path else None
+        code = EXIT_SAFE if summary.final_mode == Mode.SAFE.value else EXIT_OK
+        return RunResult(code, summary, log_path)
+    except StartupError as err:
+        return RunResult(EXIT_FAILURE, None, log_path, f"start-up failed: {err}")
+    finally:
+        stop.restore()
+        if daemon is not None:
+            daemon.stop()
+        if recorder is not None:
+            recorder.close()
+        if tel is not None:
+            tel.close()
+
+
+def _stats_dict(stats: Any) -> dict[str, Any]:
+    if hasattr(stats, "__dataclass_fields__"):
+        return {k: getattr(stats, k) for k in stats.__dataclass_fields__}
+    return dict(vars(stats))
+
+
+def spawn_emulator(config_path: Path, scenario: str, truth_log: Path | None, *, watchdog: str = "quick_stop") -> subprocess.Popen:
+    """Start ``rover-hil emulator`` as a child process (same interpreter, same namespace)."""
+    argv = [sys.executable, "-m", "rover_hil.cli", "emulator", "--config", str(config_path),
+            "--scenario", scenario, "--watchdog", watchdog]
+    if truth_log is not None:
+        argv += ["--truth-log", str(truth_log)]
+    return subprocess.Popen(argv, stdin=subprocess.DEVNULL)
+
+
+def stop_child(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
+    """SIGTERM, wait, then SIGKILL. Idempotent; returns the exit code."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode

@@ -1,0 +1,65 @@
+"""`rover-hil sim`: the emulator in a child process and the daemon against it, one MCAP log.
+
+The emulator writes its ground truth to a side file; after both stopped it is merged into the
+daemon's log (``/rover/<id>/sim/truth``, every cycle), so the final file holds both.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from rover_hil.config import load_config
+from rover_hil.logmerge import merge_logs
+from rover_hil.scenario import load_scenario
+from rover_hil.session import EXIT_FAILURE, RunResult, run_daemon, spawn_emulator, stop_child
+
+log = logging.getLogger(__name__)
+
+
+def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: str, log_path: Path,
+            show_progress: bool = False, console: Any | None = None, watchdog: str = "quick_stop",
+            telemetry: bool = True) -> RunResult:
+    """Run one scenario end to end. Returns the daemon's result (exit code as in DESIGN.md section 5)."""
+    base = load_config(config_path)
+    sc = load_scenario(scenario_name)
+    cfg = sc.apply(base)
+    log_path = Path(log_path)
+    part = log_path.with_name(log_path.name + ".daemon.part")
+    truth = log_path.with_name(log_path.name + ".truth.part")
+    for p in (part, truth):
+        p.unlink(missing_ok=True)
+    emu = spawn_emulator(Path(config_path), sc.name, truth, watchdog=watchdog)
+    cycles_total = int(round(duration_s * cfg.rate_hz))
+    try:
+        if show_progress and console is not None:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            with Progress(TextColumn(f"[bold]{sc.name}"), BarColumn(), TextColumn("{task.completed}/{task.total} cycles"),
+                          TimeRemainingColumn(), console=console, transient=True) as bar:
+                task = bar.add_task("sim", total=cycles_total)
+                res = run_daemon(cfg, scenario=sc, clock=clock, duration_s=duration_s, log_path=part,
+                                 base_yaml=base.source_yaml, telemetry=telemetry,
+                                 progress=lambda k: bar.update(task, completed=k) if k % 25 == 0 else None)
+        else:
+            res = run_daemon(cfg, scenario=sc, clock=clock, duration_s=duration_s, log_path=part,
+                             base_yaml=base.source_yaml, telemetry=telemetry)
+    finally:
+        code = stop_child(emu)
+        if code not in (0, -15, None):
+            log.warning("emulator exited with %s", code)
+    if not part.exists():
+        return RunResult(EXIT_FAILURE, res.summary, None, res.message or "no log written")
+    srcs = [part] + ([truth] if truth.exists() and truth.stat().st_size > 0 else [])
+    try:
+        merge_logs(log_path, srcs)
+    except Exception as err:  # keep the parts: nothing recorded is lost
+        log.error("merging %s failed (%s); the parts are kept", srcs, err)
+        return RunResult(res.exit_code, res.summary, part, f"merge failed: {err}")
+    for p in srcs:
+        p.unlink(missing_ok=True)
+    if res.summary is not None:
+        res.summary.log_path = str(log_path)
+    res.log_path = log_path
+    return res
