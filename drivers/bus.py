@@ -1,0 +1,280 @@
+"""The CAN bus layer: open a python-can bus from a :class:`~drivers.spec.BusSpec`.
+
+Every behaviour-changing python-can keyword is passed explicitly and the interface class
+is instantiated directly (never ``can.Bus(...)``), so ``~/.canrc`` and ``CAN_*`` environment
+variables are never consulted.
+
+* ``socketcan``: ``receive_own_messages``, ``local_loopback=True``, ``fd=False``,
+  ``ignore_rx_error_frames=False`` (error frames become :class:`BusEvent`).
+* ``udp_multicast``: ``hop_limit=0`` always (frames never leave the host), the spec's
+  ``port``, ``fd=False``, ``receive_own_messages=False``. The interface echoes a bus's own
+  frames back and may drop frames under bursts, so every sent frame is tagged in its
+  ``channel`` field with ``"<token>:<sequence>"``: frames with our own token are dropped
+  (echoes) and sequence gaps of every other sender are counted (``gap`` events).
+* ``virtual``: ``receive_own_messages``, ``preserve_timestamps=False``, classic CAN.
+
+``send`` never raises for transport trouble (``CanError``/``OSError``, e.g. ENOBUFS): it
+returns False and records a ``send_failed`` event. ``recv`` returns data frames only;
+error frames and receive failures become events, drained with :meth:`DriveCanBus.drain_events`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+import time
+import uuid
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal
+
+import can
+
+from drivers.codec import Emcy
+from drivers.errors import BusOpenError
+from drivers.spec import BusSpec
+
+log = logging.getLogger(__name__)
+
+BusEventKind = Literal[
+    "bus_off", "error_passive", "error_frame", "send_failed", "recv_failed", "gap",
+    "bad_frame", "emcy", "late_frame",
+]
+BUS_EVENT_KINDS: tuple[str, ...] = ("bus_off", "error_passive", "error_frame", "send_failed",
+                                    "recv_failed", "gap", "bad_frame", "emcy", "late_frame")
+
+# Linux SocketCAN error-class bits (linux/can/error.h)
+_CAN_ERR_CRTL = 0x00000004
+_CAN_ERR_BUSOFF = 0x00000040
+_CAN_ERR_CRTL_RX_PASSIVE = 0x10
+_CAN_ERR_CRTL_TX_PASSIVE = 0x20
+
+_MAX_EVENTS = 4096
+
+
+@dataclass(frozen=True)
+class BusEvent:
+    """Something that happened on a bus (a value, never an exception).
+
+    Attributes:
+        kind: one of :data:`BUS_EVENT_KINDS`.
+        bus: bus name.
+        t_ns: ``time.monotonic_ns()`` when it was seen.
+        node_id: node concerned, if any.
+        arbitration_id: COB-ID of the frame concerned, if any.
+        count: how many (e.g. frames lost in a ``gap``).
+        detail: human-readable detail.
+        emcy: the decoded EMCY (``kind == "emcy"`` only).
+    """
+
+    kind: BusEventKind
+    bus: str
+    t_ns: int
+    node_id: int | None = None
+    arbitration_id: int | None = None
+    count: int = 1
+    detail: str = ""
+    emcy: Emcy | None = None
+
+
+@dataclass(frozen=True)
+class BusStats:
+    """Cumulative counters of one :class:`DriveCanBus`."""
+
+    sent: int
+    send_failed: int
+    received: int
+    echoes_dropped: int
+    gaps: int
+    error_frames: int
+    events_overflowed: int
+
+
+def classify_error_frame(msg: can.Message) -> str:
+    """Map a python-can error frame to ``"bus_off"``, ``"error_passive"`` or ``"error_frame"``."""
+    cls = msg.arbitration_id
+    if cls & _CAN_ERR_BUSOFF:
+        return "bus_off"
+    if cls & _CAN_ERR_CRTL and len(msg.data) > 1 and msg.data[1] & (
+            _CAN_ERR_CRTL_RX_PASSIVE | _CAN_ERR_CRTL_TX_PASSIVE):
+        return "error_passive"
+    return "error_frame"
+
+
+class DriveCanBus:
+    """A python-can bus with echo filtering, gap counting and typed events.
+
+    Use as a context manager or call :meth:`shutdown` (idempotent). ``send`` may be called
+    from one thread while another one calls ``recv``.
+    """
+
+    def __init__(self, spec: BusSpec, raw: can.BusABC, *, send_timeout_s: float = 0.005) -> None:
+        self.spec = spec
+        self.name = spec.name
+        self.raw = raw
+        self._tagged = spec.interface == "udp_multicast"
+        self._token = uuid.uuid4().hex[:12]
+        self._seq = itertools.count()
+        self._last_seq: dict[str, int] = {}
+        self._send_timeout_s = send_timeout_s
+        self._events: deque[BusEvent] = deque()
+        self._events_lock = threading.Lock()
+        self._closed = False
+        self._sent = self._send_failed = self._received = 0
+        self._echoes = self._gaps = self._error_frames = self._overflow = 0
+
+    # --- events ----------------------------------------------------------------------------
+    def record(self, event: BusEvent) -> None:
+        """Queue an event (bounded; overflow is counted, oldest kept)."""
+        with self._events_lock:
+            if len(self._events) >= _MAX_EVENTS:
+                self._overflow += 1
+                return
+            self._events.append(event)
+
+    def drain_events(self) -> tuple[BusEvent, ...]:
+        """Return and forget all queued events, oldest first."""
+        with self._events_lock:
+            out = tuple(self._events)
+            self._events.clear()
+        return out
+
+    @property
+    def stats(self) -> BusStats:
+        return BusStats(self._sent, self._send_failed, self._received, self._echoes, self._gaps,
+                        self._error_frames, self._overflow)
+
+    # --- I/O -------------------------------------------------------------------------------
+    def send(self, msg: can.Message) -> bool:
+        """Send one frame; False (and a ``send_failed`` event) on any transport failure."""
+        if self._closed:
+            self._send_failed += 1
+            self.record(BusEvent("send_failed", self.name, time.monotonic_ns(),
+                                 arbitration_id=msg.arbitration_id, detail="bus is shut down"))
+            return False
+        if self._tagged:
+            msg.channel = f"{self._token}:{next(self._seq)}"
+        try:
+            self.raw.send(msg, timeout=self._send_timeout_s)
+        except (can.CanError, OSError) as exc:
+            self._send_failed += 1
+            self.record(BusEvent("send_failed", self.name, time.monotonic_ns(),
+                                 arbitration_id=msg.arbitration_id, detail=repr(exc)))
+            return False
+        self._sent += 1
+        return True
+
+    def send_frame(self, arbitration_id: int, data: bytes) -> bool:
+        """Send an 11-bit data frame (see :meth:`send`)."""
+        return self.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                     is_extended_id=False, is_fd=False))
+
+    def recv(self, timeout_s: float | None) -> can.Message | None:
+        """Next data frame from another node, or None after ``timeout_s`` seconds (blocking)."""
+        deadline = None if timeout_s is None else time.monotonic() + max(timeout_s, 0.0)
+        while True:
+            remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            try:
+                msg = self.raw.recv(remaining)
+            except (can.CanError, OSError, ValueError) as exc:
+                self.record(BusEvent("recv_failed", self.name, time.monotonic_ns(),
+                                     detail=repr(exc)))
+                if self._closed:
+                    return None
+                # a broken receive path must not make callers spin: wait out the timeout
+                if remaining is None or remaining > 0:
+                    time.sleep(min(remaining if remaining is not None else 0.01, 0.01))
+                msg = None
+            if msg is None:
+                if self._closed or (deadline is not None and time.monotonic() >= deadline):
+                    return None
+                continue
+            if msg.is_error_frame:
+                self._error_frames += 1
+                self.record(BusEvent(classify_error_frame(msg), self.name,  # type: ignore[arg-type]
+                                     time.monotonic_ns(), arbitration_id=msg.arbitration_id,
+                                     detail=bytes(msg.data).hex()))
+                continue
+            if self._tagged and not self._accept_tagged(msg):
+                continue
+            self._received += 1
+            return msg
+
+    def _accept_tagged(self, msg: can.Message) -> bool:
+        tag = msg.channel if isinstance(msg.channel, str) else ""
+        token, _, seq_s = tag.partition(":")
+        if token == self._token:
+            self._echoes += 1
+            return False
+        if seq_s.isdigit():
+            seq = int(seq_s)
+            last = self._last_seq.get(token)
+            if last is not None and seq > last + 1:
+                lost = seq - last - 1
+                self._gaps += lost
+                self.record(BusEvent("gap", self.name, time.monotonic_ns(), count=lost,
+                                     arbitration_id=msg.arbitration_id,
+                                     detail=f"sender {token}: {lost} frame(s) lost"))
+            if last is None or seq > last:
+                self._last_seq[token] = seq
+        return True
+
+    def fileno(self) -> int:
+        return self.raw.fileno()
+
+    def shutdown(self) -> None:
+        """Close the underlying bus (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.raw.shutdown()
+        except (can.CanError, OSError) as exc:  # pragma: no cover - best effort
+            log.warning("bus %s: shutdown failed: %r", self.name, exc)
+
+    def __enter__(self) -> DriveCanBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
+
+
+def open_raw_bus(spec: BusSpec) -> can.BusABC:
+    """Instantiate the python-can interface class of ``spec`` with explicit keywords."""
+    try:
+        if spec.interface == "virtual":
+            from can.interfaces.virtual import VirtualBus
+
+            return VirtualBus(channel=spec.channel,
+                              receive_own_messages=spec.receive_own_messages,
+                              rx_queue_size=0, preserve_timestamps=False,
+                              protocol=can.CanProtocol.CAN_20)
+        if spec.interface == "udp_multicast":
+            from can.interfaces.udp_multicast import UdpMulticastBus
+
+            return UdpMulticastBus(channel=spec.channel, port=spec.port, hop_limit=0,
+                                   receive_own_messages=False, fd=False)
+        from can.interfaces.socketcan import SocketcanBus
+
+        return SocketcanBus(channel=spec.channel, receive_own_messages=spec.receive_own_messages,
+                            local_loopback=True, fd=False, can_filters=None,
+                            ignore_rx_error_frames=False)
+    except (can.CanError, OSError, ImportError) as exc:
+        raise BusOpenError(f"cannot open bus {spec.name!r} (interface {spec.interface!r}, "
+                           f"channel {spec.channel!r}, port {spec.port!r}): {exc}") from exc
+
+
+def open_bus(spec: BusSpec, *, send_timeout_s: float = 0.005) -> DriveCanBus:
+    """Open the bus of ``spec``; raises :class:`~drivers.errors.BusOpenError` if impossible."""
+    return DriveCanBus(spec, open_raw_bus(spec), send_timeout_s=send_timeout_s)
+
+
+def socketcan_available(channel: str = "vcan0") -> bool:
+    """True if a SocketCAN ``channel`` can be opened here (False on kernels without it)."""
+    try:
+        raw = open_raw_bus(BusSpec("probe", "socketcan", channel))
+    except BusOpenError:
+        return False
+    raw.shutdown()
+    return True

@@ -1,0 +1,112 @@
+"""CiA 402 power state machine: states, statusword decoding, controlword commands.
+
+Pure functions, no I/O. Used by both the master (:mod:`drivers.master`, to read the
+statusword) and the drive side (:mod:`drivers.drive`, to run the state machine).
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+
+class Cia402State(str, Enum):
+    """CiA 402 power states (plus UNKNOWN for statuswords that match none)."""
+
+    NOT_READY_TO_SWITCH_ON = "not_ready_to_switch_on"
+    SWITCH_ON_DISABLED = "switch_on_disabled"
+    READY_TO_SWITCH_ON = "ready_to_switch_on"
+    SWITCHED_ON = "switched_on"
+    OPERATION_ENABLED = "operation_enabled"
+    QUICK_STOP_ACTIVE = "quick_stop_active"
+    FAULT_REACTION_ACTIVE = "fault_reaction_active"
+    FAULT = "fault"
+    UNKNOWN = "unknown"
+
+
+# controlword commands (DESIGN.md §3 enable sequence)
+CW_DISABLE_VOLTAGE = 0x0000
+CW_QUICK_STOP = 0x0002
+CW_SHUTDOWN = 0x0006
+CW_SWITCH_ON = 0x0007
+CW_ENABLE_OPERATION = 0x000F
+CW_FAULT_RESET = 0x0080
+
+# statusword bits
+SW_VOLTAGE_ENABLED = 0x0010
+SW_QUICK_STOP = 0x0020  # 1 = quick stop NOT active
+SW_WARNING = 0x0080
+SW_REMOTE = 0x0200
+
+# statusword the drive side reports per state (bit 9 remote, bit 4 voltage enabled)
+STATUSWORD_OF: dict[Cia402State, int] = {
+    Cia402State.NOT_READY_TO_SWITCH_ON: 0x0200,
+    Cia402State.SWITCH_ON_DISABLED: 0x0240,
+    Cia402State.READY_TO_SWITCH_ON: 0x0231,
+    Cia402State.SWITCHED_ON: 0x0233,
+    Cia402State.OPERATION_ENABLED: 0x0237,
+    Cia402State.QUICK_STOP_ACTIVE: 0x0217,
+    Cia402State.FAULT_REACTION_ACTIVE: 0x021F,
+    Cia402State.FAULT: 0x0218,
+}
+
+
+def state_from_statusword(statusword: int) -> Cia402State:
+    """Decode the power state from a statusword (CiA 402 masks 0x4F / 0x6F)."""
+    s4f = statusword & 0x4F
+    s6f = statusword & 0x6F
+    if s4f == 0x00:
+        return Cia402State.NOT_READY_TO_SWITCH_ON
+    if s4f == 0x40:
+        return Cia402State.SWITCH_ON_DISABLED
+    if s6f == 0x21:
+        return Cia402State.READY_TO_SWITCH_ON
+    if s6f == 0x23:
+        return Cia402State.SWITCHED_ON
+    if s6f == 0x27:
+        return Cia402State.OPERATION_ENABLED
+    if s6f == 0x07:
+        return Cia402State.QUICK_STOP_ACTIVE
+    if s4f == 0x0F:
+        return Cia402State.FAULT_REACTION_ACTIVE
+    if s4f == 0x08:
+        return Cia402State.FAULT
+    return Cia402State.UNKNOWN
+
+
+def next_state(state: Cia402State, controlword: int, previous_controlword: int,
+               quick_stop_option: int = 2) -> Cia402State:
+    """One evaluation of the device control state machine for a received controlword.
+
+    Args:
+        state: current power state.
+        controlword: controlword now in force (0x6040).
+        previous_controlword: controlword of the previous evaluation (fault-reset edge).
+        quick_stop_option: 0x605A; 5..8 keep the drive in QUICK_STOP_ACTIVE, where enable
+            operation resumes, other values fall through to SWITCH_ON_DISABLED.
+    """
+    S = Cia402State
+    if state in (S.FAULT, S.FAULT_REACTION_ACTIVE):
+        if state is S.FAULT and controlword & 0x80 and not previous_controlword & 0x80:
+            return S.SWITCH_ON_DISABLED
+        return state
+    if state is S.NOT_READY_TO_SWITCH_ON:
+        return S.SWITCH_ON_DISABLED
+    if state is S.QUICK_STOP_ACTIVE:
+        if not controlword & 0x02:
+            return S.SWITCH_ON_DISABLED
+        if 5 <= quick_stop_option <= 8:
+            return S.OPERATION_ENABLED if controlword & 0x0F == 0x0F else state
+        return S.SWITCH_ON_DISABLED
+    if not controlword & 0x02:  # disable voltage
+        return S.SWITCH_ON_DISABLED
+    if controlword & 0x06 == 0x02:  # quick stop
+        return S.QUICK_STOP_ACTIVE if state is S.OPERATION_ENABLED else S.SWITCH_ON_DISABLED
+    if controlword & 0x07 == 0x06:  # shutdown
+        return S.READY_TO_SWITCH_ON
+    # bits 0..2 all set: switch on (bit 3 clear) or enable operation (bit 3 set)
+    if state is S.SWITCH_ON_DISABLED:
+        return state
+    if controlword & 0x08:
+        if state in (S.SWITCHED_ON, S.OPERATION_ENABLED):
+            return S.OPERATION_ENABLED
+    return S.SWITCHED_ON

@@ -1,0 +1,488 @@
+"""The drive side of the protocol: a CiA 402 servo drive as a pure state machine.
+
+:class:`DriveNode` is one node (no I/O, clock passed in as ``now_ns`` =
+``time.monotonic_ns()`` style integer nanoseconds): SDO server (expedited) over the object
+dictionary of an EDS (``configs/eds/``, loaded with ``canopen.import_od``), NMT slave,
+CiA 402 power state machine driven by the controlword, heartbeat producer (0x1017),
+EMCY producer, heartbeat consumer watchdog on the master (0x1016:1) with a latched
+reaction, TPDO1/TPDO2 on SYNC. :class:`DriveServer` routes the frames of one bus to its
+nodes (this is the part that does I/O) and is what the emulator's loop calls.
+
+Timing of a cycle (lock-step): RPDO1 frames are latched; when the SYNC arrives
+(:meth:`DriveServer.poll` returns) the latched controlword/targets are applied and
+:attr:`DriveNode.command` tells the physics what to apply; after stepping, the emulator calls
+:meth:`DriveServer.answer_sync` with the new feedback, which sends TPDO1 (every SYNC) and
+TPDO2 (every N-th SYNC, 0x1801:2 = N) of every operational node.
+
+Simplifications (documented in docs/can.md): expedited SDO only (all objects are <= 4
+bytes); PDO mappings written by the master are stored and read back but the PDO layouts are
+the fixed ones of DESIGN.md §3; the watchdog reaction comes from the constructor, not 0x6007;
+PDO COB-IDs with bit 31 set disable the PDO.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import can
+import canopen
+
+from drivers import codec
+from drivers.bus import DriveCanBus
+from drivers.cia402 import STATUSWORD_OF, Cia402State, next_state
+from drivers.codec import FrameKind
+from drivers.errors import SpecError
+from drivers.spec import ActuatorSpec
+
+log = logging.getLogger(__name__)
+
+WatchdogReaction = Literal["off", "quick_stop", "brake"]
+WATCHDOG_REACTIONS = ("off", "quick_stop", "brake")
+
+EMCY_HEARTBEAT_ERROR = 0x8130  # CiA 301: life guard / heartbeat error
+EMCY_ERROR_RESET = 0x0000
+ERR_REG_GENERIC = 0x01
+ERR_REG_COMMUNICATION = 0x10
+
+_NS_PER_MS = 1_000_000
+
+
+@dataclass(frozen=True)
+class DriveFeedback:
+    """Measured state of the actuator, OUTPUT side: angle rad, velocity rad/s, torque Nm."""
+
+    position_rad: float
+    velocity_rad_s: float
+    torque_nm: float
+
+
+@dataclass(frozen=True)
+class DriveCommand:
+    """What the physics must apply now (OUTPUT side units).
+
+    Attributes:
+        enabled: power state is "operation enabled" (torque / position applied).
+        torque_nm: CST target torque, Nm (0 when not enabled, quick-stopped or CSP).
+        position_rad: CSP target angle, rad (None when not enabled or CST).
+        quick_stop: the drive is stopping (quick stop active or watchdog quick-stop reaction).
+        fault: the drive is in FAULT.
+        reaction: latched watchdog reaction in force: ``"none"``, ``"quick_stop"`` or ``"brake"``.
+    """
+
+    enabled: bool
+    torque_nm: float
+    position_rad: float | None
+    quick_stop: bool
+    fault: bool
+    reaction: str
+
+
+@dataclass(frozen=True)
+class SyncEvent:
+    """A SYNC arrived at ``t_ns`` (clock of the ``now_ns`` callable given to ``poll``)."""
+
+    t_ns: int
+
+
+def _msg(arbitration_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False,
+                       is_fd=False)
+
+
+class DriveNode:
+    """One CiA 402 drive (pure state machine, no I/O; ``now_ns`` is passed in)."""
+
+    def __init__(self, spec: ActuatorSpec, eds_path: str | Path, *,
+                 watchdog: WatchdogReaction = "quick_stop") -> None:
+        if watchdog not in WATCHDOG_REACTIONS:
+            raise SpecError(f"watchdog must be one of {WATCHDOG_REACTIONS}, got {watchdog!r}")
+        self.spec = spec
+        self.node_id = spec.node_id
+        self.watchdog = watchdog
+        self.od = canopen.import_od(str(eds_path), node_id=spec.node_id)
+        self._store: dict[tuple[int, int], bytes] = {}
+        self.bad_frames = 0
+        self.clamped = 0
+        self._reset_application()
+        self._reset_communication()
+        self.nmt_state = codec.HB_PRE_OPERATIONAL
+
+    # --- object dictionary -------------------------------------------------------------------
+    def _variables(self, comm_only: bool):
+        for obj in self.od.values():
+            if comm_only and not 0x1000 <= obj.index <= 0x1FFF:
+                continue
+            if isinstance(obj, canopen.objectdictionary.ODVariable):
+                yield obj
+            else:
+                yield from obj.values()
+
+    def _load_defaults(self, comm_only: bool) -> None:
+        for var in self._variables(comm_only):
+            default = var.default if var.default is not None else 0
+            self._store[(var.index, var.subindex)] = var.encode_raw(default)
+
+    def get(self, index: int, subindex: int = 0) -> int:
+        """Current value of an object (decoded; ints for all objects of the EDS)."""
+        var = self.od.get_variable(index, subindex)
+        if var is None:
+            raise SpecError(f"object 0x{index:04X}:{subindex} is not in the EDS of node "
+                            f"{self.node_id}")
+        return var.decode_raw(self._store[(index, subindex)])
+
+    def _set(self, index: int, subindex: int, value: int) -> None:
+        var = self.od.get_variable(index, subindex)
+        if var is not None:
+            self._store[(index, subindex)] = var.encode_raw(value)
+
+    def _reset_application(self) -> None:
+        self._load_defaults(comm_only=False)
+        self.state = Cia402State.NOT_READY_TO_SWITCH_ON
+        self._cw = 0
+        self._prev_cw = 0
+        self._target = 0
+        self._pending: tuple[int, int] | None = None
+        self._reaction = "none"
+        self._fault_emcy_pending = False
+        self._sync_applied = False
+        self.state = next_state(self.state, 0, 0)  # automatic: -> switch on disabled
+        self._command = self._compute_command()
+        self._update_status()
+
+    def _reset_communication(self) -> None:
+        self._load_defaults(comm_only=True)
+        self._last_hb_tx_ns: int | None = None
+        self._last_master_hb_ns: int | None = None
+        self._sync_count = 0
+
+    # --- state ------------------------------------------------------------------------------
+    @property
+    def command(self) -> DriveCommand:
+        """What the physics must apply now (updated when a SYNC is applied)."""
+        return self._command
+
+    @property
+    def statusword(self) -> int:
+        return STATUSWORD_OF[self.state]
+
+    @property
+    def operational(self) -> bool:
+        return self.nmt_state == codec.HB_OPERATIONAL
+
+    def _update_status(self) -> None:
+        self._set(0x6041, 0, self.statusword)
+        self._set(0x6061, 0, self.get(0x6060, 0))
+
+    def _compute_command(self) -> DriveCommand:
+        enabled = self.state is Cia402State.OPERATION_ENABLED
+        fault = self.state in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE)
+        qs = self.state is Cia402State.QUICK_STOP_ACTIVE or self._reaction == "quick_stop"
+        torque = 0.0
+        position = None
+        if enabled:
+            if self.spec.mode == "cst":
+                limit = min(self.get(0x6072, 0), 0x7FFF)
+                permille = max(-limit, min(limit, self._target))
+                if permille != self._target:
+                    self.clamped += 1
+                torque = self.spec.permille_to_joint_torque_nm(permille)
+            else:
+                position = self.spec.counts_to_rad(self._target)
+        return DriveCommand(enabled=enabled, torque_nm=torque, position_rad=position,
+                            quick_stop=qs, fault=fault, reaction=self._reaction)
+
+    def _apply_latched(self) -> None:
+        """Apply the latched RPDO1 (controlword + target) to the state machine."""
+        if self._pending is not None:
+            self._cw, self._target = self._pending
+            self._set(0x6040, 0, self._cw)
+            self._set(0x6071 if self.spec.mode == "cst" else 0x607A, 0, self._target)
+        was_fault = self.state is Cia402State.FAULT
+        self.state = next_state(self.state, self._cw, self._prev_cw, self.get(0x605A, 0))
+        self._prev_cw = self._cw
+        if was_fault and self.state is not Cia402State.FAULT:
+            self._reaction = "none"
+            self._set(0x603F, 0, 0)
+            self._set(0x1001, 0, 0)
+            self._fault_emcy_pending = True  # error-reset EMCY goes out with the next answer
+        self._command = self._compute_command()
+        self._update_status()
+
+    # --- frame handling -----------------------------------------------------------------------
+    def handle(self, msg: can.Message, now_ns: int) -> list[can.Message]:
+        """Handle one received frame; returns frames to send (SDO answers, boot-up...)."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            return []
+        kind, node = codec.classify(msg.arbitration_id)
+        data = bytes(msg.data)
+        if kind is FrameKind.NMT:
+            return self._on_nmt(data, now_ns)
+        if kind is FrameKind.SYNC:
+            if self.operational:
+                self._apply_latched()
+                self._sync_applied = True
+                return self._drain_reset_emcy()
+            return []
+        if kind is FrameKind.HEARTBEAT:
+            consumer = self.get(0x1016, 1)
+            if node == (consumer >> 16) & 0x7F and len(data) == 1:
+                self._last_master_hb_ns = now_ns
+            return []
+        if node != self.node_id:
+            return []
+        if kind is FrameKind.SDO_RX:
+            if self.nmt_state == codec.HB_STOPPED:
+                return []
+            return self._on_sdo(data)
+        if kind is FrameKind.RPDO1:
+            if not self.operational:
+                return []
+            try:
+                if self.spec.mode == "cst":
+                    rec = codec.decode_rpdo1_cst(data)
+                    self._pending = (rec.controlword, rec.target_torque_permille)
+                else:
+                    rec2 = codec.decode_rpdo1_csp(data)
+                    self._pending = (rec2.controlword, rec2.target_position_counts)
+            except codec.FrameError:
+                self.bad_frames += 1
+            return []
+        return []
+
+    def _drain_reset_emcy(self) -> list[can.Message]:
+        if not self._fault_emcy_pending:
+            return []
+        self._fault_emcy_pending = False
+        return [_msg(codec.cob_id(FrameKind.EMCY, self.node_id),
+                     codec.encode_emcy(EMCY_ERROR_RESET, 0))]
+
+    def boot(self, now_ns: int) -> list[can.Message]:
+        """Boot-up frame (0x700+n [1] 00); the node is pre-operational afterwards."""
+        self.nmt_state = codec.HB_PRE_OPERATIONAL
+        self._last_hb_tx_ns = now_ns
+        return [_msg(codec.cob_id(FrameKind.HEARTBEAT, self.node_id),
+                     codec.encode_heartbeat(codec.HB_BOOTUP))]
+
+    def _on_nmt(self, data: bytes, now_ns: int) -> list[can.Message]:
+        try:
+            cmd, target = codec.decode_nmt(data)
+        except codec.FrameError:
+            self.bad_frames += 1
+            return []
+        if target not in (0, self.node_id):
+            return []
+        if cmd == codec.NMT_START:
+            if not self.operational:
+                self._sync_count = 0
+            self.nmt_state = codec.HB_OPERATIONAL
+        elif cmd == codec.NMT_STOP:
+            self.nmt_state = codec.HB_STOPPED
+        elif cmd == codec.NMT_PRE_OPERATIONAL:
+            self.nmt_state = codec.HB_PRE_OPERATIONAL
+        elif cmd == codec.NMT_RESET_NODE:
+            self._reset_application()
+            self._reset_communication()
+            return self.boot(now_ns)
+        elif cmd == codec.NMT_RESET_COMMUNICATION:
+            self._reset_communication()
+            return self.boot(now_ns)
+        else:
+            self.bad_frames += 1
+        return []
+
+    def _sdo_reply(self, data: bytes) -> list[can.Message]:
+        return [_msg(codec.cob_id(FrameKind.SDO_TX, self.node_id), data)]
+
+    def _on_sdo(self, data: bytes) -> list[can.Message]:
+        try:
+            req = codec.decode_sdo(data)
+        except codec.FrameError:
+            self.bad_frames += 1
+            return []
+        ccs = req.command >> 5
+        if ccs == 4:  # abort from the client: nothing to answer
+            return []
+        if ccs not in (1, 2):
+            return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
+                                                          codec.SDO_ABORT_COMMAND))
+        var = self.od.get_variable(req.index, req.subindex)
+        if var is None:
+            code = (codec.SDO_ABORT_NO_SUBINDEX if req.index in self.od
+                    else codec.SDO_ABORT_NO_OBJECT)
+            return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex, code))
+        if ccs == 2:  # upload (read)
+            if not var.readable:
+                return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
+                                                              codec.SDO_ABORT_WRITE_ONLY))
+            return self._sdo_reply(codec.encode_sdo_upload_response(
+                req.index, req.subindex, self._store[(req.index, req.subindex)]))
+        # download (write)
+        if not var.writable:
+            return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
+                                                          codec.SDO_ABORT_READ_ONLY))
+        if not req.command & 0x02:
+            return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
+                                                          codec.SDO_ABORT_UNSUPPORTED))
+        size = len(self._store[(req.index, req.subindex)])
+        payload = codec.sdo_expedited_payload(req) if req.command & 0x01 else req.data[:size]
+        if len(payload) != size:
+            return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
+                                                          codec.SDO_ABORT_LENGTH))
+        value = var.decode_raw(payload)
+        if req.index == 0x6060 and value != self.spec.mode_code:
+            return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
+                                                          codec.SDO_ABORT_VALUE_RANGE))
+        self._store[(req.index, req.subindex)] = bytes(payload)
+        if req.index == 0x1016:
+            self._last_master_hb_ns = None  # re-arm on the next heartbeat
+        self._update_status()
+        return self._sdo_reply(codec.encode_sdo_download_response(req.index, req.subindex))
+
+    # --- SYNC / time ------------------------------------------------------------------------
+    def on_sync(self, feedback: DriveFeedback, now_ns: int) -> list[can.Message]:
+        """Apply the latched RPDO (idempotent if ``handle`` already did on this SYNC) and
+        return TPDO1 (+ TPDO2 every N-th SYNC) with ``feedback``; nothing unless operational."""
+        if not self.operational:
+            return []
+        if not self._sync_applied:
+            self._apply_latched()
+        self._sync_applied = False
+        out = self._drain_reset_emcy()
+        s = self.spec
+        pos = s.rad_to_counts(feedback.position_rad)
+        vel = s.rad_s_to_counts_s(feedback.velocity_rad_s)
+        tq = s.joint_torque_nm_to_actual_permille(feedback.torque_nm)
+        self._set(0x6064, 0, pos)
+        self._set(0x606C, 0, vel)
+        self._set(0x6077, 0, tq)
+        if not self.get(0x1800, 1) & 0x80000000:
+            out.append(_msg(self.get(0x1800, 1) & 0x7FF,
+                            codec.encode_tpdo1(self.statusword, pos, tq)))
+        every = self.get(0x1801, 2)
+        cob2 = self.get(0x1801, 1)
+        if 1 <= every <= 240 and not cob2 & 0x80000000 and self._sync_count % every == 0:
+            out.append(_msg(cob2 & 0x7FF, codec.encode_tpdo2(
+                vel, self.get(0x603F, 0), self.get(0x6061, 0))))
+        self._sync_count += 1
+        return out
+
+    def tick(self, now_ns: int) -> list[can.Message]:
+        """Heartbeat producer (0x1017 ms) and master-heartbeat watchdog (0x1016:1)."""
+        out: list[can.Message] = []
+        period_ms = self.get(0x1017, 0)
+        if period_ms and (self._last_hb_tx_ns is None
+                          or now_ns - self._last_hb_tx_ns >= period_ms * _NS_PER_MS):
+            self._last_hb_tx_ns = now_ns
+            out.append(_msg(codec.cob_id(FrameKind.HEARTBEAT, self.node_id),
+                            codec.encode_heartbeat(self.nmt_state)))
+        consumer_ms = self.get(0x1016, 1) & 0xFFFF
+        last = self._last_master_hb_ns
+        if (self.watchdog != "off" and consumer_ms and last is not None
+                and now_ns - last > consumer_ms * _NS_PER_MS):
+            self._last_master_hb_ns = None  # one trip per loss; re-armed by the next heartbeat
+            log.warning("node %d: master heartbeat lost for > %d ms, reaction %s",
+                        self.node_id, consumer_ms, self.watchdog)
+            out += self._enter_fault(EMCY_HEARTBEAT_ERROR, ERR_REG_GENERIC | ERR_REG_COMMUNICATION,
+                                     self.watchdog)
+        return out
+
+    def _enter_fault(self, error_code: int, error_register: int, reaction: str
+                     ) -> list[can.Message]:
+        self.state = Cia402State.FAULT
+        self._reaction = reaction
+        self._fault_emcy_pending = False
+        self._set(0x603F, 0, error_code)
+        self._set(0x1001, 0, error_register)
+        self._command = self._compute_command()
+        self._update_status()
+        if self.nmt_state == codec.HB_STOPPED:
+            return []
+        return [_msg(codec.cob_id(FrameKind.EMCY, self.node_id),
+                     codec.encode_emcy(error_code, error_register))]
+
+    def inject_fault(self, error_code: int, now_ns: int) -> list[can.Message]:
+        """Drive fault (e.g. 0x2310 over-current): FAULT state, 0x603F, EMCY frame."""
+        return self._enter_fault(error_code, ERR_REG_GENERIC, self._reaction)
+
+
+class DriveServer:
+    """All drive nodes of one bus: routes frames by node id, sends replies, runs ``tick``.
+
+    Counters: ``bad_frames`` (malformed frames addressed to a node), ``foreign_frames``
+    (frames for node ids not served here).
+    """
+
+    TICK_PERIOD_S = 0.002
+
+    def __init__(self, bus: DriveCanBus, nodes: Sequence[DriveNode]) -> None:
+        ids = [n.node_id for n in nodes]
+        if len(set(ids)) != len(ids):
+            raise SpecError(f"DriveServer: duplicate node ids in {ids}")
+        self.bus = bus
+        self.nodes: dict[int, DriveNode] = {n.node_id: n for n in nodes}
+        self.foreign_frames = 0
+        self._booted = False
+        self._next_tick_ns = 0
+
+    @property
+    def bad_frames(self) -> int:
+        return sum(n.bad_frames for n in self.nodes.values())
+
+    def _send_all(self, msgs: list[can.Message]) -> None:
+        for m in msgs:
+            self.bus.send(m)
+
+    def boot(self, now_ns: int) -> None:
+        """Send the boot-up frames of all nodes (done by the first ``poll`` automatically)."""
+        self._booted = True
+        for n in self.nodes.values():
+            self._send_all(n.boot(now_ns))
+
+    def _tick(self, t: int) -> None:
+        if t >= self._next_tick_ns:
+            self._next_tick_ns = t + int(self.TICK_PERIOD_S * 1e9)
+            for n in self.nodes.values():
+                self._send_all(n.tick(t))
+
+    def poll(self, timeout_s: float, now_ns: Callable[[], int]) -> SyncEvent | None:
+        """Receive and handle frames until a SYNC arrives (its event is returned) or
+        ``timeout_s`` passes (None). Blocks in the bus receive, never spins."""
+        if not self._booted:
+            self.boot(now_ns())
+        t0 = now_ns()
+        deadline = t0 + int(timeout_s * 1e9)
+        while True:
+            t = now_ns()
+            self._tick(t)
+            remaining_ns = deadline - t
+            if remaining_ns <= 0:
+                return None
+            wait_ns = min(remaining_ns, max(self._next_tick_ns - t, 0))
+            msg = self.bus.recv(wait_ns / 1e9)
+            if msg is None:
+                continue
+            t = now_ns()
+            kind, node = codec.classify(msg.arbitration_id)
+            if kind in (FrameKind.NMT, FrameKind.SYNC, FrameKind.HEARTBEAT):
+                for n in self.nodes.values():
+                    self._send_all(n.handle(msg, t))
+                if kind is FrameKind.SYNC:
+                    self._tick(t)
+                    return SyncEvent(t)
+                continue
+            target = self.nodes.get(node)
+            if target is None:
+                self.foreign_frames += 1
+                continue
+            self._send_all(target.handle(msg, t))
+
+    def answer_sync(self, feedback: Mapping[int, DriveFeedback], now_ns: int) -> None:
+        """``on_sync`` for every node with its feedback (missing: node stays silent), send."""
+        for node_id, n in self.nodes.items():
+            fb = feedback.get(node_id)
+            if fb is not None:
+                self._send_all(n.on_sync(fb, now_ns))

@@ -1,0 +1,128 @@
+"""A stand-alone fake drive set: the drive side of a bus with trivial "physics".
+
+CST nodes report the torque they were commanded (and integrate it into a velocity and an
+angle with a unit inertia); CSP nodes report their target as the actual position. Used by the
+tests and benchmarks, and runnable as a process::
+
+    python -m drivers.fake --bus wheels --interface udp_multicast --channel 239.74.163.2 \
+        --port 43113 --duration 10
+
+(inside a loopback-only network namespace for udp_multicast; see tests/netns.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from drivers.bus import DriveCanBus, open_bus
+from drivers.demo import arm_actuators, wheels_actuators
+from drivers.drive import DriveFeedback, DriveNode, DriveServer, WatchdogReaction
+from drivers.spec import ActuatorSpec, BusSpec
+
+log = logging.getLogger(__name__)
+
+EDS_DIR = Path(__file__).resolve().parent.parent / "configs" / "eds"
+
+
+def eds_for(a: ActuatorSpec, eds_dir: Path = EDS_DIR) -> Path:
+    """The EDS file of an actuator's mode in ``eds_dir``."""
+    return eds_dir / f"cia402_{a.mode}.eds"
+
+
+class FakeDrives:
+    """Drive nodes of one bus plus a loop (``run`` or a background ``start``)."""
+
+    def __init__(self, bus: DriveCanBus, actuators: Sequence[ActuatorSpec], *,
+                 eds_dir: Path = EDS_DIR, watchdog: WatchdogReaction = "quick_stop",
+                 period_s: float = 0.004) -> None:
+        self.nodes = [DriveNode(a, eds_for(a, eds_dir), watchdog=watchdog) for a in actuators]
+        self.server = DriveServer(bus, self.nodes)
+        self.period_s = period_s
+        self.silent: set[int] = set()  # node ids that stop answering SYNC (tests)
+        self.syncs = 0
+        self._q = {n.node_id: 0.0 for n in self.nodes}
+        self._v = {n.node_id: 0.0 for n in self.nodes}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _feedback(self) -> dict[int, DriveFeedback]:
+        fb = {}
+        for n in self.nodes:
+            c = n.command
+            i = n.node_id
+            if n.spec.mode == "csp":
+                if c.position_rad is not None:
+                    self._q[i] = c.position_rad
+                fb[i] = DriveFeedback(self._q[i], 0.0, 0.0)
+            else:
+                self._v[i] += c.torque_nm * self.period_s
+                self._q[i] += self._v[i] * self.period_s
+                fb[i] = DriveFeedback(self._q[i], self._v[i], c.torque_nm)
+        return {i: f for i, f in fb.items() if i not in self.silent}
+
+    def step(self, timeout_s: float) -> bool:
+        """Serve until one SYNC was answered (True) or ``timeout_s`` passed (False)."""
+        ev = self.server.poll(timeout_s, time.monotonic_ns)
+        if ev is None:
+            return False
+        self.server.answer_sync(self._feedback(), time.monotonic_ns())
+        self.syncs += 1
+        return True
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Serve until ``stop()`` or ``duration_s`` elapsed."""
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            self.step(0.02)
+
+    def start(self) -> FakeDrives:
+        """Run in a daemon thread (in-process tests)."""
+        self._thread = threading.Thread(target=self.run, daemon=True, name="fake-drives")
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m drivers.fake", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bus", choices=("wheels", "arm"), required=True)
+    p.add_argument("--interface", choices=("udp_multicast", "virtual", "socketcan"),
+                   default="udp_multicast")
+    p.add_argument("--channel", default="239.74.163.2")
+    p.add_argument("--port", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, help="seconds (default: forever)")
+    p.add_argument("--watchdog", choices=("off", "quick_stop", "brake"), default="quick_stop")
+    p.add_argument("--ready-file", default=None, help="touch this file once the bus is open")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    acts = wheels_actuators() if args.bus == "wheels" else arm_actuators()
+    port = args.port
+    if args.interface == "udp_multicast" and port is None:
+        port = 43113 if args.bus == "wheels" else 43114
+    spec = BusSpec(args.bus, args.interface, args.channel,
+                   port=port if args.interface == "udp_multicast" else None)
+    with open_bus(spec) as bus:
+        fake = FakeDrives(bus, acts, watchdog=args.watchdog)
+        if args.ready_file:
+            Path(args.ready_file).touch()
+        try:
+            fake.run(args.duration)
+        except KeyboardInterrupt:
+            pass
+        log.info("bus %s: answered %d SYNCs, %d bad frames", args.bus, fake.syncs,
+                 fake.server.bad_frames)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,557 @@
+"""The master side: configure, enable and cyclically exchange with the CiA 402 drives of one bus.
+
+:class:`DriveBus` is one physical bus. Start-up (:meth:`DriveBus.configure`) runs the
+``canopen`` library's SDO client and NMT over the bus (with a receive thread that exists only
+during configuration); the cycle (:meth:`DriveBus.exchange`) is plain codec frames on the
+caller's thread: RPDO1 of every node, SYNC, master heartbeat, then a blocking receive of the
+TPDOs of that SYNC until all arrived or the deadline passed. Nothing is sent periodically by
+python-can or the kernel: a hung loop starves the drives' watchdogs, as it must.
+
+Units of :class:`NodeCommand` / :class:`NodeFeedback` are OUTPUT (joint / wheel) side:
+rad, rad/s, Nm; the per-actuator conversions are :class:`~drivers.spec.ActuatorSpec`'s.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Literal
+
+import can
+import canopen
+
+from drivers import codec
+from drivers.bus import BusEvent, DriveCanBus, open_bus
+from drivers.cia402 import (
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
+    CW_QUICK_STOP,
+    CW_SHUTDOWN,
+    CW_SWITCH_ON,
+    Cia402State,
+    state_from_statusword,
+)
+from drivers.codec import ClampCounter, FrameKind
+from drivers.errors import SpecError, StartupError
+from drivers.spec import ActuatorSpec, BusSpec
+
+log = logging.getLogger(__name__)
+
+HEARTBEAT_PRODUCER_MS = 20
+HEARTBEAT_CONSUMER_MS = 50
+ABORT_CONNECTION_QUICK_STOP = 3
+_FAULT_RESET_HOLD_CYCLES = 100
+
+
+@dataclass(frozen=True)
+class RawFrame:
+    """One frame as seen by the master: ``t_ns`` (time.monotonic_ns), direction, COB-ID,
+    DLC, data bytes."""
+
+    t_ns: int
+    dir: Literal["rx", "tx"]
+    id: int
+    dlc: int
+    data: bytes
+
+
+@dataclass(frozen=True)
+class NodeFeedback:
+    """Decoded feedback of one node, OUTPUT side units.
+
+    Attributes:
+        node_id: CANopen node id.
+        statusword: last statusword (0x6041).
+        state: CiA 402 power state decoded from ``statusword``.
+        position_rad: output angle, rad (last TPDO1).
+        velocity_rad_s: output velocity, rad/s (last TPDO2).
+        torque_nm: output torque, Nm (last TPDO1).
+        error_code: 0x603F (last TPDO2 or EMCY).
+        mode_display: 0x6061 (last TPDO2).
+        fresh: the TPDO1 answering THIS exchange's SYNC arrived.
+        age_cycles: exchanges since the last TPDO1 (0 if fresh).
+        heartbeat_state: last NMT state from the drive's heartbeat, None if never seen.
+        stale: no heartbeat or no TPDO1 for longer than ``heartbeat_timeout_ms``.
+    """
+
+    node_id: int
+    statusword: int
+    state: Cia402State
+    position_rad: float
+    velocity_rad_s: float
+    torque_nm: float
+    error_code: int
+    mode_display: int
+    fresh: bool
+    age_cycles: int
+    heartbeat_state: int | None
+    stale: bool
+
+
+@dataclass(frozen=True)
+class BusSnapshot:
+    """Result of one :meth:`DriveBus.exchange`.
+
+    Attributes:
+        bus: bus name.
+        cycle: exchange counter (0, 1, 2, ... per DriveBus).
+        nodes: node id -> :class:`NodeFeedback` (read-only mapping).
+        complete: every TPDO expected for this SYNC arrived before the deadline.
+        events: EMCY (decoded), bad frames, late frames and bus errors of this exchange.
+        frames: every frame sent/received in this exchange, wire (local) order.
+        dropped_frames: malformed or foreign frames dropped in this exchange.
+    """
+
+    bus: str
+    cycle: int
+    nodes: Mapping[int, NodeFeedback]
+    complete: bool
+    events: tuple[BusEvent, ...]
+    frames: tuple[RawFrame, ...]
+    dropped_frames: int
+
+
+@dataclass(frozen=True)
+class NodeCommand:
+    """Command of one node, OUTPUT side: ``torque_nm`` (CST), ``position_rad`` (CSP; None
+    holds the last actual position). The master chooses the controlword itself."""
+
+    torque_nm: float = 0.0
+    position_rad: float | None = None
+
+
+_ZERO = NodeCommand()
+
+
+class _NodeState:
+    """Mutable per-node bookkeeping of the master (private)."""
+
+    def __init__(self, spec: ActuatorSpec, now_ns: int) -> None:
+        self.spec = spec
+        self.cw = CW_DISABLE_VOLTAGE
+        self.fault_reset_cycles = 0
+        self.statusword = 0
+        self.position_counts = 0
+        self.have_position = False
+        self.torque_permille = 0
+        self.velocity_counts_s = 0
+        self.error_code = 0
+        self.mode_display = 0
+        self.last_tpdo1_cycle = -1
+        self.last_tpdo1_ns = now_ns
+        self.hb_state: int | None = None
+        self.last_hb_ns = now_ns
+        self.oe_streak = 0
+        self.tpdo2_phase: int | None = 0 if spec.tpdo2_every == 1 else None
+
+
+def _resolve_eds(eds_path: str | Path, mode: str) -> Path:
+    p = Path(eds_path)
+    if p.is_dir():
+        p = p / f"cia402_{mode}.eds"
+    if not p.is_file():
+        raise SpecError(f"EDS file not found: {p} (give an .eds file or a directory holding "
+                        f"cia402_cst.eds / cia402_csp.eds)")
+    return p
+
+
+class _CanopenAdapter:
+    """What ``canopen.Network`` needs of a bus during start-up: ``send``."""
+
+    def __init__(self, bus: DriveCanBus) -> None:
+        self._bus = bus
+        self.channel_info = f"drivers bus {bus.name}"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not self._bus.send(msg):
+            raise can.CanOperationError(f"send on bus {self._bus.name} failed")
+
+
+def pdo_configuration(a: ActuatorSpec) -> list[tuple[int, int, int, bool]]:
+    """SDO writes of the start-up, in order: (index, subindex, value, read back?)."""
+    n = a.node_id
+    rpdo_target = 0x60710010 if a.mode == "cst" else 0x607A0020
+    w: list[tuple[int, int, int, bool]] = [
+        (0x6060, 0, a.mode_code, True),
+        (0x1017, 0, HEARTBEAT_PRODUCER_MS, True),
+        (0x1016, 1, (codec.MASTER_NODE_ID << 16) | HEARTBEAT_CONSUMER_MS, True),
+        (0x6007, 0, ABORT_CONNECTION_QUICK_STOP, True),
+        (0x6072, 0, a.max_torque_permille, True),
+        (0x6076, 0, max(1, round(a.rated_torque_nm * 1000)), True),
+    ]
+    pdos = [
+        (0x1400, 0x1600, codec.COB_RPDO1 + n, 1, [0x60400010, rpdo_target]),
+        (0x1800, 0x1A00, codec.COB_TPDO1 + n, 1, [0x60410010, 0x60640020, 0x60770010]),
+        (0x1801, 0x1A01, codec.COB_TPDO2 + n, a.tpdo2_every, [0x606C0020, 0x603F0010, 0x60610008]),
+    ]
+    for comm, mapping, cob, ttype, entries in pdos:
+        w.append((comm, 1, 0x80000000 | cob, False))  # disable while remapping
+        w.append((mapping, 0, 0, False))
+        for i, e in enumerate(entries, start=1):
+            w.append((mapping, i, e, True))
+        w.append((mapping, 0, len(entries), True))
+        w.append((comm, 2, ttype, True))
+        w.append((comm, 1, cob, True))
+    return w
+
+
+class DriveBus:
+    """The master of one physical bus (context manager; :meth:`close` is idempotent)."""
+
+    def __init__(self, spec: BusSpec, actuators: Sequence[ActuatorSpec], eds_path: str | Path,
+                 *, heartbeat_timeout_ms: int = 100, receive_timeout_s: float = 0.002,
+                 sdo_timeout_s: float = 0.5, enable_step_timeout_s: float = 0.5,
+                 bus: DriveCanBus | None = None) -> None:
+        ids = [a.node_id for a in actuators]
+        if len(set(ids)) != len(ids):
+            raise SpecError(f"DriveBus {spec.name!r}: duplicate node ids {sorted(ids)}")
+        if codec.MASTER_NODE_ID in ids:
+            raise SpecError(f"DriveBus {spec.name!r}: node id 0x7F is the master's")
+        if not heartbeat_timeout_ms > 0 or not receive_timeout_s > 0:
+            raise SpecError("heartbeat_timeout_ms and receive_timeout_s must be > 0")
+        self.spec = spec
+        self.name = spec.name
+        self.actuators = tuple(actuators)
+        self._eds = {a.node_id: _resolve_eds(eds_path, a.mode) for a in self.actuators}
+        self.heartbeat_timeout_ns = int(heartbeat_timeout_ms * 1_000_000)
+        self.receive_timeout_ns = int(receive_timeout_s * 1e9)
+        self.sdo_timeout_s = sdo_timeout_s
+        self.enable_step_timeout_s = enable_step_timeout_s
+        self._owns_bus = bus is None
+        self.bus = bus if bus is not None else open_bus(spec)
+        now = time.monotonic_ns()
+        self._nodes = {a.node_id: _NodeState(a, now) for a in self.actuators}
+        self.cycle = 0
+        self.clamps = ClampCounter()
+        self._closed = False
+        self._pending_events: list[BusEvent] = []
+
+    # --- start-up -------------------------------------------------------------------------
+    def configure(self) -> None:
+        """SDO-write and read back the start-up objects of every node (canopen SDO client),
+        then NMT start. Raises :class:`StartupError` naming node and object on failure."""
+        network = canopen.Network(bus=_CanopenAdapter(self.bus))  # type: ignore[arg-type]
+        stop = threading.Event()
+        pump = threading.Thread(target=self._pump, args=(network, stop), daemon=True,
+                                name=f"drivers-configure-{self.name}")
+        remote: dict[int, canopen.RemoteNode] = {}
+        for a in self.actuators:
+            node = canopen.RemoteNode(a.node_id, str(self._eds[a.node_id]))
+            node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
+            network.add_node(node)
+            remote[a.node_id] = node
+        pump.start()
+        try:
+            self._send(codec.COB_NMT, codec.encode_nmt(codec.NMT_PRE_OPERATIONAL, 0), None)
+            for a in self.actuators:
+                self._configure_node(a, remote[a.node_id])
+            for a in self.actuators:
+                self._send(codec.COB_NMT, codec.encode_nmt(codec.NMT_START, a.node_id), None)
+        finally:
+            stop.set()
+            pump.join()
+        now = time.monotonic_ns()
+        for st in self._nodes.values():
+            st.last_tpdo1_ns = now
+            st.last_hb_ns = now if st.hb_state is None else st.last_hb_ns
+            st.cw = CW_DISABLE_VOLTAGE
+        log.info("bus %s: %d node(s) configured and started", self.name, len(self.actuators))
+
+    def _pump(self, network: canopen.Network, stop: threading.Event) -> None:
+        while not stop.is_set():
+            msg = self.bus.recv(0.02)
+            if msg is None:
+                continue
+            kind, node = codec.classify(msg.arbitration_id)
+            if kind is FrameKind.HEARTBEAT or kind is FrameKind.EMCY:
+                self._note_async(kind, node, bytes(msg.data), time.monotonic_ns(), None)
+            network.notify(msg.arbitration_id, bytes(msg.data), msg.timestamp)
+
+    def _configure_node(self, a: ActuatorSpec, node: canopen.RemoteNode) -> None:
+        od = node.object_dictionary
+        writes = pdo_configuration(a)
+        for index, sub, value, _ in writes:
+            var = od.get_variable(index, sub)
+            if var is None:
+                raise StartupError(f"node {a.node_id} ({a.name}): object 0x{index:04X}:{sub} "
+                                   f"is not in the EDS")
+            try:
+                node.sdo.download(index, sub, var.encode_raw(value))
+            except (canopen.SdoAbortedError, canopen.SdoCommunicationError,
+                    can.CanError) as exc:
+                raise StartupError(f"node {a.node_id} ({a.name}): SDO write 0x{index:04X}:{sub}"
+                                   f" = 0x{value:X} failed: {exc}") from exc
+        for index, sub, value, check in writes:
+            if not check:
+                continue
+            var = od.get_variable(index, sub)
+            try:
+                got = var.decode_raw(node.sdo.upload(index, sub))
+            except (canopen.SdoAbortedError, canopen.SdoCommunicationError,
+                    can.CanError) as exc:
+                raise StartupError(f"node {a.node_id} ({a.name}): SDO read-back 0x{index:04X}:"
+                                   f"{sub} failed: {exc}") from exc
+            if index in (0x1400, 0x1800, 0x1801) and sub == 1:
+                got &= 0xBFFFFFFF  # bit 30 (RTR not allowed) is the drive's to choose
+            if got != value:
+                raise StartupError(f"node {a.node_id} ({a.name}): read-back of 0x{index:04X}:"
+                                   f"{sub} gave 0x{got:X}, wrote 0x{value:X}")
+
+    def enable(self) -> None:
+        """Fault reset (if needed), then controlword 0x06 -> 0x07 -> 0x0F, each step waiting
+        (by exchanging SYNC cycles, torque 0) for statusword & 0x6F = 0x21 / 0x23 / 0x27 at
+        most ``enable_step_timeout_s``. Raises :class:`StartupError` naming node and step."""
+        snap = self.exchange({}, armed=False)
+        faulted = [n for n, fb in snap.nodes.items() if fb.state is Cia402State.FAULT]
+        steps: list[tuple[str, int, Cia402State, list[int]]] = []
+        if faulted:
+            steps.append(("fault reset 0x0080", CW_FAULT_RESET, Cia402State.SWITCH_ON_DISABLED,
+                          faulted))
+        everyone = list(self._nodes)
+        steps += [
+            ("shutdown 0x0006", CW_SHUTDOWN, Cia402State.READY_TO_SWITCH_ON, everyone),
+            ("switch on 0x0007", CW_SWITCH_ON, Cia402State.SWITCHED_ON, everyone),
+            ("enable operation 0x000F", CW_ENABLE_OPERATION, Cia402State.OPERATION_ENABLED,
+             everyone),
+        ]
+        for label, cw, target, nodes in steps:
+            for n in nodes:
+                self._nodes[n].cw = cw
+            t_end = time.monotonic() + self.enable_step_timeout_s
+            while True:
+                snap = self.exchange({}, armed=False)
+                waiting = [n for n in nodes
+                           if not (snap.nodes[n].fresh and snap.nodes[n].state is target)]
+                if not waiting:
+                    break
+                if time.monotonic() > t_end:
+                    fb = snap.nodes[waiting[0]]
+                    raise StartupError(
+                        f"bus {self.name}: node(s) {waiting} did not reach {target.value} after "
+                        f"{label} within {self.enable_step_timeout_s} s (node {waiting[0]}: "
+                        f"statusword 0x{fb.statusword:04X}, state {fb.state.value}, "
+                        f"fresh {fb.fresh})")
+        log.info("bus %s: all nodes operation enabled", self.name)
+
+    # --- commands that change the controlword of the following exchanges --------------------
+    def quick_stop(self) -> None:
+        """Controlword 0x0002 (quick stop) for every node from the next exchange on."""
+        for st in self._nodes.values():
+            st.cw = CW_QUICK_STOP
+
+    def disable(self) -> None:
+        """Controlword 0x0006 (shutdown: power stage off) from the next exchange on."""
+        for st in self._nodes.values():
+            st.cw = CW_SHUTDOWN
+
+    def fault_reset(self, node_id: int | None = None) -> None:
+        """Controlword 0x0080 (rising edge) from the next exchange until the node leaves
+        FAULT (at most 100 exchanges); then 0x0000. :meth:`enable` re-enables afterwards."""
+        targets = list(self._nodes) if node_id is None else [node_id]
+        for n in targets:
+            if n not in self._nodes:
+                raise SpecError(f"bus {self.name}: unknown node {n}; nodes: {sorted(self._nodes)}")
+            self._nodes[n].fault_reset_cycles = _FAULT_RESET_HOLD_CYCLES
+
+    def pre_operational(self) -> None:
+        """NMT pre-operational to every node now (PDOs stop)."""
+        for n in self._nodes:
+            self._send(codec.COB_NMT, codec.encode_nmt(codec.NMT_PRE_OPERATIONAL, n), None)
+
+    # --- the cycle --------------------------------------------------------------------------
+    def _send(self, cob: int, data: bytes, frames: list[RawFrame] | None) -> bool:
+        ok = self.bus.send_frame(cob, data)
+        if frames is not None:
+            frames.append(RawFrame(time.monotonic_ns(), "tx", cob, len(data), data))
+        return ok
+
+    def _torque_allowed(self, st: _NodeState, armed: bool) -> bool:
+        return armed and st.oe_streak >= 2 and st.cw == CW_ENABLE_OPERATION
+
+    def _rpdo(self, st: _NodeState, cmd: NodeCommand, armed: bool) -> bytes:
+        a = st.spec
+        cw = CW_FAULT_RESET if st.fault_reset_cycles > 0 else st.cw
+        allowed = self._torque_allowed(st, armed) and cw == st.cw
+        if a.mode == "cst":
+            permille = 0
+            if allowed:
+                permille, clamped = a.joint_torque_nm_to_permille_checked(cmd.torque_nm)
+                self.clamps.count += clamped
+            return codec.encode_rpdo1_cst(cw, permille, self.clamps)
+        counts = st.position_counts
+        if allowed and cmd.position_rad is not None:
+            counts, clamped = a.position_command_counts(cmd.position_rad)
+            self.clamps.count += clamped
+        return codec.encode_rpdo1_csp(cw, counts, self.clamps)
+
+    def _note_async(self, kind: FrameKind, node: int, data: bytes, t_ns: int,
+                    events: list[BusEvent] | None) -> bool:
+        """Heartbeat / EMCY bookkeeping; False if malformed."""
+        st = self._nodes.get(node)
+        if st is None:
+            return False
+        sink = events if events is not None else self._pending_events
+        try:
+            if kind is FrameKind.HEARTBEAT:
+                st.hb_state = codec.decode_heartbeat(data).state
+                st.last_hb_ns = t_ns
+            else:
+                e = codec.decode_emcy(data)
+                st.error_code = e.error_code
+                sink.append(BusEvent("emcy", self.name, t_ns, node_id=node,
+                                     arbitration_id=codec.COB_EMCY + node,
+                                     detail=f"EMCY 0x{e.error_code:04X} reg 0x{e.error_register:02X}",
+                                     emcy=e))
+        except codec.FrameError as exc:
+            sink.append(BusEvent("bad_frame", self.name, t_ns, node_id=node,
+                                 arbitration_id=(codec.COB_HEARTBEAT if kind is FrameKind.HEARTBEAT
+                                                 else codec.COB_EMCY) + node, detail=str(exc)))
+            return False
+        return True
+
+    def _receive(self, msg: can.Message, t_ns: int, late: bool, fresh: set[int],
+                 got2: set[int], events: list[BusEvent]) -> bool:
+        """Process one received frame; returns False if it was dropped."""
+        kind, node = codec.classify(msg.arbitration_id)
+        data = bytes(msg.data)
+        st = self._nodes.get(node)
+        if st is None or kind not in (FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY,
+                                      FrameKind.HEARTBEAT):
+            if kind is FrameKind.SDO_TX and st is not None:
+                return True  # a late SDO answer: harmless
+            events.append(BusEvent("bad_frame", self.name, t_ns, node_id=node or None,
+                                   arbitration_id=msg.arbitration_id,
+                                   detail=f"foreign or unknown frame ({kind.value})"))
+            return False
+        if kind in (FrameKind.HEARTBEAT, FrameKind.EMCY):
+            return self._note_async(kind, node, data, t_ns, events)
+        try:
+            if kind is FrameKind.TPDO1:
+                rec = codec.decode_tpdo1(data)
+                st.statusword, st.position_counts, st.torque_permille = rec
+                st.have_position = True
+                st.last_tpdo1_ns = t_ns
+                if not late:
+                    fresh.add(node)
+                    st.last_tpdo1_cycle = self.cycle
+            else:
+                rec2 = codec.decode_tpdo2(data)
+                st.velocity_counts_s, st.error_code, st.mode_display = rec2
+                if st.spec.tpdo2_every > 1:  # learn on which SYNCs it comes
+                    st.tpdo2_phase = (self.cycle - late) % st.spec.tpdo2_every
+                if not late:
+                    got2.add(node)
+        except codec.FrameError as exc:
+            events.append(BusEvent("bad_frame", self.name, t_ns, node_id=node,
+                                   arbitration_id=msg.arbitration_id, detail=str(exc)))
+            return False
+        if late:
+            events.append(BusEvent("late_frame", self.name, t_ns, node_id=node,
+                                   arbitration_id=msg.arbitration_id,
+                                   detail="arrived after the deadline of its SYNC"))
+        return True
+
+    def _tpdo2_due(self, st: _NodeState) -> bool:
+        n = st.spec.tpdo2_every
+        return st.tpdo2_phase is not None and self.cycle % n == st.tpdo2_phase
+
+    def exchange(self, commands: Mapping[int, NodeCommand], *, deadline_ns: int | None = None,
+                 armed: bool = True) -> BusSnapshot:
+        """One cycle: RPDO1 of every node, SYNC, master heartbeat; then collect TPDO1/TPDO2/
+        EMCY/heartbeats until all TPDOs expected for this SYNC arrived or ``deadline_ns``
+        (time.monotonic_ns; default: SYNC time + receive_timeout_s). Torque/position
+        commands are applied only when ``armed`` and "operation enabled" was seen on two
+        consecutive SYNCs (else torque 0 / hold position). Never raises for bus trouble."""
+        if self._closed:
+            raise SpecError(f"bus {self.name}: exchange() after close()")
+        frames: list[RawFrame] = []
+        events: list[BusEvent] = self._pending_events
+        self._pending_events = []
+        fresh: set[int] = set()
+        got2: set[int] = set()
+        dropped = 0
+        # 1. frames that arrived after the previous deadline belong to earlier SYNCs
+        while True:
+            msg = self.bus.recv(0.0)
+            if msg is None:
+                break
+            t = time.monotonic_ns()
+            frames.append(RawFrame(t, "rx", msg.arbitration_id, msg.dlc, bytes(msg.data)))
+            if not self._receive(msg, t, True, fresh, got2, events):
+                dropped += 1
+        # 2. outputs, SYNC, master heartbeat
+        for n, st in self._nodes.items():
+            self._send(codec.COB_RPDO1 + n, self._rpdo(st, commands.get(n, _ZERO), armed), frames)
+        self._send(codec.COB_SYNC, codec.encode_sync(), frames)
+        t_sync = time.monotonic_ns()
+        self._send(codec.COB_HEARTBEAT + codec.MASTER_NODE_ID,
+                   codec.encode_heartbeat(codec.HB_OPERATIONAL), frames)
+        deadline = deadline_ns if deadline_ns is not None else t_sync + self.receive_timeout_ns
+        want1 = set(self._nodes)
+        want2 = {n for n, st in self._nodes.items() if self._tpdo2_due(st)}
+        # 3. collect (blocking receive; no spinning)
+        while not (want1 <= fresh and want2 <= got2):
+            remaining = deadline - time.monotonic_ns()
+            if remaining <= 0:
+                break
+            msg = self.bus.recv(remaining / 1e9)
+            if msg is None:
+                break
+            t = time.monotonic_ns()
+            frames.append(RawFrame(t, "rx", msg.arbitration_id, msg.dlc, bytes(msg.data)))
+            if not self._receive(msg, t, False, fresh, got2, events):
+                dropped += 1
+        complete = want1 <= fresh and want2 <= got2
+        # 4. snapshot
+        now = time.monotonic_ns()
+        nodes: dict[int, NodeFeedback] = {}
+        for n, st in self._nodes.items():
+            a = st.spec
+            state = state_from_statusword(st.statusword) if st.last_tpdo1_cycle >= 0 or (
+                st.have_position) else Cia402State.UNKNOWN
+            is_fresh = n in fresh
+            if is_fresh and state is Cia402State.OPERATION_ENABLED:
+                st.oe_streak += 1
+            else:
+                st.oe_streak = 0
+            if st.fault_reset_cycles > 0:
+                st.fault_reset_cycles -= 1
+                if (is_fresh and state is not Cia402State.FAULT) or st.fault_reset_cycles == 0:
+                    st.fault_reset_cycles = 0
+                    st.cw = CW_DISABLE_VOLTAGE
+            stale = (now - st.last_hb_ns > self.heartbeat_timeout_ns
+                     or now - st.last_tpdo1_ns > self.heartbeat_timeout_ns)
+            nodes[n] = NodeFeedback(
+                node_id=n, statusword=st.statusword, state=state,
+                position_rad=a.counts_to_rad(st.position_counts),
+                velocity_rad_s=a.counts_s_to_rad_s(st.velocity_counts_s),
+                torque_nm=a.permille_to_joint_torque_nm(st.torque_permille),
+                error_code=st.error_code, mode_display=st.mode_display, fresh=is_fresh,
+                age_cycles=0 if is_fresh else self.cycle - st.last_tpdo1_cycle,
+                heartbeat_state=st.hb_state, stale=stale)
+        events.extend(self.bus.drain_events())
+        snap = BusSnapshot(bus=self.name, cycle=self.cycle, nodes=MappingProxyType(nodes),
+                           complete=complete, events=tuple(events), frames=tuple(frames),
+                           dropped_frames=dropped)
+        self.cycle += 1
+        return snap
+
+    def close(self) -> None:
+        """Release the bus if this DriveBus opened it (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._owns_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> DriveBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
