@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 Clock = Literal["realtime", "fast"]
 FAST_RECEIVE_TIMEOUT_NS = 250_000_000  # lock-step: wait this long for a snapshot before calling it incomplete
 SAFE_ARM_DAMPING_NMS_RAD = 2.0
+STEER_TOLERANCE_RAD = 0.05  # measured steering this far from the static set is counted
 
 
 @dataclass(frozen=True, slots=True)
@@ -188,9 +189,10 @@ class Daemon:
         self._tcp_err = float("nan")
         self.counters: dict[str, int] = {
             "incomplete_snapshots": 0, "stale_node_cycles": 0, "events": 0, "qp_fallbacks": 0,
-            "commands_accepted": 0, "commands_rejected": 0, "dropped_frames": 0, "safe_entries": 0,
+            "steering_off": 0, "commands_accepted": 0, "commands_rejected": 0, "dropped_frames": 0, "safe_entries": 0,
         }
         self._topics_registered = False
+        self._steer_static = np.asarray(cfg.controller.steering_rad, dtype=float)
 
     # ------------------------------------------------------------------ set-up
     def _actuator_table(self) -> list[_Act]:
@@ -338,7 +340,7 @@ class Daemon:
         if self.scenario is not None:
             base0 = np.asarray(self.scenario.initial.base_xytheta, dtype=float)
         self.estimator = OdometryEstimator(self.model.wheel_positions_m, self.model.wheel_radius_m, base0)
-        est = self.estimator.update(q_arm_rad=fb["q_arm"], dq_arm_rad_s=fb["dq_arm"], steer_rad=fb["steer"],
+        est = self.estimator.update(q_arm_rad=fb["q_arm"], dq_arm_rad_s=fb["dq_arm"], steer_rad=self._steer_static,
                                     wheel_omega_rad_s=fb["wheel"], dt_s=0.0)
         self._init_control(est)
         self.supervisor.advance(Mode.RUNNING)
@@ -413,8 +415,12 @@ class Daemon:
         tm.add_stage("read", t1 - t_start)
         # 2. estimate
         fb, facts, complete = self._feedback(snaps)
+        # static steering (paper Sec. II-A): model and odometry use the commanded set; the measured
+        # angles are only checked against it
         est = self.estimator.update(q_arm_rad=fb["q_arm"], dq_arm_rad_s=fb["dq_arm"],  # type: ignore[union-attr]
-                                    steer_rad=fb["steer"], wheel_omega_rad_s=fb["wheel"], dt_s=dt_s)
+                                    steer_rad=self._steer_static, wheel_omega_rad_s=fb["wheel"], dt_s=dt_s)
+        if np.max(np.abs(fb["steer"] - self._steer_static)) > STEER_TOLERANCE_RAD:
+            self.counters["steering_off"] += 1
         t2 = time.monotonic_ns()
         tm.add_stage("estimate", t2 - t1)
         # commands from the operator (validated; never move anything when rejected)
@@ -461,7 +467,7 @@ class Daemon:
         if self.supervisor.mode is Mode.RUNNING:
             self._set_commands(result.u)
         else:
-            self._safe_commands(est, terms)
+            self._safe_commands(est, terms, fb["steer"])
         t5 = time.monotonic_ns()
         tm.add_stage("write", t5 - t4)
         tcp_pos = terms.tcp_pos_W
@@ -499,7 +505,7 @@ class Daemon:
         u[4:] = np.clip(np.asarray(terms.g_u)[4:], -lim, lim)
         self._set_commands(u)
 
-    def _safe_commands(self, est: RoverEstimate, terms: Any) -> None:
+    def _safe_commands(self, est: RoverEstimate, terms: Any, steer_rad: np.ndarray) -> None:
         """``safe``: wheels zero torque (quick-stopped), arm gravity compensation + joint damping."""
         g = np.asarray(terms.g_u)[4:]
         lim = np.asarray(self.cfg.controller.limits.arm_torque_nm)
@@ -511,7 +517,7 @@ class Daemon:
             elif a.role == "arm":
                 cmds[a.bus][a.node] = self._node_command(torque_nm=float(tau[a.index]))
             else:
-                cmds[a.bus][a.node] = self._node_command(position_rad=float(est.steer_rad[a.index]))
+                cmds[a.bus][a.node] = self._node_command(position_rad=float(steer_rad[a.index]))
         self._commands = cmds
 
     def _enter_safe(self, fired: list[tuple[Trigger, str]]) -> None:
@@ -634,7 +640,7 @@ class Daemon:
             des_quat = [1.0, 0.0, 0.0, 0.0]
         rec = {
             "cycle": k, "t": round(t_s, 6), "mode": self.supervisor.mode.value,
-            "q_arm": _fl(est.q_arm_rad), "dq_arm": _fl(est.dq_arm_rad_s), "steer": _fl(est.steer_rad),
+            "q_arm": _fl(est.q_arm_rad), "dq_arm": _fl(est.dq_arm_rad_s), "steer": _fl(fb["steer"]),
             "wheel_vel": _fl(est.wheel_omega_rad_s), "base_xytheta": _fl(est.base_xytheta),
             "tcp_pos": _fl(tcp_pos), "tcp_quat": _fl([qt.w, qt.x, qt.y, qt.z]),
             "tcp_des_pos": _fl(tcp_des_pos if tcp_des_pos is not None else tcp_pos),

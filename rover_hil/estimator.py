@@ -57,7 +57,7 @@ class OdometryEstimator:
 
     def _basis(self, steering_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(rolling rows (4, 3), S_base (3, n_xi)) for a steering set; cached while it is static."""
-        key = tuple(np.round(steering_rad, 4))
+        key = tuple(float(x) for x in steering_rad)
         if self._rows_cache is None or self._rows_cache[0] != key:
             phi = np.asarray(key)
             # rim speed of wheel i = (column i of the base block of B-bar)^T twist
@@ -72,18 +72,19 @@ class OdometryEstimator:
         rim = np.asarray(wheel_omega_rad_s, dtype=float) * self._r
         rows, S_base = self._basis(np.asarray(steer_rad, dtype=float))
         G = rows @ S_base  # (4, n_xi)
-        if S_base.shape[1] == 0:
-            v = np.zeros(0)
+        finite = np.isfinite(rim)  # a non-finite reading is ignored, never integrated
+        if S_base.shape[1] == 0 or not np.any(finite):
+            v = np.zeros(S_base.shape[1])
         elif S_base.shape[1] == 1:
             g = G[:, 0]
-            usable = np.abs(g) > 0.1
+            usable = (np.abs(g) > 0.1) & finite
             if not np.any(usable):
                 v = np.zeros(1)
             else:
                 per_wheel = rim[usable] / g[usable]
                 v = np.array([per_wheel[int(np.argmin(np.abs(per_wheel)))]])
         else:
-            v = np.linalg.lstsq(G, rim, rcond=None)[0]
+            v = np.linalg.lstsq(G[finite], rim[finite], rcond=None)[0]
         twist = S_base @ v if S_base.shape[1] else np.zeros(3)
         if not np.all(np.isfinite(twist)):
             twist = np.zeros(3)

@@ -1,0 +1,105 @@
+"""Pure parts of the daemon: odometry, the safety supervisor, loop timing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rover_hil.estimator import OdometryEstimator
+from rover_hil.safety import CycleFacts, Mode, SafetySupervisor, Trigger
+from rover_hil.timing import LoopTiming
+
+WHEELS = np.array([[0.35, 0.30], [0.35, -0.30], [-0.35, 0.30], [-0.35, -0.30]])
+R = 0.1
+
+
+def _run(est: OdometryEstimator, omega: np.ndarray, steer: np.ndarray, n: int, dt: float = 0.004):
+    out = None
+    for _ in range(n):
+        out = est.update(q_arm_rad=np.zeros(6), dq_arm_rad_s=np.zeros(6), steer_rad=steer,
+                         wheel_omega_rad_s=omega, dt_s=dt)
+    return out
+
+
+def test_straight_odometry_integrates_rim_speed() -> None:
+    est = OdometryEstimator(WHEELS, R)
+    out = _run(est, np.full(4, 5.0), np.zeros(4), 250)  # 0.5 m/s for 1 s
+    np.testing.assert_allclose(out.base_xytheta, [0.5, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(out.twist_base_b, [0.5, 0.0, 0.0])
+
+
+def test_spinning_rear_wheels_do_not_fool_odometry() -> None:
+    """Rear wheels slipping (over-reading) -> the least-reading wheel is used."""
+    est = OdometryEstimator(WHEELS, R)
+    out = _run(est, np.array([2.0, 2.0, 30.0, 30.0]), np.zeros(4), 250)
+    np.testing.assert_allclose(out.base_xytheta[0], 0.2, atol=1e-12)
+
+
+def test_turn_in_place_steering() -> None:
+    """Wheels tangent to a circle round the centre: pure rotation, ICR at the origin."""
+    phi = np.arctan2(WHEELS[:, 0], -WHEELS[:, 1])  # rolling direction perpendicular to the radius
+    rad = np.hypot(WHEELS[:, 0], WHEELS[:, 1])
+    omega_base = 0.5  # rad/s
+    est = OdometryEstimator(WHEELS, R)
+    out = _run(est, rad * omega_base / R * np.ones(4), phi, 250)
+    np.testing.assert_allclose(out.twist_base_b, [0.0, 0.0, omega_base], atol=1e-9)
+    np.testing.assert_allclose(out.base_xytheta, [0.0, 0.0, 0.5], atol=1e-9)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.one_of(st.floats(-1e6, 1e6), st.just(float('nan')), st.just(float('inf'))), min_size=4, max_size=4))
+def test_odometry_never_goes_non_finite(omega: list[float]) -> None:
+    est = OdometryEstimator(WHEELS, R)
+    out = _run(est, np.array(omega), np.zeros(4), 3)
+    assert np.all(np.isfinite(out.base_xytheta))
+
+
+def test_supervisor_lifecycle_and_latching() -> None:
+    sup = SafetySupervisor(deadline_miss_limit=3)
+    with pytest.raises(RuntimeError, match="allowed from init"):
+        sup.advance(Mode.RUNNING)
+    sup.advance(Mode.CONFIGURED)
+    sup.advance(Mode.ENABLED)
+    sup.advance(Mode.RUNNING)
+    assert sup.evaluate(CycleFacts()) == []
+    assert sup.evaluate(CycleFacts(consecutive_deadline_misses=2)) == []
+    fired = sup.evaluate(CycleFacts(consecutive_deadline_misses=3, stale_nodes=("arm:2",)))
+    assert {t for t, _ in fired} == {Trigger.DEADLINE_MISSES, Trigger.STALE_FEEDBACK}
+    assert sup.trip(fired) is True
+    assert sup.mode is Mode.SAFE
+    # latched: a quiet cycle does not leave safe, and trip again is no new transition
+    assert sup.trip(sup.evaluate(CycleFacts())) is False
+    assert sup.mode is Mode.SAFE
+    with pytest.raises(RuntimeError):
+        sup.advance(Mode.RUNNING)
+    assert sup.fault_reset() is True
+    assert sup.mode is Mode.ENABLED
+    sup.advance(Mode.RUNNING)
+
+
+@pytest.mark.parametrize("facts, trig", [
+    (CycleFacts(fault_nodes=("wheels:3",)), Trigger.DRIVE_FAULT),
+    (CycleFacts(emcy=("arm:2 code 0x2310",)), Trigger.EMCY),
+    (CycleFacts(bus_off=("wheels",)), Trigger.BUS_ERROR),
+    (CycleFacts(qp_failed=True), Trigger.QP_FAILURE),
+    (CycleFacts(estop=True), Trigger.ESTOP),
+    (CycleFacts(setpoint_stale=True), Trigger.SETPOINT_STALE),
+    (CycleFacts(non_finite_state=True), Trigger.NON_FINITE_STATE),
+])
+def test_each_trigger(facts: CycleFacts, trig: Trigger) -> None:
+    sup = SafetySupervisor(deadline_miss_limit=5)
+    assert [t for t, _ in sup.evaluate(facts)] == [trig]
+
+
+def test_timing_counts_misses() -> None:
+    t = LoopTiming(4_000_000, window=16)
+    for i in range(40):
+        t.add_stage("compute", 50_000 + i)
+        t.add_period(4_000_000 + (100_000 if i % 2 else -100_000))
+        t.end_cycle(missed_deadline=i in (10, 11, 12, 30))
+    s = t.summary()
+    assert s["overruns"] == 4 and s["max_consecutive_misses"] == 3
+    assert s["stages"]["compute"]["max_us"] == pytest.approx(50.04)
+    assert s["period_error"]["median_us"] == pytest.approx(100.0)
