@@ -204,7 +204,6 @@ class Daemon:
 
     def _open_drive_bus(self, bus_name: str) -> Any:
         from drivers.master import DriveBus
-
         from rover_hil.drive_specs import actuator_spec, bus_spec
 
         acts = [a for a in self.cfg.actuators if a.bus == bus_name]
