@@ -8,6 +8,7 @@ import pytest
 import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 
 from rover_hil.config import RoverConfig, load_config, parse_config
 from rover_hil.errors import ConfigError
@@ -34,9 +35,9 @@ def test_shipped_configs_load(name: str) -> None:
 
 def test_config_is_immutable() -> None:
     cfg = load_config(CONFIGS / "sim.yaml")
-    with pytest.raises(Exception):  # pydantic ValidationError on frozen models
+    with pytest.raises(ValidationError):  # frozen models
         cfg.rate_hz = 1000.0  # type: ignore[misc]
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):
         cfg.controller.impedance.stiffness_trans_n_m = 1.0  # type: ignore[misc]
 
 
