@@ -208,8 +208,8 @@ class Daemon:
 
         acts = [a for a in self.cfg.actuators if a.bus == bus_name]
         specs = [actuator_spec(a) for a in acts]
-        eds = {a.node: self.cfg.eds_path(a.mode) for a in acts}
-        return DriveBus(bus_spec(bus_name, self.cfg.buses[bus_name]), specs, eds,
+        eds_dir = self.cfg.eds_path("cst").parent  # holds cia402_cst.eds and cia402_csp.eds
+        return DriveBus(bus_spec(bus_name, self.cfg.buses[bus_name]), specs, eds_dir,
                         heartbeat_timeout_ms=self.cfg.safety.heartbeat_timeout_ms,
                         receive_timeout_s=self.cfg.loop.receive_timeout_ms / 1000.0)
 
@@ -524,7 +524,7 @@ class Daemon:
             self.counters["safe_entries"] += 1
             for name, bus in self.buses.items():
                 if self._bus_has_wheels(name):
-                    bus.quick_stop(nodes=[a.node for a in self._acts if a.bus == name and a.role == "wheel"])
+                    bus.quick_stop()  # wheels and steering of this bus; the arm bus keeps gravity hold
             for trig, why in fired:
                 self._event("error", "safety", f"safe: {trig.value}: {why}")
             log.warning("entered safe: %s", "; ".join(f"{t.value}: {w}" for t, w in fired))
