@@ -215,7 +215,9 @@ class Recorder:
         """Queue one message; never blocks. Returns ``False`` if it was dropped (counted).
 
         :param topic: a topic given to :meth:`register` before (else :class:`RecorderError`).
-        :param log_time_ns: log time [ns] (unix epoch by convention: ``time.time_ns()``).
+        :param log_time_ns: log time [ns] (unix epoch by convention: ``time.time_ns()``). Use
+            one clock for all topics: chunks close when their log times span
+            ``max_chunk_duration_ns``, so mixed clocks give tiny chunks.
         :param message: a dict of plain JSON values (convert numpy arrays with ``.tolist()``;
             NaN/inf are written as ``NaN``/``Infinity``), or ``bytes`` already encoded as JSON.
         """
@@ -266,7 +268,12 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
-        self._queue.put(_STOP)  # blocking put: the writer thread is draining
+        while self._thread.is_alive():  # the writer thread drains the queue, then stops
+            try:
+                self._queue.put(_STOP, timeout=0.1)
+                break
+            except queue.Full:
+                continue
         self._thread.join()
         with self._lock:
             self._apply_pending()
@@ -295,6 +302,18 @@ class Recorder:
 
     # ------------------------------------------------------------------ writer thread
     def _run(self) -> None:
+        try:
+            self._run_loop()
+        except Exception:  # noqa: BLE001 - a writer bug must not hang close() or the loop
+            _log.exception("recorder: writer thread failed, recording stops")
+            self._failed = True
+            while True:  # keep draining so that close() can finish; count what is lost
+                item = self._queue.get()
+                if item is _STOP:
+                    return
+                self._dropped_writer += 1
+
+    def _run_loop(self) -> None:
         q = self._queue
         max_ns = self._max_chunk_ns
         timeout_s = max_ns / 4e9
