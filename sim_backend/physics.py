@@ -297,6 +297,11 @@ class RoverSim:
 
     # --- reading --------------------------------------------------------------------------
     @property
+    def steer_target_rad(self) -> np.ndarray:
+        """The steering targets in force, rad, (4,) (a copy)."""
+        return self._steer_target.copy()
+
+    @property
     def time_s(self) -> float:
         """Simulated time since the end of settling, s."""
         return self._time_s

@@ -1,0 +1,455 @@
+"""The emulator: all drives of the rover config on its CAN buses, lock-step on SYNC.
+
+:class:`Emulator` plays the drive side of DESIGN.md §3 for every actuator (one
+:class:`drivers.drive.DriveNode` each, one :class:`drivers.drive.DriveServer` per bus) over the
+pybullet rover :class:`sim_backend.physics.RoverSim`.
+
+One cycle (the physics clock):
+
+1. ``poll`` every bus in config order until its SYNC of this cycle arrived (the daemon sends a
+   SYNC on every bus each cycle; frames on a bus that arrive while another bus is being polled
+   wait in its receive queue). The SYNC applies each node's latched RPDO.
+2. Read every node's :class:`DriveCommand` and step the physics ONCE by one control period:
+   wheel and arm torques (the decoded ‰ torque *is* the command quantisation; the drive's
+   saturation ``max_torque_permille`` clamps it), CSP steering targets, brakes, the scenario's
+   external wrenches at the cycle's control time.
+3. Answer TPDO1/TPDO2 of every operational node on every bus from the new state, through the
+   fault injector.
+
+Control time of cycle ``k`` is ``k * period``; the scenario's wrenches and faults are scheduled
+on it, so a run is reproducible at any wall-clock speed. Heartbeats and the master-heartbeat
+watchdog run on the wall clock (``time.monotonic_ns``), as on a real drive.
+
+Drive behaviour seen by the physics:
+
+* operation enabled: CST torque / CSP target;
+* latched watchdog reaction ``brake``: the joint brake holds (velocity motor, drive torque);
+* quick stop / fault (reaction ``quick_stop`` or a drive fault): wheels zero torque (they roll
+  freely), arm joints and steering held by their brakes (the drive's holding brake);
+* not enabled (before the enable sequence): every joint held by its brake.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+import signal
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers import codec
+from drivers.bus import DriveCanBus, open_bus
+from drivers.codec import FrameKind
+from drivers.drive import DriveFeedback, DriveNode, DriveServer
+from rover_hil.config import RoverConfig, load_config
+from rover_hil.drive_specs import actuator_spec, bus_spec
+from rover_hil.scenario import FrameFault, Scenario, load_scenario
+from sim_backend.errors import SimError
+from sim_backend.physics import ExternalWrench, RoverSim, SimParams
+
+log = logging.getLogger(__name__)
+
+WATCHDOGS = ("off", "quick_stop", "brake")
+TruthSink = Callable[[int, int, dict[str, Any]], None]
+CAN_ERR_BUSOFF_ID = 0x00000040  # SocketCAN error class: bus-off
+
+
+@dataclass(frozen=True)
+class InjectedFault:
+    """One fault action taken by the emulator: ``cycle``, ``bus``, ``action`` (``dropped``,
+    ``corrupted``, ``delayed``, ``silenced``, ``drive_fault``, ``bus_off``), the frame's
+    ``arbitration_id`` (-1 if none) and ``detail``."""
+
+    cycle: int
+    bus: str
+    action: str
+    arbitration_id: int = -1
+    detail: str = ""
+
+
+@dataclass
+class EmulatorStats:
+    """Result of :meth:`Emulator.run`: ``cycles`` stepped, ``exit_reason`` (``stop``,
+    ``max_cycles``, ``idle``), per-cycle emulator cost in µs (``step_us``: physics + answers,
+    wall clock), frames sent per bus, injected faults."""
+
+    cycles: int = 0
+    exit_reason: str = ""
+    step_us: list[float] = field(default_factory=list)
+    frames_sent: dict[str, int] = field(default_factory=dict)
+    faults: list[InjectedFault] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float]:
+        """Median / p99 / max of the per-cycle cost, µs."""
+        if not self.step_us:
+            return {"median_us": math.nan, "p99_us": math.nan, "max_us": math.nan}
+        a = np.asarray(self.step_us)
+        return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)),
+                "max_us": float(a.max())}
+
+
+class FaultyBus:
+    """Sending side of one bus with the scenario's frame faults in between (DriveServer talks to
+    it as to a :class:`DriveCanBus`). Random draws come only from each fault's own seed, in frame
+    order, so the faulted frames are the same in every run."""
+
+    def __init__(self, bus: DriveCanBus, name: str, scenario: Scenario, period_ns: int,
+                 log_sink: list[InjectedFault]) -> None:
+        self.bus = bus
+        self.name = name
+        self._period_ns = period_ns
+        self._log = log_sink
+        self._frame_faults = [f for f in scenario.faults if isinstance(f, FrameFault) and f.bus == name]
+        self._rng = {id(f): random.Random(f.seed) for f in self._frame_faults}
+        self._silent = {f.node: f.t_s for f in scenario.faults
+                        if f.kind == "node_silent" and f.bus == name}
+        offs = [f.t_s for f in scenario.faults if f.kind == "bus_off" and f.bus == name]
+        self._bus_off_t = min(offs) if offs else None
+        self._bus_off_sent = False
+        self._delayed: list[tuple[int, int, can.Message]] = []  # (release cycle, seq, msg)
+        self._seq = 0
+        self.cycle = 0
+        self.sent = 0
+
+    @property
+    def t_s(self) -> float:
+        return self.cycle * self._period_ns * 1e-9
+
+    def __getattr__(self, item: str) -> Any:  # recv, fileno, stats, drain_events, ...
+        return getattr(self.bus, item)
+
+    def _raw_send(self, msg: can.Message) -> bool:
+        ok = self.bus.send(msg)
+        self.sent += int(ok)
+        return ok
+
+    def send(self, msg: can.Message) -> bool:
+        t = self.t_s
+        if self._bus_off_t is not None and t >= self._bus_off_t:
+            return False
+        kind, node = codec.classify(msg.arbitration_id)
+        if node is not None and node in self._silent and t >= self._silent[node]:
+            self._log.append(InjectedFault(self.cycle, self.name, "silenced", msg.arbitration_id))
+            return False
+        for f in self._frame_faults:
+            if not f.t_s[0] <= t < f.t_s[1] or (f.node is not None and node != f.node):
+                continue
+            if kind is FrameKind.HEARTBEAT and f.node is None:
+                continue  # bus-wide frame faults hit the process data, not the heartbeats
+            rng = self._rng[id(f)]
+            if rng.random() >= f.probability:
+                continue
+            if f.kind == "drop_frames":
+                self._log.append(InjectedFault(self.cycle, self.name, "dropped", msg.arbitration_id))
+                return False
+            if f.kind == "corrupt_frames" and msg.dlc > 0:
+                data = bytearray(msg.data)
+                i = rng.randrange(len(data))
+                mask = rng.randrange(1, 256)
+                data[i] ^= mask
+                msg = can.Message(arbitration_id=msg.arbitration_id, data=bytes(data),
+                                  is_extended_id=False, is_fd=False)
+                self._log.append(InjectedFault(self.cycle, self.name, "corrupted", msg.arbitration_id,
+                                               f"byte {i} ^ 0x{mask:02x}"))
+                break
+            if f.kind == "delay_frames":
+                cycles = max(1, math.ceil(f.delay_ms * 1e6 / self._period_ns))
+                self._seq += 1
+                self._delayed.append((self.cycle + cycles, self._seq, msg))
+                self._log.append(InjectedFault(self.cycle, self.name, "delayed", msg.arbitration_id,
+                                               f"{cycles} cycle(s)"))
+                return True
+        return self._raw_send(msg)
+
+    def start_cycle(self, cycle: int) -> None:
+        """Advance the fault clock to ``cycle``; release due delayed frames; send the bus-off
+        error frame when its time has come."""
+        self.cycle = cycle
+        if self._bus_off_t is not None and self.t_s >= self._bus_off_t and not self._bus_off_sent:
+            self._bus_off_sent = True
+            err = can.Message(arbitration_id=CAN_ERR_BUSOFF_ID, is_error_frame=True, dlc=8,
+                              data=bytes(8), is_extended_id=False)
+            self.bus.send(err)
+            self._log.append(InjectedFault(cycle, self.name, "bus_off", CAN_ERR_BUSOFF_ID))
+        due = sorted(d for d in self._delayed if d[0] <= cycle)
+        self._delayed = [d for d in self._delayed if d[0] > cycle]
+        for _, _, m in due:
+            if self._bus_off_t is None or self.t_s < self._bus_off_t:
+                self._raw_send(m)
+
+
+def sim_params_from_config(cfg: RoverConfig) -> SimParams:
+    """Drive saturation limits and joint names of the physics from the rover config."""
+    def limit(a: Any) -> float:
+        return actuator_spec(a).permille_to_joint_torque_nm(a.max_torque_permille)
+
+    steer_lim = min(limit(a) for a in cfg.steers())
+    return SimParams(
+        wheel_torque_limit_nm=tuple(limit(a) for a in cfg.wheels()),
+        arm_torque_limit_nm=tuple(limit(a) for a in cfg.arm()),
+        steer_torque_limit_nm=steer_lim,
+        wheel_joints=tuple(a.joint for a in cfg.wheels()),
+        steer_joints=tuple(a.joint for a in cfg.steers()),
+        arm_joints=tuple(a.joint for a in cfg.arm()),
+        tcp_link=cfg.controller.tcp_frame,
+    )
+
+
+class Emulator:
+    """All drives of ``cfg`` on its buses over the pybullet rover, lock-step on SYNC.
+
+    :param cfg: the rover config (the scenario's overrides need not be applied: the emulator
+        uses buses, actuators, URDF and rate only).
+    :param scenario: terrain, initial state, external wrenches and fault injections.
+    :param buses: already open buses by name (e.g. python-can ``virtual`` in tests); None opens
+        the config's buses (closed again by :meth:`close`).
+    :param truth_sink: called every cycle with ``(cycle, t_ns, truth)`` (DESIGN.md §6 fields).
+    :param watchdog: drive reaction on master-heartbeat loss: ``off``, ``quick_stop``, ``brake``.
+    :param substeps: physics sub-steps per control period.
+    :param clock_ns: wall clock of heartbeats and the watchdog (default ``time.monotonic_ns``).
+    """
+
+    def __init__(self, cfg: RoverConfig, scenario: Scenario, *,
+                 buses: Mapping[str, DriveCanBus] | None = None,
+                 truth_sink: TruthSink | None = None, watchdog: str = "quick_stop",
+                 substeps: int = 4, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        if watchdog not in WATCHDOGS:
+            raise SimError(f"watchdog must be one of {WATCHDOGS}, got {watchdog!r}")
+        scenario.check_against(cfg)
+        self.cfg = cfg
+        self.scenario = scenario
+        self.truth_sink = truth_sink
+        self.clock_ns = clock_ns
+        self.period_ns = cfg.period_ns
+        self.faults: list[InjectedFault] = []
+        self._own_buses = buses is None
+        if buses is None:
+            opened: dict[str, DriveCanBus] = {}
+            try:
+                for name, b in cfg.buses.items():
+                    opened[name] = open_bus(bus_spec(name, b))
+            except Exception:
+                for bb in opened.values():
+                    bb.shutdown()
+                raise
+            buses = opened
+        missing = [n for n in cfg.buses if n not in buses]
+        if missing:
+            raise SimError(f"buses {missing} not given; needed: {sorted(cfg.buses)}")
+        self.buses = dict(buses)
+        self._faulty = {n: FaultyBus(self.buses[n], n, scenario, self.period_ns, self.faults)
+                        for n in cfg.buses}
+        self.nodes: dict[str, dict[int, DriveNode]] = {n: {} for n in cfg.buses}
+        for a in cfg.actuators:
+            self.nodes[a.bus][a.node] = DriveNode(actuator_spec(a), cfg.eds_path(a.mode),
+                                                  watchdog=watchdog)  # type: ignore[arg-type]
+        self.servers = {n: DriveServer(self._faulty[n], list(self.nodes[n].values()))  # type: ignore[arg-type]
+                        for n in cfg.buses}
+        self._wheels = [(a.bus, a.node, a.joint) for a in cfg.wheels()]
+        self._steers = [(a.bus, a.node, a.joint) for a in cfg.steers()]
+        self._arm = [(a.bus, a.node, a.joint) for a in cfg.arm()]
+        self._joint_of = {(a.bus, a.node): a.joint for a in cfg.actuators}
+        self._drive_faults = sorted(
+            ((f.t_s, i, f) for i, f in enumerate(scenario.faults) if f.kind == "drive_fault"),
+            key=lambda x: (x[0], x[1]))
+        self.sim = RoverSim(cfg.urdf_path, period_s=cfg.period_s, substeps=substeps,
+                            terrain=scenario.terrain, initial=scenario.initial,
+                            params=sim_params_from_config(cfg))
+        self.cycle = 0
+        self._closed = False
+
+    # --- one cycle ------------------------------------------------------------------------
+    def _physics_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+        wheel = np.zeros(4)
+        arm = np.zeros(6)
+        brake = np.zeros(10, dtype=bool)
+        for i, (bus, node, _) in enumerate(self._wheels):
+            c = self.nodes[bus][node].command
+            if c.reaction == "brake":
+                brake[i] = True
+            elif c.enabled and not c.quick_stop:
+                wheel[i] = c.torque_nm
+            elif not (c.enabled or c.quick_stop or c.fault):
+                brake[i] = True  # power stage off: holding brake
+        for i, (bus, node, _) in enumerate(self._arm):
+            c = self.nodes[bus][node].command
+            if c.enabled and not c.quick_stop and c.reaction != "brake":
+                arm[i] = c.torque_nm
+            else:
+                brake[4 + i] = True
+        steer = self.sim.steer_target_rad
+        for i, (bus, node, _) in enumerate(self._steers):
+            c = self.nodes[bus][node].command
+            if c.enabled and c.position_rad is not None and not c.quick_stop:
+                steer[i] = c.position_rad
+        return wheel, arm, steer, brake
+
+    def _external(self, t_s: float) -> list[ExternalWrench]:
+        out = []
+        for body, w in self.scenario.wrenches_at(t_s).items():
+            if np.any(w):
+                out.append(ExternalWrench(body, tuple(w[:3]), tuple(w[3:])))  # type: ignore[arg-type]
+        return out
+
+    def _feedback(self) -> dict[str, dict[int, DriveFeedback]]:
+        fb = self.sim.joint_feedback()
+        out: dict[str, dict[int, DriveFeedback]] = {n: {} for n in self.nodes}
+        for (bus, node), joint in self._joint_of.items():
+            p, v, tq = fb[joint]
+            out[bus][node] = DriveFeedback(p, v, tq)
+        return out
+
+    def step_cycle(self) -> None:
+        """Apply the commands in force, step one period, answer the TPDOs (after all SYNCs)."""
+        t_s = self.cycle * self.period_ns * 1e-9
+        now = self.clock_ns()
+        while self._drive_faults and self._drive_faults[0][0] <= t_s:
+            _, _, f = self._drive_faults.pop(0)
+            node = self.nodes[f.bus][f.node]  # type: ignore[union-attr]
+            for m in node.inject_fault(f.error_code, now):  # type: ignore[union-attr]
+                self._faulty[f.bus].send(m)
+            self.faults.append(InjectedFault(self.cycle, f.bus, "drive_fault",
+                                             0x80 + f.node, f"0x{f.error_code:04x}"))  # type: ignore[union-attr]
+        wheel, arm, steer, brake = self._physics_inputs()
+        self.sim.step(wheel, arm, steer, self._external(t_s), brake=brake)
+        self.cycle += 1
+        fb = self._feedback()
+        for name, srv in self.servers.items():
+            srv.answer_sync(fb[name], self.clock_ns())
+        if self.truth_sink is not None:
+            truth = self.sim.truth()
+            truth["cycle"] = self.cycle
+            truth["t"] = self.cycle * self.period_ns * 1e-9
+            self.truth_sink(self.cycle, self.cycle * self.period_ns, truth)
+
+    def run(self, *, stop: threading.Event | None = None, max_cycles: int | None = None,
+            idle_timeout_s: float = 5.0) -> EmulatorStats:
+        """Serve the buses until ``stop`` is set, ``max_cycles`` were stepped, or no SYNC came
+        for ``idle_timeout_s`` (wall clock)."""
+        if self._closed:
+            raise SimError("Emulator is closed")
+        stats = EmulatorStats(faults=self.faults)
+        names = list(self.servers)
+        poll_s = 0.05
+        while True:
+            if stop is not None and stop.is_set():
+                stats.exit_reason = "stop"
+                break
+            if max_cycles is not None and stats.cycles >= max_cycles:
+                stats.exit_reason = "max_cycles"
+                break
+            for fb in self._faulty.values():
+                fb.start_cycle(self.cycle)
+            idle = False
+            for name in names:
+                waited = 0.0
+                while True:
+                    if stop is not None and stop.is_set():
+                        break
+                    ev = self.servers[name].poll(poll_s, self.clock_ns)
+                    if ev is not None:
+                        break
+                    waited += poll_s
+                    if waited >= idle_timeout_s:
+                        idle = True
+                        break
+                if idle or (stop is not None and stop.is_set()):
+                    break
+            if idle:
+                stats.exit_reason = "idle"
+                break
+            if stop is not None and stop.is_set():
+                stats.exit_reason = "stop"
+                break
+            t0 = time.perf_counter_ns()
+            self.step_cycle()
+            stats.step_us.append((time.perf_counter_ns() - t0) / 1e3)
+            stats.cycles += 1
+        stats.frames_sent = {n: fb.sent for n, fb in self._faulty.items()}
+        return stats
+
+    def close(self) -> None:
+        """Stop the physics and close the buses this emulator opened. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self.sim.close()
+        if self._own_buses:
+            for b in self.buses.values():
+                b.shutdown()
+
+    def __enter__(self) -> Emulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str | None = None,
+                         watchdog: str = "quick_stop", idle_timeout_s: float = 30.0,
+                         max_cycles: int | None = None) -> int:
+    """Entry point of ``rover-hil emulator``: run until SIGTERM/SIGINT or idle; 0 on success.
+
+    The ground truth goes to ``truth_log`` (MCAP, topic ``/rover/<id>/sim/truth``, log time =
+    the cycle's control time ``cycle * period_ns``) through :class:`rover_hil.recorder.Recorder`.
+    """
+    from rover_hil.recorder import Recorder
+    from rover_hil.schemas import TRUTH_SCHEMA, topic
+
+    cfg = load_config(config_path)
+    sc = load_scenario(scenario_name)
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, _on_signal)
+    rec = None
+    sink: TruthSink | None = None
+    if truth_log is not None:
+        rec = Recorder(truth_log, metadata={"rover_hil": {"rover_id": cfg.rover_id, "source": "emulator",
+                                                          "scenario": sc.name}},
+                       chunk_size_bytes=cfg.recorder.chunk_size_bytes,
+                       max_chunk_duration_ns=int(cfg.recorder.max_chunk_duration_s * 1e9),
+                       queue_size=max(cfg.recorder.queue_size, 16))
+        tp = topic(cfg.rover_id, "sim", "truth")
+        rec.register(tp, "rover_hil.Truth", TRUTH_SCHEMA)
+
+        def sink(cycle: int, t_ns: int, truth: dict[str, Any]) -> None:
+            # the recorder queue may be full for a moment: retry so no truth message is dropped
+            for _ in range(200):
+                if rec.record(tp, t_ns, truth):  # type: ignore[union-attr]
+                    return
+                time.sleep(0.001)
+            log.error("truth message of cycle %d dropped (recorder queue full)", cycle)
+
+    try:
+        emu = Emulator(cfg, sc, truth_sink=sink, watchdog=watchdog)
+    except Exception:
+        if rec is not None:
+            rec.close()
+        raise
+    try:
+        stats = emu.run(stop=stop, max_cycles=max_cycles, idle_timeout_s=idle_timeout_s)
+        s = stats.summary()
+        log.info("emulator: %d cycles (%s), cost median %.0f us p99 %.0f us, faults %d",
+                 stats.cycles, stats.exit_reason, s["median_us"], s["p99_us"], len(stats.faults))
+    finally:
+        emu.close()
+        if rec is not None:
+            rec.close()
+    return 0
+
+
+def default_urdf() -> Path:
+    """The shipped URDF ``configs/urdf/lru.urdf``."""
+    return Path(__file__).resolve().parent.parent / "configs" / "urdf" / "lru.urdf"
