@@ -244,6 +244,11 @@ class LogInfo:
         v = self.recorder_stats.get("dropped")
         return int(v) if v is not None else None
 
+    @property
+    def drops(self) -> int | None:
+        """Alias of :attr:`recorder_dropped`."""
+        return self.recorder_dropped
+
     def config_summary(self) -> dict[str, str]:
         """Short config summary: the ``rover_hil`` metadata record, if any."""
         return dict(self.metadata.get("rover_hil", {}))

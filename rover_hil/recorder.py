@@ -433,7 +433,7 @@ def register_rover_topics(
     """Register the DESIGN.md §6 topics of one rover and return them by role.
 
     Roles: ``"cycle"``, ``"truth"`` (if ``truth``), ``"raw/<bus>"`` per bus, ``"evt/<name>"`` per
-    event name, ``"tf"`` (``/rover/<id>/tlm/tf``, foxglove.FrameTransforms) and
+    event name, ``"transforms"`` (``/rover/<id>/tlm/transforms``, foxglove.FrameTransforms) and
     ``"joint_states"`` (``/rover/<id>/tlm/joint_states``, rover_hil.JointState).
     """
     topics: dict[str, str] = {"cycle": S.topic(rover_id, "tlm", "cycle")}
@@ -448,8 +448,9 @@ def register_rover_topics(
         t = topics[f"evt/{name}"] = S.topic(rover_id, "evt", name)
         recorder.register(t, "foxglove.Log", S.LOG_SCHEMA)
     if transforms:
-        topics["tf"] = S.topic(rover_id, "tlm", "tf")
-        recorder.register(topics["tf"], "foxglove.FrameTransforms", S.FRAME_TRANSFORMS_SCHEMA)
+        topics["transforms"] = S.topic(rover_id, "tlm", "transforms")
+        recorder.register(topics["transforms"], "foxglove.FrameTransforms",
+                          S.FRAME_TRANSFORMS_SCHEMA)
     if joint_states:
         topics["joint_states"] = S.topic(rover_id, "tlm", "joint_states")
         recorder.register(topics["joint_states"], "rover_hil.JointState", S.JOINT_STATE_SCHEMA)

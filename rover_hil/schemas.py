@@ -17,6 +17,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from rover_hil.errors import RoverHilError
+
 __all__ = [
     "TelemetryError",
     "KINDS",
@@ -43,7 +45,7 @@ __all__ = [
 ]
 
 
-class TelemetryError(ValueError):
+class TelemetryError(RoverHilError, ValueError):
     """Base error of the telemetry, recorder and log-tool modules (misuse, bad arguments)."""
 
 

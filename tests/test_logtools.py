@@ -296,3 +296,10 @@ def test_flatten_record_property(rec: dict) -> None:
         else:
             assert flat[k] == v
     json.dumps(flat)
+
+
+def test_errors_share_the_package_base(tmp_path: Path) -> None:
+    from rover_hil.errors import RoverHilError
+
+    with pytest.raises(RoverHilError):
+        info(tmp_path / "missing.mcap")

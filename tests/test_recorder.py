@@ -24,7 +24,7 @@ CYCLE_TOPIC = S.topic("lru", "tlm", "cycle")
 RAW_TOPIC = S.topic("lru", "raw", "can", "wheels")
 TRUTH_TOPIC = S.topic("lru", "sim", "truth")
 EVT_TOPIC = S.topic("lru", "evt", "safety")
-TF_TOPIC = S.topic("lru", "tlm", "tf")
+TF_TOPIC = S.topic("lru", "tlm", "transforms")
 JS_TOPIC = S.topic("lru", "tlm", "joint_states")
 
 
@@ -68,7 +68,7 @@ def check_against_fields(rec: dict, fields: tuple) -> None:
 def register_all(r: Recorder) -> None:
     topics = register_rover_topics(r, "lru", buses=["wheels"], truth=True, events=["safety"])
     assert topics == {"cycle": CYCLE_TOPIC, "truth": TRUTH_TOPIC, "raw/wheels": RAW_TOPIC,
-                      "evt/safety": EVT_TOPIC, "tf": TF_TOPIC, "joint_states": JS_TOPIC}
+                      "evt/safety": EVT_TOPIC, "transforms": TF_TOPIC, "joint_states": JS_TOPIC}
 
 
 def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
