@@ -537,9 +537,9 @@ def export_candump(
 ) -> list[Path]:
     """Export the raw CAN topics ``/rover/<id>/raw/can/<bus>`` in ``candump -l`` format.
 
-    If ``out_dir_or_file`` is an existing directory (or ends with ``/``), one file per bus is
-    written there, named ``<log stem>_<iface>.log``; otherwise all buses go into that one file in
-    time order (canplayer replays multi-interface logs). The interface name of a bus is
+    ``out_dir_or_file`` is a directory (created if missing) unless it ends in ``.log`` or is an
+    existing file: in a directory one file per bus is written, named ``<log stem>_<iface>.log``;
+    a ``.log`` file gets all buses in time order (canplayer replays multi-interface logs). The interface name of a bus is
     ``bus_to_iface[bus]`` or the bus name. Returns the files written.
     """
     p = _open_checked(path)
@@ -555,7 +555,7 @@ def export_candump(
             f"{', '.join(sorted(set(buses.values())))}"
         )
     out = Path(out_dir_or_file)
-    per_bus = out.is_dir() or str(out_dir_or_file).endswith("/")
+    per_bus = out.is_dir() or not (out.suffix.lower() == ".log" or out.is_file())
     files: dict[str, io.TextIOWrapper] = {}
     written: list[Path] = []
     try:

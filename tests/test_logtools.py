@@ -206,8 +206,7 @@ def test_candump_roundtrips_through_python_can(wheels: list, arm: list) -> None:
                         sent[bus].append((t_ns, cid, payload))
                     r.record(raw_topic(bus), t_cycle, {"cycle": c, "frames": fr})
         # one file per bus, interface names mapped
-        outdir = Path(d) / "out"
-        outdir.mkdir()
+        outdir = Path(d) / "out"  # created by the export
         files = export_candump(path, outdir, bus_to_iface={"wheels": "can0", "arm": "can1"})
         assert sorted(f.name for f in files) == ["can_can0.log", "can_can1.log"]
         for f, bus, iface in ((outdir / "can_can0.log", "wheels", "can0"),
