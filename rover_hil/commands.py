@@ -494,17 +494,17 @@ class CommandValidator:
             raise _Reject(
                 RejectReason.TTL_TOO_LONG, f"ttl_s={ttl_s!r} > ttl_max_s={self.ttl_max_s}"
             )
-        cx, cy, cz = self.workspace_center_m
+        cx, cy, _ = self.workspace_center_m
         if kind == "tcp":
             p = tuple(float(v) for v in obj["pos_m"])
             q = tuple(float(v) for v in obj["quat_wxyz"])
-            norm = math.sqrt(sum(c * c for c in q))
+            norm = math.hypot(*q)
             if not math.isfinite(norm) or abs(norm - 1.0) > QUAT_NORM_TOL:
                 raise _Reject(
                     RejectReason.BAD_QUATERNION,
                     f"|quat_wxyz| = {norm:.6g}, must be 1 within {QUAT_NORM_TOL}",
                 )
-            dist = math.sqrt((p[0] - cx) ** 2 + (p[1] - cy) ** 2 + (p[2] - cz) ** 2)
+            dist = math.dist(p, self.workspace_center_m)
             if not dist <= self.workspace_radius_m:
                 raise _Reject(
                     RejectReason.OUT_OF_WORKSPACE,
