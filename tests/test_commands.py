@@ -353,7 +353,7 @@ def _random_payload(rng: random.Random, seq_pool: list[int]) -> tuple[str, bytes
     base_kind = rng.random()
     seq_roll = rng.random()
     if seq_roll < 0.25:  # replay an accepted sequence number
-        seq = rng.choice(seq_pool)
+        seq = seq_pool[-1] if rng.random() < 0.5 else rng.choice(seq_pool)
     elif seq_roll < 0.3:
         seq = rng.randint(0, 10**6)
     else:  # the next one of a well-behaved sender
@@ -397,6 +397,16 @@ def _random_payload(rng: random.Random, seq_pool: list[int]) -> tuple[str, bytes
             if isinstance(d[f], list) and d[f]:
                 d[f] = list(d[f])
                 d[f][rng.randrange(len(d[f]))] = rng.choice(_WEIRD)
+    if rng.random() < 0.8:  # mostly on the key the payload was built for
+        key = (
+            SP
+            if base_kind < 0.7
+            else ESTOP
+            if base_kind < 0.8
+            else MODE
+            if base_kind < 0.9
+            else rng.choice((RESET, ESTOP))
+        )
     text = json.dumps(d)
     if rng.random() < 0.15:  # splice a raw token into the JSON text (NaN, overflow, garbage)
         pos = rng.randrange(len(text) + 1)
