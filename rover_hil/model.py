@@ -206,8 +206,12 @@ class RoverModel:
         _, s_base = null_space_basis(constraint_matrix(pos, steer))
         self.n: int = N_ARM + s_base.shape[1]
         self.urdf_path = urdf_path
-        # lower-triangle indices for symmetrising pinocchio's upper-triangular CRBA output
+        # lower-triangle indices for symmetrising pinocchio's CRBA output; pinocchio >= 4 already
+        # fills the whole matrix, older versions only the upper triangle (checked once here)
         self._tril = np.tril_indices(N_BAR, -1)
+        d = red.createData()
+        pin.crba(red, d, pin.randomConfiguration(red, -np.ones(red.nq), np.ones(red.nq)))
+        self._crba_symmetric = bool(np.array_equal(d.M, d.M.T))
 
     @classmethod
     def from_config(cls, cfg: RoverConfig) -> RoverModel:
@@ -319,6 +323,7 @@ class ModelState:
         self._tmp_9n: dict[int, np.ndarray] = {}
         self._tril_n: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._last: ModelTerms | None = None
+        self._steer_key = b""
 
     def terms_for(self, n: int) -> ModelTerms:
         t = self._terms.get(n)
@@ -359,10 +364,12 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
         :class:`ModelTerms` (views into ``state``; valid until the next call on ``state``).
     """
     steering_rad = np.asarray(steering_rad, dtype=float)
+    key = steering_rad.tobytes()
     last = state._last
-    if last is not None and np.array_equal(last.steering_rad, steering_rad):
+    if last is not None and key == state._steer_key:
         t = last
     else:
+        state._steer_key = key
         a_base = constraint_matrix(model.wheel_positions_m, steering_rad)
         _, s_base = null_space_basis(a_base)
         t = state.terms_for(N_ARM + s_base.shape[1])
@@ -383,7 +390,8 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
     t.J_bar[:] = pin.getFrameJacobian(pm, d, model.tcp_frame_id, pin.LOCAL_WORLD_ALIGNED)
     mb = t.M_bar
     mb[:] = d.M
-    mb[model._tril] = mb.T[model._tril]
+    if not model._crba_symmetric:
+        mb[model._tril] = mb.T[model._tril]
     tmp = state._tmp_9n[t.n]
     np.matmul(t.S.T, mb, out=tmp)
     np.matmul(tmp, t.S, out=t.M)
@@ -396,9 +404,10 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
     t.M_inv[:] = minv
     iu = state._tril_n[t.n]
     t.M_inv[iu] = t.M_inv.T[iu]
-    nle_minus_g = d.nle - d.g
-    np.matmul(t.S.T, nle_minus_g, out=t.Cv)
-    np.matmul(t.S.T, d.g, out=t.g)
+    g_bar = d.g
+    np.matmul(t.S.T, g_bar, out=t.g)
+    np.matmul(t.S.T, d.nle, out=t.Cv)
+    t.Cv -= t.g
     np.matmul(t.J_bar, t.S, out=t.J)
     np.matmul(t.J, t.v, out=t.tcp_twist_W)
     t.tcp_pos_W[:] = X.translation

@@ -1,0 +1,269 @@
+"""Whole-body impedance controller: (12) at the TCP, then the allocator (15)-(25) every cycle.
+
+Pure maths on preallocated buffers (no I/O, no logging). Construct once per run; ``step`` is called
+every control cycle with fresh :class:`rover_hil.model.ModelTerms`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Literal
+
+import numpy as np
+import pinocchio as pin
+
+from rover_hil.config import N_ARM, N_U, ControllerConfig
+from rover_hil.control.allocator import SolverChain, input_weights, q_n_weights, solve_literal
+from rover_hil.control.impedance import SpdSqrt, damping_weights, spd_inverse
+from rover_hil.control.nullspace import joint_impedance
+from rover_hil.control.qp import ControlError
+from rover_hil.control.types import (
+    ControlResult,
+    QpStatus,
+    TcpSetpoint,
+    gravity_hold_command,
+    limits_vectors,
+)
+from rover_hil.model import ModelTerms, RoverModel
+
+__all__ = ["WholeBodyController"]
+
+
+class _Buffers:
+    """Preallocated work arrays for one reduced dimension n."""
+
+    def __init__(self, n: int) -> None:
+        self.JMinv = np.zeros((6, n))
+        self.Linv = np.zeros((6, 6))
+        self.Lam = np.zeros((6, 6))
+        self.T = np.zeros((6, n))  # (J^{W+})ᵀ
+        self.N = np.zeros((n, n))
+        self.JtT = np.zeros((n, n))
+        self.H = np.zeros((6 + n, N_U))
+        self.y = np.zeros(6 + n)
+        self.P = np.zeros((N_U, N_U))
+        self.p = np.zeros(N_U)
+        self.tau_des = np.zeros(n)
+        self.Ntau = np.zeros(n)
+        self.eye = np.eye(n)
+        self.w_n = np.zeros(n)
+        self.w_rn = np.zeros(6 + n)
+        self.q_n = np.zeros(n)
+
+
+class WholeBodyController:
+    """Cartesian impedance at the TCP (12) + QP allocation (15)-(25) over wheels and arm.
+
+    Args:
+        model: the constant rover model.
+        ctrl: ``cfg.controller`` (impedance gains, null-space task, allocation weights, limits).
+        q_arm_nullspace_target: (6,) rad, target of the null-space joint impedance (used when
+            ``ctrl.nullspace.target_rad`` is None; normally the initial arm pose).
+        formulation: ``"condensed"`` (fast, default) or ``"literal"`` (the paper's (22)-(25)
+            with F and τ_N as variables, solved by piqp; for debugging, slow).
+    """
+
+    def __init__(self, model: RoverModel, ctrl: ControllerConfig, *,
+                 q_arm_nullspace_target: np.ndarray,
+                 formulation: Literal["condensed", "literal"] = "condensed") -> None:
+        if formulation not in ("condensed", "literal"):
+            raise ControlError(f"formulation '{formulation}' invalid; valid: ['condensed', 'literal']")
+        target = ctrl.nullspace.target_rad
+        q0 = np.asarray(q_arm_nullspace_target if target is None else target, dtype=float)
+        if q0.shape != (N_ARM,):
+            raise ControlError(f"q_arm_nullspace_target needs {N_ARM} entries, got {q0.shape}")
+        self.model = model
+        self.ctrl = ctrl
+        self.formulation = formulation
+        self.q_target = q0.copy()
+        imp = ctrl.impedance
+        self.k = np.array([imp.stiffness_trans_n_m] * 3 + [imp.stiffness_rot_nm_rad] * 3)
+        self.k_sqrt = np.sqrt(self.k)
+        self.zeta = imp.damping_ratio
+        self.feedforward = imp.feedforward
+        self._dynamic = ctrl.nullspace.weighting == "dynamic"
+        self._kn = ctrl.nullspace.stiffness_nm_rad
+        self._dn = ctrl.nullspace.damping_nms_rad
+        alloc = ctrl.allocation
+        self.alloc = alloc
+        self.q_r = np.asarray(alloc.q_r, dtype=float)
+        self.w_r = np.sqrt(self.q_r)
+        self._apply_limits(*limits_vectors(ctrl.limits))
+        self.chain = SolverChain(alloc.solver, alloc.fallback)
+        self.sqrt = SpdSqrt(6)
+        self._buf: dict[int, _Buffers] = {}
+        self._tril6 = np.tril_indices(6, -1)
+        self._qu = np.zeros(N_U)
+        self._D = np.zeros((6, 6))
+        self._e = np.zeros(12)  # [pose error (6); velocity error (6)]
+        self._F_imp = np.zeros(6)
+        self._lb = np.zeros(N_U)
+        self._ub = np.zeros(N_U)
+        self._R_desT = np.eye(3)
+        self._last_sp: TcpSetpoint | None = None
+        self._dw = damping_weights(self.k_sqrt, self.zeta)
+        self._tau = np.zeros(N_U)
+        self._ff_data = model.pin_model.createData() if self.feedforward else None
+        self.last_D = self._D
+
+    # ---------------------------------------------------------------------------------------
+    def set_limits(self, u_min: np.ndarray, u_max: np.ndarray) -> None:
+        """Replace the bounds (10,) on the total command (e.g. a scenario's limit override)."""
+        u_min = np.asarray(u_min, dtype=float).reshape(N_U)
+        u_max = np.asarray(u_max, dtype=float).reshape(N_U)
+        if np.any(u_min > u_max):
+            raise ControlError("u_min must be <= u_max element-wise")
+        self._apply_limits(u_min, u_max)
+
+    def _apply_limits(self, u_min: np.ndarray, u_max: np.ndarray) -> None:
+        self.u_min, self.u_max = u_min.copy(), u_max.copy()
+        self.u_min.setflags(write=False)
+        self.u_max.setflags(write=False)
+        tol = 1e-6 * (1.0 + np.abs(u_max - u_min))
+        self._act_lo = self.u_min + tol  # "active" when within tol of a bound
+        self._act_hi = self.u_max - tol
+
+    def _buffers(self, n: int) -> _Buffers:
+        b = self._buf.get(n)
+        if b is None:
+            b = _Buffers(n)
+            b.q_n[:] = q_n_weights(self.alloc.q_n, n)
+            b.w_n[:] = np.sqrt(b.q_n)
+            b.w_rn[:6] = self.w_r
+            b.w_rn[6:] = b.w_n
+            self._buf[n] = b
+        return b
+
+    # ---------------------------------------------------------------------------------------
+    def impedance(self, terms: ModelTerms, setpoint: TcpSetpoint, b: _Buffers) -> bool:
+        """F_imp (12) into ``self._F_imp``; fills Λ, J M⁻¹ in ``b``. False if J is singular."""
+        np.matmul(terms.J, terms.M_inv, out=b.JMinv)
+        np.matmul(b.JMinv, terms.J.T, out=b.Linv)
+        if not spd_inverse(b.Linv, b.Lam, self._tril6):
+            return False
+        D = np.multiply(self.sqrt(b.Lam), self._dw, out=self._D)  # ζ(Λ^½K^½ + K^½Λ^½)
+        if setpoint is not self._last_sp:
+            self._R_desT[:] = setpoint.rotation().T
+            self._last_sp = setpoint
+        e = self._e
+        np.subtract(terms.tcp_pos_W, setpoint.pos_W, out=e[:3])
+        e[3:6] = pin.log3(terms.R_WT @ self._R_desT)
+        np.subtract(terms.tcp_twist_W, setpoint.vel_W, out=e[6:])
+        F = self._F_imp
+        np.matmul(D, e[6:], out=F)
+        F += self.k * e[:6]
+        np.negative(F, out=F)
+        if self.feedforward:
+            F += self._feedforward(terms, setpoint, b)
+        return True
+
+    def _feedforward(self, terms: ModelTerms, sp: TcpSetpoint, b: _Buffers) -> np.ndarray:
+        """M_c ẍ_des + C_c ẋ_des, (13)-(14), with J^{M+} = M⁻¹JᵀΛ.
+
+        (14) is implemented as C_c = (J^{M+})ᵀ C J^{M+} - Λ J̇ J^{M+} (the standard task-space
+        Coriolis matrix; the paper's second term is dimensionally a typo).
+        """
+        pm = self.model.pin_model
+        d = self._ff_data
+        C_bar = pin.computeCoriolisMatrix(pm, d, terms.q, terms.zdot)
+        C = terms.S.T @ C_bar @ terms.S
+        pin.computeJointJacobiansTimeVariation(pm, d, terms.q, terms.zdot)
+        Jdot = pin.getFrameJacobianTimeVariation(pm, d, self.model.tcp_frame_id,
+                                                 pin.LOCAL_WORLD_ALIGNED) @ terms.S
+        b.T[:] = b.Lam @ b.JMinv
+        vq = b.T.T @ sp.vel_W  # J^{M+} ẋ_des
+        return b.Lam @ sp.acc_W + b.T @ (C @ vq) - b.Lam @ (Jdot @ vq)
+
+    # ---------------------------------------------------------------------------------------
+    def step(self, terms: ModelTerms, setpoint: TcpSetpoint, *, q_arm: np.ndarray,
+             dq_arm: np.ndarray, wheel_rim_speed_m_s: np.ndarray) -> ControlResult:
+        """One cycle: impedance wrench, projector, QP, diagnostics. Never returns NaN or an
+        out-of-bounds command; failures are reported in ``status``."""
+        t0 = time.perf_counter_ns()
+        n = terms.n
+        b = self._buffers(n)
+        ok_imp = self.impedance(terms, setpoint, b)
+        t1 = time.perf_counter_ns()
+        if not ok_imp or not math.isfinite(float(self._F_imp.sum())):
+            return self._safe(terms, b, t0, t1, "singular task-space inertia or non-finite wrench")
+        # --- projector (20)-(21) and the maps G_R, G_N --------------------------------------
+        if self._dynamic:
+            np.matmul(b.Lam, b.JMinv, out=b.T)  # (J^{M+})ᵀ = Λ J M⁻¹
+        else:
+            b.T[:] = np.linalg.solve(terms.J @ terms.J.T, terms.J)  # (J^{I+})ᵀ = (JJᵀ)⁻¹J
+        np.matmul(terms.J.T, b.T, out=b.JtT)
+        np.subtract(b.eye, b.JtT, out=b.N)
+        H = b.H
+        np.matmul(b.T, terms.B, out=H[:6])  # G_R
+        np.matmul(b.N, terms.B, out=H[6:])  # G_N
+        joint_impedance(q_arm, dq_arm, self.q_target, self._kn, self._dn, n - N_ARM,
+                        out=b.tau_des)
+        np.matmul(b.N, b.tau_des, out=b.Ntau)
+        qu = input_weights(self.alloc, wheel_rim_speed_m_s, out=self._qu)
+        np.subtract(self.u_min, terms.g_u, out=self._lb)
+        np.subtract(self.u_max, terms.g_u, out=self._ub)
+        if self.formulation == "literal":
+            x = self._solve_literal(terms, b, qu)
+            status, iters, solve_us, solver = QpStatus.OK, 0, 0.0, "piqp-literal"
+            if x is None:
+                return self._safe(terms, b, t0, t1, "literal QP failed")
+        else:
+            H = b.H
+            H *= b.w_rn[:, None]  # rows scaled by √Q_R, √Q_N
+            np.multiply(b.w_rn[:6], self._F_imp, out=b.y[:6])
+            np.multiply(b.w_rn[6:], b.Ntau, out=b.y[6:])
+            np.matmul(H.T, H, out=b.P)
+            b.P.flat[:: N_U + 1] += qu
+            np.matmul(b.y, H, out=b.p)
+            np.negative(b.p, out=b.p)
+            x, status, iters, solve_us, solver = self.chain.solve(b.P, b.p, self._lb, self._ub)
+            if x is None:
+                return self._safe(terms, b, t0, t1, solver, iters, solve_us)
+        return self._result(terms, b, x, qu, status, iters, solve_us, solver, t0, t1)
+
+    def _solve_literal(self, terms: ModelTerms, b: _Buffers, qu: np.ndarray) -> np.ndarray | None:
+        try:
+            u, _F, _tn = solve_literal(q_u=qu, q_r=self.q_r, q_n=b.q_n, N=b.N, B=terms.B,
+                                       J=terms.J, F_imp=self._F_imp, N_tau_des=b.Ntau,
+                                       lb=self._lb, ub=self._ub)
+        except ControlError:
+            return None
+        return np.clip(u, self._lb, self._ub) if np.isfinite(u).all() else None
+
+    def _result(self, terms: ModelTerms, b: _Buffers, x: np.ndarray, qu: np.ndarray,
+                status: QpStatus, iters: int, solve_us: float, solver: str,
+                t0: int, t1: int) -> ControlResult:
+        u = x + terms.g_u
+        np.clip(u, self.u_min, self.u_max, out=u)
+        tau = terms.B @ x  # task part of the generalised force, Bu = JᵀF + τ_N
+        F = b.T @ tau  # (23): F = (J^{W+})ᵀ B u
+        tau_R = terms.J.T @ F
+        tau_N = tau - tau_R  # (24)
+        dF = self._F_imp - F
+        dN = b.Ntau - tau_N
+        active = (u <= self._act_lo) | (u >= self._act_hi)
+        t2 = time.perf_counter_ns()
+        return ControlResult(
+            u=u, u_min=self.u_min, u_max=self.u_max, F_imp=self._F_imp.copy(), F=F,
+            tau_R=tau_R, tau_N=tau_N, tau_N_des=b.tau_des.copy(),
+            J_u=0.5 * float(x @ (qu * x)), J_R=0.5 * float(dF @ (self.q_r * dF)),
+            J_N=0.5 * float(dN @ (b.q_n * dN)), status=status, iterations=iters,
+            solve_us=solve_us, active=active,
+            stage_us={"impedance": (t1 - t0) * 1e-3, "allocation": (t2 - t1) * 1e-3},
+            solver=solver)
+
+    def _safe(self, terms: ModelTerms, b: _Buffers, t0: int, t1: int, detail: str,
+              iters: int = 0, solve_us: float = 0.0) -> ControlResult:
+        u = gravity_hold_command(self.model, terms, (self.u_min, self.u_max))
+        n = terms.n
+        t2 = time.perf_counter_ns()
+        return ControlResult(
+            u=u, u_min=self.u_min, u_max=self.u_max,
+            F_imp=np.nan_to_num(self._F_imp.copy()), F=np.zeros(6), tau_R=np.zeros(n),
+            tau_N=np.zeros(n), tau_N_des=np.nan_to_num(b.tau_des.copy()), J_u=0.0, J_R=0.0,
+            J_N=0.0, status=QpStatus.FAILED_SAFE_COMMAND, iterations=iters, solve_us=solve_us,
+            active=(u <= self._act_lo) | (u >= self._act_hi),
+            stage_us={"impedance": (t1 - t0) * 1e-3, "allocation": (t2 - t1) * 1e-3},
+            solver="", detail=detail)
+
