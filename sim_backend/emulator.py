@@ -98,8 +98,10 @@ class EmulatorStats:
 
 class FaultyBus:
     """Sending side of one bus with the scenario's frame faults in between (DriveServer talks to
-    it as to a :class:`DriveCanBus`). Random draws come only from each fault's own seed, in frame
-    order, so the faulted frames are the same in every run."""
+    it as to a :class:`DriveCanBus`). Random draws come only from each fault's own seed, one per
+    candidate frame in send order, so the faulted frames are the same in every run. Frame faults
+    hit the SYNC-driven frames (TPDOs, EMCY, SDO answers), not the heartbeats, which run on the
+    wall clock."""
 
     def __init__(self, bus: DriveCanBus, name: str, scenario: Scenario, period_ns: int,
                  log_sink: list[InjectedFault]) -> None:
@@ -142,8 +144,9 @@ class FaultyBus:
         for f in self._frame_faults:
             if not f.t_s[0] <= t < f.t_s[1] or (f.node is not None and node != f.node):
                 continue
-            if kind is FrameKind.HEARTBEAT and f.node is None:
-                continue  # bus-wide frame faults hit the process data, not the heartbeats
+            if kind is FrameKind.HEARTBEAT:
+                continue  # heartbeats run on the wall clock: faulting them would make the
+                # seeded draws depend on timing (use node_silent to stop a node's heartbeat)
             rng = self._rng[id(f)]
             if rng.random() >= f.probability:
                 continue
