@@ -407,6 +407,14 @@ class RoverSim:
         jl, ja = pb.calculateJacobian(r, self._tcp, [0.0, 0.0, 0.0], q_all, zeros, zeros, physicsClientId=c)
         return np.asarray(jl), np.asarray(ja)
 
+    def reset_joints(self, positions_rad: Mapping[str, float]) -> None:
+        """Set joint angles (rad) by URDF name, velocities to zero (tests and comparisons)."""
+        for name, q in positions_rad.items():
+            if name not in self._joint_index:
+                raise SimError(f"no joint {name!r}; joints: {sorted(self._joint_index)}")
+            pb.resetJointState(self._robot, self._joint_index[name], float(q), 0.0,
+                               physicsClientId=self._cid)
+
     def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Base position (3,) m and quaternion (x, y, z, w) in W."""
         pos, orn = pb.getBasePositionAndOrientation(self._robot, physicsClientId=self._cid)
