@@ -208,13 +208,13 @@ def check_config(path: str) -> None:
         t.add_row(name, f"{bus.bitrate}", f"[{'red' if bad else 'green'}]{load * 100:.1f} %[/]",
                   f"{bus.load_budget * 100:.0f} %", f"{top:.0f} Hz")
     console.print(t)
-    try:
-        from rover_hil.commands import check_zenoh_security, load_zenoh_config
+    from rover_hil.commands import check_zenoh_security, load_zenoh_config
 
+    try:
         zc = load_zenoh_config(cfg.resolve(cfg.telemetry.zenoh_config)) if cfg.telemetry.zenoh_config else None
-        findings = check_zenoh_security(cfg.telemetry, zc)
-    except ImportError:
-        findings = []
+    except ConfigError as err:
+        _fail_config(err)
+    findings = check_zenoh_security(cfg.telemetry, zc)
     for f in findings:
         err_console.print(f"[red]security:[/] {f}")
     if not ok:

@@ -24,6 +24,7 @@ snapshot is complete, and control time is ``cycle * period``.
 from __future__ import annotations
 
 import gc
+import json
 import logging
 import os
 import time
@@ -655,9 +656,10 @@ class Daemon:
         }
         if sp_base is not None:
             rec["base_des_xytheta"] = _fl(sp_base)
+        data = json.dumps(rec, separators=(",", ":")).encode()  # serialised once for log and network
         if self.recorder is not None:
             rid = self.cfg.rover_id
-            self.recorder.record(schemas.topic(rid, "tlm", "cycle"), t_ns, rec)
+            self.recorder.record(schemas.topic(rid, "tlm", "cycle"), t_ns, data)
             if self.record_raw:
                 for name, snap in snaps.items():
                     frames = [{"t_ns": f.t_ns, "dir": f.dir, "id": f.id, "dlc": f.dlc, "data": bytes(f.data).hex()}
@@ -666,7 +668,7 @@ class Daemon:
             if k % 10 == 0:
                 self._record_transforms(t_ns, est)
         if self.telemetry is not None:
-            self.telemetry.publish_cycle(k, rec)
+            self.telemetry.publish_cycle(k, data)
 
     def _record_transforms(self, t_ns: int, est: RoverEstimate) -> None:
         from rover_hil import schemas

@@ -1,0 +1,99 @@
+"""Daemon and emulator in one process over python-can ``virtual`` buses.
+
+The same CAN frames as between processes, without a network: the emulator serves its drives from
+a thread, the daemon runs lock-step (``fast``) in the caller's thread. Used by tests, by
+`rover-hil experiments` and to make the golden logs. Bus channel names are unique per run, so
+runs in one process never hear each other.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rover_hil.config import RoverConfig
+from rover_hil.drive_specs import actuator_spec, bus_spec
+
+_run_ids = itertools.count()
+
+
+@dataclass
+class InprocRun:
+    summary: Any
+    emulator_stats: Any
+    truth: list[dict[str, Any]]
+
+
+def virtual_config(cfg: RoverConfig) -> RoverConfig:
+    """The config with every bus on its own, run-unique ``virtual`` channel."""
+    rid = f"{os.getpid()}-{next(_run_ids)}"
+    return cfg.with_overrides({
+        f"buses.{name}": {"interface": "virtual", "channel": f"rover-hil-{rid}-{name}", "port": None,
+                          "bitrate": b.bitrate, "load_budget": b.load_budget}
+        for name, b in cfg.buses.items()})
+
+
+def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None = None,
+                  recorder: Any | None = None, truth_sink: Callable[[int, int, dict], None] | None = None,
+                  watchdog: str = "quick_stop", daemon_hook: Callable[[Any], None] | None = None,
+                  max_cycles: int | None = None) -> InprocRun:
+    """Run ``scenario`` (its overrides already applied to ``cfg``) to the end; returns the summary.
+
+    ``daemon_hook(daemon)`` is called once the daemon runs (tests use it to inject commands).
+    """
+    from drivers.bus import open_bus
+    from drivers.master import DriveBus
+    from rover_hil.daemon import Daemon
+    from sim_backend.emulator import Emulator
+
+    vcfg = virtual_config(cfg)
+    truth: list[dict[str, Any]] = []
+
+    def sink(cycle: int, t_ns: int, rec: dict) -> None:
+        truth.append(rec)
+        if truth_sink is not None:
+            truth_sink(cycle, t_ns, rec)
+
+    emu_buses = {name: open_bus(bus_spec(name, b)) for name, b in vcfg.buses.items()}
+    emu = Emulator(vcfg, scenario, buses=emu_buses, truth_sink=sink, watchdog=watchdog)
+    stop = threading.Event()
+    stats: dict[str, Any] = {}
+
+    def serve() -> None:
+        stats["emu"] = emu.run(stop=stop, idle_timeout_s=30.0)
+
+    th = threading.Thread(target=serve, name="rover_hil-emulator", daemon=True)
+    th.start()
+
+    eds_dir = vcfg.eds_path("cst").parent
+
+    def factory(name: str) -> Any:
+        acts = [actuator_spec(a) for a in vcfg.actuators if a.bus == name]
+        return DriveBus(bus_spec(name, vcfg.buses[name]), acts, eds_dir,
+                        heartbeat_timeout_ms=vcfg.safety.heartbeat_timeout_ms,
+                        receive_timeout_s=vcfg.loop.receive_timeout_ms / 1000.0)
+
+    daemon = Daemon(cfg, scenario=scenario, clock="fast", bus_factory=factory, recorder=recorder)
+    try:
+        daemon.start()
+        if daemon_hook is not None:
+            daemon_hook(daemon)
+        dur = duration_s if duration_s is not None else scenario.duration_s
+        summary = daemon.run(duration_s=dur, max_cycles=max_cycles)
+    finally:
+        daemon.stop()
+        stop.set()
+        th.join(10)
+        emu.close()
+        for b in emu_buses.values():
+            b.shutdown()
+    return InprocRun(summary, stats.get("emu"), truth)
+
+
+def default_configs_dir() -> Path:
+    return Path(__file__).resolve().parent.parent / "configs"
