@@ -104,7 +104,7 @@ class DriveNode:
         self.node_id = spec.node_id
         self.watchdog = watchdog
         self.od = canopen.import_od(str(eds_path), node_id=spec.node_id)
-        self._store: dict[tuple[int, int], bytes] = {}
+        self._store: dict[tuple[int, int], int] = {}  # decoded values of every object
         self.bad_frames = 0
         self.clamped = 0
         self._reset_application()
@@ -124,20 +124,25 @@ class DriveNode:
     def _load_defaults(self, comm_only: bool) -> None:
         for var in self._variables(comm_only):
             default = var.default if var.default is not None else 0
-            self._store[(var.index, var.subindex)] = var.encode_raw(default)
+            self._store[(var.index, var.subindex)] = var.decode_raw(var.encode_raw(default))
+        # the drive is built for its actuator: its own defaults follow the spec
+        self._set(0x1801, 2, self.spec.tpdo2_every)
+        if not comm_only:
+            self._set(0x6060, 0, self.spec.mode_code)
+            self._set(0x6072, 0, self.spec.max_torque_permille)
+            self._set(0x6076, 0, max(1, round(self.spec.rated_torque_nm * 1000)))
 
     def get(self, index: int, subindex: int = 0) -> int:
         """Current value of an object (decoded; ints for all objects of the EDS)."""
-        var = self.od.get_variable(index, subindex)
-        if var is None:
+        try:
+            return self._store[(index, subindex)]
+        except KeyError:
             raise SpecError(f"object 0x{index:04X}:{subindex} is not in the EDS of node "
-                            f"{self.node_id}")
-        return var.decode_raw(self._store[(index, subindex)])
+                            f"{self.node_id}") from None
 
     def _set(self, index: int, subindex: int, value: int) -> None:
-        var = self.od.get_variable(index, subindex)
-        if var is not None:
-            self._store[(index, subindex)] = var.encode_raw(value)
+        if (index, subindex) in self._store:
+            self._store[(index, subindex)] = value
 
     def _reset_application(self) -> None:
         self._load_defaults(comm_only=False)
@@ -319,7 +324,7 @@ class DriveNode:
                 return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
                                                               codec.SDO_ABORT_WRITE_ONLY))
             return self._sdo_reply(codec.encode_sdo_upload_response(
-                req.index, req.subindex, self._store[(req.index, req.subindex)]))
+                req.index, req.subindex, var.encode_raw(self._store[(req.index, req.subindex)])))
         # download (write)
         if not var.writable:
             return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
@@ -327,7 +332,7 @@ class DriveNode:
         if not req.command & 0x02:
             return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
                                                           codec.SDO_ABORT_UNSUPPORTED))
-        size = len(self._store[(req.index, req.subindex)])
+        size = len(var.encode_raw(self._store[(req.index, req.subindex)]))
         payload = codec.sdo_expedited_payload(req) if req.command & 0x01 else req.data[:size]
         if len(payload) != size:
             return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
@@ -336,7 +341,7 @@ class DriveNode:
         if req.index == 0x6060 and value != self.spec.mode_code:
             return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
                                                           codec.SDO_ABORT_VALUE_RANGE))
-        self._store[(req.index, req.subindex)] = bytes(payload)
+        self._store[(req.index, req.subindex)] = value
         if req.index == 0x1016:
             self._last_master_hb_ns = None  # re-arm on the next heartbeat
         self._update_status()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import threading
 import time
 from collections.abc import Sequence
@@ -49,6 +50,11 @@ class FakeDrives:
         self._v = {n.node_id: 0.0 for n in self.nodes}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._faults: queue.SimpleQueue[tuple[int, int]] = queue.SimpleQueue()
+
+    def inject_fault(self, node_id: int, error_code: int) -> None:
+        """Fault ``node_id`` with ``error_code`` from the serving thread (EMCY is sent)."""
+        self._faults.put((node_id, error_code))
 
     def _feedback(self) -> dict[int, DriveFeedback]:
         fb = {}
@@ -67,6 +73,10 @@ class FakeDrives:
 
     def step(self, timeout_s: float) -> bool:
         """Serve until one SYNC was answered (True) or ``timeout_s`` passed (False)."""
+        while not self._faults.empty():
+            node_id, code = self._faults.get()
+            for m in self.server.nodes[node_id].inject_fault(code, time.monotonic_ns()):
+                self.server.bus.send(m)
         ev = self.server.poll(timeout_s, time.monotonic_ns)
         if ev is None:
             return False
@@ -78,7 +88,7 @@ class FakeDrives:
         """Serve until ``stop()`` or ``duration_s`` elapsed."""
         t_end = None if duration_s is None else time.monotonic() + duration_s
         while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
-            self.step(0.02)
+            self.step(0.005)
 
     def start(self) -> FakeDrives:
         """Run in a daemon thread (in-process tests)."""

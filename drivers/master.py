@@ -231,6 +231,9 @@ class DriveBus:
         self.clamps = ClampCounter()
         self._closed = False
         self._pending_events: list[BusEvent] = []
+        self._cycle_open = False
+        self._t_sync = 0
+        self._open: tuple = ()
 
     # --- start-up -------------------------------------------------------------------------
     def configure(self) -> None:
@@ -438,6 +441,10 @@ class DriveBus:
                 st.have_position = True
                 st.last_tpdo1_ns = t_ns
                 if not late:
+                    if node in fresh:  # two in one window: the first answered an older SYNC
+                        events.append(BusEvent("late_frame", self.name, t_ns, node_id=node,
+                                               arbitration_id=msg.arbitration_id,
+                                               detail="second TPDO1 in one window"))
                     fresh.add(node)
                     st.last_tpdo1_cycle = self.cycle
             else:
@@ -467,9 +474,20 @@ class DriveBus:
         EMCY/heartbeats until all TPDOs expected for this SYNC arrived or ``deadline_ns``
         (time.monotonic_ns; default: SYNC time + receive_timeout_s). Torque/position
         commands are applied only when ``armed`` and "operation enabled" was seen on two
-        consecutive SYNCs (else torque 0 / hold position). Never raises for bus trouble."""
+        consecutive SYNCs (else torque 0 / hold position). Never raises for bus trouble.
+
+        Equivalent to :meth:`send_cycle` followed by :meth:`collect`; with several buses,
+        call ``send_cycle`` on all of them first, then ``collect`` (see :func:`exchange_all`)."""
+        self.send_cycle(commands, armed=armed)
+        return self.collect(deadline_ns=deadline_ns)
+
+    def send_cycle(self, commands: Mapping[int, NodeCommand], *, armed: bool = True) -> None:
+        """First half of :meth:`exchange`: drain late frames, send RPDOs, SYNC, heartbeat."""
         if self._closed:
             raise SpecError(f"bus {self.name}: exchange() after close()")
+        if self._cycle_open:
+            raise SpecError(f"bus {self.name}: send_cycle() twice without collect()")
+        self._cycle_open = True
         frames: list[RawFrame] = []
         events: list[BusEvent] = self._pending_events
         self._pending_events = []
@@ -489,10 +507,19 @@ class DriveBus:
         for n, st in self._nodes.items():
             self._send(codec.COB_RPDO1 + n, self._rpdo(st, commands.get(n, _ZERO), armed), frames)
         self._send(codec.COB_SYNC, codec.encode_sync(), frames)
-        t_sync = time.monotonic_ns()
+        self._t_sync = time.monotonic_ns()
         self._send(codec.COB_HEARTBEAT + codec.MASTER_NODE_ID,
                    codec.encode_heartbeat(codec.HB_OPERATIONAL), frames)
-        deadline = deadline_ns if deadline_ns is not None else t_sync + self.receive_timeout_ns
+        self._open = (frames, events, fresh, got2, dropped)
+
+    def collect(self, *, deadline_ns: int | None = None) -> BusSnapshot:
+        """Second half of :meth:`exchange`: receive until complete or the deadline."""
+        if not self._cycle_open:
+            raise SpecError(f"bus {self.name}: collect() without send_cycle()")
+        self._cycle_open = False
+        frames, events, fresh, got2, dropped = self._open
+        deadline = deadline_ns if deadline_ns is not None else (
+            self._t_sync + self.receive_timeout_ns)
         want1 = set(self._nodes)
         want2 = {n for n, st in self._nodes.items() if self._tpdo2_due(st)}
         # 3. collect (blocking receive; no spinning)
@@ -555,3 +582,12 @@ class DriveBus:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def exchange_all(items: Sequence[tuple[DriveBus, Mapping[int, NodeCommand]]], *,
+                 deadline_ns: int | None = None, armed: bool = True) -> list[BusSnapshot]:
+    """Exchange on several buses with overlapping wire time: ``send_cycle`` on every bus,
+    then ``collect`` on each (frames of later buses queue up meanwhile). Snapshots in order."""
+    for bus, commands in items:
+        bus.send_cycle(commands, armed=armed)
+    return [bus.collect(deadline_ns=deadline_ns) for bus, _ in items]

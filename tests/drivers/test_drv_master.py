@@ -1,0 +1,231 @@
+"""Master (DriveBus) against the drive side (FakeDrives) over python-can ``virtual`` buses."""
+
+from __future__ import annotations
+
+import time
+import uuid
+
+import can
+import pytest
+
+from drivers import codec
+from drivers.bus import open_bus
+from drivers.cia402 import Cia402State
+from drivers.demo import arm_actuators, wheels_actuators
+from drivers.drive import EMCY_HEARTBEAT_ERROR
+from drivers.errors import StartupError
+from drivers.fake import EDS_DIR, FakeDrives
+from drivers.master import DriveBus, NodeCommand
+from drivers.spec import BusSpec
+
+OE = Cia402State.OPERATION_ENABLED
+
+
+@pytest.fixture
+def vspec():
+    return BusSpec("wheels", "virtual", f"test-{uuid.uuid4().hex}")
+
+
+@pytest.fixture
+def rig(vspec):
+    """Configured + enabled master on the wheels set, fake drives in a thread."""
+    drive_bus = open_bus(vspec)
+    fake = FakeDrives(drive_bus, wheels_actuators()).start()
+    master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=60,
+                      receive_timeout_s=0.05, enable_step_timeout_s=1.0)
+    master.configure()
+    master.enable()
+    yield master, fake, vspec
+    master.close()
+    fake.stop()
+    drive_bus.shutdown()
+
+
+def test_configure_writes_and_reads_back(rig):
+    master, fake, _ = rig
+    for n in fake.nodes:
+        assert n.operational
+        assert n.get(0x6060) == n.spec.mode_code
+        assert n.get(0x1017) == 20
+        assert n.get(0x1016, 1) == (0x7F << 16) | 50
+        assert n.get(0x6007) == 3
+        assert n.get(0x1801, 2) == n.spec.tpdo2_every
+        assert n.get(0x1600, 2) == (0x60710010 if n.spec.mode == "cst" else 0x607A0020)
+        assert n.get(0x1800, 1) == 0x180 + n.node_id
+
+
+def test_torque_gated_until_two_enabled_syncs_and_armed(rig):
+    master, fake, _ = rig
+    cmd = {1: NodeCommand(torque_nm=2.5), 5: NodeCommand(position_rad=0.7)}
+    s0 = master.exchange(cmd)  # streak after enable() is 1: still zero torque
+    assert fake.nodes[0].command.torque_nm == 0.0
+    s1 = master.exchange(cmd)
+    assert fake.nodes[0].command.torque_nm == pytest.approx(2.5)
+    assert fake.nodes[4].command.position_rad == pytest.approx(0.7, abs=1e-4)
+    assert s0.complete and s1.complete
+    assert s1.nodes[1].torque_nm == pytest.approx(2.5) and s1.nodes[1].fresh
+    assert s1.nodes[5].position_rad == pytest.approx(0.7, abs=1e-4)
+    master.exchange(cmd, armed=False)
+    assert fake.nodes[0].command.torque_nm == 0.0
+    # frames of one exchange: RPDOs, SYNC, master heartbeat, then the answers
+    ids = [f.id for f in s1.frames if f.dir == "tx"]
+    assert ids == [0x201, 0x202, 0x203, 0x204, 0x205, 0x206, 0x207, 0x208, 0x080, 0x77F]
+    rx = [f.id for f in s1.frames if f.dir == "rx"]
+    assert {0x181 + i for i in range(8)} <= set(rx)
+    assert all(f.t_ns <= g.t_ns for f, g in zip(s1.frames, s1.frames[1:]))
+
+
+def test_out_of_range_commands_clamped_and_counted(rig):
+    master, fake, _ = rig
+    before = master.clamps.count
+    for _ in range(3):
+        master.exchange({2: NodeCommand(torque_nm=1e9), 6: NodeCommand(position_rad=-99.0)})
+    assert fake.nodes[1].command.torque_nm == pytest.approx(30.0)  # 3000 permille
+    assert fake.nodes[5].command.position_rad == pytest.approx(-3.0, abs=1e-4)
+    assert master.clamps.count - before >= 4
+
+
+def test_many_cycles_no_lost_or_misordered_snapshot(rig):
+    master, _, _ = rig
+    cycles = []
+    incomplete = 0
+    q = 0.0
+    for k in range(10_000):
+        q = 0.0001 * (k % 1000)
+        s = master.exchange({5: NodeCommand(position_rad=q)})
+        cycles.append(s.cycle)
+        incomplete += not s.complete
+        assert all(fb.fresh and fb.state is OE and not fb.stale for fb in s.nodes.values())
+        assert s.dropped_frames == 0
+    assert cycles == list(range(cycles[0], cycles[0] + 10_000))
+    assert incomplete == 0
+    assert s.nodes[5].position_rad == pytest.approx(q, abs=1e-4)
+
+
+def test_fault_emcy_and_fault_reset(rig):
+    master, fake, _ = rig
+    master.exchange({})
+    fake.inject_fault(3, 0x2310)
+    time.sleep(0.02)
+    s = master.exchange({})
+    emcy = [e for e in s.events if e.kind == "emcy"]
+    assert emcy and emcy[0].node_id == 3 and emcy[0].emcy.error_code == 0x2310
+    assert s.nodes[3].state is Cia402State.FAULT
+    assert s.nodes[3].error_code == 0x2310
+    master.fault_reset(3)
+    s1 = master.exchange({})
+    assert s1.nodes[3].state is Cia402State.SWITCH_ON_DISABLED
+    s2 = master.exchange({})
+    resets = [e for e in s1.events + s2.events if e.kind == "emcy" and e.emcy.error_code == 0]
+    assert [e.node_id for e in resets] == [3]
+    master.enable()
+    s = master.exchange({})
+    assert all(fb.state is OE for fb in s.nodes.values())
+
+
+def test_quick_stop_and_disable(rig):
+    master, fake, _ = rig
+    master.quick_stop()
+    s = master.exchange({1: NodeCommand(torque_nm=1.0)})
+    assert s.nodes[1].state in (Cia402State.QUICK_STOP_ACTIVE, Cia402State.SWITCH_ON_DISABLED)
+    assert fake.nodes[0].command.torque_nm == 0.0
+    master.enable()
+    master.disable()
+    s = master.exchange({})
+    assert all(fb.state is Cia402State.READY_TO_SWITCH_ON for fb in s.nodes.values())
+
+
+def test_silent_node_goes_stale_in_time(rig):
+    master, fake, _ = rig
+    fake.silent = {4}
+    t0 = time.monotonic()
+    stale_at = None
+    while time.monotonic() - t0 < 1.0:
+        s = master.exchange({}, deadline_ns=time.monotonic_ns() + 5_000_000)
+        assert not s.complete or s.nodes[4].fresh
+        if s.nodes[4].stale:
+            stale_at = time.monotonic() - t0
+            break
+    assert stale_at is not None and stale_at < 0.06 + 0.03
+    assert not s.nodes[4].fresh and s.nodes[4].age_cycles > 0
+    assert not s.nodes[1].stale and s.nodes[1].fresh
+
+
+def test_bad_frames_counted_and_dropped(rig):
+    master, _, vspec = rig
+    s = master.exchange({})
+    pos = s.nodes[1].position_rad
+    with can.Bus(interface="virtual", channel=vspec.channel, receive_own_messages=False) as evil:
+        for cob, data in [(0x181, b"\x37\x02\x40"),  # TPDO1 wrong DLC
+                          (0x18A, bytes(8)),  # unknown node 10
+                          (0x7F0, b"garbage!"),  # unknown COB-ID
+                          (0x281, bytes(3))]:  # TPDO2 wrong DLC
+            evil.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+        evil.send(can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8),
+                              is_extended_id=False))
+        s = master.exchange({})
+    assert s.dropped_frames == 4
+    kinds = [e.kind for e in s.events]
+    assert kinds.count("bad_frame") == 4 and "bus_off" in kinds
+    assert s.nodes[1].position_rad == pytest.approx(pos, abs=1e-3)
+
+
+def test_master_silence_trips_drive_watchdog(rig):
+    master, fake, _ = rig
+    master.exchange({1: NodeCommand(torque_nm=1.0)})
+    master.exchange({1: NodeCommand(torque_nm=1.0)})
+    assert fake.nodes[0].command.torque_nm == pytest.approx(1.0)
+    time.sleep(0.12)  # the loop "hangs": no SYNC, no heartbeat for > 50 ms
+    for n in fake.nodes:
+        assert n.command.fault and n.command.reaction == "quick_stop"
+        assert n.command.torque_nm == 0.0
+    s = master.exchange({})
+    emcy = {e.node_id: e.emcy.error_code for e in s.events if e.kind == "emcy"}
+    assert emcy == {n: EMCY_HEARTBEAT_ERROR for n in range(1, 9)}
+    assert all(fb.state is Cia402State.FAULT for fb in s.nodes.values())
+    master.fault_reset()
+    master.exchange({})
+    master.enable()
+    assert all(not n.command.fault and n.command.reaction == "none" for n in fake.nodes)
+
+
+def test_configure_absent_node_raises_naming_node_and_object(vspec):
+    with DriveBus(vspec, arm_actuators()[:1], EDS_DIR, sdo_timeout_s=0.05) as m:
+        with pytest.raises(StartupError, match=r"node 1 \(arm_j1\).*0x6060"):
+            m.configure()
+
+
+def test_enable_timeout_names_node(vspec):
+    drive_bus = open_bus(vspec)
+    fake = FakeDrives(drive_bus, wheels_actuators()[:2]).start()
+    try:
+        with DriveBus(vspec, wheels_actuators()[:2], EDS_DIR, enable_step_timeout_s=0.1,
+                      receive_timeout_s=0.005) as m:
+            m.configure()
+            fake.silent = {2}
+            with pytest.raises(StartupError, match=r"\[2\].*ready_to_switch_on"):
+                m.enable()
+    finally:
+        fake.stop()
+        drive_bus.shutdown()
+
+
+def test_exchange_after_close_is_misuse(vspec):
+    m = DriveBus(vspec, arm_actuators(), EDS_DIR)
+    m.close()
+    m.close()
+    with pytest.raises(Exception, match="close"):
+        m.exchange({})
+
+
+def test_late_frames_are_not_fresh(rig):
+    master, fake, vspec = rig
+    # answer the next SYNC only after the master's deadline
+    s = master.exchange({}, deadline_ns=time.monotonic_ns())  # deadline already passed
+    assert not s.complete
+    assert not any(fb.fresh for fb in s.nodes.values())
+    time.sleep(0.02)
+    s = master.exchange({})
+    assert s.complete
+    assert sum(e.kind == "late_frame" for e in s.events) >= 8
+    assert codec.COB_TPDO1 + 1 in [f.id for f in s.frames if f.dir == "rx"]
