@@ -75,7 +75,7 @@ def main() -> int:
             t_a = time.perf_counter_ns()
             snaps = exchange_all([(masters[n], cmd) for n in names])
             io_us.append((time.perf_counter_ns() - t_a) / 1e3)
-            for n, s in zip(names, snaps):
+            for n, s in zip(names, snaps, strict=True):
                 st = stats[n]
                 st["snapshots"] += 1
                 st["incomplete"] += not s.complete

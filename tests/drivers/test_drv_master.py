@@ -72,7 +72,7 @@ def test_torque_gated_until_two_enabled_syncs_and_armed(rig):
     assert ids == [0x201, 0x202, 0x203, 0x204, 0x205, 0x206, 0x207, 0x208, 0x080, 0x77F]
     rx = [f.id for f in s1.frames if f.dir == "rx"]
     assert {0x181 + i for i in range(8)} <= set(rx)
-    assert all(f.t_ns <= g.t_ns for f, g in zip(s1.frames, s1.frames[1:]))
+    assert all(f.t_ns <= g.t_ns for f, g in zip(s1.frames, s1.frames[1:], strict=False))
 
 
 def test_out_of_range_commands_clamped_and_counted(rig):
