@@ -323,15 +323,17 @@ class Emulator:
                                              0x80 + f.node, f"0x{f.error_code:04x}"))  # type: ignore[union-attr]
         wheel, arm, steer, brake = self._physics_inputs()
         self.sim.step(wheel, arm, steer, self._external(t_s), brake=brake)
+        k = self.cycle
         self.cycle += 1
         fb = self._feedback()
         for name, srv in self.servers.items():
             srv.answer_sync(fb[name], self.clock_ns())
         if self.truth_sink is not None:
+            # truth of cycle k = the state the TPDOs answering SYNC k carry (0-based SYNC count)
             truth = self.sim.truth()
-            truth["cycle"] = self.cycle
-            truth["t"] = self.cycle * self.period_ns * 1e-9
-            self.truth_sink(self.cycle, self.cycle * self.period_ns, truth)
+            truth["cycle"] = k
+            truth["t"] = k * self.period_ns * 1e-9
+            self.truth_sink(k, k * self.period_ns, truth)
 
     def run(self, *, stop: threading.Event | None = None, max_cycles: int | None = None,
             idle_timeout_s: float = 5.0) -> EmulatorStats:
@@ -414,8 +416,9 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
     def _on_signal(signum: int, _frame: Any) -> None:
         stop.set()
 
-    for s in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(s, _on_signal)
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(s, _on_signal)
     rec = None
     sink: TruthSink | None = None
     if truth_log is not None:

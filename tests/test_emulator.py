@@ -129,7 +129,7 @@ def test_drives_enable_and_wheel_torque_moves_rover(cfg: RoverConfig) -> None:
     assert all(s.statusword & 0x6F == 0x27 for s in last.values()), "operation enabled"
     assert last[1].torque_permille == 500
     assert truth[-1][2]["base_xytheta"][0] > 0.005
-    assert truth[-1][1] == 60 * cfg.period_ns and truth[-1][2]["cycle"] == 60
+    assert truth[-1][1] == 59 * cfg.period_ns and truth[-1][2]["cycle"] == 59
 
 
 def test_determinism_identical_tpdo_streams(cfg: RoverConfig) -> None:
@@ -195,3 +195,77 @@ faults:
     arm_after = [(c, i) for c, i, _ in master.frames["arm"] if c > 26]
     assert arm_after == []
     assert any(f.action == "bus_off" for f in stats.faults)
+
+
+def test_watchdog_quick_stop_on_master_heartbeat_loss(cfg: RoverConfig) -> None:
+    """The master stops its heartbeat (SYNC and RPDOs go on): every drive trips with EMCY 0x8130,
+    the wheels get zero torque (they roll on), the arm joints are held."""
+    tag = uuid.uuid4().hex[:8]
+    channels = {n: f"wd-{n}-{tag}" for n in cfg.buses}
+    drive_buses = {n: open_bus(BusSpec(n, "virtual", ch)) for n, ch in channels.items()}
+    master = ScriptedMaster(cfg, channels)
+    truth: list = []
+    emu = Emulator(cfg, _scenario(""), buses=drive_buses, watchdog="quick_stop",
+                   truth_sink=lambda c, t, d: truth.append(d))
+    th = threading.Thread(target=lambda: emu.run(max_cycles=40, idle_timeout_s=3.0))
+    th.start()
+    try:
+        for k in range(40):
+            if k == 20:  # heartbeat gone: 0x1016:1 consumer time is 50 ms
+                for b in master.buses.values():
+                    b.send = lambda msg, timeout=None, _s=b.send: (  # type: ignore[method-assign]
+                        None if msg.arbitration_id == 0x77F else _s(msg, timeout))
+                time.sleep(0.12)
+            master.cycle(k, lambda k, n: 400 if n.startswith("wheel") else 0)
+    finally:
+        th.join(10.0)
+        emu.close()
+        master.close()
+        for b in drive_buses.values():
+            b.shutdown()
+    emcy = {codec.classify(i)[1] for c, i, d in master.frames["wheels"]
+            if codec.classify(i)[0] is FrameKind.EMCY and codec.decode_emcy(d).error_code == 0x8130}
+    assert emcy == set(range(1, 9))
+    assert truth[15]["wheel_torque"][0] == pytest.approx(4.0)
+    assert truth[-1]["wheel_torque"] == [0.0, 0.0, 0.0, 0.0]
+    assert emu.nodes["arm"][2].command.reaction == "quick_stop"
+
+
+
+def test_emulator_process_writes_truth_mcap(tmp_path: Path) -> None:
+    """run_emulator_process (the `rover-hil emulator` body) on a virtual-bus copy of sim.yaml:
+    every cycle's truth in the MCAP file, log time = cycle * period."""
+    import yaml
+    from mcap.reader import make_reader
+
+    from sim_backend.emulator import run_emulator_process
+
+    data = yaml.safe_load((ROOT / "configs" / "sim.yaml").read_text())
+    tag = uuid.uuid4().hex[:8]
+    channels = {n: f"proc-{n}-{tag}" for n in data["buses"]}
+    data["buses"] = {n: {"interface": "virtual", "channel": ch} for n, ch in channels.items()}
+    data["urdf"] = str(ROOT / "configs" / "urdf" / "lru.urdf")
+    data["eds"] = {m: str(ROOT / "configs" / "eds" / f"cia402_{m}.eds") for m in ("cst", "csp")}
+    cfg_path = tmp_path / "virtual.yaml"
+    cfg_path.write_text(yaml.safe_dump(data))
+    cfg = load_config(cfg_path)
+    out = tmp_path / "truth.mcap"
+    rc: dict[str, int] = {}
+    th = threading.Thread(target=lambda: rc.setdefault("rc", run_emulator_process(
+        str(cfg_path), "platform-push", truth_log=str(out), watchdog="off", idle_timeout_s=2.0,
+        max_cycles=25)))
+    master = ScriptedMaster(cfg, channels)
+    th.start()
+    # virtual buses drop frames sent before the receiver exists: wait for the drives' boot-up
+    assert master.buses["wheels"].recv(30.0) is not None
+    try:
+        for k in range(25):
+            master.cycle(k, lambda k, n: 0)
+    finally:
+        th.join(20.0)
+        master.close()
+    assert rc["rc"] == 0
+    with out.open("rb") as f:
+        msgs = [(ch.topic, m.log_time) for _, ch, m in make_reader(f).iter_messages()]
+    assert [t for t, _ in msgs] == ["/rover/lru/sim/truth"] * 25
+    assert [lt for _, lt in msgs] == [k * cfg.period_ns for k in range(25)]
