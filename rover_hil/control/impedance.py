@@ -6,10 +6,11 @@ Pure maths: no I/O, no logging. All wrenches are [force (N); moment (Nm)] in W a
 Orientation error: ``e_R = log3(R_WT R_WDᵀ)`` (rotation vector, rad, in W axes) of the current TCP
 rotation relative to the desired one: a proper rotation error, no Euler-angle subtraction.
 
-Damping (12): factorization design from the task-space inertia Λ = (J M⁻¹ Jᵀ)⁻¹,
-``D = ζ (Λ^½ K^½ + K^½ Λ^½)``. The symmetric square root Λ^½ is computed without an
-eigendecomposition in the loop by :class:`SpdSqrt` (a Newton step in the eigenbasis of a
-reference matrix, refreshed only when Λ has drifted).
+Damping (12): designed from the task-space inertia Λ = (J M⁻¹ Jᵀ)⁻¹ by double diagonalisation,
+``D = 2ζ (Λ # K)`` (:class:`DampingDesign`); the symmetric square root it needs is computed
+without an eigendecomposition in the loop by :class:`SpdSqrt` (a Newton step in the eigenbasis of
+a reference matrix, refreshed only when the matrix has drifted). The factorization design
+``ζ (Λ^½ K^½ + K^½ Λ^½)`` is kept as :func:`damping_factorization` for reference only.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import lapack
 
-__all__ = ["SpdSqrt", "damping_factorization", "damping_weights", "rotation_error_W", "spd_inverse",
+__all__ = ["DampingDesign", "SpdSqrt", "damping_factorization", "damping_weights", "rotation_error_W", "spd_inverse",
            "task_space_inertia"]
 
 
@@ -51,9 +52,9 @@ class SpdSqrt:
     Keeps a reference eigendecomposition Λ_0 = V diag(μ) Vᵀ. For a new Λ it takes one exact
     Newton step of X² = Λ from X_0 = V diag(√μ) Vᵀ: in the basis V the Sylvester equation
     X_0 E + E X_0 = Λ - X_0² is diagonal, E_ij = R_ij / (√μ_i + √μ_j) with R = VᵀΛV - diag(μ).
-    The error is second order in the drift; when the scale-free drift max |R_ij| / √(μ_i μ_j)
-    exceeds ``rel_tol`` the reference is refreshed (one eigh; counted in ``refreshes``), so the
-    relative error of every eigen-direction stays of order ``rel_tol²``.
+    The residual after the step is exactly X² - Λ = (V E Vᵀ)², so keeping max|E| ≤ rel_tol·√μ_max
+    bounds it by about rel_tol²·‖Λ‖ (1e-6 relative for the default 1e-3); when the drift from the
+    reference exceeds that, the reference is refreshed (one eigh, counted in ``refreshes``).
     """
 
     def __init__(self, dim: int, *, rel_tol: float = 1e-3) -> None:
@@ -64,7 +65,7 @@ class SpdSqrt:
         self._mu = np.ones(dim)
         self._s = np.ones(dim)
         self._den = np.ones((dim, dim))
-        self._ss = np.ones((dim, dim))
+        self._s_max = 1.0
         self._have_ref = False
         self._tmp = np.empty((dim, dim))
         self._R = np.empty((dim, dim))
@@ -77,37 +78,65 @@ class SpdSqrt:
         self._mu[:] = w
         self._s[:] = np.sqrt(w)
         self._den[:] = self._s[:, None] + self._s[None, :]
-        self._ss[:] = self._s[:, None] * self._s[None, :]
+        self._s_max = float(self._s.max())
         self._have_ref = True
         self.refreshes += 1
 
     def __call__(self, A: np.ndarray) -> np.ndarray:
         """Λ^½ of the symmetric positive definite ``A`` (dim, dim); returns an internal buffer."""
-        if not self._have_ref:
+        if not self._have_ref or not self._newton_step(A):
             self._refresh(A)
+            self._newton_step(A)
+        return self.X
+
+    def _newton_step(self, A: np.ndarray) -> bool:
+        """X = V (diag(√μ) + E) Vᵀ; False (X untouched) if ‖E‖_max > rel_tol · √μ_max."""
         V = self._V
         R = self._R
         np.matmul(V.T, A, out=self._tmp)
         np.matmul(self._tmp, V, out=R)
         R.flat[:: self.dim + 1] -= self._mu
-        np.divide(R, self._ss, out=self._tmp)
-        drift = max(float(self._tmp.max()), -float(self._tmp.min()))
-        if drift > self.rel_tol:
-            self._refresh(A)
-            np.matmul(V.T, A, out=self._tmp)
-            np.matmul(self._tmp, V, out=R)
-            R.flat[:: self.dim + 1] -= self._mu
-        R /= self._den
+        R /= self._den  # R is now the Newton correction E (in the basis V)
+        e = max(float(R.max()), -float(R.min()))
+        if not e <= self.rel_tol * self._s_max:  # also catches NaN
+            return False
         R.flat[:: self.dim + 1] += self._s
         np.matmul(V, R, out=self._tmp)
         np.matmul(self._tmp, V.T, out=self.X)
-        return self.X
+        return True
 
 
 def damping_factorization(L_sqrt: np.ndarray, k_sqrt: np.ndarray, zeta: float,
                           out: np.ndarray | None = None) -> np.ndarray:
     """D = ζ (Λ^½ K^½ + K^½ Λ^½) for diagonal K = diag(k_sqrt²); (6, 6) Ns/m, Nms/rad blocks."""
     return np.multiply(L_sqrt, damping_weights(k_sqrt, zeta), out=out)
+
+
+class DampingDesign:
+    """Double-diagonalisation damping D = 2ζ Qᵀ K₀^½ Q (Λ = QᵀQ, K = QᵀK₀Q), i.e. D = 2ζ (Λ # K).
+
+    Λ # K is the matrix geometric mean; for diagonal K it is K^½ (K^-½ Λ K^-½)^½ K^½, so one
+    warm-started SPD square root (:class:`SpdSqrt`, no eigh per cycle) of the scaled Λ suffices.
+    D is symmetric positive definite for every SPD Λ and positive K, and equals 2ζ√(λk) in 1-D.
+    (The factorization design ζ(Λ^½K^½ + K^½Λ^½) is *not* positive definite for every Λ when K is
+    anisotropic, e.g. 450 N/m vs 12.5 Nm/rad, so it is not used in the loop.)
+
+    Args: k (dim,) diagonal stiffness; zeta damping ratio.
+    """
+
+    def __init__(self, k: np.ndarray, zeta: float, *, rel_tol: float = 1e-3) -> None:
+        k_sqrt = np.sqrt(np.asarray(k, dtype=float))
+        self.dim = k_sqrt.shape[0]
+        self._inv_kk = 1.0 / (k_sqrt[:, None] * k_sqrt[None, :])
+        self._kk2z = 2.0 * zeta * (k_sqrt[:, None] * k_sqrt[None, :])
+        self._C = np.zeros((self.dim, self.dim))
+        self.sqrt = SpdSqrt(self.dim, rel_tol=rel_tol)
+        self.D = np.zeros((self.dim, self.dim))
+
+    def __call__(self, Lam: np.ndarray) -> np.ndarray:
+        """D (dim, dim) for the task-space inertia Λ; returns an internal buffer."""
+        np.multiply(Lam, self._inv_kk, out=self._C)
+        return np.multiply(self.sqrt(self._C), self._kk2z, out=self.D)
 
 
 def damping_weights(k_sqrt: np.ndarray, zeta: float) -> np.ndarray:

@@ -15,7 +15,7 @@ import pinocchio as pin
 
 from rover_hil.config import N_ARM, N_U, ControllerConfig
 from rover_hil.control.allocator import SolverChain, input_weights, q_n_weights, solve_literal
-from rover_hil.control.impedance import SpdSqrt, damping_weights, spd_inverse
+from rover_hil.control.impedance import DampingDesign, spd_inverse
 from rover_hil.control.nullspace import joint_impedance
 from rover_hil.control.qp import ControlError
 from rover_hil.control.types import (
@@ -91,7 +91,7 @@ class WholeBodyController:
         self.w_r = np.sqrt(self.q_r)
         self._apply_limits(*limits_vectors(ctrl.limits))
         self.chain = SolverChain(alloc.solver, alloc.fallback)
-        self.sqrt = SpdSqrt(6)
+        self.damping = DampingDesign(self.k, self.zeta)
         self._buf: dict[int, _Buffers] = {}
         self._tril6 = np.tril_indices(6, -1)
         self._qu = np.zeros(N_U)
@@ -102,10 +102,9 @@ class WholeBodyController:
         self._ub = np.zeros(N_U)
         self._R_desT = np.eye(3)
         self._last_sp: TcpSetpoint | None = None
-        self._dw = damping_weights(self.k_sqrt, self.zeta)
         self._tau = np.zeros(N_U)
         self._ff_data = model.pin_model.createData() if self.feedforward else None
-        self.last_D = self._D
+        self.last_D = self.damping.D
 
     # ---------------------------------------------------------------------------------------
     def set_limits(self, u_min: np.ndarray, u_max: np.ndarray) -> None:
@@ -140,9 +139,9 @@ class WholeBodyController:
         """F_imp (12) into ``self._F_imp``; fills Λ, J M⁻¹ in ``b``. False if J is singular."""
         np.matmul(terms.J, terms.M_inv, out=b.JMinv)
         np.matmul(b.JMinv, terms.J.T, out=b.Linv)
-        if not spd_inverse(b.Linv, b.Lam, self._tril6):
+        if not spd_inverse(b.Linv, b.Lam, self._tril6) or not math.isfinite(float(b.Lam.sum())):
             return False
-        D = np.multiply(self.sqrt(b.Lam), self._dw, out=self._D)  # ζ(Λ^½K^½ + K^½Λ^½)
+        D = self.damping(b.Lam)  # 2ζ (Λ # K), double diagonalisation
         if setpoint is not self._last_sp:
             self._R_desT[:] = setpoint.rotation().T
             self._last_sp = setpoint
