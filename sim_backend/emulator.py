@@ -267,6 +267,7 @@ class Emulator:
                             terrain=scenario.terrain, initial=scenario.initial,
                             params=sim_params_from_config(cfg))
         self.cycle = 0
+        self._booted = False
         self._closed = False
 
     # --- one cycle ------------------------------------------------------------------------
@@ -343,6 +344,10 @@ class Emulator:
             raise SimError("Emulator is closed")
         stats = EmulatorStats(faults=self.faults)
         names = list(self.servers)
+        if not self._booted:  # every drive announces its boot-up at once, as at power-on
+            self._booted = True
+            for srv in self.servers.values():
+                srv.boot(self.clock_ns())
         poll_s = 0.05
         while True:
             if stop is not None and stop.is_set():
