@@ -255,21 +255,22 @@ class RoverSim:
         steer_force = [p.steer_torque_limit_nm] * 4
         tcp_f, base_f = ext_sum["tcp"], ext_sum["base"]
         tau_prev_total = self._tau_prev_total
+        # motors (brakes, Coulomb friction, CSP loop) persist over the sub-steps
+        pb.setJointMotorControlArray(r, joints, pb.VELOCITY_CONTROL, targetVelocities=zeros10,
+                                     forces=motor_force_l, physicsClientId=c)
+        pb.setJointMotorControlArray(r, self._steers, pb.POSITION_CONTROL, targetPositions=steer_l,
+                                     forces=steer_force,
+                                     positionGains=[p.steer_position_gain] * 4,
+                                     velocityGains=[p.steer_velocity_gain] * 4, physicsClientId=c)
         for _ in range(self.substeps):
             qd_arm = np.array([s[1] for s in pb.getJointStates(r, self._arm, physicsClientId=c)])
             acc_prev = (qd_arm - self._qd_arm_prev) / self.dt_s
             a0 = acc_prev + a_arm @ (at - tau_prev_total)
             tau_d = -gain @ (qd_arm + self.dt_s * a0)
             tau_total_arm = at + tau_d
-            pb.setJointMotorControlArray(r, joints, pb.VELOCITY_CONTROL, targetVelocities=zeros10,
-                                         forces=motor_force_l, physicsClientId=c)
             pb.setJointMotorControlArray(r, joints, pb.TORQUE_CONTROL,
                                          forces=np.concatenate([wt, tau_total_arm]).tolist(),
                                          physicsClientId=c)
-            pb.setJointMotorControlArray(r, self._steers, pb.POSITION_CONTROL, targetPositions=steer_l,
-                                         forces=steer_force,
-                                         positionGains=[p.steer_position_gain] * 4,
-                                         velocityGains=[p.steer_velocity_gain] * 4, physicsClientId=c)
             if np.any(tcp_f):
                 pos = pb.getLinkState(r, self._tcp, computeForwardKinematics=True, physicsClientId=c)[4]
                 pb.applyExternalForce(r, self._tcp, tcp_f[:3].tolist(), pos, pb.WORLD_FRAME, physicsClientId=c)
