@@ -6,9 +6,9 @@ pybullet rover :class:`sim_backend.physics.RoverSim`.
 
 One cycle (the physics clock):
 
-1. ``poll`` every bus in config order until its SYNC of this cycle arrived (the daemon sends a
-   SYNC on every bus each cycle; frames on a bus that arrive while another bus is being polled
-   wait in its receive queue). The SYNC applies each node's latched RPDO.
+1. One thread per bus handles its frames all the time (SDO and NMT during start-up, RPDOs,
+   master heartbeat); the SYNC applies each node's latched RPDO, then that bus thread waits. The
+   daemon sends a SYNC on every bus each cycle: the physics steps when all of them arrived.
 2. Read every node's :class:`DriveCommand` and step the physics ONCE by one control period:
    wheel and arm torques (the decoded ‰ torque *is* the command quantisation; the drive's
    saturation ``max_torque_permille`` clamps it), CSP steering targets, brakes, the scenario's
@@ -339,50 +339,91 @@ class Emulator:
     def run(self, *, stop: threading.Event | None = None, max_cycles: int | None = None,
             idle_timeout_s: float = 5.0) -> EmulatorStats:
         """Serve the buses until ``stop`` is set, ``max_cycles`` were stepped, or no SYNC came
-        for ``idle_timeout_s`` (wall clock)."""
+        for ``idle_timeout_s`` (wall clock).
+
+        One thread per bus handles its frames all the time (SDO, NMT, RPDOs, heartbeats); when
+        its SYNC arrives it waits until the physics has stepped. This (calling) thread steps the
+        physics once per cycle, when the SYNCs of all buses have arrived, and answers the TPDOs
+        of all buses while the bus threads wait.
+        """
         if self._closed:
             raise SimError("Emulator is closed")
         stats = EmulatorStats(faults=self.faults)
-        names = list(self.servers)
         if not self._booted:  # every drive announces its boot-up at once, as at power-on
             self._booted = True
             for srv in self.servers.values():
                 srv.boot(self.clock_ns())
-        poll_s = 0.05
-        while True:
-            if stop is not None and stop.is_set():
-                stats.exit_reason = "stop"
-                break
-            if max_cycles is not None and stats.cycles >= max_cycles:
-                stats.exit_reason = "max_cycles"
-                break
-            for fb in self._faulty.values():
-                fb.start_cycle(self.cycle)
-            idle = False
-            for name in names:
-                waited = 0.0
-                while True:
-                    if stop is not None and stop.is_set():
-                        break
-                    ev = self.servers[name].poll(poll_s, self.clock_ns)
-                    if ev is not None:
-                        break
-                    waited += poll_s
-                    if waited >= idle_timeout_s:
-                        idle = True
-                        break
-                if idle or (stop is not None and stop.is_set()):
+        done = threading.Event()
+        cond = threading.Condition()
+        synced: dict[str, bool] = dict.fromkeys(self.servers, False)
+        stepped = [0]  # cycles stepped in this run (guarded by cond)
+        errors: list[BaseException] = []
+
+        def serve(name: str) -> None:
+            srv = self.servers[name]
+            try:
+                while not done.is_set():
+                    ev = srv.poll(0.02, self.clock_ns)
+                    if ev is None:
+                        continue
+                    with cond:
+                        synced[name] = True
+                        mine = stepped[0]
+                        cond.notify_all()
+                        while stepped[0] == mine and not done.is_set():
+                            cond.wait(0.1)
+            except BaseException as exc:  # noqa: BLE001 - reported by run()
+                errors.append(exc)
+                done.set()
+                with cond:
+                    cond.notify_all()
+
+        for fb in self._faulty.values():
+            fb.start_cycle(self.cycle)
+        threads = [threading.Thread(target=serve, args=(n,), name=f"emulator-{n}", daemon=True)
+                   for n in self.servers]
+        for th in threads:
+            th.start()
+        last_sync = time.monotonic()
+        try:
+            while True:
+                if max_cycles is not None and stats.cycles >= max_cycles:
+                    stats.exit_reason = "max_cycles"
                     break
-            if idle:
-                stats.exit_reason = "idle"
-                break
-            if stop is not None and stop.is_set():
-                stats.exit_reason = "stop"
-                break
-            t0 = time.perf_counter_ns()
-            self.step_cycle()
-            stats.step_us.append((time.perf_counter_ns() - t0) / 1e3)
-            stats.cycles += 1
+                with cond:
+                    while not all(synced.values()) and not done.is_set():
+                        if stop is not None and stop.is_set():
+                            break
+                        if time.monotonic() - last_sync > idle_timeout_s:
+                            break
+                        cond.wait(0.05)
+                    ready = all(synced.values())
+                if errors:
+                    raise SimError(f"bus thread failed: {errors[0]!r}") from errors[0]
+                if stop is not None and stop.is_set():
+                    stats.exit_reason = "stop"
+                    break
+                if not ready:
+                    stats.exit_reason = "idle"
+                    break
+                last_sync = time.monotonic()
+                t0 = time.perf_counter_ns()
+                self.step_cycle()
+                for fb in self._faulty.values():
+                    fb.start_cycle(self.cycle)
+                stats.step_us.append((time.perf_counter_ns() - t0) / 1e3)
+                stats.cycles += 1
+                with cond:
+                    for n in synced:
+                        synced[n] = False
+                    stepped[0] += 1
+                    cond.notify_all()
+        finally:
+            done.set()
+            with cond:
+                cond.notify_all()
+            for th in threads:
+                th.join(2.0)
         stats.frames_sent = {n: fb.sent for n, fb in self._faulty.items()}
         return stats
 
