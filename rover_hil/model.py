@@ -321,7 +321,7 @@ class ModelState:
         self.data = model.pin_model.createData()
         self._terms: dict[int, ModelTerms] = {}
         self._tmp_9n: dict[int, np.ndarray] = {}
-        self._tril_n: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._eye_n: dict[int, np.ndarray] = {}
         self._last: ModelTerms | None = None
         self._steer_key = b""
 
@@ -331,7 +331,7 @@ class ModelState:
             t = ModelTerms(n)
             self._terms[n] = t
             self._tmp_9n[n] = np.zeros((n, N_BAR))
-            self._tril_n[n] = np.tril_indices(n, -1)
+            self._eye_n[n] = np.eye(n)
         return t
 
 
@@ -384,7 +384,9 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
     zd[N_BASE:] = dq_arm
     t.v[:] = t.S.T @ zd
     np.matmul(t.S, t.v, out=zd)  # ż = S v, the feasible part of the measured velocity
-    pin.computeAllTerms(pm, d, q, zd)
+    pin.computeJointJacobians(pm, d, q)  # forward kinematics + joint Jacobians
+    pin.crba(pm, d, q)
+    pin.nonLinearEffects(pm, d, q, zd)
     pin.computeGeneralizedGravity(pm, d, q)
     X = pin.updateFramePlacement(pm, d, model.tcp_frame_id)
     t.J_bar[:] = pin.getFrameJacobian(pm, d, model.tcp_frame_id, pin.LOCAL_WORLD_ALIGNED)
@@ -395,15 +397,15 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
     tmp = state._tmp_9n[t.n]
     np.matmul(t.S.T, mb, out=tmp)
     np.matmul(tmp, t.S, out=t.M)
-    # M^-1 by LAPACK Cholesky (M is SPD)
+    # M⁻¹ by LAPACK Cholesky (M is SPD): one potrf + one potrs against I. Not SPD (only with
+    # non-finite input) -> M_inv is NaN, which the controller turns into its safe command.
     c, info = lapack.dpotrf(t.M, lower=0, clean=0)
     if info == 0:
-        minv, info = lapack.dpotri(c, lower=0)
-    if info != 0:
-        raise ModelError(f"reduced inertia matrix is not positive definite (LAPACK info {info})")
-    t.M_inv[:] = minv
-    iu = state._tril_n[t.n]
-    t.M_inv[iu] = t.M_inv.T[iu]
+        minv, info = lapack.dpotrs(c, state._eye_n[t.n], lower=0)
+    if info == 0:
+        t.M_inv[:] = minv
+    else:
+        t.M_inv.fill(np.nan)
     g_bar = d.g
     np.matmul(t.S.T, g_bar, out=t.g)
     np.matmul(t.S.T, d.nle, out=t.Cv)

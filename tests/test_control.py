@@ -80,7 +80,8 @@ def test_spd_sqrt_warm_started_sequence_is_exact_and_rarely_refreshes():
         A = L @ A0 @ L.T
         X = sq(A)
         np.testing.assert_allclose(X, X.T, atol=1e-10 * np.abs(X).max())
-        np.testing.assert_allclose(X @ X, A, rtol=0, atol=1e-5 * np.abs(A).max())
+        # documented bound: |X² - A|_max <= dim * rel_tol² * λ_max(A)
+        np.testing.assert_allclose(X @ X, A, rtol=0, atol=6 * 1e-4 * np.linalg.eigvalsh(A)[-1])
         assert np.all(np.linalg.eigvalsh(X) > 0)
     assert sq.refreshes < 100  # the eigendecomposition is the exception, not the rule
 

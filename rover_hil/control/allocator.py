@@ -70,7 +70,9 @@ class SolverChain:
         """(x clipped to [lb, ub] or None, status, iterations, solve_us, solver name / detail)."""
         r = self.primary.solve(P, q, lb, ub, A, bl, bu)
         if self._good(r.x, r.status, lb, ub):
-            return np.clip(r.x, lb, ub), QpStatus.OK, r.iterations, r.solve_us, self.primary.name
+            x = np.minimum(r.x, ub)
+            np.maximum(x, lb, out=x)
+            return x, QpStatus.OK, r.iterations, r.solve_us, self.primary.name
         detail = f"{self.primary.name}: {r.status.value}"
         us, it = r.solve_us, r.iterations
         if self.fallback is not None:
@@ -120,9 +122,11 @@ def solve_literal(*, q_u: np.ndarray, q_r: np.ndarray, q_n: np.ndarray, N: np.nd
     x_l = np.concatenate([lb, np.full(6 + n, -np.inf)])
     x_u = np.concatenate([ub, np.full(6 + n, np.inf)])
     solver = piqp.DenseSolver()
-    solver.settings.eps_abs = 1e-11
-    solver.settings.eps_rel = 1e-11
-    solver.settings.max_iter = 200
+    solver.settings.eps_abs = 1e-13
+    solver.settings.eps_rel = 1e-13
+    solver.settings.eps_duality_gap_abs = 1e-13
+    solver.settings.eps_duality_gap_rel = 1e-13
+    solver.settings.max_iter = 500
     solver.setup(np.asfortranarray(P), c, np.asfortranarray(A_eq), b_eq, None, None, None, x_l, x_u)
     status = solver.solve()
     if status != piqp.PIQP_SOLVED:

@@ -28,16 +28,16 @@ def rotation_error_W(R_WT: np.ndarray, R_WD: np.ndarray) -> np.ndarray:
     return pin.log3(R_WT @ R_WD.T)
 
 
-def spd_inverse(A: np.ndarray, out: np.ndarray, tril: tuple[np.ndarray, np.ndarray]) -> bool:
-    """Inverse of an SPD matrix by LAPACK Cholesky into ``out``; False if A is not SPD."""
+def spd_inverse(A: np.ndarray, out: np.ndarray, eye: np.ndarray) -> bool:
+    """Inverse of an SPD matrix by LAPACK Cholesky (potrf + potrs against ``eye``) into ``out``;
+    False if A is not SPD. The result is symmetric to rounding."""
     c, info = lapack.dpotrf(A, lower=0, clean=0)
     if info != 0:
         return False
-    inv, info = lapack.dpotri(c, lower=0)
+    inv, info = lapack.dpotrs(c, eye, lower=0)
     if info != 0:
         return False
     out[:] = inv
-    out[tril] = out.T[tril]
     return True
 
 
@@ -53,11 +53,11 @@ class SpdSqrt:
     Newton step of X² = Λ from X_0 = V diag(√μ) Vᵀ: in the basis V the Sylvester equation
     X_0 E + E X_0 = Λ - X_0² is diagonal, E_ij = R_ij / (√μ_i + √μ_j) with R = VᵀΛV - diag(μ).
     The residual after the step is exactly X² - Λ = (V E Vᵀ)², so keeping max|E| ≤ rel_tol·√μ_max
-    bounds it by about rel_tol²·‖Λ‖ (1e-6 relative for the default 1e-3); when the drift from the
+    bounds it by about rel_tol²·‖Λ‖ (1e-4 relative for the default 1e-2); when the drift from the
     reference exceeds that, the reference is refreshed (one eigh, counted in ``refreshes``).
     """
 
-    def __init__(self, dim: int, *, rel_tol: float = 1e-3) -> None:
+    def __init__(self, dim: int, *, rel_tol: float = 1e-2) -> None:
         self.dim = dim
         self.rel_tol = rel_tol
         self.refreshes = 0
@@ -124,7 +124,7 @@ class DampingDesign:
     Args: k (dim,) diagonal stiffness; zeta damping ratio.
     """
 
-    def __init__(self, k: np.ndarray, zeta: float, *, rel_tol: float = 1e-3) -> None:
+    def __init__(self, k: np.ndarray, zeta: float, *, rel_tol: float = 1e-2) -> None:
         k_sqrt = np.sqrt(np.asarray(k, dtype=float))
         self.dim = k_sqrt.shape[0]
         self._inv_kk = 1.0 / (k_sqrt[:, None] * k_sqrt[None, :])

@@ -16,7 +16,6 @@ import pinocchio as pin
 from rover_hil.config import N_ARM, N_U, ControllerConfig
 from rover_hil.control.allocator import SolverChain, input_weights, q_n_weights, solve_literal
 from rover_hil.control.impedance import DampingDesign, spd_inverse
-from rover_hil.control.nullspace import joint_impedance
 from rover_hil.control.qp import ControlError
 from rover_hil.control.types import (
     ControlResult,
@@ -49,6 +48,10 @@ class _Buffers:
         self.eye = np.eye(n)
         self.w_n = np.zeros(n)
         self.w_rn = np.zeros(6 + n)
+        self.w_rn_col = np.zeros((6 + n, 1))
+        self.nw_rn = np.zeros(6 + n)
+        self.P_diag = self.P.reshape(-1)[:: N_U + 1]  # writable view of diag(P)
+        self.tau_des_arm = self.tau_des[n - N_ARM:]
         self.q_n = np.zeros(n)
 
 
@@ -93,8 +96,11 @@ class WholeBodyController:
         self.chain = SolverChain(alloc.solver, alloc.fallback)
         self.damping = DampingDesign(self.k, self.zeta)
         self._buf: dict[int, _Buffers] = {}
-        self._tril6 = np.tril_indices(6, -1)
-        self._qu = np.zeros(N_U)
+        self._eye6 = np.eye(6)
+        self._qu = input_weights(alloc, np.zeros(4))  # arm entries fixed, wheels per cycle
+        self._qu_w = self._qu[:4]
+        self._power = alloc.q_u == "power"
+        self._eps = alloc.power_eps
         self._D = np.zeros((6, 6))
         self._e = np.zeros(12)  # [pose error (6); velocity error (6)]
         self._F_imp = np.zeros(6)
@@ -131,6 +137,8 @@ class WholeBodyController:
             b.w_n[:] = np.sqrt(b.q_n)
             b.w_rn[:6] = self.w_r
             b.w_rn[6:] = b.w_n
+            b.w_rn_col[:, 0] = b.w_rn
+            b.nw_rn[:] = -b.w_rn
             self._buf[n] = b
         return b
 
@@ -139,7 +147,7 @@ class WholeBodyController:
         """F_imp (12) into ``self._F_imp``; fills Λ, J M⁻¹ in ``b``. False if J is singular."""
         np.matmul(terms.J, terms.M_inv, out=b.JMinv)
         np.matmul(b.JMinv, terms.J.T, out=b.Linv)
-        if not spd_inverse(b.Linv, b.Lam, self._tril6) or not math.isfinite(float(b.Lam.sum())):
+        if not spd_inverse(b.Linv, b.Lam, self._eye6) or not math.isfinite(float(b.Lam.sum())):
             return False
         D = self.damping(b.Lam)  # 2ζ (Λ # K), double diagonalisation
         if setpoint is not self._last_sp:
@@ -196,10 +204,17 @@ class WholeBodyController:
         H = b.H
         np.matmul(b.T, terms.B, out=H[:6])  # G_R
         np.matmul(b.N, terms.B, out=H[6:])  # G_N
-        joint_impedance(q_arm, dq_arm, self.q_target, self._kn, self._dn, n - N_ARM,
-                        out=b.tau_des)
+        # τ_N,des: joint impedance on the arm, base entries 0 (nullspace.joint_impedance inline)
+        arm_des = b.tau_des_arm
+        np.subtract(self.q_target, q_arm, out=arm_des)
+        arm_des *= self._kn
+        if self._dn:
+            arm_des -= self._dn * dq_arm
         np.matmul(b.N, b.tau_des, out=b.Ntau)
-        qu = input_weights(self.alloc, wheel_rim_speed_m_s, out=self._qu)
+        qu = self._qu  # diag(Q_u), allocator.input_weights inline
+        if self._power:
+            np.multiply(wheel_rim_speed_m_s, wheel_rim_speed_m_s, out=self._qu_w)
+            self._qu_w += self._eps
         np.subtract(self.u_min, terms.g_u, out=self._lb)
         np.subtract(self.u_max, terms.g_u, out=self._ub)
         if self.formulation == "literal":
@@ -209,13 +224,12 @@ class WholeBodyController:
                 return self._safe(terms, b, t0, t1, "literal QP failed")
         else:
             H = b.H
-            H *= b.w_rn[:, None]  # rows scaled by √Q_R, √Q_N
-            np.multiply(b.w_rn[:6], self._F_imp, out=b.y[:6])
-            np.multiply(b.w_rn[6:], b.Ntau, out=b.y[6:])
+            H *= b.w_rn_col  # rows scaled by √Q_R, √Q_N
+            np.multiply(b.nw_rn[:6], self._F_imp, out=b.y[:6])  # y = -[√Q_R F_imp; √Q_N Nτ]
+            np.multiply(b.nw_rn[6:], b.Ntau, out=b.y[6:])
             np.matmul(H.T, H, out=b.P)
-            b.P.flat[:: N_U + 1] += qu
-            np.matmul(b.y, H, out=b.p)
-            np.negative(b.p, out=b.p)
+            b.P_diag += qu
+            np.matmul(b.y, H, out=b.p)  # p = -Hᵀ[...]
             x, status, iters, solve_us, solver = self.chain.solve(b.P, b.p, self._lb, self._ub)
             if x is None:
                 return self._safe(terms, b, t0, t1, solver, iters, solve_us)
@@ -234,7 +248,8 @@ class WholeBodyController:
                 status: QpStatus, iters: int, solve_us: float, solver: str,
                 t0: int, t1: int) -> ControlResult:
         u = x + terms.g_u
-        np.clip(u, self.u_min, self.u_max, out=u)
+        np.minimum(u, self.u_max, out=u)
+        np.maximum(u, self.u_min, out=u)
         tau = terms.B @ x  # task part of the generalised force, Bu = JᵀF + τ_N
         F = b.T @ tau  # (23): F = (J^{W+})ᵀ B u
         tau_R = terms.J.T @ F

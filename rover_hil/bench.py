@@ -1,0 +1,214 @@
+"""Benchmark of the control core (``rover-hil bench``): model, impedance, allocation per cycle.
+
+:func:`run_bench` drives the controller over a synthetic but realistic trajectory (base rolling
+back and forth, arm moving, a TCP step, a slipping rear wheel, and the paper's Fig. 8 joint-2
+limit of 5 Nm for the middle third, so bounds are sometimes active), times each stage with
+``time.perf_counter_ns`` and records the QP of every cycle. Then, in the same process and on the
+same problem sequence, it solves every QP again with qpsolvers' ``solve_qp`` (dense matrices, one
+call per cycle, default settings: the way a typical user calls it) for each available backend,
+and with our own daqp / piqp seams, and reports per-solve timing and the largest deviation
+from our solution.
+
+No printing: the CLI formats the returned dict (DESIGN.md §5 JSON shape).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from rover_hil.config import N_U, RoverConfig
+from rover_hil.control import TcpSetpoint, WholeBodyController
+from rover_hil.control.qp import DaqpSolver, PiqpSolver
+from rover_hil.model import RoverModel, forward_tcp, update_model
+
+__all__ = ["QPSOLVERS_BACKENDS", "limit_blas_threads", "run_bench", "stats_us"]
+
+QPSOLVERS_BACKENDS = ("quadprog", "daqp", "proxqp", "osqp", "piqp")
+
+
+_BLAS_SETTERS = ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_",
+                 "openblas_set_num_threads", "openblas_set_num_threads64_")
+
+
+def limit_blas_threads(n: int = 1) -> list[str]:
+    """Set the thread count of every loaded OpenBLAS (numpy's and scipy's are separate) to n.
+
+    On 2 cores the control cycle's tiny LAPACK/BLAS calls are several times slower (and far
+    more jittery) with OpenBLAS' thread pool than single-threaded. Same effect as
+    ``OPENBLAS_NUM_THREADS=1`` before numpy is imported (what threadpoolctl does). Linux only;
+    returns the libraries changed.
+    """
+    import ctypes
+
+    changed: list[str] = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and "/" in ln})
+    except OSError:
+        return changed
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SETTERS:
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(ctypes.c_int(n))
+                changed.append(path)
+                break
+    return changed
+
+
+def stats_us(samples_us: np.ndarray | list[float]) -> dict[str, float]:
+    """median, p99 and max of a sample in µs."""
+    a = np.asarray(samples_us, dtype=float)
+    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)),
+            "max_us": float(a.max())}
+
+
+def _trajectory(cfg: RoverConfig, model: RoverModel, cycles: int, seed: int) -> dict[str, Any]:
+    """States and setpoints: the TCP setpoint follows the arm's own pose 0.1 s ahead (a tracking
+    error of a few cm), plus a 5 cm TCP step for a while; the base rolls back and forth."""
+    rng = np.random.default_rng(seed)
+    dt = cfg.period_s
+    t = np.arange(cycles) * dt
+    q0 = np.array([0.0, -0.2, 1.4, 0.0, -0.6, 0.0])
+    amp = np.array([0.3, 0.15, 0.2, 0.4, 0.3, 0.5])
+    freq = np.array([0.05, 0.07, 0.06, 0.09, 0.08, 0.11]) * 2 * np.pi
+    lead_s = 0.1
+
+    def arm(tt: np.ndarray) -> np.ndarray:
+        return q0 + amp * np.sin(freq * tt[:, None])
+
+    q = arm(t)
+    dq = amp * freq * np.cos(freq * t[:, None]) + 0.005 * rng.standard_normal((cycles, 6))
+    x = 0.3 * np.sin(0.1 * 2 * np.pi * t)
+    vx = 0.3 * 0.1 * 2 * np.pi * np.cos(0.1 * 2 * np.pi * t)
+    rim = np.repeat(vx[:, None], 4, axis=1) + 0.01 * rng.standard_normal((cycles, 4))
+    slip = (t > 0.25 * t[-1]) & (t < 0.6 * t[-1])
+    rim[slip, 2] += 1.5 * np.abs(np.sin(3.0 * t[slip]))  # rear-left wheel slips
+    base = np.column_stack([x, np.zeros(cycles), np.zeros(cycles)])
+    twist = np.column_stack([vx, np.zeros(cycles), np.zeros(cycles)])
+    q_ahead = arm(t + lead_s)
+    x_ahead = 0.3 * np.sin(0.1 * 2 * np.pi * (t + lead_s))
+    setpoints = []
+    step_on = (t > 0.1 * t[-1]) & (t < 0.45 * t[-1])
+    for k in range(cycles):
+        p, quat = forward_tcp(model, np.array([x_ahead[k], 0.0, 0.0]), q_ahead[k])
+        if step_on[k]:
+            p = p + np.array([0.05, 0.0, 0.0])  # the TCP step
+        setpoints.append(TcpSetpoint(p, quat))
+    lim2 = (t > 0.33 * t[-1]) & (t < 0.66 * t[-1])
+    return {"q": q, "dq": dq, "rim": rim, "base": base, "twist": twist, "setpoints": setpoints,
+            "lim2": lim2, "q0": q0}
+
+
+def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
+              baselines: bool = True, blas_threads: int | None = 1) -> dict[str, Any]:
+    """Time model / impedance / allocation over ``cycles`` cycles; compare QP backends.
+
+    Returns the DESIGN.md §5 dict: ``rate_hz``, ``cycles``, ``stages`` ({model, impedance,
+    allocation, compute}: median_us, p99_us, max_us), ``baselines`` ({name: median_us, p99_us,
+    max_us, max_dev}) plus ``solver`` (the default), ``status_counts``, ``active_fraction``,
+    ``iterations_median``, ``sqrt_refreshes``, ``ratio_vs_fastest_qpsolvers``.
+    ``blas_threads``: OpenBLAS threads for the run (None leaves them; see
+    :func:`limit_blas_threads`).
+    """
+    blas = limit_blas_threads(blas_threads) if blas_threads is not None else []
+    model = RoverModel.from_config(cfg)
+    state = model.create_state()
+    tr = _trajectory(cfg, model, cycles, seed)
+    ctrl = WholeBodyController(model, cfg.controller, q_arm_nullspace_target=tr["q0"])
+    u_min0, u_max0 = ctrl.u_min.copy(), ctrl.u_max.copy()
+    u_max5 = u_max0.copy()
+    u_max5[5] = 5.0
+    u_min5 = -u_max5
+    steer = np.asarray(cfg.controller.steering_rad, dtype=float)
+    t_model = np.empty(cycles)
+    t_imp = np.empty(cycles)
+    t_alloc = np.empty(cycles)
+    qps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    ours = np.empty((cycles, N_U))
+    statuses: dict[str, int] = {}
+    active = 0
+    iters = np.empty(cycles)
+    limited = False
+    for k in range(cycles):
+        if tr["lim2"][k] != limited:
+            limited = bool(tr["lim2"][k])
+            ctrl.set_limits(*((u_min5, u_max5) if limited else (u_min0, u_max0)))
+        sp = tr["setpoints"][k]
+        q, dq = tr["q"][k], tr["dq"][k]
+        t0 = time.perf_counter_ns()
+        terms = update_model(model, state, base_xytheta=tr["base"][k], twist_base_b=tr["twist"][k],
+                             q_arm=q, dq_arm=dq, steering_rad=steer)
+        t1 = time.perf_counter_ns()
+        r = ctrl.step(terms, sp, q_arm=q, dq_arm=dq, wheel_rim_speed_m_s=tr["rim"][k])
+        t_model[k] = (t1 - t0) * 1e-3
+        t_imp[k] = r.stage_us["impedance"]
+        t_alloc[k] = r.stage_us["allocation"]
+        statuses[r.status.value] = statuses.get(r.status.value, 0) + 1
+        active += bool(r.active.any())
+        iters[k] = r.iterations
+        b = ctrl._buf[terms.n]
+        qps.append((b.P.copy(), b.p.copy(), ctrl._lb.copy(), ctrl._ub.copy()))
+        ours[k] = r.u - terms.g_u
+    compute = t_model + t_imp + t_alloc
+    out: dict[str, Any] = {
+        "rate_hz": cfg.rate_hz,
+        "cycles": cycles,
+        "solver": cfg.controller.allocation.solver,
+        "fallback": cfg.controller.allocation.fallback,
+        "stages": {"model": stats_us(t_model), "impedance": stats_us(t_imp),
+                   "allocation": stats_us(t_alloc), "compute": stats_us(compute)},
+        "status_counts": statuses,
+        "active_fraction": active / cycles,
+        "iterations_median": float(np.median(iters)),
+        "sqrt_refreshes": ctrl.damping.sqrt.refreshes,
+        "blas_threads": blas_threads if blas else None,
+        "baselines": {},
+    }
+    if baselines:
+        out["baselines"] = _baselines(qps, ours)
+        qps_med = [v["median_us"] for k, v in out["baselines"].items()
+                   if k.startswith("qpsolvers_") and "error" not in v]
+        if qps_med:
+            out["ratio_vs_fastest_qpsolvers"] = min(qps_med) / out["stages"]["allocation"]["median_us"]
+    return out
+
+
+def _baselines(qps: list[tuple[np.ndarray, ...]], ours: np.ndarray) -> dict[str, dict[str, Any]]:
+    res: dict[str, dict[str, Any]] = {}
+    for name, solver in (("ours_daqp", DaqpSolver()), ("ours_piqp", PiqpSolver())):
+        times, dev = [], 0.0
+        for (P, q, lb, ub), x_ref in zip(qps, ours, strict=True):
+            r = solver.solve(P, q, lb, ub)
+            times.append(r.solve_us)
+            dev = max(dev, float(np.abs(r.x - x_ref).max()))
+        res[name] = {**stats_us(times), "max_dev": dev}
+    try:
+        import qpsolvers
+    except ImportError as err:  # optional extra [bench]
+        res["qpsolvers"] = {"error": f"qpsolvers not installed: {err}"}
+        return res
+    available = set(qpsolvers.available_solvers)
+    for backend in QPSOLVERS_BACKENDS:
+        key = f"qpsolvers_{backend}"
+        if backend not in available:
+            res[key] = {"error": "backend not installed"}
+            continue
+        times, dev, fails = [], 0.0, 0
+        for (P, q, lb, ub), x_ref in zip(qps, ours, strict=True):
+            t0 = time.perf_counter_ns()
+            x = qpsolvers.solve_qp(P, q, lb=lb, ub=ub, solver=backend)
+            times.append((time.perf_counter_ns() - t0) * 1e-3)
+            if x is None:
+                fails += 1
+                continue
+            dev = max(dev, float(np.abs(x - x_ref).max()))
+        res[key] = {**stats_us(times), "max_dev": dev, "failures": fails}
+    return res
