@@ -33,6 +33,8 @@ def main() -> int:
     p.add_argument("--rate", type=float, default=1000.0)
     p.add_argument("--buses", default="wheels,arm")
     p.add_argument("--receive-timeout", type=float, default=0.010)
+    p.add_argument("--watchdog", choices=("off", "quick_stop", "brake"), default="quick_stop",
+                   help="drive-side reaction to a lost master heartbeat")
     args = p.parse_args()
     if os.environ.get("ROVER_HIL_NETNS") != "1":
         sys.stderr.write("refusing to run outside a loopback-only namespace (tests/netns.py)\n")
@@ -47,7 +49,8 @@ def main() -> int:
         ready = tmp / f"{name}.ready"
         children.append(subprocess.Popen(
             [sys.executable, "-m", "drivers.fake", "--bus", name, "--port",
-             str(specs[name].port), "--duration", str(duration), "--ready-file", str(ready)],
+             str(specs[name].port), "--duration", str(duration), "--ready-file", str(ready),
+             "--watchdog", args.watchdog],
             stderr=subprocess.DEVNULL))
     t0 = time.monotonic()
     while not all((tmp / f"{n}.ready").exists() for n in names):

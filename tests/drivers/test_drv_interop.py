@@ -23,6 +23,7 @@ def channel():
 @pytest.fixture
 def canopen_network(channel):
     net = canopen.Network()
+    net.NOTIFIER_CYCLE = 0.05  # quick teardown
     net.connect(interface="virtual", channel=channel, receive_own_messages=False)
     yield net
     net.disconnect()

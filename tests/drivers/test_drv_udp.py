@@ -18,8 +18,11 @@ SCRIPT = str(Path(__file__).with_name("netns_udp_exchange.py"))
 
 
 def _run_exchange(cycles: int, rate: float, timeout_s: float) -> dict:
-    r = run_in_netns([sys.executable, SCRIPT, "--cycles", str(cycles), "--rate", str(rate)],
-                     timeout_s=timeout_s)
+    # These tests are about the transport. On a shared 2-core CI machine the master process
+    # can be descheduled for > 50 ms, which rightly trips the drives' heartbeat watchdog; that
+    # reaction is tested in test_drv_master.py / test_drv_drive.py, so it is off here.
+    r = run_in_netns([sys.executable, SCRIPT, "--cycles", str(cycles), "--rate", str(rate),
+                      "--watchdog", "off"], timeout_s=timeout_s)
     assert r.returncode == 0, r.stdout + r.stderr
     return json.loads(r.stdout.strip().splitlines()[-1])
 
@@ -46,7 +49,11 @@ def test_udp_two_buses_two_processes():
 
 @pytest.mark.long
 @requires_netns
-def test_udp_two_buses_10000_cycles():
+def test_udp_two_buses_10000_cycles(request):
+    # the repo's plain `pytest -q` does not deselect `long`: only run when asked for (-m long)
+    if "long" not in (request.config.getoption("markexpr") or "") or "not long" in (
+            request.config.getoption("markexpr") or ""):
+        pytest.skip("soak test (~50 s): run with -m long")
     res = _run_exchange(10_000, 250.0, timeout_s=600)
     _check(res, 10_000)
 
