@@ -7,8 +7,8 @@ pybullet rover :class:`sim_backend.physics.RoverSim`.
 One cycle (the physics clock):
 
 1. One thread per bus handles its frames all the time (SDO and NMT during start-up, RPDOs,
-   master heartbeat); the SYNC applies each node's latched RPDO, then that bus thread waits. The
-   daemon sends a SYNC on every bus each cycle: the physics steps when all of them arrived.
+   master heartbeat); the SYNC applies each node's latched RPDO. The daemon sends a SYNC on
+   every bus each cycle: the physics steps when all of them arrived (see :meth:`Emulator.run`).
 2. Read every node's :class:`DriveCommand` and step the physics ONCE by one control period:
    wheel and arm torques (the decoded ‰ torque *is* the command quantisation; the drive's
    saturation ``max_torque_permille`` clamps it), CSP steering targets, brakes, the scenario's
@@ -118,6 +118,7 @@ class FaultyBus:
         self._bus_off_sent = False
         self._delayed: list[tuple[int, int, can.Message]] = []  # (release cycle, seq, msg)
         self._seq = 0
+        self._lock = threading.RLock()  # bus thread (SDO, heartbeats) vs physics thread (TPDOs)
         self.cycle = 0
         self.sent = 0
 
@@ -134,6 +135,10 @@ class FaultyBus:
         return ok
 
     def send(self, msg: can.Message) -> bool:
+        with self._lock:
+            return self._send(msg)
+
+    def _send(self, msg: can.Message) -> bool:
         t = self.t_s
         if self._bus_off_t is not None and t >= self._bus_off_t:
             return False
@@ -175,6 +180,10 @@ class FaultyBus:
     def start_cycle(self, cycle: int) -> None:
         """Advance the fault clock to ``cycle``; release due delayed frames; send the bus-off
         error frame when its time has come."""
+        with self._lock:
+            self._start_cycle(cycle)
+
+    def _start_cycle(self, cycle: int) -> None:
         self.cycle = cycle
         if self._bus_off_t is not None and self.t_s >= self._bus_off_t and not self._bus_off_sent:
             self._bus_off_sent = True
@@ -311,8 +320,9 @@ class Emulator:
             out[bus][node] = DriveFeedback(p, v, tq)
         return out
 
-    def step_cycle(self) -> None:
-        """Apply the commands in force, step one period, answer the TPDOs (after all SYNCs)."""
+    def step_cycle(self, buses: list[str] | None = None) -> None:
+        """Apply the commands in force, step one period, answer the TPDOs on ``buses`` (default:
+        all; the buses whose SYNC of this cycle arrived)."""
         t_s = self.cycle * self.period_ns * 1e-9
         now = self.clock_ns()
         while self._drive_faults and self._drive_faults[0][0] <= t_s:
@@ -328,7 +338,8 @@ class Emulator:
         self.cycle += 1
         fb = self._feedback()
         for name, srv in self.servers.items():
-            srv.answer_sync(fb[name], self.clock_ns())
+            if buses is None or name in buses:
+                srv.answer_sync(fb[name], self.clock_ns())
         if self.truth_sink is not None:
             # truth of cycle k = the state the TPDOs answering SYNC k carry (0-based SYNC count)
             truth = self.sim.truth()
@@ -341,10 +352,11 @@ class Emulator:
         """Serve the buses until ``stop`` is set, ``max_cycles`` were stepped, or no SYNC came
         for ``idle_timeout_s`` (wall clock).
 
-        One thread per bus handles its frames all the time (SDO, NMT, RPDOs, heartbeats); when
-        its SYNC arrives it waits until the physics has stepped. This (calling) thread steps the
-        physics once per cycle, when the SYNCs of all buses have arrived, and answers the TPDOs
-        of all buses while the bus threads wait.
+        One thread per bus handles its frames all the time (SDO, NMT, RPDOs, heartbeats) and
+        counts its SYNCs. This (calling) thread steps the physics once per cycle, when the SYNCs
+        of all buses have arrived, and answers the TPDOs of all buses. A bus whose SYNC comes
+        twice while another bus had none (a master that syncs only some buses) makes the cycle
+        step with the buses that did sync, so no bus is ever starved.
         """
         if self._closed:
             raise SimError("Emulator is closed")
@@ -355,8 +367,7 @@ class Emulator:
                 srv.boot(self.clock_ns())
         done = threading.Event()
         cond = threading.Condition()
-        synced: dict[str, bool] = dict.fromkeys(self.servers, False)
-        stepped = [0]  # cycles stepped in this run (guarded by cond)
+        synced: dict[str, int] = dict.fromkeys(self.servers, 0)  # SYNCs not yet stepped
         errors: list[BaseException] = []
 
         def serve(name: str) -> None:
@@ -367,11 +378,8 @@ class Emulator:
                     if ev is None:
                         continue
                     with cond:
-                        synced[name] = True
-                        mine = stepped[0]
+                        synced[name] += 1
                         cond.notify_all()
-                        while stepped[0] == mine and not done.is_set():
-                            cond.wait(0.1)
             except BaseException as exc:  # noqa: BLE001 - reported by run()
                 errors.append(exc)
                 done.set()
@@ -391,13 +399,24 @@ class Emulator:
                     stats.exit_reason = "max_cycles"
                     break
                 with cond:
-                    while not all(synced.values()) and not done.is_set():
+                    # step when every bus has its SYNC; or when one bus got a second SYNC while
+                    # another one had none (a master that syncs only some buses): then step with
+                    # the buses that did
+                    while not done.is_set():
+                        if all(synced.values()) or max(synced.values()) >= 2:
+                            break
                         if stop is not None and stop.is_set():
                             break
                         if time.monotonic() - last_sync > idle_timeout_s:
                             break
                         cond.wait(0.05)
-                    ready = all(synced.values())
+                    ready = all(synced.values()) or max(synced.values()) >= 2
+                    active = [n for n, c in synced.items() if c > 0]
+                    for n in active:
+                        synced[n] -= 1
+                if ready and len(active) < len(synced):
+                    log.debug("cycle %d: SYNC missing on %s; stepped anyway", self.cycle,
+                              sorted(set(synced) - set(active)))
                 if errors:
                     raise SimError(f"bus thread failed: {errors[0]!r}") from errors[0]
                 if stop is not None and stop.is_set():
@@ -408,16 +427,11 @@ class Emulator:
                     break
                 last_sync = time.monotonic()
                 t0 = time.perf_counter_ns()
-                self.step_cycle()
+                self.step_cycle(active)
                 for fb in self._faulty.values():
                     fb.start_cycle(self.cycle)
                 stats.step_us.append((time.perf_counter_ns() - t0) / 1e3)
                 stats.cycles += 1
-                with cond:
-                    for n in synced:
-                        synced[n] = False
-                    stepped[0] += 1
-                    cond.notify_all()
         finally:
             done.set()
             with cond:
