@@ -87,3 +87,16 @@ def test_master_exchange_survives_a_dead_bus(spec):
         assert {"send_failed", "recv_failed"} <= kinds
         assert all(not fb.fresh for fb in s.nodes.values())
     bus.shutdown()
+
+
+def test_drivers_never_import_rover_hil_or_sim_backend():
+    import subprocess
+    import sys
+
+    code = ("import sys, drivers.master, drivers.drive, drivers.fake, drivers.load, "
+            "drivers.bus, drivers.codec; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('rover_hil', 'sim_backend')]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       check=False)
+    assert r.returncode == 0, r.stdout + r.stderr
