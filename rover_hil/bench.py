@@ -114,7 +114,9 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
     Returns the DESIGN.md §5 dict: ``rate_hz``, ``cycles``, ``stages`` ({model, impedance,
     allocation, compute}: median_us, p99_us, max_us), ``baselines`` ({name: median_us, p99_us,
     max_us, max_dev}) plus ``solver`` (the default), ``status_counts``, ``active_fraction``,
-    ``iterations_median``, ``sqrt_refreshes``, ``ratio_vs_fastest_qpsolvers``.
+    ``iterations_median``, ``sqrt_refreshes``, ``fastest_accurate_qpsolvers`` (max_dev < 1e-6)
+    and the speed-ups ``speedup_solve_vs_fastest_qpsolvers``,
+    ``speedup_allocation_vs_fastest_qpsolvers_with_assembly``.
     ``blas_threads``: OpenBLAS threads for the run (None leaves them; see
     :func:`limit_blas_threads`).
     """
@@ -132,6 +134,7 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
     t_imp = np.empty(cycles)
     t_alloc = np.empty(cycles)
     qps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    raw: list[tuple[np.ndarray, ...]] = []  # G_R, G_N, F_imp, N τ_des, diag Q_u, diag Q_N
     ours = np.empty((cycles, N_U))
     statuses: dict[str, int] = {}
     active = 0
@@ -156,6 +159,8 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
         iters[k] = r.iterations
         b = ctrl._buf[terms.n]
         qps.append((b.P.copy(), b.p.copy(), ctrl._lb.copy(), ctrl._ub.copy()))
+        raw.append((b.T @ terms.B, b.N @ terms.B, r.F_imp, b.Ntau.copy(), ctrl._qu.copy(),
+                    b.q_n.copy()))
         ours[k] = r.u - terms.g_u
     compute = t_model + t_imp + t_alloc
     out: dict[str, Any] = {
@@ -173,15 +178,33 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
         "baselines": {},
     }
     if baselines:
-        out["baselines"] = _baselines(qps, ours)
-        qps_med = [v["median_us"] for k, v in out["baselines"].items()
-                   if k.startswith("qpsolvers_") and "error" not in v]
-        if qps_med:
-            out["ratio_vs_fastest_qpsolvers"] = min(qps_med) / out["stages"]["allocation"]["median_us"]
+        out["baselines"] = _baselines(qps, ours, raw, np.asarray(cfg.controller.allocation.q_r))
+        ok = {k: v for k, v in out["baselines"].items()
+              if k.startswith("qpsolvers_") and "error" not in v and v["max_dev"] < 1e-6}
+        if ok:
+            fastest = min(ok, key=lambda k: ok[k]["median_us"])
+            alloc = out["stages"]["allocation"]["median_us"]
+            out["fastest_accurate_qpsolvers"] = fastest
+            # speed-up of our solve alone and of our whole allocation stage (assembly, solve and
+            # diagnostics) vs. that backend's solve alone and with a typical assembly
+            out["speedup_solve_vs_fastest_qpsolvers"] = (
+                ok[fastest]["median_us"] / out["baselines"]["ours_daqp"]["median_us"])
+            out["speedup_allocation_vs_fastest_qpsolvers_with_assembly"] = (
+                ok[fastest]["with_assembly"]["median_us"] / alloc)
     return out
 
 
-def _baselines(qps: list[tuple[np.ndarray, ...]], ours: np.ndarray) -> dict[str, dict[str, Any]]:
+def _assemble_typical(G_R: np.ndarray, G_N: np.ndarray, F_imp: np.ndarray, Ntau: np.ndarray,
+                      qu: np.ndarray, qn: np.ndarray, qr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """P, q of the condensed QP written the plain numpy way (np.diag and @ chains)."""
+    Q_R, Q_N = np.diag(qr), np.diag(qn)
+    P = np.diag(qu) + G_R.T @ Q_R @ G_R + G_N.T @ Q_N @ G_N
+    q = -(G_R.T @ Q_R @ F_imp + G_N.T @ Q_N @ Ntau)
+    return P, q
+
+
+def _baselines(qps: list[tuple[np.ndarray, ...]], ours: np.ndarray,
+               raw: list[tuple[np.ndarray, ...]], q_r: np.ndarray) -> dict[str, dict[str, Any]]:
     res: dict[str, dict[str, Any]] = {}
     for name, solver in (("ours_daqp", DaqpSolver()), ("ours_piqp", PiqpSolver())):
         times, dev = [], 0.0
@@ -201,14 +224,19 @@ def _baselines(qps: list[tuple[np.ndarray, ...]], ours: np.ndarray) -> dict[str,
         if backend not in available:
             res[key] = {"error": "backend not installed"}
             continue
-        times, dev, fails = [], 0.0, 0
-        for (P, q, lb, ub), x_ref in zip(qps, ours, strict=True):
+        times, times_asm, dev, fails = [], [], 0.0, 0
+        for (_P, _q, lb, ub), x_ref, rw in zip(qps, ours, raw, strict=True):
             t0 = time.perf_counter_ns()
+            P, q = _assemble_typical(*rw, q_r)  # what a typical user writes around the call
+            t1 = time.perf_counter_ns()
             x = qpsolvers.solve_qp(P, q, lb=lb, ub=ub, solver=backend)
-            times.append((time.perf_counter_ns() - t0) * 1e-3)
+            t2 = time.perf_counter_ns()
+            times.append((t2 - t1) * 1e-3)
+            times_asm.append((t2 - t0) * 1e-3)
             if x is None:
                 fails += 1
                 continue
             dev = max(dev, float(np.abs(x - x_ref).max()))
-        res[key] = {**stats_us(times), "max_dev": dev, "failures": fails}
+        res[key] = {**stats_us(times), "max_dev": dev, "failures": fails,
+                    "with_assembly": stats_us(times_asm)}
     return res

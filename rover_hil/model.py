@@ -33,6 +33,7 @@ taken at ``controller.steering_rad``; A, S and B̄ use the steering angles passe
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -227,10 +228,10 @@ class RoverModel:
                       out: np.ndarray | None = None) -> np.ndarray:
         """pinocchio configuration (10,) = [x, y, cos θ, sin θ, q_arm] from (x, y, θ) and q_arm."""
         q = np.empty(N_BAR + 1) if out is None else out
-        q[0] = base_xytheta[0]
-        q[1] = base_xytheta[1]
-        q[2] = np.cos(base_xytheta[2])
-        q[3] = np.sin(base_xytheta[2])
+        th = float(base_xytheta[2])
+        q[:2] = base_xytheta[:2]
+        q[2] = math.cos(th)
+        q[3] = math.sin(th)
         q[4:] = q_arm
         return q
 
@@ -382,7 +383,7 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
     zd = t.zdot
     zd[:N_BASE] = twist_base_b
     zd[N_BASE:] = dq_arm
-    t.v[:] = t.S.T @ zd
+    np.matmul(t.S.T, zd, out=t.v)
     np.matmul(t.S, t.v, out=zd)  # ż = S v, the feasible part of the measured velocity
     pin.computeJointJacobians(pm, d, q)  # forward kinematics + joint Jacobians
     pin.crba(pm, d, q)

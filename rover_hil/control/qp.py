@@ -90,20 +90,6 @@ class DaqpSolver:
         self._shape: tuple[int, int] | None = None
         self._settings = {"primal_tol": primal_tol, "iter_limit": iter_limit}
         self._soft_rows = soft_rows
-        self._bu = np.zeros(0)
-        self._bl = np.zeros(0)
-
-    def _setup(self, P, q, A, bl, bu, n, m):  # noqa: ANN001, ANN202 - internal
-        self._model = daqp.Model()
-        self._model.settings = self._settings
-        sense = np.zeros(n + m, dtype=np.int32)
-        if self._soft_rows and m:
-            sense[n:] = 8
-        self._bu = np.empty(n + m)
-        self._bl = np.empty(n + m)
-        self._A = np.zeros((m, n)) if A is None else A
-        self._shape = (n, m)
-        return sense
 
     def solve(self, P: np.ndarray, q: np.ndarray, lb: np.ndarray, ub: np.ndarray,
               A: np.ndarray | None = None, bl: np.ndarray | None = None,
@@ -113,35 +99,34 @@ class DaqpSolver:
         t0 = time.perf_counter_ns()
         if not _finite(P, q, lb, ub, A, bl, bu):
             return QpResult(np.full(n, np.nan), SolverStatus.NON_FINITE, 0, 0.0)
-        fresh = self._shape != (n, m) or self._model is None
-        sense = self._setup(P, q, A, bl, bu, n, m) if fresh else None
-        self._bu[:n] = ub
-        self._bl[:n] = lb
-        if m:
-            self._bu[n:] = bu
-            self._bl[n:] = bl
-        Am = np.zeros((0, n)) if A is None else A
-        mdl = self._model
-        if fresh:
-            flag = mdl.setup(P, q, Am, self._bu, self._bl, sense)
-            flag = flag[0] if isinstance(flag, tuple) else flag
-            if flag < 0:
-                self._model = None
-                return QpResult(np.full(n, np.nan), SolverStatus.FAILED, 0,
-                                (time.perf_counter_ns() - t0) * 1e-3)
+        if m:  # daqp's layout: the first n bounds are simple bounds, then the rows of A
+            bu_all = np.concatenate([ub, bu])
+            bl_all = np.concatenate([lb, bl])
         else:
-            flag = mdl.update(H=P, f=q, A=Am if m else None, bupper=self._bu, blower=self._bl)
-            if isinstance(flag, tuple):
-                flag = flag[0]
-            if flag < 0:  # e.g. H lost definiteness: start over next time
-                self._model = None
-                return QpResult(np.full(n, np.nan), SolverStatus.FAILED, 0,
-                                (time.perf_counter_ns() - t0) * 1e-3)
+            bu_all, bl_all = ub, lb
+        mdl = self._model
+        if mdl is None or self._shape != (n, m):
+            mdl = daqp.Model()
+            mdl.settings = self._settings
+            sense = np.zeros(n + m, dtype=np.int32)
+            if self._soft_rows and m:
+                sense[n:] = 8  # soft rows
+            flag = mdl.setup(P, q, np.zeros((0, n)) if A is None else A, bu_all, bl_all, sense)
+            self._model = mdl
+            self._shape = (n, m)
+        else:
+            flag = mdl.update(H=P, f=q, A=A, bupper=bu_all, blower=bl_all)
+        if isinstance(flag, tuple):
+            flag = flag[0]
+        if flag < 0:  # e.g. H not positive definite: start over next time
+            self._model = None
+            return QpResult(np.full(n, np.nan), SolverStatus.FAILED, 0,
+                            (time.perf_counter_ns() - t0) * 1e-3)
         x, _fval, exitflag, info = mdl.solve()
         us = (time.perf_counter_ns() - t0) * 1e-3
         it = int(info.get("iterations", 0))
         if exitflag in (1, 2):  # 1 optimal, 2 soft-optimal
-            if not np.isfinite(x).all():
+            if not math.isfinite(float(x.sum())):
                 self._model = None
                 return QpResult(x, SolverStatus.NON_FINITE, it, us)
             return QpResult(x, SolverStatus.SOLVED, it, us)

@@ -47,12 +47,21 @@ class TcpSetpoint:
         q = q / nq
         q.setflags(write=False)
         object.__setattr__(self, "quat_wxyz", q)
+        R = self._rotation(q)
+        R.setflags(write=False)
+        object.__setattr__(self, "R_WD", R)
         object.__setattr__(self, "vel_W", _vec(self.vel_W, 6, "vel_W"))
         object.__setattr__(self, "acc_W", _vec(self.acc_W, 6, "acc_W"))
 
+    R_WD: np.ndarray = field(init=False, repr=False, compare=False)
+
     def rotation(self) -> np.ndarray:
-        """R_WD (3, 3) from the quaternion."""
-        w, x, y, z = self.quat_wxyz
+        """R_WD (3, 3), the desired TCP orientation (computed once at construction)."""
+        return self.R_WD
+
+    @staticmethod
+    def _rotation(quat_wxyz: np.ndarray) -> np.ndarray:
+        w, x, y, z = quat_wxyz
         return np.array([
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
             [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],

@@ -106,8 +106,6 @@ class WholeBodyController:
         self._F_imp = np.zeros(6)
         self._lb = np.zeros(N_U)
         self._ub = np.zeros(N_U)
-        self._R_desT = np.eye(3)
-        self._last_sp: TcpSetpoint | None = None
         self._tau = np.zeros(N_U)
         self._ff_data = model.pin_model.createData() if self.feedforward else None
         self.last_D = self.damping.D
@@ -150,12 +148,9 @@ class WholeBodyController:
         if not spd_inverse(b.Linv, b.Lam, self._eye6) or not math.isfinite(float(b.Lam.sum())):
             return False
         D = self.damping(b.Lam)  # 2ζ (Λ # K), double diagonalisation
-        if setpoint is not self._last_sp:
-            self._R_desT[:] = setpoint.rotation().T
-            self._last_sp = setpoint
         e = self._e
         np.subtract(terms.tcp_pos_W, setpoint.pos_W, out=e[:3])
-        e[3:6] = pin.log3(terms.R_WT @ self._R_desT)
+        e[3:6] = pin.log3(terms.R_WT @ setpoint.R_WD.T)
         np.subtract(terms.tcp_twist_W, setpoint.vel_W, out=e[6:])
         F = self._F_imp
         np.matmul(D, e[6:], out=F)
