@@ -476,17 +476,17 @@ class DriveBus:
         commands are applied only when ``armed`` and "operation enabled" was seen on two
         consecutive SYNCs (else torque 0 / hold position). Never raises for bus trouble.
 
-        Equivalent to :meth:`send_cycle` followed by :meth:`collect`; with several buses,
-        call ``send_cycle`` on all of them first, then ``collect`` (see :func:`exchange_all`)."""
-        self.send_cycle(commands, armed=armed)
-        return self.collect(deadline_ns=deadline_ns)
+        Equivalent to :meth:`begin_exchange` followed by :meth:`finish_exchange`; with several buses,
+        call ``begin_exchange`` on all of them first, then ``finish_exchange`` (see :func:`exchange_all`)."""
+        self.begin_exchange(commands, armed=armed)
+        return self.finish_exchange(deadline_ns=deadline_ns)
 
-    def send_cycle(self, commands: Mapping[int, NodeCommand], *, armed: bool = True) -> None:
+    def begin_exchange(self, commands: Mapping[int, NodeCommand], *, armed: bool = True) -> None:
         """First half of :meth:`exchange`: drain late frames, send RPDOs, SYNC, heartbeat."""
         if self._closed:
             raise SpecError(f"bus {self.name}: exchange() after close()")
         if self._cycle_open:
-            raise SpecError(f"bus {self.name}: send_cycle() twice without collect()")
+            raise SpecError(f"bus {self.name}: begin_exchange() twice without finish_exchange()")
         self._cycle_open = True
         frames: list[RawFrame] = []
         events: list[BusEvent] = self._pending_events
@@ -512,10 +512,10 @@ class DriveBus:
                    codec.encode_heartbeat(codec.HB_OPERATIONAL), frames)
         self._open = (frames, events, fresh, got2, dropped)
 
-    def collect(self, *, deadline_ns: int | None = None) -> BusSnapshot:
+    def finish_exchange(self, *, deadline_ns: int | None = None) -> BusSnapshot:
         """Second half of :meth:`exchange`: receive until complete or the deadline."""
         if not self._cycle_open:
-            raise SpecError(f"bus {self.name}: collect() without send_cycle()")
+            raise SpecError(f"bus {self.name}: finish_exchange() without begin_exchange()")
         self._cycle_open = False
         frames, events, fresh, got2, dropped = self._open
         deadline = deadline_ns if deadline_ns is not None else (
@@ -586,8 +586,8 @@ class DriveBus:
 
 def exchange_all(items: Sequence[tuple[DriveBus, Mapping[int, NodeCommand]]], *,
                  deadline_ns: int | None = None, armed: bool = True) -> list[BusSnapshot]:
-    """Exchange on several buses with overlapping wire time: ``send_cycle`` on every bus,
-    then ``collect`` on each (frames of later buses queue up meanwhile). Snapshots in order."""
+    """Exchange on several buses with overlapping wire time: ``begin_exchange`` on every bus,
+    then ``finish_exchange`` on each (frames of later buses queue up meanwhile). Snapshots in order."""
     for bus, commands in items:
-        bus.send_cycle(commands, armed=armed)
-    return [bus.collect(deadline_ns=deadline_ns) for bus, _ in items]
+        bus.begin_exchange(commands, armed=armed)
+    return [bus.finish_exchange(deadline_ns=deadline_ns) for bus, _ in items]
