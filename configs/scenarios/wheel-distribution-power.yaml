@@ -2,7 +2,7 @@ name: wheel-distribution-power
 description: >-
   Paper Fig. 3 (power-optimal Q_u): platform-only impedance (1500 N/m, 300 Ns/m, |f| <= 100 N)
   along x, rear wheels on friction 0.3. Gentle trapezoid 0-5 s (no slip, force- and power-optimal
-  give the same split), steep trapezoid 5-10 s (rear wheels slip at 8 s; power-optimal moves
+  give the same split), steep trapezoid 5-10 s (0.2 m in 0.15 s: rear wheels slip at 6 s and 8 s; power-optimal moves
   force to the front wheels). A 5 s run shows the gentle part only.
 duration_s: 10.0
 config_overrides:
@@ -25,8 +25,8 @@ terrain:
 setpoint:
   kind: platform
   # absolute base pose x, y, theta (W). Gentle trapezoid 0-5 s (0.3 m in 1.5 s: no slip),
-  # steep trapezoid 5-10 s (0.3 m in 0.15 s, DESIGN.md section 8): the rear wheels slip on the
-  # fast backward edge at 8 s.
+  # steep trapezoid 5-10 s (0.2 m in 0.15 s): the rear wheels slip on the steep edges while the
+  # front ones keep headroom (0.3 m in 0.15 s saturates every wheel and hides the effect).
   waypoints:
     - {t_s: 0.0, xytheta: [0.0, 0.0, 0.0]}
     - {t_s: 0.5, xytheta: [0.0, 0.0, 0.0]}
@@ -34,6 +34,6 @@ setpoint:
     - {t_s: 3.0, xytheta: [0.3, 0.0, 0.0]}
     - {t_s: 4.5, xytheta: [0.0, 0.0, 0.0]}
     - {t_s: 6.0, xytheta: [0.0, 0.0, 0.0]}
-    - {t_s: 6.15, xytheta: [0.3, 0.0, 0.0]}
-    - {t_s: 8.0, xytheta: [0.3, 0.0, 0.0]}
+    - {t_s: 6.15, xytheta: [0.2, 0.0, 0.0]}
+    - {t_s: 8.0, xytheta: [0.2, 0.0, 0.0]}
     - {t_s: 8.15, xytheta: [0.0, 0.0, 0.0]}
