@@ -15,6 +15,7 @@ No printing: the CLI formats the returned dict (DESIGN.md §5 JSON shape).
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -219,6 +220,15 @@ def _baselines(qps: list[tuple[np.ndarray, ...]], ours: np.ndarray,
         res["qpsolvers"] = {"error": f"qpsolvers not installed: {err}"}
         return res
     available = set(qpsolvers.available_solvers)
+    with warnings.catch_warnings():  # qpsolvers warns per call that OSQP wants sparse matrices
+        warnings.simplefilter("ignore")
+        _qpsolvers_runs(qpsolvers, available, qps, ours, raw, q_r, res)
+    return res
+
+
+def _qpsolvers_runs(qpsolvers: Any, available: set[str], qps: list[tuple[np.ndarray, ...]],
+                    ours: np.ndarray, raw: list[tuple[np.ndarray, ...]], q_r: np.ndarray,
+                    res: dict[str, dict[str, Any]]) -> None:
     for backend in QPSOLVERS_BACKENDS:
         key = f"qpsolvers_{backend}"
         if backend not in available:
@@ -239,4 +249,3 @@ def _baselines(qps: list[tuple[np.ndarray, ...]], ours: np.ndarray,
             dev = max(dev, float(np.abs(x - x_ref).max()))
         res[key] = {**stats_us(times), "max_dev": dev, "failures": fails,
                     "with_assembly": stats_us(times_asm)}
-    return res

@@ -254,3 +254,40 @@ def test_random_states_never_nan_or_out_of_bounds(q, dq, dx, rot, lim, rim, phi,
     assert np.isfinite(r.u).all()
     assert np.all(r.u >= r.u_min) and np.all(r.u <= r.u_max)
     assert np.isfinite([r.J_u, r.J_R, r.J_N]).all()
+
+
+def test_joint_range_constraint_keeps_the_predicted_pose_in_range():
+    lo, hi = MODEL.arm_joint_limits_rad[2]
+    q = Q0.copy()
+    q[2] = hi - 0.01  # elbow almost at its upper limit ...
+    dq = np.zeros(6)
+    dq[2] = 0.05  # ... and moving towards it
+    t = terms_at(q_arm=q, dq_arm=dq)
+    p, quat = forward_tcp(MODEL, Z3, q)
+    sp = TcpSetpoint(p + np.array([-0.08, 0.0, -0.08]), quat)  # pulls the elbow further
+
+    def predicted(r, h):
+        acc = t.M_inv @ (t.B @ (r.u - t.g_u) - t.Cv)
+        return q[2] + h * dq[2] + 0.5 * h * h * acc[1 + 2]
+
+    cfg = CFG.with_overrides({"controller.allocation.joint_range": True})
+    h = cfg.controller.allocation.joint_range_horizon_s
+    free = step(ctrl(), t, sp, q_arm=q, dq_arm=dq)
+    assert predicted(free, h) > hi  # without the constraint the elbow would leave its range
+    r = step(ctrl(cfg), t, sp, q_arm=q, dq_arm=dq)
+    assert r.status is QpStatus.OK
+    assert predicted(r, h) <= hi + 1e-6
+
+
+def test_bench_smoke():
+    from rover_hil.bench import run_bench
+
+    r = run_bench(CFG, cycles=40, seed=1)
+    assert r["cycles"] == 40 and r["rate_hz"] == CFG.rate_hz
+    for stage in ("model", "impedance", "allocation", "compute"):
+        assert set(r["stages"][stage]) == {"median_us", "p99_us", "max_us"}
+    assert r["status_counts"] == {"ok": 40}
+    b = r["baselines"]
+    assert b["ours_daqp"]["max_dev"] < 1e-9  # the seam reproduces the controller's solution
+    for name in ("qpsolvers_quadprog", "qpsolvers_daqp"):
+        assert b[name]["max_dev"] < 1e-6 and b[name]["failures"] == 0

@@ -93,7 +93,11 @@ class WholeBodyController:
         self.q_r = np.asarray(alloc.q_r, dtype=float)
         self.w_r = np.sqrt(self.q_r)
         self._apply_limits(*limits_vectors(ctrl.limits))
-        self.chain = SolverChain(alloc.solver, alloc.fallback)
+        self._joint_range = alloc.joint_range
+        self._h = alloc.joint_range_horizon_s
+        self.chain = SolverChain(alloc.solver, alloc.fallback,
+                                 daqp={"soft_rows": True} if alloc.joint_range else {})
+        self._q_lim = model.arm_joint_limits_rad
         self.damping = DampingDesign(self.k, self.zeta)
         self._buf: dict[int, _Buffers] = {}
         self._eye6 = np.eye(6)
@@ -225,10 +229,32 @@ class WholeBodyController:
             np.matmul(H.T, H, out=b.P)
             b.P_diag += qu
             np.matmul(b.y, H, out=b.p)  # p = -Hᵀ[...]
-            x, status, iters, solve_us, solver = self.chain.solve(b.P, b.p, self._lb, self._ub)
+            if self._joint_range:
+                A, bl, bu = self._joint_range_rows(terms, q_arm, dq_arm)
+                x, status, iters, solve_us, solver = self.chain.solve(
+                    b.P, b.p, self._lb, self._ub, A, bl, bu)
+            else:
+                x, status, iters, solve_us, solver = self.chain.solve(b.P, b.p, self._lb,
+                                                                      self._ub)
             if x is None:
                 return self._safe(terms, b, t0, t1, solver, iters, solve_us)
         return self._result(terms, b, x, qu, status, iters, solve_us, solver, t0, t1)
+
+    def _joint_range_rows(self, terms: ModelTerms, q_arm: np.ndarray,
+                          dq_arm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Optional joint-range constraint: the arm pose predicted ``h`` ahead stays in range.
+
+        With gravity compensated (B g_u = g), M v̇ = B u - C v, so
+        q(t+h) ≈ q + h q̇ + ½h² [M⁻¹(B u - C v)]_arm, linear in the task part u (6 rows).
+        Rows are soft in daqp (relaxed rather than infeasible).
+        """
+        nb = terms.n - N_ARM
+        h2 = 0.5 * self._h * self._h
+        A = h2 * (terms.M_inv @ terms.B)[nb:]
+        pred = q_arm + self._h * dq_arm - h2 * (terms.M_inv @ terms.Cv)[nb:]
+        bl = self._q_lim[:, 0] - pred
+        bu = self._q_lim[:, 1] - pred
+        return A, np.minimum(bl, bu), bu
 
     def _solve_literal(self, terms: ModelTerms, b: _Buffers, qu: np.ndarray) -> np.ndarray | None:
         try:
