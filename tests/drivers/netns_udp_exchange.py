@@ -33,6 +33,10 @@ def main() -> int:
     p.add_argument("--rate", type=float, default=1000.0)
     p.add_argument("--buses", default="wheels,arm")
     p.add_argument("--receive-timeout", type=float, default=0.010)
+    p.add_argument("--hang-at", type=int, default=-1,
+                   help="before this cycle the master stops for --hang-s (no SYNC, no heartbeat),"
+                        " then resets the resulting faults and re-enables")
+    p.add_argument("--hang-s", type=float, default=0.15)
     p.add_argument("--watchdog", choices=("off", "quick_stop", "brake"), default="quick_stop",
                    help="drive-side reaction to a lost master heartbeat")
     args = p.parse_args()
@@ -73,7 +77,26 @@ def main() -> int:
         io_us = []
         period = 1.0 / args.rate
         t_next = time.monotonic()
+        recovery: dict = {}
         for k in range(args.cycles):
+            if k == args.hang_at:
+                time.sleep(args.hang_s)
+                snaps = exchange_all([(masters[n], {}) for n in names])
+                time.sleep(0.02)
+                snaps2 = exchange_all([(masters[n], {}) for n in names])
+                for n, s1, s2 in zip(names, snaps, snaps2, strict=True):
+                    recovery[n] = {
+                        "emcy": sorted({(e.node_id, e.emcy.error_code) for e in s1.events + s2.events
+                                        if e.kind == "emcy"}),
+                        "fault_nodes": sorted(i for i, fb in s2.nodes.items()
+                                              if fb.state.value == "fault")}
+                for n in names:
+                    masters[n].fault_reset()
+                exchange_all([(masters[n], {}) for n in names])
+                for n in names:
+                    masters[n].enable()
+                    last[n] = masters[n].cycle - 1  # the recovery exchanges are not counted
+                t_next = time.monotonic()
             cmd = {5: NodeCommand(position_rad=0.001 * (k % 100))}
             t_a = time.perf_counter_ns()
             snaps = exchange_all([(masters[n], cmd) for n in names])
@@ -111,6 +134,10 @@ def main() -> int:
             stats[n]["send_failed"] = bs.send_failed
         io_sorted = sorted(io_us)
         result["buses"] = stats
+        result["recovery"] = recovery
+        final = exchange_all([(masters[n], {}) for n in names])
+        result["final_all_enabled"] = all(fb.state.value == "operation_enabled"
+                                          for s in final for fb in s.nodes.values())
         result["io_us"] = {"median": statistics.median(io_us),
                            "p99": io_sorted[int(0.99 * (len(io_sorted) - 1))],
                            "max": io_sorted[-1]}

@@ -17,12 +17,13 @@ from drivers.spec import BusSpec
 SCRIPT = str(Path(__file__).with_name("netns_udp_exchange.py"))
 
 
-def _run_exchange(cycles: int, rate: float, timeout_s: float) -> dict:
+def _run_exchange(cycles: int, rate: float, timeout_s: float, *extra: str) -> dict:
     # These tests are about the transport. On a shared 2-core CI machine the master process
     # can be descheduled for > 50 ms, which rightly trips the drives' heartbeat watchdog; that
     # reaction is tested in test_drv_master.py / test_drv_drive.py, so it is off here.
+    args = ["--watchdog", "off", *extra] if "--watchdog" not in extra else list(extra)
     r = run_in_netns([sys.executable, SCRIPT, "--cycles", str(cycles), "--rate", str(rate),
-                      "--watchdog", "off"], timeout_s=timeout_s)
+                      *args], timeout_s=timeout_s)
     assert r.returncode == 0, r.stdout + r.stderr
     return json.loads(r.stdout.strip().splitlines()[-1])
 
@@ -45,6 +46,19 @@ def _check(result: dict, cycles: int) -> None:
 def test_udp_two_buses_two_processes():
     res = _run_exchange(1000, 250.0, timeout_s=120)
     _check(res, 1000)
+
+
+@requires_netns
+def test_udp_master_hang_faults_drives_then_fault_reset():
+    """Across processes: the master stalls 150 ms -> every drive's watchdog trips (EMCY 0x8130,
+    FAULT) -> the master sees the EMCYs, resets the faults, re-enables, and cycling goes on."""
+    res = _run_exchange(300, 250.0, 120, "--watchdog", "quick_stop", "--hang-at", "100")
+    for name, n_nodes in (("wheels", 8), ("arm", 6)):
+        rec = res["recovery"][name]
+        assert [list(x) for x in rec["emcy"]] == [[i, 0x8130] for i in range(1, n_nodes + 1)]
+        assert rec["fault_nodes"] == list(range(1, n_nodes + 1))
+        assert res["buses"][name]["misordered"] == 0 and res["buses"][name]["gaps"] == 0
+    assert res["final_all_enabled"]
 
 
 @pytest.mark.long
