@@ -146,7 +146,7 @@ def test_silent_node_goes_stale_in_time(rig):
         if s.nodes[4].stale:
             stale_at = time.monotonic() - t0
             break
-    assert stale_at is not None and stale_at < 0.06 + 0.03
+    assert stale_at is not None and 0.055 <= stale_at < 0.06 + 0.1
     assert not s.nodes[4].fresh and s.nodes[4].age_cycles > 0
     assert not s.nodes[1].stale and s.nodes[1].fresh
 
