@@ -35,9 +35,11 @@ import logging
 import math
 import random
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -277,6 +279,8 @@ class Emulator:
                             params=sim_params_from_config(cfg))
         self.cycle = 0
         self._booted = False
+        self._pool = (ThreadPoolExecutor(max_workers=len(self.servers), thread_name_prefix="emulator-tx")
+                      if len(self.servers) > 1 else None)
         self._closed = False
 
     # --- one cycle ------------------------------------------------------------------------
@@ -337,9 +341,17 @@ class Emulator:
         k = self.cycle
         self.cycle += 1
         fb = self._feedback()
-        for name, srv in self.servers.items():
-            if buses is None or name in buses:
-                srv.answer_sync(fb[name], self.clock_ns())
+        targets = [n for n in self.servers if buses is None or n in buses]
+        if self._pool is not None and len(targets) > 1:
+            # one sender per bus: a udp_multicast send costs ~30-70 us in the kernel (GIL free),
+            # so the buses' TPDOs go out in parallel; each bus keeps its own frame order
+            futs = [self._pool.submit(self.servers[n].answer_sync, fb[n], self.clock_ns())
+                    for n in targets]
+            for f in futs:
+                f.result()
+        else:
+            for n in targets:
+                self.servers[n].answer_sync(fb[n], self.clock_ns())
         if self.truth_sink is not None:
             # truth of cycle k = the state the TPDOs answering SYNC k carry (0-based SYNC count)
             truth = self.sim.truth()
@@ -446,6 +458,8 @@ class Emulator:
         if self._closed:
             return
         self._closed = True
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         self.sim.close()
         if self._own_buses:
             for b in self.buses.values():
@@ -472,6 +486,9 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
     cfg = load_config(config_path)
     sc = load_scenario(scenario_name)
     stop = threading.Event()
+    # the bus threads wake for every frame (udp_multicast echoes our own frames too): a short
+    # GIL switch interval keeps them from holding up the physics thread for 5 ms at a time
+    sys.setswitchinterval(2e-4)
 
     def _on_signal(signum: int, _frame: Any) -> None:
         stop.set()
