@@ -346,7 +346,7 @@ def _set_steering(model: RoverModel, t: ModelTerms, steering_rad: np.ndarray) ->
     t.S[:N_BASE, : s_base.shape[1]] = s_base
     t.S[N_BASE:, s_base.shape[1]:] = np.eye(N_ARM)
     t.B_bar[:] = input_matrix_bar(model.wheel_positions_m, steering_rad)
-    np.matmul(t.S.T, t.B_bar, out=t.B)
+    np.dot(t.S.T, t.B_bar, out=t.B)
     t.steering_rad[:] = steering_rad
 
 
@@ -383,8 +383,8 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
     zd = t.zdot
     zd[:N_BASE] = twist_base_b
     zd[N_BASE:] = dq_arm
-    np.matmul(t.S.T, zd, out=t.v)
-    np.matmul(t.S, t.v, out=zd)  # ż = S v, the feasible part of the measured velocity
+    np.dot(t.S.T, zd, out=t.v)
+    np.dot(t.S, t.v, out=zd)  # ż = S v, the feasible part of the measured velocity
     pin.computeJointJacobians(pm, d, q)  # forward kinematics + joint Jacobians
     pin.crba(pm, d, q)
     pin.nonLinearEffects(pm, d, q, zd)
@@ -396,8 +396,8 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
     if not model._crba_symmetric:
         mb[model._tril] = mb.T[model._tril]
     tmp = state._tmp_9n[t.n]
-    np.matmul(t.S.T, mb, out=tmp)
-    np.matmul(tmp, t.S, out=t.M)
+    np.dot(t.S.T, mb, out=tmp)
+    np.dot(tmp, t.S, out=t.M)
     # M⁻¹ by LAPACK Cholesky (M is SPD): one potrf + one potrs against I. Not SPD (only with
     # non-finite input) -> M_inv is NaN, which the controller turns into its safe command.
     c, info = lapack.dpotrf(t.M, lower=0, clean=0)
@@ -408,11 +408,11 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
     else:
         t.M_inv.fill(np.nan)
     g_bar = d.g
-    np.matmul(t.S.T, g_bar, out=t.g)
-    np.matmul(t.S.T, d.nle, out=t.Cv)
+    np.dot(t.S.T, g_bar, out=t.g)
+    np.dot(t.S.T, d.nle, out=t.Cv)
     t.Cv -= t.g
-    np.matmul(t.J_bar, t.S, out=t.J)
-    np.matmul(t.J, t.v, out=t.tcp_twist_W)
+    np.dot(t.J_bar, t.S, out=t.J)
+    np.dot(t.J, t.v, out=t.tcp_twist_W)
     t.tcp_pos_W[:] = X.translation
     t.R_WT[:] = X.rotation
     t.g_u[N_WHEELS:] = d.g[N_BASE:]

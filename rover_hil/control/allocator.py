@@ -57,21 +57,24 @@ class SolverChain:
             else make_solver(fallback, **solver_kwargs.get(fallback, {})))  # type: ignore[arg-type]
 
     @staticmethod
-    def _good(res_x: np.ndarray, status: SolverStatus, lb: np.ndarray, ub: np.ndarray) -> bool:
-        """Solved, finite and within the bounds up to _BOUND_TOL (absolute, N / Nm)."""
+    def _checked(x: np.ndarray, status: SolverStatus, lb: np.ndarray,
+                 ub: np.ndarray) -> np.ndarray | None:
+        """x clipped to [lb, ub] if solved, finite and within _BOUND_TOL (N / Nm) of the box."""
         if status is not SolverStatus.SOLVED:
-            return False
-        viol = max(float((lb - res_x).max()), float((res_x - ub).max()))
-        return viol <= _BOUND_TOL  # NaN compares False
+            return None
+        xc = np.minimum(x, ub)
+        np.maximum(xc, lb, out=xc)
+        d = xc - x
+        viol2 = float(np.dot(d, d))
+        return xc if viol2 <= _BOUND_TOL * _BOUND_TOL else None  # NaN compares False
 
     def solve(self, P: np.ndarray, q: np.ndarray, lb: np.ndarray, ub: np.ndarray,
               A: np.ndarray | None = None, bl: np.ndarray | None = None,
               bu: np.ndarray | None = None) -> tuple[np.ndarray | None, QpStatus, int, float, str]:
         """(x clipped to [lb, ub] or None, status, iterations, solve_us, solver name / detail)."""
         r = self.primary.solve(P, q, lb, ub, A, bl, bu)
-        if self._good(r.x, r.status, lb, ub):
-            x = np.minimum(r.x, ub)
-            np.maximum(x, lb, out=x)
+        x = self._checked(r.x, r.status, lb, ub)
+        if x is not None:
             return x, QpStatus.OK, r.iterations, r.solve_us, self.primary.name
         detail = f"{self.primary.name}: {r.status.value}"
         us, it = r.solve_us, r.iterations
@@ -79,9 +82,9 @@ class SolverChain:
             r2 = self.fallback.solve(P, q, lb, ub, A, bl, bu)
             us += r2.solve_us
             it += r2.iterations
-            if self._good(r2.x, r2.status, lb, ub):
-                return (np.clip(r2.x, lb, ub), QpStatus.OK_FALLBACK, it, us,
-                        f"{self.fallback.name} ({detail})")
+            x = self._checked(r2.x, r2.status, lb, ub)
+            if x is not None:
+                return x, QpStatus.OK_FALLBACK, it, us, f"{self.fallback.name} ({detail})"
             detail += f"; {self.fallback.name}: {r2.status.value}"
         return None, QpStatus.FAILED_SAFE_COMMAND, it, us, detail
 

@@ -52,8 +52,8 @@ class SpdSqrt:
     Keeps a reference eigendecomposition Λ_0 = V diag(μ) Vᵀ. For a new Λ it takes one exact
     Newton step of X² = Λ from X_0 = V diag(√μ) Vᵀ: in the basis V the Sylvester equation
     X_0 E + E X_0 = Λ - X_0² is diagonal, E_ij = R_ij / (√μ_i + √μ_j) with R = VᵀΛV - diag(μ).
-    The residual after the step is exactly X² - Λ = (V E Vᵀ)², so keeping max|E| ≤ rel_tol·√μ_max
-    bounds it by about rel_tol²·‖Λ‖ (1e-4 relative for the default 1e-2); when the drift from the
+    The residual after the step is exactly X² - Λ = (V E Vᵀ)², so keeping ‖E‖_F ≤ rel_tol·√μ_max
+    bounds ‖X² - Λ‖₂ by rel_tol²·λ_max (1e-4 relative for the default 1e-2); when the drift from the
     reference exceeds that, the reference is refreshed (one eigh, counted in ``refreshes``).
     """
 
@@ -69,6 +69,8 @@ class SpdSqrt:
         self._have_ref = False
         self._tmp = np.empty((dim, dim))
         self._R = np.empty((dim, dim))
+        self._R_flat = self._R.reshape(-1)
+        self._e2_max = 0.0
         self.X = np.eye(dim)
 
     def _refresh(self, A: np.ndarray) -> None:
@@ -79,6 +81,7 @@ class SpdSqrt:
         self._s[:] = np.sqrt(w)
         self._den[:] = self._s[:, None] + self._s[None, :]
         self._s_max = float(self._s.max())
+        self._e2_max = (self.rel_tol * self._s_max) ** 2
         self._have_ref = True
         self.refreshes += 1
 
@@ -90,19 +93,19 @@ class SpdSqrt:
         return self.X
 
     def _newton_step(self, A: np.ndarray) -> bool:
-        """X = V (diag(√μ) + E) Vᵀ; False (X untouched) if ‖E‖_max > rel_tol · √μ_max."""
+        """X = V (diag(√μ) + E) Vᵀ; False (X untouched) if ‖E‖_F > rel_tol · √μ_max."""
         V = self._V
         R = self._R
-        np.matmul(V.T, A, out=self._tmp)
-        np.matmul(self._tmp, V, out=R)
+        np.dot(V.T, A, out=self._tmp)
+        np.dot(self._tmp, V, out=R)
         R.flat[:: self.dim + 1] -= self._mu
         R /= self._den  # R is now the Newton correction E (in the basis V)
-        e = max(float(R.max()), -float(R.min()))
-        if not e <= self.rel_tol * self._s_max:  # also catches NaN
+        e2 = float(np.dot(self._R_flat, self._R_flat))  # ‖E‖_F² ≥ max|E_ij|²
+        if not e2 <= self._e2_max:  # also catches NaN
             return False
         R.flat[:: self.dim + 1] += self._s
-        np.matmul(V, R, out=self._tmp)
-        np.matmul(self._tmp, V.T, out=self.X)
+        np.dot(V, R, out=self._tmp)
+        np.dot(self._tmp, V.T, out=self.X)
         return True
 
 

@@ -97,8 +97,8 @@ class DaqpSolver:
         n = q.shape[0]
         m = 0 if A is None else A.shape[0]
         t0 = time.perf_counter_ns()
-        if not _finite(P, q, lb, ub, A, bl, bu):
-            return QpResult(np.full(n, np.nan), SolverStatus.NON_FINITE, 0, 0.0)
+        # no input scan: daqp returns a NaN x for NaN data (checked below) and the caller's
+        # bounds check rejects NaN bounds, which is cheaper than scanning every input
         if m:  # daqp's layout: the first n bounds are simple bounds, then the rows of A
             bu_all = np.concatenate([ub, bu])
             bl_all = np.concatenate([lb, bl])
@@ -126,7 +126,7 @@ class DaqpSolver:
         us = (time.perf_counter_ns() - t0) * 1e-3
         it = int(info.get("iterations", 0))
         if exitflag in (1, 2):  # 1 optimal, 2 soft-optimal
-            if not math.isfinite(float(x.sum())):
+            if not math.isfinite(float(np.dot(x, x))):
                 self._model = None
                 return QpResult(x, SolverStatus.NON_FINITE, it, us)
             return QpResult(x, SolverStatus.SOLVED, it, us)

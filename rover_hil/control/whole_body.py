@@ -36,6 +36,7 @@ class _Buffers:
         self.JMinv = np.zeros((6, n))
         self.Linv = np.zeros((6, 6))
         self.Lam = np.zeros((6, 6))
+        self.Lam_flat = self.Lam.reshape(-1)
         self.T = np.zeros((6, n))  # (J^{W+})ᵀ
         self.N = np.zeros((n, n))
         self.JtT = np.zeros((n, n))
@@ -147,9 +148,10 @@ class WholeBodyController:
     # ---------------------------------------------------------------------------------------
     def impedance(self, terms: ModelTerms, setpoint: TcpSetpoint, b: _Buffers) -> bool:
         """F_imp (12) into ``self._F_imp``; fills Λ, J M⁻¹ in ``b``. False if J is singular."""
-        np.matmul(terms.J, terms.M_inv, out=b.JMinv)
-        np.matmul(b.JMinv, terms.J.T, out=b.Linv)
-        if not spd_inverse(b.Linv, b.Lam, self._eye6) or not math.isfinite(float(b.Lam.sum())):
+        np.dot(terms.J, terms.M_inv, out=b.JMinv)
+        np.dot(b.JMinv, terms.J.T, out=b.Linv)
+        if not spd_inverse(b.Linv, b.Lam, self._eye6) or not math.isfinite(
+                float(np.dot(b.Lam_flat, b.Lam_flat))):
             return False
         D = self.damping(b.Lam)  # 2ζ (Λ # K), double diagonalisation
         e = self._e
@@ -157,7 +159,7 @@ class WholeBodyController:
         e[3:6] = pin.log3(terms.R_WT @ setpoint.R_WD.T)
         np.subtract(terms.tcp_twist_W, setpoint.vel_W, out=e[6:])
         F = self._F_imp
-        np.matmul(D, e[6:], out=F)
+        np.dot(D, e[6:], out=F)
         F += self.k * e[:6]
         np.negative(F, out=F)
         if self.feedforward:
@@ -191,25 +193,25 @@ class WholeBodyController:
         b = self._buffers(n)
         ok_imp = self.impedance(terms, setpoint, b)
         t1 = time.perf_counter_ns()
-        if not ok_imp or not math.isfinite(float(self._F_imp.sum())):
+        if not ok_imp or not math.isfinite(float(np.dot(self._F_imp, self._F_imp))):
             return self._safe(terms, b, t0, t1, "singular task-space inertia or non-finite wrench")
         # --- projector (20)-(21) and the maps G_R, G_N --------------------------------------
         if self._dynamic:
-            np.matmul(b.Lam, b.JMinv, out=b.T)  # (J^{M+})ᵀ = Λ J M⁻¹
+            np.dot(b.Lam, b.JMinv, out=b.T)  # (J^{M+})ᵀ = Λ J M⁻¹
         else:
             b.T[:] = np.linalg.solve(terms.J @ terms.J.T, terms.J)  # (J^{I+})ᵀ = (JJᵀ)⁻¹J
-        np.matmul(terms.J.T, b.T, out=b.JtT)
+        np.dot(terms.J.T, b.T, out=b.JtT)
         np.subtract(b.eye, b.JtT, out=b.N)
         H = b.H
-        np.matmul(b.T, terms.B, out=H[:6])  # G_R
-        np.matmul(b.N, terms.B, out=H[6:])  # G_N
+        np.dot(b.T, terms.B, out=H[:6])  # G_R
+        np.dot(b.N, terms.B, out=H[6:])  # G_N
         # τ_N,des: joint impedance on the arm, base entries 0 (nullspace.joint_impedance inline)
         arm_des = b.tau_des_arm
         np.subtract(self.q_target, q_arm, out=arm_des)
         arm_des *= self._kn
         if self._dn:
             arm_des -= self._dn * dq_arm
-        np.matmul(b.N, b.tau_des, out=b.Ntau)
+        np.dot(b.N, b.tau_des, out=b.Ntau)
         qu = self._qu  # diag(Q_u), allocator.input_weights inline
         if self._power:
             np.multiply(wheel_rim_speed_m_s, wheel_rim_speed_m_s, out=self._qu_w)
@@ -226,9 +228,9 @@ class WholeBodyController:
             H *= b.w_rn_col  # rows scaled by √Q_R, √Q_N
             np.multiply(b.nw_rn[:6], self._F_imp, out=b.y[:6])  # y = -[√Q_R F_imp; √Q_N Nτ]
             np.multiply(b.nw_rn[6:], b.Ntau, out=b.y[6:])
-            np.matmul(H.T, H, out=b.P)
+            np.dot(H.T, H, out=b.P)
             b.P_diag += qu
-            np.matmul(b.y, H, out=b.p)  # p = -Hᵀ[...]
+            np.dot(b.y, H, out=b.p)  # p = -Hᵀ[...]
             if self._joint_range:
                 A, bl, bu = self._joint_range_rows(terms, q_arm, dq_arm)
                 x, status, iters, solve_us, solver = self.chain.solve(
@@ -271,19 +273,27 @@ class WholeBodyController:
         u = x + terms.g_u
         np.minimum(u, self.u_max, out=u)
         np.maximum(u, self.u_min, out=u)
-        tau = terms.B @ x  # task part of the generalised force, Bu = JᵀF + τ_N
-        F = b.T @ tau  # (23): F = (J^{W+})ᵀ B u
-        tau_R = terms.J.T @ F
+        tau = np.dot(terms.B, x)  # task part of the generalised force, Bu = JᵀF + τ_N
+        F = np.dot(b.T, tau)  # (23): F = (J^{W+})ᵀ B u
+        tau_R = np.dot(terms.J.T, F)
         tau_N = tau - tau_R  # (24)
-        dF = self._F_imp - F
-        dN = b.Ntau - tau_N
+        if self.formulation == "condensed":
+            # H is row-scaled here: H x + y = [√Q_R (F - F_imp); √Q_N (τ_N - N τ_des)]
+            r = np.dot(b.H, x)
+            r += b.y
+            J_R = 0.5 * float(np.dot(r[:6], r[:6]))
+            J_N = 0.5 * float(np.dot(r[6:], r[6:]))
+        else:
+            dF = self._F_imp - F
+            dN = b.Ntau - tau_N
+            J_R = 0.5 * float(dF @ (self.q_r * dF))
+            J_N = 0.5 * float(dN @ (b.q_n * dN))
         active = (u <= self._act_lo) | (u >= self._act_hi)
         t2 = time.perf_counter_ns()
         return ControlResult(
             u=u, u_min=self.u_min, u_max=self.u_max, F_imp=self._F_imp.copy(), F=F,
             tau_R=tau_R, tau_N=tau_N, tau_N_des=b.tau_des.copy(),
-            J_u=0.5 * float(x @ (qu * x)), J_R=0.5 * float(dF @ (self.q_r * dF)),
-            J_N=0.5 * float(dN @ (b.q_n * dN)), status=status, iterations=iters,
+            J_u=0.5 * float(np.dot(qu, x * x)), J_R=J_R, J_N=J_N, status=status, iterations=iters,
             solve_us=solve_us, active=active,
             stage_us={"impedance": (t1 - t0) * 1e-3, "allocation": (t2 - t1) * 1e-3},
             solver=solver)
