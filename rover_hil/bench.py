@@ -135,7 +135,7 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
     t_imp = np.empty(cycles)
     t_alloc = np.empty(cycles)
     qps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    raw: list[tuple[np.ndarray, ...]] = []  # G_R, G_N, F_imp, N τ_des, diag Q_u, diag Q_N
+    raw: list[tuple[np.ndarray, ...]] = []  # J, M⁻¹, Λ, B, τ_des, F_imp, diag Q_u, diag Q_N
     ours = np.empty((cycles, N_U))
     statuses: dict[str, int] = {}
     active = 0
@@ -160,8 +160,8 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
         iters[k] = r.iterations
         b = ctrl._buf[terms.n]
         qps.append((b.P.copy(), b.p.copy(), ctrl._lb.copy(), ctrl._ub.copy()))
-        raw.append((b.T @ terms.B, b.N @ terms.B, r.F_imp, b.Ntau.copy(), ctrl._qu.copy(),
-                    b.q_n.copy()))
+        raw.append((terms.J.copy(), terms.M_inv.copy(), b.Lam.copy(), terms.B.copy(),
+                    b.tau_des.copy(), r.F_imp, ctrl._qu.copy(), b.q_n.copy()))
         ours[k] = r.u - terms.g_u
     compute = t_model + t_imp + t_alloc
     out: dict[str, Any] = {
@@ -195,12 +195,17 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
     return out
 
 
-def _assemble_typical(G_R: np.ndarray, G_N: np.ndarray, F_imp: np.ndarray, Ntau: np.ndarray,
-                      qu: np.ndarray, qn: np.ndarray, qr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """P, q of the condensed QP written the plain numpy way (np.diag and @ chains)."""
+def _assemble_typical(J: np.ndarray, M_inv: np.ndarray, Lam: np.ndarray, B: np.ndarray,
+                      tau_des: np.ndarray, F_imp: np.ndarray, qu: np.ndarray, qn: np.ndarray,
+                      qr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """P, q of the condensed QP written the plain numpy way, from the same inputs as our
+    allocation stage (J, M⁻¹, Λ from the impedance stage, B, τ_N,des, F_imp, weights)."""
+    T = Lam @ J @ M_inv  # (J^{M+})ᵀ
+    N = np.eye(J.shape[1]) - J.T @ T
+    G_R, G_N = T @ B, N @ B
     Q_R, Q_N = np.diag(qr), np.diag(qn)
     P = np.diag(qu) + G_R.T @ Q_R @ G_R + G_N.T @ Q_N @ G_N
-    q = -(G_R.T @ Q_R @ F_imp + G_N.T @ Q_N @ Ntau)
+    q = -(G_R.T @ Q_R @ F_imp + G_N.T @ Q_N @ (N @ tau_des))
     return P, q
 
 
