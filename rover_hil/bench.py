@@ -113,7 +113,8 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
     """Time model / impedance / allocation over ``cycles`` cycles; compare QP backends.
 
     Returns the DESIGN.md §5 dict: ``rate_hz``, ``cycles``, ``stages`` ({model, impedance,
-    allocation, compute}: median_us, p99_us, max_us), ``baselines`` ({name: median_us, p99_us,
+    allocation, compute}: median_us, p99_us, max_us; plus ``allocation_qp``, the allocation
+    stage without the diagnostics), ``baselines`` ({name: median_us, p99_us,
     max_us, max_dev}) plus ``solver`` (the default), ``status_counts``, ``active_fraction``,
     ``iterations_median``, ``sqrt_refreshes``, ``fastest_accurate_qpsolvers`` (max_dev < 1e-6)
     and the speed-ups ``speedup_solve_vs_fastest_qpsolvers``,
@@ -134,6 +135,7 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
     t_model = np.empty(cycles)
     t_imp = np.empty(cycles)
     t_alloc = np.empty(cycles)
+    t_qp = np.empty(cycles)
     qps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     raw: list[tuple[np.ndarray, ...]] = []  # J, M⁻¹, Λ, B, τ_des, F_imp, diag Q_u, diag Q_N
     ours = np.empty((cycles, N_U))
@@ -155,6 +157,7 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
         t_model[k] = (t1 - t0) * 1e-3
         t_imp[k] = r.stage_us["impedance"]
         t_alloc[k] = r.stage_us["allocation"]
+        t_qp[k] = r.stage_us.get("qp", np.nan)
         statuses[r.status.value] = statuses.get(r.status.value, 0) + 1
         active += bool(r.active.any())
         iters[k] = r.iterations
@@ -170,7 +173,8 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
         "solver": cfg.controller.allocation.solver,
         "fallback": cfg.controller.allocation.fallback,
         "stages": {"model": stats_us(t_model), "impedance": stats_us(t_imp),
-                   "allocation": stats_us(t_alloc), "compute": stats_us(compute)},
+                   "allocation": stats_us(t_alloc), "compute": stats_us(compute),
+                   "allocation_qp": stats_us(t_qp)},
         "status_counts": statuses,
         "active_fraction": active / cycles,
         "iterations_median": float(np.median(iters)),
@@ -184,10 +188,11 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
               if k.startswith("qpsolvers_") and "error" not in v and v["max_dev"] < 1e-6}
         if ok:
             fastest = min(ok, key=lambda k: ok[k]["median_us"])
-            alloc = out["stages"]["allocation"]["median_us"]
+            alloc = out["stages"]["allocation_qp"]["median_us"]
             out["fastest_accurate_qpsolvers"] = fastest
-            # speed-up of our solve alone and of our whole allocation stage (assembly, solve and
-            # diagnostics) vs. that backend's solve alone and with a typical assembly
+            # speed-up of our solve alone and of our projector + QP assembly + solve
+            # ("allocation_qp", i.e. the allocation stage without the per-cycle diagnostics)
+            # vs. that backend's solve alone and with a typical assembly from the same inputs
             out["speedup_solve_vs_fastest_qpsolvers"] = (
                 ok[fastest]["median_us"] / out["baselines"]["ours_daqp"]["median_us"])
             out["speedup_allocation_vs_fastest_qpsolvers_with_assembly"] = (

@@ -101,7 +101,8 @@ class ControlResult:
     desired null-space torque (generalised forces in v coordinates).
     J_u, J_R, J_N: cost terms (16)-(18) at the solution (J_u of the task part, i.e. without
     gravity compensation). active (10,): bounds active (within 1e-6 relative).
-    stage_us: wall time of "impedance" and "allocation" in µs.
+    stage_us: wall time of "impedance" and "allocation" in µs ("allocation" includes the
+    diagnostics; whole-body results add "qp": projector, QP assembly and solve only).
     """
 
     u: np.ndarray

@@ -110,6 +110,7 @@ class WholeBodyController:
         self._e = np.zeros(12)  # [pose error (6); velocity error (6)]
         self._F_imp = np.zeros(6)
         self._lb = np.zeros(N_U)
+        self._t_qp = 0
         self._ub = np.zeros(N_U)
         self._tau = np.zeros(N_U)
         self._ff_data = model.pin_model.createData() if self.feedforward else None
@@ -240,6 +241,7 @@ class WholeBodyController:
                                                                       self._ub)
             if x is None:
                 return self._safe(terms, b, t0, t1, solver, iters, solve_us)
+        self._t_qp = time.perf_counter_ns()
         return self._result(terms, b, x, qu, status, iters, solve_us, solver, t0, t1)
 
     def _joint_range_rows(self, terms: ModelTerms, q_arm: np.ndarray,
@@ -295,7 +297,8 @@ class WholeBodyController:
             tau_R=tau_R, tau_N=tau_N, tau_N_des=b.tau_des.copy(),
             J_u=0.5 * float(np.dot(qu, x * x)), J_R=J_R, J_N=J_N, status=status, iterations=iters,
             solve_us=solve_us, active=active,
-            stage_us={"impedance": (t1 - t0) * 1e-3, "allocation": (t2 - t1) * 1e-3},
+            stage_us={"impedance": (t1 - t0) * 1e-3, "allocation": (t2 - t1) * 1e-3,
+                      "qp": (self._t_qp - t1) * 1e-3},
             solver=solver)
 
     def _safe(self, terms: ModelTerms, b: _Buffers, t0: int, t1: int, detail: str,
