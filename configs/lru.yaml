@@ -47,6 +47,7 @@ safety:
   stale_cycles: 3
   deadline_miss_limit: 5
   heartbeat_timeout_ms: 100
+  master_heartbeat_ms: 50
   setpoint_ttl_max_s: 1.0
   workspace_radius_m: 1.2
 loop:

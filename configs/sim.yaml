@@ -47,6 +47,8 @@ safety:
   stale_cycles: 3
   deadline_miss_limit: 5
   heartbeat_timeout_ms: 100
+  # The emulator shares 2 cores with the daemon (and CI); the rover itself (lru.yaml) uses 50 ms.
+  master_heartbeat_ms: 200
   setpoint_ttl_max_s: 1.0
   workspace_radius_m: 1.2
 loop:

@@ -173,14 +173,18 @@ class _CanopenAdapter:
             raise can.CanOperationError(f"send on bus {self._bus.name} failed")
 
 
-def pdo_configuration(a: ActuatorSpec) -> list[tuple[int, int, int, bool]]:
-    """SDO writes of the start-up, in order: (index, subindex, value, read back?)."""
+def pdo_configuration(a: ActuatorSpec, *, master_heartbeat_consumer_ms: int = HEARTBEAT_CONSUMER_MS
+                      ) -> list[tuple[int, int, int, bool]]:
+    """SDO writes of the start-up, in order: (index, subindex, value, read back?).
+
+    ``master_heartbeat_consumer_ms`` is the drive's 0x1016:1 time for the master's heartbeat
+    (the watchdog that quick-stops the drive when the loop hangs), 1..65535 ms."""
     n = a.node_id
     rpdo_target = 0x60710010 if a.mode == "cst" else 0x607A0020
     w: list[tuple[int, int, int, bool]] = [
         (0x6060, 0, a.mode_code, True),
         (0x1017, 0, HEARTBEAT_PRODUCER_MS, True),
-        (0x1016, 1, (codec.MASTER_NODE_ID << 16) | HEARTBEAT_CONSUMER_MS, True),
+        (0x1016, 1, (codec.MASTER_NODE_ID << 16) | int(master_heartbeat_consumer_ms), True),
         (0x6007, 0, ABORT_CONNECTION_QUICK_STOP, True),
         (0x6072, 0, a.max_torque_permille, True),
         (0x6076, 0, max(1, round(a.rated_torque_nm * 1000)), True),
@@ -207,7 +211,8 @@ class DriveBus:
     def __init__(self, spec: BusSpec, actuators: Sequence[ActuatorSpec], eds_path: str | Path,
                  *, heartbeat_timeout_ms: int = 100, receive_timeout_s: float = 0.002,
                  sdo_timeout_s: float = 0.5, enable_step_timeout_s: float = 0.5,
-                 bus: DriveCanBus | None = None) -> None:
+                 bus: DriveCanBus | None = None,
+                 master_heartbeat_consumer_ms: int = HEARTBEAT_CONSUMER_MS) -> None:
         ids = [a.node_id for a in actuators]
         if len(set(ids)) != len(ids):
             raise SpecError(f"DriveBus {spec.name!r}: duplicate node ids {sorted(ids)}")
@@ -215,6 +220,9 @@ class DriveBus:
             raise SpecError(f"DriveBus {spec.name!r}: node id 0x7F is the master's")
         if not heartbeat_timeout_ms > 0 or not receive_timeout_s > 0:
             raise SpecError("heartbeat_timeout_ms and receive_timeout_s must be > 0")
+        if not 1 <= int(master_heartbeat_consumer_ms) <= 0xFFFF:
+            raise SpecError(f"master_heartbeat_consumer_ms={master_heartbeat_consumer_ms}: choose 1..65535")
+        self.master_heartbeat_consumer_ms = int(master_heartbeat_consumer_ms)
         self.spec = spec
         self.name = spec.name
         self.actuators = tuple(actuators)
@@ -278,7 +286,7 @@ class DriveBus:
 
     def _configure_node(self, a: ActuatorSpec, node: canopen.RemoteNode) -> None:
         od = node.object_dictionary
-        writes = pdo_configuration(a)
+        writes = pdo_configuration(a, master_heartbeat_consumer_ms=self.master_heartbeat_consumer_ms)
         for index, sub, value, _ in writes:
             var = od.get_variable(index, sub)
             if var is None:

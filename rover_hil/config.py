@@ -158,7 +158,9 @@ class SafetyConfig(_Frozen):
 
     stale_cycles: int = Field(default=3, ge=1, description="feedback missing this many cycles")
     deadline_miss_limit: int = Field(default=5, ge=1, description="consecutive missed deadlines")
-    heartbeat_timeout_ms: int = Field(default=100, ge=10)
+    heartbeat_timeout_ms: int = Field(default=100, ge=10, description="drive feedback older than this is stale")
+    master_heartbeat_ms: int = Field(default=50, ge=10, le=65535,
+                                     description="drives quick-stop when the master's heartbeat is older (0x1016)")
     setpoint_ttl_max_s: PosFloat = 1.0
     workspace_radius_m: PosFloat = Field(default=1.2, description="TCP setpoints beyond this from the arm base are rejected")
     max_wheel_speed_rad_s: PosFloat = 80.0

@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 Clock = Literal["realtime", "fast"]
 FAST_RECEIVE_TIMEOUT_NS = 250_000_000  # lock-step: wait this long for a snapshot before calling it incomplete
 SAFE_ARM_DAMPING_NMS_RAD = 2.0
+NOTABLE_BUS_EVENTS = frozenset({"error_passive", "send_failed", "error_frame"})  # logged; others counted
 STEER_TOLERANCE_RAD = 0.05  # measured steering this far from the static set is counted
 
 
@@ -212,6 +213,7 @@ class Daemon:
         eds_dir = self.cfg.eds_path("cst").parent  # holds cia402_cst.eds and cia402_csp.eds
         return DriveBus(bus_spec(bus_name, self.cfg.buses[bus_name]), specs, eds_dir,
                         heartbeat_timeout_ms=self.cfg.safety.heartbeat_timeout_ms,
+                        master_heartbeat_consumer_ms=self.cfg.safety.master_heartbeat_ms,
                         receive_timeout_s=self.cfg.loop.receive_timeout_ms / 1000.0)
 
     def start(self) -> None:
@@ -292,14 +294,20 @@ class Daemon:
             self.counters["dropped_frames"] += int(getattr(snap, "dropped_frames", 0))
             for ev in snap.events:
                 kind = getattr(ev, "kind", "")
+                self.counters["events"] += 1
+                key = f"ev_{kind}"
+                self.counters[key] = self.counters.get(key, 0) + 1
                 if kind == "emcy":
-                    emcy.append(f"{bus_name}:{getattr(ev, 'node_id', '?')} code 0x{getattr(ev, 'error_code', 0):04X}")
+                    code = ev.emcy.error_code if ev.emcy is not None else 0
+                    if code == 0:  # "error reset / no error" EMCY after a fault reset
+                        continue
+                    emcy.append(f"{bus_name}:{ev.node_id} code 0x{code:04X}")
+                    self._event("error", "bus", f"{bus_name}: EMCY node {ev.node_id} code 0x{code:04X} {ev.detail}")
                 elif kind == "bus_off":
                     bus_off.append(bus_name)
-                if kind:
-                    self.counters["events"] += 1
-                    self._event("warning" if kind != "bus_off" else "error", "bus",
-                                f"{bus_name}: {kind} {getattr(ev, 'detail', '')}".strip())
+                    self._event("error", "bus", f"{bus_name}: bus off {ev.detail}")
+                elif kind in NOTABLE_BUS_EVENTS:
+                    self._event("warning", "bus", f"{bus_name}: {kind} {ev.detail}".strip())
         fb = {"q_arm": q_arm, "dq_arm": dq_arm, "steer": steer, "wheel": wheel, "tau": tau,
               "states": states}  # type: ignore[dict-item]
         finite = all(np.all(np.isfinite(v)) for k, v in fb.items() if k != "states")

@@ -76,6 +76,7 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
         acts = [actuator_spec(a) for a in vcfg.actuators if a.bus == name]
         return DriveBus(bus_spec(name, vcfg.buses[name]), acts, eds_dir,
                         heartbeat_timeout_ms=vcfg.safety.heartbeat_timeout_ms,
+                        master_heartbeat_consumer_ms=vcfg.safety.master_heartbeat_ms,
                         receive_timeout_s=vcfg.loop.receive_timeout_ms / 1000.0)
 
     daemon = Daemon(cfg, scenario=scenario, clock="fast", bus_factory=factory, recorder=recorder)
