@@ -204,6 +204,17 @@ def test_non_finite_input_gives_safe_command():
     r = step(ctrl(), t, push(0.05))
     assert r.status is QpStatus.FAILED_SAFE_COMMAND
     assert np.isfinite(r.u).all() and np.all(r.u[:4] == 0.0)
+    # a NaN measurement goes through the model without raising and ends in the safe command
+    q_bad = Q0.copy()
+    q_bad[1] = np.nan
+    t = terms_at(q_arm=q_bad)
+    c = ctrl()
+    r = step(c, t, push(0.05), q_arm=q_bad)
+    assert r.status is QpStatus.FAILED_SAFE_COMMAND
+    assert np.isfinite(r.u).all() and np.all(r.u >= r.u_min) and np.all(r.u <= r.u_max)
+    # and the controller recovers on the next good cycle
+    r = step(c, terms_at(), push(0.05))
+    assert r.status is QpStatus.OK
 
 
 def test_solver_seam_agrees_and_rejects_unknown():

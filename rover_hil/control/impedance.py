@@ -15,6 +15,8 @@ a reference matrix, refreshed only when the matrix has drifted). The factorizati
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 from scipy.linalg import lapack
@@ -74,7 +76,9 @@ class SpdSqrt:
         self.X = np.eye(dim)
 
     def _refresh(self, A: np.ndarray) -> None:
-        w, V = np.linalg.eigh(A)
+        w, V, info = lapack.dsyevd(A, compute_v=1, lower=0)
+        if info != 0 or not math.isfinite(float(np.dot(w, w))):
+            w, V = np.ones(self.dim), np.eye(self.dim)  # non-finite input: X is garbage anyway
         w = np.maximum(w, 1e-300)
         self._V[:] = V
         self._mu[:] = w
