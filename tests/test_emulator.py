@@ -269,3 +269,19 @@ def test_emulator_process_writes_truth_mcap(tmp_path: Path) -> None:
         msgs = [(ch.topic, m.log_time) for _, ch, m in make_reader(f).iter_messages()]
     assert [t for t, _ in msgs] == ["/rover/lru/sim/truth"] * 25
     assert [lt for _, lt in msgs] == [k * cfg.period_ns for k in range(25)]
+
+
+def test_delayed_frames_arrive_later(cfg: RoverConfig) -> None:
+    # TPDOs of arm node 2 in cycles 10..14 held back by 10 ms = 3 cycles at 250 Hz
+    sc = _scenario("faults: [{kind: delay_frames, bus: arm, node: 2, t_s: [0.04, 0.06], "
+                   "probability: 1.0, seed: 0, delay_ms: 10}]")
+    master, stats, _ = run_closed(cfg, sc, 30, silent_ok=True)
+    delayed = [f for f in stats.faults if f.action == "delayed"]
+    assert {f.cycle for f in delayed} == set(range(10, 15))
+    assert all(f.detail == "3 cycle(s)" for f in delayed)
+    got = [c for c, i, _ in master.frames["arm"] if i == 0x182]
+    # the master labels a frame with the cycle it was received in: nothing from node 2 while
+    # the first held frames are in flight, then they come late, and none is lost
+    assert not any(c in (10, 11) for c in got)
+    assert got == sorted(got) and len(got) == 30
+    assert got[-1] == 29
