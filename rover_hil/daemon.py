@@ -29,6 +29,7 @@ import logging
 import os
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -224,14 +225,12 @@ class Daemon:
         try:
             for name in self.cfg.buses:
                 self.buses[name] = self._bus_factory(name)
-            for name, bus in self.buses.items():
-                bus.configure()
-                log.info("bus %s configured", name)
+            # All buses at once: a bus left without master heartbeats while another one is set up
+            # would trip its drives' watchdogs (0x1016).
+            self._on_all_buses("configure")
             self.supervisor.advance(Mode.CONFIGURED)
             self._event("info", "lifecycle", "configured")
-            for name, bus in self.buses.items():
-                bus.enable()
-                log.info("bus %s enabled", name)
+            self._on_all_buses("enable")
             self.supervisor.advance(Mode.ENABLED)
             self._event("info", "lifecycle", "enabled")
         except Exception as err:
@@ -239,6 +238,19 @@ class Daemon:
             if isinstance(err, StartupError):
                 raise
             raise StartupError(f"drive start-up failed: {err}") from err
+
+    def _on_all_buses(self, method: str) -> None:
+        """Run a start-up step (``configure``/``enable``) on every bus concurrently; re-raise the first error."""
+        if len(self.buses) == 1:
+            getattr(next(iter(self.buses.values())), method)()
+            return
+        with ThreadPoolExecutor(max_workers=len(self.buses), thread_name_prefix=f"rover_hil-{method}") as pool:
+            futures = {name: pool.submit(getattr(bus, method)) for name, bus in self.buses.items()}
+        for name, fut in futures.items():
+            err = fut.exception()
+            if err is not None:
+                raise StartupError(f"bus {name}: {method} failed: {err}") from err
+            log.info("bus %s: %s done", name, method)
 
     # ------------------------------------------------------------------ the cycle
     def _exchange(self, armed: bool) -> dict[str, Any]:
