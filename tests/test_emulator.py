@@ -285,3 +285,30 @@ def test_delayed_frames_arrive_later(cfg: RoverConfig) -> None:
     assert not any(c in (10, 11) for c in got)
     assert got == sorted(got) and len(got) == 30
     assert got[-1] == 29
+
+
+def test_master_syncing_one_bus_only_is_not_starved(cfg: RoverConfig) -> None:
+    """SYNC on the wheels bus only (the arm bus stays silent): the emulator still steps, one
+    cycle behind, and answers the wheels bus."""
+    tag = uuid.uuid4().hex[:8]
+    channels = {n: f"one-{n}-{tag}" for n in cfg.buses}
+    drive_buses = {n: open_bus(BusSpec(n, "virtual", ch)) for n, ch in channels.items()}
+    master = ScriptedMaster(cfg, channels)
+    del master.buses["arm"]  # never talks on the arm bus
+    emu = Emulator(cfg, _scenario(""), buses=drive_buses, watchdog="off")
+    result: dict[str, EmulatorStats] = {}
+    th = threading.Thread(target=lambda: result.setdefault("s", emu.run(idle_timeout_s=0.5)))
+    th.start()
+    try:
+        for k in range(12):
+            master.cycle(k, lambda k, n: 0, silent_ok=True)
+    finally:
+        th.join(10.0)
+        emu.close()
+        master.close()
+        for b in drive_buses.values():
+            b.shutdown()
+    assert result["s"].exit_reason == "idle"
+    assert result["s"].cycles == 11  # every SYNC but the last stepped a cycle
+    tp1 = [c for c, i, _ in master.frames["wheels"] if i == 0x181]
+    assert len(tp1) >= 10
