@@ -58,7 +58,8 @@ __all__ = [
 
 N_BASE = 3  # planar base DoF (x, y, θ)
 N_BAR = N_BASE + N_ARM  # 9
-_RANK_TOL = 1e-9
+_RANK_TOL = 1e-2  # relative: steering within ~1 % of a common ICR counts as consistent
+STEERING_TOL_RAD = 1e-3  # A, S, B̄ are rebuilt when a steering angle moves more than this
 
 
 # --------------------------------------------------------------------------------------------
@@ -107,9 +108,12 @@ def null_space_basis(a_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         a_base: (k, 3) constraint Jacobian of the base.
 
     Returns:
-        (A_red (r, 3), S_base (3, 3 - r)), r = rank(a_base). Rows of A_red are a subset of the
-        rows of ``a_base`` (chosen by column-pivoted QR); S_base has orthonormal columns, tiny
-        entries (< 1e-12) are zeroed and each column's largest-magnitude entry is positive.
+        (A_red (r, 3), S_base (3, 3 - r)), r = numerical rank of a_base: singular values below
+        1e-2 of the largest count as zero, so measured steering angles that miss a common
+        instantaneous centre of rotation by sensor noise still give the one feasible direction
+        (the least-squares one). Rows of A_red are a subset of the rows of ``a_base`` (chosen by
+        column-pivoted QR); S_base has orthonormal columns, tiny entries (< 1e-12) are zeroed
+        and each column's largest-magnitude entry is positive.
     """
     _, sv, vt = np.linalg.svd(a_base)
     tol = _RANK_TOL * max(1.0, float(sv[0]) if sv.size else 1.0)
@@ -324,7 +328,6 @@ class ModelState:
         self._tmp_9n: dict[int, np.ndarray] = {}
         self._eye_n: dict[int, np.ndarray] = {}
         self._last: ModelTerms | None = None
-        self._steer_key = b""
 
     def terms_for(self, n: int) -> ModelTerms:
         t = self._terms.get(n)
@@ -359,18 +362,20 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
         base_xytheta: (3,) base pose (x m, y m, θ rad) in W.
         twist_base_b: (3,) base twist [vx_b, vy_b (m/s), ω (rad/s)] in the base frame.
         q_arm, dq_arm: (6,) arm joint angles (rad) and velocities (rad/s).
-        steering_rad: (4,) steering angles (fl, fr, rl, rr), rad.
+        steering_rad: (4,) steering angles (fl, fr, rl, rr), rad. A, S, B̄ and B are rebuilt only
+            when they moved by more than ``STEERING_TOL_RAD`` (Euclidean norm) since the last
+            rebuild; ``ModelTerms.steering_rad`` holds the angles they were built from.
 
     Returns:
         :class:`ModelTerms` (views into ``state``; valid until the next call on ``state``).
     """
     steering_rad = np.asarray(steering_rad, dtype=float)
-    key = steering_rad.tobytes()
     last = state._last
-    if last is not None and key == state._steer_key:
-        t = last
+    if last is not None:
+        ds = steering_rad - last.steering_rad
+    if last is not None and float(np.dot(ds, ds)) <= STEERING_TOL_RAD * STEERING_TOL_RAD:
+        t = last  # steering (static during impedance tasks) unchanged within tolerance
     else:
-        state._steer_key = key
         a_base = constraint_matrix(model.wheel_positions_m, steering_rad)
         _, s_base = null_space_basis(a_base)
         t = state.terms_for(N_ARM + s_base.shape[1])

@@ -190,3 +190,20 @@ def test_terms_are_reused_views():
     t3 = _update(state, steering=np.full(4, 0.2))
     assert t3.n == 7
     np.testing.assert_allclose(t3.S[:3, 0], [np.cos(0.2), np.sin(0.2), 0.0], atol=1e-12)
+
+
+def test_noisy_steering_keeps_one_feasible_direction_and_the_cache():
+    rng = np.random.default_rng(0)
+    state = MODEL.create_state()
+    t = _update(state, steering=np.zeros(4))
+    S0 = t.S.copy()
+    for _ in range(20):  # encoder noise well below the rebuild tolerance: nothing is rebuilt
+        t = _update(state, steering=rng.normal(0.0, 1e-4, 4))
+        np.testing.assert_array_equal(t.S, S0)
+        np.testing.assert_array_equal(t.steering_rad, np.zeros(4))
+    noisy = np.array([0.004, -0.003, 0.002, 0.0])  # beyond the tolerance, no exact common ICR
+    t = _update(state, steering=noisy)
+    np.testing.assert_array_equal(t.steering_rad, noisy)
+    assert t.n == 7  # still one feasible base direction (the least-squares one) ...
+    assert abs(t.S[0, 0]) > 0.999  # ... close to e_x
+    assert np.abs(t.A @ t.S).max() < 1e-2
