@@ -155,7 +155,8 @@ class Daemon:
     def __init__(self, cfg: RoverConfig, *, scenario: Any | None = None, clock: Clock = "realtime",
                  bus_factory: Callable[[str], Any] | None = None, recorder: Any | None = None,
                  telemetry: Any | None = None, record_raw: bool = True,
-                 command_validator: Any | None = None) -> None:
+                 command_validator: Any | None = None,
+                 period_source: Callable[[int], int] | None = None) -> None:
         from rover_hil.control import make_controller  # noqa: F401  (import check early)
         from rover_hil.model import RoverModel
 
@@ -173,6 +174,7 @@ class Daemon:
         self.timing = LoopTiming(cfg.period_ns, cfg.loop.timing_window)
         self.setpoints = SetpointSource(scenario, cfg.controller.mode)
         self.validator = command_validator
+        self.period_source = period_source  # replay: the recorded period of cycle k (ns)
         self.inbox = None
         if telemetry is not None and cfg.telemetry.commands.enabled:
             self.inbox = telemetry.subscribe_commands()
@@ -355,6 +357,7 @@ class Daemon:
         self._register_topics()
         # First exchange unarmed: read the initial state, build the controller around it.
         snaps = self._exchange(armed=False)
+        self._record_raw(0, snaps)
         fb, facts, _ = self._feedback(snaps)
         base0 = np.zeros(3)
         if self.scenario is not None:
@@ -421,7 +424,11 @@ class Daemon:
         k = self.cycle_no
         tm = self.timing
         t_start = time.monotonic_ns()
-        if self.clock == "realtime":
+        if self.period_source is not None:
+            p_ns = int(self.period_source(k))
+            dt_s = p_ns / 1e9
+            tm.add_period(p_ns)
+        elif self.clock == "realtime":
             dt_s = (t_start - self._last_cycle_ns) / 1e9
             tm.add_period(t_start - self._last_cycle_ns)
         else:
@@ -680,15 +687,24 @@ class Daemon:
         if self.recorder is not None:
             rid = self.cfg.rover_id
             self.recorder.record(schemas.topic(rid, "tlm", "cycle"), t_ns, data)
-            if self.record_raw:
-                for name, snap in snaps.items():
-                    frames = [{"t_ns": f.t_ns, "dir": f.dir, "id": f.id, "dlc": f.dlc, "data": bytes(f.data).hex()}
-                              for f in snap.frames]
-                    self.recorder.record(schemas.topic(rid, "raw", "can", name), t_ns, {"cycle": k, "frames": frames})
+            self._record_raw(k, snaps)
             if k % 10 == 0:
                 self._record_transforms(t_ns, est)
         if self.telemetry is not None:
             self.telemetry.publish_cycle(k, data)
+
+    def _record_raw(self, k: int, snaps: Mapping[str, Any]) -> None:
+        """Raw frames of cycle ``k`` per bus, wire order (the input of replay regression)."""
+        if self.recorder is None or not self.record_raw:
+            return
+        from rover_hil import schemas
+
+        t_ns = k * self.cfg.period_ns
+        for name, snap in snaps.items():
+            frames = [{"t_ns": f.t_ns, "dir": f.dir, "id": f.id, "dlc": f.dlc, "data": bytes(f.data).hex()}
+                      for f in snap.frames]
+            self.recorder.record(schemas.topic(self.cfg.rover_id, "raw", "can", name), t_ns,
+                                 {"cycle": k, "frames": frames})
 
     def _record_transforms(self, t_ns: int, est: RoverEstimate) -> None:
         from rover_hil import schemas
