@@ -70,3 +70,34 @@ def test_pybullet_rests_at_base_height():
         assert np.hypot(pos[0], pos[1]) < 0.01
     finally:
         pb.disconnect(cid)
+
+
+def test_tcp_pose_agrees_between_pinocchio_and_pybullet():
+    """Same joint angles and base pose -> same TCP pose (frames, base height, joint order)."""
+    from rover_hil.model import RoverModel, forward_tcp
+
+    model = RoverModel.from_config(CFG)
+    cid = _pb_client()
+    try:
+        body = pb.loadURDF(URDF, [0, 0, 0.35], useFixedBase=True, physicsClientId=cid)
+        idx = {pb.getJointInfo(body, j, physicsClientId=cid)[1].decode(): j
+               for j in range(pb.getNumJoints(body, physicsClientId=cid))}
+        tcp_link = next(j for j in range(pb.getNumJoints(body, physicsClientId=cid))
+                        if pb.getJointInfo(body, j, physicsClientId=cid)[12].decode() == "tcp")
+        rng = np.random.default_rng(2)
+        for _ in range(5):
+            q = rng.uniform(-1.5, 1.5, 6)
+            xyt = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-3, 3)])
+            pb.resetBasePositionAndOrientation(
+                body, [xyt[0], xyt[1], model.base_height_m],
+                pb.getQuaternionFromEuler([0, 0, xyt[2]]), physicsClientId=cid)
+            for i in range(6):
+                pb.resetJointState(body, idx[f"arm_joint_{i + 1}"], q[i], physicsClientId=cid)
+            st = pb.getLinkState(body, tcp_link, computeForwardKinematics=True,
+                                 physicsClientId=cid)
+            pos, quat = forward_tcp(model, xyt, q)
+            np.testing.assert_allclose(st[4], pos, atol=1e-6)  # link frame origin, world
+            qx, qy, qz, qw = st[5]
+            assert abs(abs(np.dot([qw, qx, qy, qz], quat)) - 1.0) < 1e-6
+    finally:
+        pb.disconnect(cid)
