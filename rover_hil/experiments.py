@@ -1,0 +1,646 @@
+"""The paper's experiments (Sec. III) end to end: ``rover-hil experiments [--out DIR]``.
+
+Each shipped scenario runs through the real chain (daemon ↔ python-can ``virtual`` buses ↔
+pybullet emulator, lock-step, :func:`rover_hil.inproc.run_inprocess`) into one MCAP log that also
+holds the emulator's ground truth (``/rover/<id>/sim/truth``). The numbers are then measured from
+the logs only (:func:`rover_hil.plots.load_run`), compared with the relation the paper reports,
+and written to ``DIR/results.md`` with the figures in ``DIR/figures``.
+
+Layers: :func:`run_scenario` does I/O (runs, writes a log); the metric functions
+(``energy_j``, ``wheel_metrics``, ...) are pure maths on arrays; the ``evaluate_*`` functions turn
+:class:`RunData` into an :class:`ExperimentResult` (values + PASS/FAIL relations);
+:func:`results_markdown` formats; :func:`run_all` wires it together.
+
+The comparison "what the QP buys" runs the same scenarios with the plain baseline
+(:mod:`rover_hil.baseline`: Jᵀ F_imp + N τ_N,des mapped by B⁺ and clipped), swapped into the daemon
+after it built its own controller.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rover_hil.plots import PlotError, RunData, load_run, plot_run
+
+__all__ = [
+    "CONTROLLERS", "EXPERIMENTS", "ExperimentResult", "Relation", "energy_j", "evaluate_platform_push",
+    "evaluate_qr_sweep", "evaluate_tcp_regulation", "evaluate_torque_limit",
+    "evaluate_wheel_distribution", "movement_windows", "power_norm_w2", "results_markdown",
+    "run_all", "run_scenario", "settle_time_s", "slip_stats",
+]
+
+log = logging.getLogger(__name__)
+
+#: controller variants of :func:`run_scenario`.
+CONTROLLERS = ("qp", "plain")
+#: experiment name -> scenarios it needs (QP controller), in run order.
+EXPERIMENTS: dict[str, tuple[str, ...]] = {
+    "wheel-distribution": ("wheel-distribution-power", "wheel-distribution-force"),
+    "qr-sweep": ("qr-sweep-0.1", "qr-sweep-1", "qr-sweep-1000"),
+    "tcp-regulation": ("tcp-regulation",),
+    "platform-push": ("platform-push",),
+    "torque-limit": ("torque-limit",),
+}
+#: scenarios also run with the plain baseline.
+BASELINE_SCENARIOS = ("wheel-distribution-power", "tcp-regulation", "platform-push", "torque-limit")
+
+GOAL_TOL_M = 0.01  # platform goal reached: |x - x_des| below this, m
+TCP_SS_TOL_M = 0.005  # tcp-regulation steady-state error bound, m
+J_ZERO_TOL = 1e-3  # √J_R, √J_N "≈ 0" (in √(Q) N / √(Q) Nm)
+PUSH_TCP_TOL_M = 0.05  # platform-push: max TCP deviation, m
+LIMIT_TOL_NM = 1e-6  # torque-limit: |u_2| <= 5 Nm + this
+
+
+# ------------------------------------------------------------------------------ value types
+@dataclass(frozen=True)
+class Relation:
+    """One checked claim: ``text`` (the paper's expected relation), ``passed``, ``detail``
+    (the measured numbers it was decided on)."""
+
+    text: str
+    passed: bool
+    detail: str = ""
+
+
+@dataclass
+class ExperimentResult:
+    """Measured numbers of one experiment.
+
+    ``table``: column header + rows (strings, units in the header); ``relations``: checked
+    claims; ``figures``: PNG paths; ``logs``: MCAP paths; ``notes``: free text (deviations).
+    """
+
+    name: str
+    title: str
+    header: list[str]
+    rows: list[list[str]]
+    relations: list[Relation]
+    figures: list[Path] = field(default_factory=list)
+    logs: list[Path] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return all(r.passed for r in self.relations)
+
+
+# ------------------------------------------------------------------------------ pure metrics
+def energy_j(torque_nm: np.ndarray, omega_rad_s: np.ndarray, dt_s: float, *,
+             absolute: bool = True) -> float:
+    """E = Σ_k Σ_i |τ_i ω_i| dt (J); ``absolute=False``: the signed Σ τ_i ω_i dt (recuperation
+    counted). Shapes (K, W) each (W wheels), dt_s the sample period, s."""
+    p = np.asarray(torque_nm, float) * np.asarray(omega_rad_s, float)
+    return float((np.abs(p) if absolute else p).sum() * dt_s)
+
+
+def power_norm_w2(torque_nm: np.ndarray, omega_rad_s: np.ndarray) -> np.ndarray:
+    """The power-based norm ½ fᵀ diag(v²) f per sample (W²): with f_i v_i = τ_i ω_i the wheel
+    power, it is ½ Σ_i (τ_i ω_i)². Shapes (K, W) -> (K,)."""
+    p = np.asarray(torque_nm, float) * np.asarray(omega_rad_s, float)
+    return 0.5 * np.sum(p * p, axis=1)
+
+
+def slip_stats(slip_m_s: np.ndarray) -> tuple[float, float]:
+    """(peak |slip|, RMS slip) in m/s over all samples and the given wheels; shape (K,) or (K, W)."""
+    s = np.abs(np.asarray(slip_m_s, float))
+    if s.size == 0:
+        return 0.0, 0.0
+    return float(s.max()), float(np.sqrt(np.mean(s * s)))
+
+
+def settle_time_s(t_s: np.ndarray, err: np.ndarray, tol: float, t_from_s: float) -> float:
+    """Time after ``t_from_s`` from which |err| stays below ``tol`` to the end (s); NaN if never.
+
+    t_s (K,) s ascending, err (K,) (any unit, same as tol)."""
+    t = np.asarray(t_s, float)
+    e = np.abs(np.asarray(err, float))
+    idx = np.nonzero(t >= t_from_s)[0]
+    if idx.size == 0:
+        return math.nan
+    bad = idx[e[idx] >= tol]
+    if bad.size == 0:
+        return 0.0
+    last = bad[-1]
+    if last + 1 >= len(t):
+        return math.nan
+    return float(t[last + 1] - t_from_s)
+
+
+def movement_windows(t_s: np.ndarray, x_des: np.ndarray, eps: float = 1e-9
+                     ) -> list[tuple[float, float, float]]:
+    """Rapid movements of a setpoint: (ramp start s, ramp end s, window end s) per movement; the
+    window of a movement ends where the next one starts (or at the end). t_s, x_des (K,)."""
+    t = np.asarray(t_s, float)
+    moving = np.abs(np.diff(np.asarray(x_des, float))) > eps
+    out: list[tuple[float, float, float]] = []
+    k = 0
+    starts: list[tuple[int, int]] = []
+    while k < len(moving):
+        if moving[k]:
+            j = k
+            while j < len(moving) and moving[j]:
+                j += 1
+            starts.append((k, j))
+            k = j
+        else:
+            k += 1
+    for i, (a, b) in enumerate(starts):
+        end = t[starts[i + 1][0]] if i + 1 < len(starts) else t[-1]
+        out.append((float(t[a]), float(t[min(b, len(t) - 1)]), float(end)))
+    return out
+
+
+def _mask(t: np.ndarray, a: float, b: float) -> np.ndarray:
+    return (t >= a) & (t < b)
+
+
+def _f(x: float, nd: int = 2) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "n/a"
+    return f"{x:.{nd}f}"
+
+
+def _active(d: RunData, j: int, rel: float = 1e-6) -> np.ndarray:
+    u, lo, hi = d.cycle["u"][:, j], d.cycle["u_min"][:, j], d.cycle["u_max"][:, j]
+    tol = rel * (1.0 + np.abs(hi - lo))
+    return (u <= lo + tol) | (u >= hi - tol)
+
+
+def _need_truth(d: RunData, what: str) -> None:
+    if not d.has_truth:
+        raise PlotError(f"{what}: the log of {d.scenario or 'this run'} has no ground truth "
+                        "topic /rover/<id>/sim/truth (run it with the emulator's truth recorded)")
+
+
+# ------------------------------------------------------------------------------ per experiment
+def wheel_metrics(d: RunData) -> dict[str, float]:
+    """Wheel-distribution numbers of one platform run (truth where it applies)."""
+    _need_truth(d, "wheel metrics")
+    t, dt = d.t, d.period_s
+    tr = d.truth
+    peak, rms = slip_stats(tr["wheel_slip"][:, 2:4])
+    peak_f, _ = slip_stats(tr["wheel_slip"][:, 0:2])
+    x_des = d.base_des[:, 0] if d.base_des is not None else np.zeros_like(t)
+    ex = tr["base_xytheta"][:, 0] - x_des
+    f = d.cycle["u"][:, :4]
+    push = np.abs(f.sum(axis=1)) > 5.0
+    front = np.abs(f[:, :2]).sum(axis=1)
+    total = np.abs(f).sum(axis=1)
+    share = float(np.mean(front[push] / total[push])) if push.any() else math.nan
+    dF = d.cycle["F_imp"][:, 0] - d.cycle["F"][:, 0]
+    return {
+        "rear_slip_peak": peak, "rear_slip_rms": rms, "front_slip_peak": peak_f,
+        "energy": energy_j(tr["wheel_torque"], tr["wheel_omega"], dt),
+        "energy_signed": energy_j(tr["wheel_torque"], tr["wheel_omega"], dt, absolute=False),
+        "power_norm_mean": float(np.mean(power_norm_w2(tr["wheel_torque"], tr["wheel_omega"]))),
+        "track_max": float(np.max(np.abs(ex))), "track_rms": float(np.sqrt(np.mean(ex * ex))),
+        "front_share": share, "force_err_rms": float(np.sqrt(np.mean(dF * dF))),
+        "force_err_max": float(np.max(np.abs(dF))),
+        "front_force_max": float(np.max(np.abs(f[:, :2]))),
+    }
+
+
+def _phase_split(d: RunData) -> float:
+    """Start of the steep phase (s): the second-to-last ramp group starts after the gentle one.
+    Taken as the start of the first ramp shorter than 0.5 s (NaN if none)."""
+    if d.base_des is None:
+        return math.nan
+    for a, b, _ in movement_windows(d.t, d.base_des[:, 0]):
+        if b - a < 0.5:
+            return a
+    return math.nan
+
+
+def evaluate_wheel_distribution(power: RunData, force: RunData,
+                                plain: RunData | None = None) -> ExperimentResult:
+    """Fig. 3: force- vs power-optimal Q_u on the rear low-friction patch."""
+    mp, mf = wheel_metrics(power), wheel_metrics(force)
+    runs = [("power-optimal (QP)", mp), ("force-optimal (QP)", mf)]
+    mb = None
+    if plain is not None:
+        mb = wheel_metrics(plain)
+        runs.append(("plain Jᵀ, equal split, clipped", mb))
+    header = ["run", "rear slip peak [m/s]", "rear slip RMS [m/s]", "front slip peak [m/s]",
+              "E = ∫Σ|τω|dt [J]", "∫Στω dt [J]", "mean ½fᵀQ_u^v f [W²]", "base error max [m]",
+              "base error RMS [m]", "front share of Σ|f| [-]", "RMS F_imp,x−F_x [N]"]
+    rows = [[name, _f(m["rear_slip_peak"]), _f(m["rear_slip_rms"], 3), _f(m["front_slip_peak"]),
+             _f(m["energy"], 1), _f(m["energy_signed"], 1), _f(m["power_norm_mean"], 1),
+             _f(m["track_max"], 3), _f(m["track_rms"], 3), _f(m["front_share"], 3),
+             _f(m["force_err_rms"], 1)] for name, m in runs]
+    t_steep = _phase_split(power)
+    gentle = power.t < (t_steep if not math.isnan(t_steep) else power.t[-1] + 1)
+    n = min(len(power.t), len(force.t))
+    g = gentle[:n]
+    du = np.abs(power.cycle["u"][:n, :4] - force.cycle["u"][:n, :4])[g]
+    du_max = float(du.max()) if du.size else math.nan
+    peak_gentle = float(np.abs(force.cycle["u"][:n, :4][g]).max()) if g.any() else math.nan
+    rel = [
+        Relation("no slip (gentle phase): near-identical wheel forces, max |f_power − f_force| "
+                 "≤ 10 % of the peak force",
+                 bool(du_max <= 0.1 * peak_gentle + 1.0),
+                 f"max diff {du_max:.1f} N, peak {peak_gentle:.1f} N (t < {t_steep:.2f} s)"),
+        Relation("rear wheels spin: power-optimal moves force to the front wheels (front share higher)",
+                 mp["front_share"] > mf["front_share"],
+                 f"{mp['front_share']:.3f} vs {mf['front_share']:.3f}"),
+        Relation("power-optimal: less rear slip (peak)", mp["rear_slip_peak"] < mf["rear_slip_peak"],
+                 f"{mp['rear_slip_peak']:.2f} vs {mf['rear_slip_peak']:.2f} m/s"),
+        Relation("power-optimal keeps the resultant: RMS F_imp,x − F_x ≤ 5 N",
+                 mp["force_err_rms"] <= 5.0, f"{mp['force_err_rms']:.2f} N"),
+        Relation("power-optimal uses less energy", mp["energy"] < mf["energy"],
+                 f"{mp['energy']:.1f} J vs {mf['energy']:.1f} J"),
+    ]
+    if mb is not None:
+        rel.append(Relation("what the QP buys: the plain equal split uses more energy than "
+                            "power-optimal", mb["energy"] > mp["energy"],
+                            f"{mb['energy']:.1f} J vs {mp['energy']:.1f} J"))
+    return ExperimentResult("wheel-distribution", "Wheel force distribution (paper Fig. 3)",
+                            header, rows, rel)
+
+
+def qr_metrics(d: RunData) -> dict[str, Any]:
+    """qr-sweep numbers: max force error, energy per movement, time to goal per movement."""
+    _need_truth(d, "qr-sweep metrics")
+    t, dt, tr = d.t, d.period_s, d.truth
+    x_des = d.base_des[:, 0] if d.base_des is not None else np.zeros_like(t)
+    wins = movement_windows(t, x_des)
+    e_mov, t_goal = [], []
+    err = tr["base_xytheta"][:, 0] - x_des
+    for a, b, end in wins:
+        m = _mask(t, a, end) if end > a else t >= a
+        e_mov.append(energy_j(tr["wheel_torque"][m], tr["wheel_omega"][m], dt))
+        mm = _mask(t, b, end + 1e-9)
+        ok = np.nonzero(np.abs(err[mm]) < GOAL_TOL_M)[0]
+        t_goal.append(float(t[mm][ok[0]] - b) if ok.size else math.nan)
+    dF = d.cycle["F_imp"][:, 0] - d.cycle["F"][:, 0]
+    peak, rms = slip_stats(tr["wheel_slip"])
+    return {"force_err_max": float(np.max(np.abs(dF))), "energy": energy_j(tr["wheel_torque"], tr["wheel_omega"], dt),
+            "energy_per_move": float(np.mean(e_mov)) if e_mov else math.nan, "moves": len(wins),
+            "t_goal_max": float(np.max(t_goal)) if t_goal else math.nan, "t_goal": t_goal,
+            "slip_peak": peak, "slip_rms": rms, "final_err": float(abs(err[-1]))}
+
+
+def evaluate_qr_sweep(runs: dict[float, RunData]) -> ExperimentResult:
+    """Figs. 4-5: power-optimal Q_u, Q_R(x) swept. ``runs``: Q_R,x -> run."""
+    qs = sorted(runs)
+    ms = {q: qr_metrics(runs[q]) for q in qs}
+    header = ["Q_R,x", "max F_imp,x − F_x [N]", "energy per rapid movement [J]", "total energy [J]",
+              "time to goal (max over movements) [s]", "slip peak [m/s]", "slip RMS [m/s]"]
+    rows = [[f"{q:g}", _f(m["force_err_max"], 1), _f(m["energy_per_move"], 2), _f(m["energy"], 1),
+             _f(m["t_goal_max"], 2), _f(m["slip_peak"]), _f(m["slip_rms"], 3)] for q, m in ms.items()]
+    e = [ms[q]["energy_per_move"] for q in qs]
+    rel = [Relation("energy per rapid movement falls as Q_R falls",
+                    all(e[i] < e[i + 1] for i in range(len(e) - 1)),
+                    ", ".join(f"Q_R={q:g}: {ms[q]['energy_per_move']:.2f} J" for q in qs))]
+    if len(qs) >= 2:
+        saved = {q: ms[qs[-1]]["energy_per_move"] - ms[q]["energy_per_move"] for q in qs[:-1]}
+        rel.append(Relation(f"energy saved per movement vs Q_R={qs[-1]:g} is positive (paper: ≈1 J "
+                            "at Q_R=1, up to 4 J at 0.1)", all(v > 0 for v in saved.values()),
+                            ", ".join(f"Q_R={q:g}: {v:.2f} J" for q, v in saved.items())))
+        rel.append(Relation("lower Q_R allows a larger force error (paper: up to 20 N)",
+                            ms[qs[0]]["force_err_max"] > ms[qs[-1]]["force_err_max"],
+                            ", ".join(f"{q:g}: {ms[q]['force_err_max']:.1f} N" for q in qs)))
+    rel.append(Relation(f"the goal is still reached (|x − x_des| < {GOAL_TOL_M * 100:.0f} cm after "
+                        "every movement)",
+                        all(not math.isnan(ms[q]["t_goal_max"]) for q in qs),
+                        ", ".join(f"{q:g}: {ms[q]['t_goal_max']:.2f} s" for q in qs)))
+    return ExperimentResult("qr-sweep", "Q_R sweep, power-optimal (paper Figs. 4–5)", header, rows, rel)
+
+
+def _arm(a: np.ndarray) -> np.ndarray:
+    return a[:, a.shape[1] - 6:]
+
+
+def tcp_metrics(d: RunData) -> dict[str, float]:
+    """TCP step response numbers (truth TCP where present, else the estimate)."""
+    t = d.t
+    p = d.truth["tcp_pos"] if d.has_truth else d.cycle["tcp_pos"]
+    pd = d.cycle["tcp_des_pos"]
+    err = np.linalg.norm(p - pd, axis=1)
+    step = pd[-1, 0] - pd[0, 0]
+    moving = np.nonzero(np.abs(np.diff(pd[:, 0])) > 1e-12)[0]
+    t_end = float(t[moving[-1] + 1]) if moving.size else 0.0
+    x = p[:, 0] - p[0, 0]
+    over = float((np.max(x) - step) / step * 100.0) if abs(step) > 1e-9 else math.nan
+    last = t >= t[-1] - 1.0
+    no_lim = ~np.any(np.stack([_active(d, j) for j in range(10)], axis=1), axis=1)
+    sjr = np.sqrt(np.maximum(d.cycle["J_R"], 0.0))
+    sjn = np.sqrt(np.maximum(d.cycle["J_N"], 0.0))
+    base = d.truth["base_xytheta"][:, 0] if d.has_truth else d.cycle["base_xytheta"][:, 0]
+    return {
+        "step": float(step), "overshoot_pct": over,
+        "settle_5mm": settle_time_s(t, err, 0.005, t_end),
+        "ss_err": float(np.mean(err[last])), "err_max": float(np.max(err)),
+        "tau_R_max": float(np.max(np.abs(_arm(d.cycle["tau_R"])))),
+        "tau_N_max": float(np.max(np.abs(_arm(d.cycle["tau_N"])))),
+        "sqrtJR_free": float(np.max(sjr[no_lim])) if no_lim.any() else math.nan,
+        "sqrtJN_free": float(np.max(sjn[no_lim])) if no_lim.any() else math.nan,
+        "limited_cycles": int(np.sum(~no_lim)), "base_travel": float(base[-1] - base[0]),
+        "t_ramp_end": t_end,
+    }
+
+
+def evaluate_tcp_regulation(d: RunData, plain: RunData | None = None) -> ExperimentResult:
+    """Fig. 6: TCP step response with the paper's gains."""
+    m = tcp_metrics(d)
+    header = ["run", "step [m]", "overshoot [%]", "settling to 5 mm after the ramp [s]",
+              "steady-state error (last 1 s) [mm]", "max |τ_R| arm [Nm]", "max |τ_N| arm [Nm]",
+              "max √J_R, no bound active", "max √J_N, no bound active", "cycles with a bound active",
+              "base travel [m]"]
+
+    def row(name: str, m: dict[str, float]) -> list[str]:
+        return [name, _f(m["step"], 3), _f(m["overshoot_pct"], 1), _f(m["settle_5mm"], 2),
+                _f(m["ss_err"] * 1e3, 2), _f(m["tau_R_max"], 2), _f(m["tau_N_max"], 2),
+                f"{m['sqrtJR_free']:.2e}", f"{m['sqrtJN_free']:.2e}", str(m["limited_cycles"]),
+                _f(m["base_travel"], 3)]
+
+    rows = [row("QP", m)]
+    rel = [
+        Relation("the TCP reaches the goal: settles to 5 mm", not math.isnan(m["settle_5mm"]),
+                 f"{m['settle_5mm']:.2f} s after the ramp end at {m['t_ramp_end']:.2f} s"),
+        Relation(f"steady-state error < {TCP_SS_TOL_M * 1e3:.0f} mm", m["ss_err"] < TCP_SS_TOL_M,
+                 f"{m['ss_err'] * 1e3:.2f} mm"),
+        Relation(f"√J_R ≈ 0 and √J_N ≈ 0 (< {J_ZERO_TOL:g}) while no limit is active",
+                 bool(m["sqrtJR_free"] < J_ZERO_TOL and m["sqrtJN_free"] < J_ZERO_TOL),
+                 f"{m['sqrtJR_free']:.2e}, {m['sqrtJN_free']:.2e}"),
+    ]
+    if plain is not None:
+        mb = tcp_metrics(plain)
+        rows.append(row("plain Jᵀ, clipped", mb))
+        n = min(len(d.t), len(plain.t))
+        pa = d.truth["tcp_pos"][:n] if d.has_truth else d.cycle["tcp_pos"][:n]
+        pb = plain.truth["tcp_pos"][:n] if plain.has_truth else plain.cycle["tcp_pos"][:n]
+        dev = float(np.max(np.linalg.norm(pa - pb, axis=1)))
+        rel.append(Relation("no bound active: the QP and the plain controller move the TCP alike "
+                            "(max difference < 5 mm)", dev < 0.005 and m["limited_cycles"] == 0,
+                            f"{dev * 1e3:.2f} mm, {m['limited_cycles']} limited cycles"))
+    return ExperimentResult("tcp-regulation", "TCP regulation (paper Fig. 6)", header, rows, rel)
+
+
+def push_metrics(d: RunData) -> dict[str, float]:
+    """platform-push: base displacement (truth), TCP deviation (truth), arm joint speeds."""
+    _need_truth(d, "platform-push metrics")
+    base = d.truth["base_xytheta"][:, 0] - d.truth["base_xytheta"][0, 0]
+    err = np.linalg.norm(d.truth["tcp_pos"] - d.cycle["tcp_des_pos"], axis=1)
+    return {"base_max": float(np.max(base)), "base_min": float(np.min(base)),
+            "base_final": float(base[-1]), "tcp_dev_max": float(np.max(err)),
+            "tcp_dev_final": float(err[-1]), "dq_max": float(np.max(np.abs(d.cycle["dq_arm"]))),
+            "ext_max": float(np.max(np.abs(d.truth["ext_wrench"][:, 0])))}
+
+
+def evaluate_platform_push(d: RunData, plain: RunData | None = None) -> ExperimentResult:
+    """Fig. 7: a user pushes the base; the TCP stays."""
+    m = push_metrics(d)
+    header = ["run", "max base displacement [m]", "min base displacement [m]", "final base [m]",
+              "max TCP deviation [mm]", "final TCP deviation [mm]", "max |q̇_arm| [rad/s]",
+              "max |F_ext,x| [N]"]
+
+    def row(name: str, m: dict[str, float]) -> list[str]:
+        return [name, _f(m["base_max"], 3), _f(m["base_min"], 3), _f(m["base_final"], 3),
+                _f(m["tcp_dev_max"] * 1e3, 1), _f(m["tcp_dev_final"] * 1e3, 1), _f(m["dq_max"], 2),
+                _f(m["ext_max"], 1)]
+
+    rows = [row("QP", m)]
+    rel = [
+        Relation("the base is displaced by about 0.5 m (0.3–0.8 m)", 0.3 <= m["base_max"] <= 0.8,
+                 f"{m['base_max']:.3f} m"),
+        Relation(f"the TCP stays: max deviation < {PUSH_TCP_TOL_M * 1e3:.0f} mm",
+                 m["tcp_dev_max"] < PUSH_TCP_TOL_M, f"{m['tcp_dev_max'] * 1e3:.1f} mm"),
+    ]
+    if plain is not None:
+        mb = push_metrics(plain)
+        rows.append(row("plain Jᵀ, clipped", mb))
+        rel.append(Relation("plain controller, same push (no bound active expected): TCP "
+                            "deviation within 2× of the QP's", mb["tcp_dev_max"] <= 2 * m["tcp_dev_max"] + 1e-3,
+                            f"{mb['tcp_dev_max'] * 1e3:.1f} vs {m['tcp_dev_max'] * 1e3:.1f} mm"))
+    return ExperimentResult("platform-push", "Platform push in the null space (paper Fig. 7)",
+                            header, rows, rel)
+
+
+def limit_metrics(d: RunData, joint_u: int = 5) -> dict[str, float]:
+    """torque-limit numbers: bound on u[joint_u], J_R/J_N while it is active, convergence."""
+    t = d.t
+    act = _active(d, joint_u)
+    u = d.cycle["u"][:, joint_u]
+    bound = float(np.min(d.cycle["u_max"][:, joint_u]))
+    sjr = np.sqrt(np.maximum(d.cycle["J_R"], 0.0))
+    sjn = np.sqrt(np.maximum(d.cycle["J_N"], 0.0))
+    p = d.truth["tcp_pos"] if d.has_truth else d.cycle["tcp_pos"]
+    err = np.linalg.norm(p - d.cycle["tcp_des_pos"], axis=1)
+    last = t >= t[-1] - 0.5
+    dtn = _arm(d.cycle["tau_N"]) - _arm(d.cycle["tau_N_des"])
+    return {"u2_max": float(np.max(np.abs(u))), "bound": bound, "active_cycles": int(act.sum()),
+            "active_s": float(act.sum() * d.period_s),
+            "sqrtJR_active": float(np.max(sjr[act])) if act.any() else math.nan,
+            "sqrtJN_active": float(np.max(sjn[act])) if act.any() else math.nan,
+            "sqrtJR_max": float(np.max(sjr)), "tau_N_dev_max": float(np.max(np.abs(dtn))),
+            "tcp_err_max": float(np.max(err)), "tcp_err_final": float(np.mean(err[last])),
+            "safe_cycles": int(np.sum(~np.isfinite(d.cycle["J_R"])))}
+
+
+def evaluate_torque_limit(d: RunData, plain: RunData | None = None,
+                          final_mode: str | None = None) -> ExperimentResult:
+    """Fig. 8: joint 2 bounded to 5 Nm while a user pushes and pulls the TCP."""
+    m = limit_metrics(d)
+    header = ["run", "max |u_2| [Nm]", "bound [Nm]", "time bound active [s]",
+              "max √J_R while active", "max √J_N while active", "max |τ_N − τ_N,des| arm [Nm]",
+              "max TCP error [mm]", "TCP error, last 0.5 s [mm]"]
+
+    def row(name: str, m: dict[str, float]) -> list[str]:
+        return [name, _f(m["u2_max"], 3), _f(m["bound"], 2), _f(m["active_s"], 2),
+                _f(m["sqrtJR_active"], 2), _f(m["sqrtJN_active"], 2), _f(m["tau_N_dev_max"], 2),
+                _f(m["tcp_err_max"] * 1e3, 1), _f(m["tcp_err_final"] * 1e3, 1)]
+
+    rows = [row("QP", m)]
+    rel = [
+        Relation("|u_2| ≤ 5 Nm throughout", m["u2_max"] <= m["bound"] + LIMIT_TOL_NM,
+                 f"{m['u2_max']:.4f} Nm ≤ {m['bound']:.2f} Nm"),
+        Relation("the bound becomes active during the push", m["active_cycles"] > 0,
+                 f"{m['active_s']:.2f} s"),
+        Relation("null space gives way first: √J_N > √J_R while the bound is active",
+                 bool(m["sqrtJN_active"] > m["sqrtJR_active"]) if m["active_cycles"] else False,
+                 f"√J_N {m['sqrtJN_active']:.2f}, √J_R {m['sqrtJR_active']:.2f}"),
+        Relation("convergence after the interaction: TCP error < 10 mm in the last 0.5 s",
+                 m["tcp_err_final"] < 0.01, f"{m['tcp_err_final'] * 1e3:.1f} mm"
+                 + (f", run ended in mode {final_mode}" if final_mode else "")),
+    ]
+    if plain is not None:
+        mb = limit_metrics(plain)
+        rows.append(row("plain Jᵀ, clipped", mb))
+        rel.append(Relation("what the QP buys: with plain clipping the range-space wrench error "
+                            "while limited is larger", bool(mb["sqrtJR_active"] > m["sqrtJR_active"]),
+                            f"max √J_R plain {mb['sqrtJR_active']:.2f} vs QP {m['sqrtJR_active']:.2f}"))
+    return ExperimentResult("torque-limit", "Torque limit on joint 2 (paper Fig. 8)", header, rows, rel)
+
+
+# ------------------------------------------------------------------------------ running
+def _plain_hook(daemon: Any) -> None:
+    """Swap the daemon's QP controller for its plain counterpart once the daemon built it."""
+    from rover_hil.baseline import make_plain_controller
+
+    original = daemon._init_control
+
+    def init_control(est: Any) -> None:
+        original(est)
+        daemon.controller = make_plain_controller(daemon.controller)
+
+    daemon._init_control = init_control
+
+
+def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
+                 duration_s: float | None = None, scenario: Any | None = None,
+                 config_path: str | Path | None = None) -> Any:
+    """Run one scenario in-process (lock-step) into ``log_path`` (MCAP with the ground truth).
+
+    ``controller``: 'qp' (the daemon's own) or 'plain' (:mod:`rover_hil.baseline`);
+    ``scenario``: a :class:`rover_hil.scenario.Scenario` to use instead of loading ``name``
+    (e.g. a shortened copy). Returns the daemon's run summary.
+    """
+    from rover_hil import schemas
+    from rover_hil.config import default_config_path, load_config
+    from rover_hil.inproc import run_inprocess
+    from rover_hil.scenario import load_scenario
+    from rover_hil.session import open_recorder
+
+    if controller not in CONTROLLERS:
+        from rover_hil.control import ControlError
+
+        raise ControlError(f"controller {controller!r} invalid; valid: {list(CONTROLLERS)}")
+    base = load_config(Path(config_path) if config_path else default_config_path("sim.yaml"))
+    sc = scenario if scenario is not None else load_scenario(name)
+    cfg = sc.apply(base)
+    p = Path(log_path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if p.exists():
+        p.unlink()
+    rec = open_recorder(cfg, p, sc, "fast", base.source_yaml)
+    truth_topic = schemas.topic(cfg.rover_id, "sim", "truth")
+    rec.register(truth_topic, "rover_hil.Truth", schemas.TRUTH_SCHEMA)
+    try:
+        run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec,
+                            truth_sink=lambda _c, t_ns, d: rec.record(truth_topic, t_ns, d),
+                            daemon_hook=_plain_hook if controller == "plain" else None)
+    finally:
+        rec.close()
+    log.info("%s (%s): %d cycles, final mode %s -> %s", name, controller, run.summary.cycles,
+             run.summary.final_mode, p)
+    return run.summary
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def results_markdown(results: Sequence[ExperimentResult], *, figures_rel: Path | None = None,
+                     preamble: str = "") -> str:
+    """``results.md``: one section per experiment with its table, relations and figures."""
+    out = ["# Results: the paper's experiments through the real chain", ""]
+    if preamble:
+        out += [preamble, ""]
+    n_pass = sum(r.passed for r in results)
+    out += [f"{n_pass} of {len(results)} experiments pass all their relations.", ""]
+    for r in results:
+        out += [f"## {r.title} — `{r.name}`", "", _table(r.header, r.rows), "",
+                "| expected relation | measured | result |", "|---|---|---|"]
+        out += [f"| {x.text} | {x.detail} | {'PASS' if x.passed else '**FAIL**'} |" for x in r.relations]
+        out.append("")
+        for note in r.notes:
+            out += [note, ""]
+        for fig in r.figures:
+            rel = (figures_rel / fig.name) if figures_rel is not None else fig
+            out += [f"![{fig.stem}]({rel.as_posix()})", ""]
+    return "\n".join(out)
+
+
+def run_all(out_dir: str | Path, *, duration_scale: float = 1.0, baseline: bool = True,
+            logs_dir: str | Path | None = None, only: Sequence[str] | None = None,
+            progress: Callable[[str], None] | None = None) -> list[ExperimentResult]:
+    """Run every experiment (or ``only`` those names), write logs, figures and ``results.md``.
+
+    Layout: ``out_dir/results.md``, ``out_dir/figures/*.png``, logs in ``logs_dir``
+    (default ``out_dir/logs``). ``duration_scale`` multiplies each scenario's duration.
+    """
+    from rover_hil.scenario import load_scenario
+
+    if duration_scale <= 0:
+        raise PlotError(f"duration_scale must be > 0, got {duration_scale}")
+    names = list(EXPERIMENTS) if only is None else list(only)
+    unknown = [n for n in names if n not in EXPERIMENTS]
+    if unknown:
+        raise PlotError(f"unknown experiment(s) {unknown}; valid: {list(EXPERIMENTS)}")
+    out = Path(out_dir)
+    figs = out / "figures"
+    logs = Path(logs_dir) if logs_dir is not None else out / "logs"
+    figs.mkdir(parents=True, exist_ok=True)
+    runs: dict[tuple[str, str], RunData] = {}
+    modes: dict[tuple[str, str], str] = {}
+    log_paths: dict[tuple[str, str], Path] = {}
+
+    def go(sc_name: str, ctrl: str) -> RunData:
+        key = (sc_name, ctrl)
+        if key not in runs:
+            sc = load_scenario(sc_name)
+            p = logs / f"{sc_name}{'' if ctrl == 'qp' else '-plain'}.mcap"
+            if progress is not None:
+                progress(f"running {sc_name} ({ctrl})")
+            s = run_scenario(sc_name, p, controller=ctrl, duration_s=sc.duration_s * duration_scale)
+            runs[key] = load_run(p)
+            modes[key] = s.final_mode
+            log_paths[key] = p
+        return runs[key]
+
+    def fig(r: ExperimentResult, key: tuple[str, str], title: str) -> None:
+        stem = key[0] + ("" if key[1] == "qp" else "-plain")
+        r.figures += plot_run(runs[key], figs, stem=stem, title=title)
+        r.logs.append(log_paths[key])
+
+    def mode_note(r: ExperimentResult, keys: Sequence[tuple[str, str]]) -> None:
+        for k in keys:
+            if modes.get(k) != "running":
+                r.notes.append(f"Note: the {k[0]} run ({k[1]}) ended in mode `{modes.get(k)}` "
+                               "(see the log's /evt/safety topic).")
+
+    results: list[ExperimentResult] = []
+    for name in names:
+        plain = baseline
+        if name == "wheel-distribution":
+            p, f = go("wheel-distribution-power", "qp"), go("wheel-distribution-force", "qp")
+            b = go("wheel-distribution-power", "plain") if plain else None
+            r = evaluate_wheel_distribution(p, f, b)
+            keys = [("wheel-distribution-power", "qp"), ("wheel-distribution-force", "qp")]
+            keys += [("wheel-distribution-power", "plain")] if plain else []
+        elif name == "qr-sweep":
+            qr = {0.1: go("qr-sweep-0.1", "qp"), 1.0: go("qr-sweep-1", "qp"),
+                  1000.0: go("qr-sweep-1000", "qp")}
+            r = evaluate_qr_sweep(qr)
+            keys = [("qr-sweep-0.1", "qp"), ("qr-sweep-1", "qp"), ("qr-sweep-1000", "qp")]
+        else:
+            d = go(name, "qp")
+            b = go(name, "plain") if plain else None
+            keys = [(name, "qp")] + ([(name, "plain")] if plain else [])
+            if name == "tcp-regulation":
+                r = evaluate_tcp_regulation(d, b)
+            elif name == "platform-push":
+                r = evaluate_platform_push(d, b)
+            else:
+                r = evaluate_torque_limit(d, b, final_mode=modes[(name, "qp")])
+        for k in keys:
+            fig(r, k, f"{k[0]} ({'QP' if k[1] == 'qp' else 'plain baseline'})")
+        mode_note(r, keys)
+        results.append(r)
+    md = results_markdown(results, figures_rel=Path("figures"),
+                          preamble=(f"Generated by `rover-hil experiments` (in-process, lock-step, "
+                                    f"duration scale {duration_scale:g}). Numbers are measured from "
+                                    "the MCAP logs; slip, energy and true poses from the emulator's "
+                                    "ground truth. Method and differences from the LRU: "
+                                    "[experiments.md](experiments.md)."))
+    (out / "results.md").write_text(md)
+    return results

@@ -1,0 +1,305 @@
+"""Figures of a run log: the panels of the paper's Figs. 3-8 (``rover-hil plot LOG -o DIR``).
+
+Reading (:func:`load_run`) turns a log into arrays (:class:`RunData`, I/O only); plotting
+(:func:`plot_run`) draws PNGs from those arrays with matplotlib's Agg backend. The panels are
+chosen by what the log holds: platform mode (base trajectory, wheel forces, planar wrench,
+√J_R) or whole-body mode (TCP trajectory, arm torques and bounds, range/null-space torques,
+√J_R and √J_N); wheel slip and the true base/TCP pose are drawn when the emulator's ground truth
+(``/rover/<id>/sim/truth``) is in the log.
+
+Ground truth alignment: the emulator counts every SYNC (also those of the enable sequence), the
+daemon counts control cycles, so truth cycle = daemon cycle + a constant offset. The offset is
+found from the data: the one at which the measured wheel speeds of the cycle records equal the
+emulator's wheel speeds (they are the same numbers up to encoder quantisation).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rover_hil.errors import RoverHilError
+
+__all__ = ["PlotError", "RunData", "load_run", "plot_log", "plot_run", "truth_offset"]
+
+log = logging.getLogger(__name__)
+
+#: cycle-record fields loaded as float arrays (name -> width).
+CYCLE_FIELDS: dict[str, int] = {
+    "t": 1, "q_arm": 6, "dq_arm": 6, "wheel_vel": 4, "base_xytheta": 3, "tcp_pos": 3,
+    "tcp_des_pos": 3, "F_imp": 6, "F": 6, "tau_N": 7, "tau_R": 7, "tau_N_des": 7, "u": 10,
+    "u_min": 10, "u_max": 10, "J_u": 1, "J_R": 1, "J_N": 1,
+}
+TRUTH_FIELDS: dict[str, int] = {
+    "base_xytheta": 3, "tcp_pos": 3, "wheel_omega": 4, "wheel_torque": 4, "wheel_force": 4,
+    "wheel_slip": 4, "ext_wrench": 6,
+}
+WHEELS = ("fl", "fr", "rl", "rr")
+
+
+class PlotError(RoverHilError):
+    """A log cannot be plotted or analysed (missing topic, empty log). Names what is there."""
+
+
+@dataclass
+class RunData:
+    """One run as arrays, indexed by daemon cycle (K cycles).
+
+    ``cycle[name]``: (K,) or (K, w) arrays of the cycle record fields (units as in DESIGN.md §6:
+    t s, positions m / rad, forces N, torques Nm, J_* in the cost's units). ``mode``: "platform"
+    or "whole_body" (from the log's metadata; else guessed from ``base_des_xytheta``).
+    ``base_des``: (K, 3) platform setpoint (x m, y m, θ rad) or None. ``truth[name]``: (K, w)
+    emulator ground truth aligned to the cycles (W frame; wheel_slip m/s, wheel_force N,
+    wheel_torque Nm, wheel_omega rad/s, ext_wrench [N; Nm]), or empty. ``period_s``: control
+    period, s. ``meta``: the log's ``rover_hil`` metadata.
+    """
+
+    cycle: dict[str, np.ndarray]
+    mode: str
+    period_s: float
+    base_des: np.ndarray | None = None
+    truth: dict[str, np.ndarray] = field(default_factory=dict)
+    truth_offset: int | None = None
+    meta: dict[str, str] = field(default_factory=dict)
+    scenario: str = ""
+
+    @property
+    def t(self) -> np.ndarray:
+        """(K,) control time, s."""
+        return self.cycle["t"]
+
+    @property
+    def has_truth(self) -> bool:
+        return bool(self.truth)
+
+
+def truth_offset(wheel_vel_rad_s: np.ndarray, truth_omega_rad_s: np.ndarray) -> int:
+    """Index into the truth series of the first cycle record: argmin over lags of the mean
+    |measured wheel speed - true wheel speed| (rad/s). Shapes (K, 4) and (L, 4), L >= K."""
+    K, L = len(wheel_vel_rad_s), len(truth_omega_rad_s)
+    if L < K or K == 0:
+        raise PlotError(f"ground truth has {L} records for {K} cycles; cannot align")
+    errs = [float(np.mean(np.abs(wheel_vel_rad_s - truth_omega_rad_s[lag:lag + K])))
+            for lag in range(L - K + 1)]
+    return int(np.argmin(errs))
+
+
+def _stack(rows: list[dict[str, Any]], name: str, width: int) -> np.ndarray:
+    a = np.array([r.get(name, [np.nan] * width if width > 1 else np.nan) for r in rows], dtype=float)
+    return a.reshape(len(rows)) if width == 1 else a.reshape(len(rows), width)
+
+
+def load_run(path: str | Path, rover_id: str | None = None) -> RunData:
+    """Read a run log into :class:`RunData` (cycles in 'running' mode and all of them otherwise).
+
+    Raises :class:`PlotError` if the log has no cycle topic (the message lists the topics found).
+    """
+    from mcap.reader import make_reader
+
+    from rover_hil.logtools import read_messages
+
+    p = Path(path)
+    if not p.is_file():
+        raise PlotError(f"log {p} does not exist")
+    meta: dict[str, str] = {}
+    topics: list[str] = []
+    try:
+        with open(p, "rb") as f:
+            reader = make_reader(f)
+            for m in reader.iter_metadata():
+                if m.name == "rover_hil":
+                    meta = dict(m.metadata)
+            summary = reader.get_summary()
+            if summary is not None:
+                topics = sorted(c.topic for c in summary.channels.values())
+    except Exception as err:  # noqa: BLE001 - unreadable summary: topics from the scan below
+        log.debug("no summary in %s: %s", p, err)
+    rid = rover_id or meta.get("rover_id") or "lru"
+    t_cycle, t_truth = f"/rover/{rid}/tlm/cycle", f"/rover/{rid}/sim/truth"
+    cyc: list[dict[str, Any]] = []
+    tru: list[dict[str, Any]] = []
+    for topic, _t, msg in read_messages(p, [t_cycle, t_truth]):
+        (cyc if topic == t_cycle else tru).append(msg)
+    if not cyc:
+        raise PlotError(f"log {p} has no messages on {t_cycle}; topics in the log: "
+                        f"{topics or 'none found'}")
+    cyc.sort(key=lambda r: r["cycle"])
+    tru.sort(key=lambda r: r["cycle"])
+    cycle = {k: _stack(cyc, k, w) for k, w in CYCLE_FIELDS.items()}
+    cycle["cycle"] = np.array([r["cycle"] for r in cyc], dtype=int)
+    has_des = "base_des_xytheta" in cyc[-1]
+    mode = meta.get("controller_mode") or ("platform" if has_des else "whole_body")
+    base_des = _stack(cyc, "base_des_xytheta", 3) if has_des else None
+    rate = float(meta.get("rate_hz", "0") or 0)
+    period = 1.0 / rate if rate > 0 else float(np.median(np.diff(cycle["t"]))) if len(cyc) > 1 else 0.004
+    truth: dict[str, np.ndarray] = {}
+    off = None
+    if tru:
+        omega = _stack(tru, "wheel_omega", 4)
+        off = truth_offset(cycle["wheel_vel"], omega)
+        sel = tru[off:off + len(cyc)]
+        truth = {k: _stack(sel, k, w) for k, w in TRUTH_FIELDS.items()}
+    return RunData(cycle=cycle, mode=mode, period_s=period, base_des=base_des, truth=truth,
+                   truth_offset=off, meta=meta, scenario=meta.get("scenario", ""))
+
+
+# ------------------------------------------------------------------------------------ plotting
+def _figure(nrows: int, title: str) -> tuple[Any, Any]:
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(nrows, 1, figsize=(8.0, 1.9 * nrows + 0.6), sharex=True,
+                             squeeze=False)
+    fig.suptitle(title, fontsize=10)
+    return fig, axes[:, 0]
+
+
+def _save(fig: Any, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    for ax in fig.axes:
+        ax.grid(True, linewidth=0.3)
+        ax.tick_params(labelsize=7)
+        ax.yaxis.label.set_size(8)
+        ax.xaxis.label.set_size(8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6, loc="best", ncol=4, framealpha=0.6)
+    fig.axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def _wheel_panels(d: RunData, out: Path, stem: str, title: str) -> Path:
+    t = d.t
+    n = 3 + (1 if d.has_truth else 0)
+    fig, ax = _figure(n, f"{title}: wheels")
+    for i, w in enumerate(WHEELS):
+        ax[0].plot(t, d.cycle["wheel_vel"][:, i], lw=0.8, label=w)
+        ax[1].plot(t, d.cycle["u"][:, i], lw=0.8, label=f"u_{w}")
+    ax[1].plot(t, d.cycle["u_max"][:, 0], "k--", lw=0.5, label="bound")
+    ax[1].plot(t, d.cycle["u_min"][:, 0], "k--", lw=0.5)
+    ax[0].set_ylabel("wheel speed [rad/s]")
+    ax[1].set_ylabel("wheel force u [N]")
+    v = d.cycle["wheel_vel"]
+    # power-based norm ½ fᵀ diag(v²) f with v the wheel speed (rad/s → as measured; rim speed
+    # only scales it by r²): drawn per wheel as ½ f_i² ω_i²
+    pw = 0.5 * (d.cycle["u"][:, :4] * v) ** 2
+    ax[2].plot(t, pw.sum(axis=1), lw=0.8, color="k", label="Σ")
+    ax[2].set_ylabel("½ fᵀ diag(ω²) f [N² rad²/s²]")
+    if d.has_truth:
+        for i, w in enumerate(WHEELS):
+            ax[3].plot(t, d.truth["wheel_slip"][:, i], lw=0.8, label=w)
+        ax[3].set_ylabel("slip (truth) [m/s]")
+    return _save(fig, out / f"{stem}_wheels.png")
+
+
+def _platform_panels(d: RunData, out: Path, stem: str, title: str) -> Path:
+    t = d.t
+    fig, ax = _figure(3, f"{title}: platform")
+    ax[0].plot(t, d.cycle["base_xytheta"][:, 0], lw=0.9, label="x (estimate)")
+    if d.has_truth:
+        ax[0].plot(t, d.truth["base_xytheta"][:, 0], lw=0.9, ls=":", label="x (truth)")
+    if d.base_des is not None:
+        ax[0].plot(t, d.base_des[:, 0], "k--", lw=0.8, label="x_des")
+    ax[0].set_ylabel("base x [m]")
+    ax[1].plot(t, d.cycle["F_imp"][:, 0], lw=0.9, label="F_imp,x")
+    ax[1].plot(t, d.cycle["F"][:, 0], lw=0.9, ls="--", label="F_x")
+    ax[1].set_ylabel("planar force [N]")
+    ax[2].plot(t, np.sqrt(np.maximum(d.cycle["J_R"], 0.0)), lw=0.9, label="√J_R")
+    ax[2].set_ylabel("√J_R [√(Q_R) N]")
+    return _save(fig, out / f"{stem}_platform.png")
+
+
+def _tcp_panels(d: RunData, out: Path, stem: str, title: str) -> Path:
+    t = d.t
+    fig, ax = _figure(4, f"{title}: TCP and base")
+    p, pd = d.cycle["tcp_pos"], d.cycle["tcp_des_pos"]
+    for i, a in enumerate("xyz"):
+        ax[0].plot(t, p[:, i] - pd[0, i], lw=0.9, label=f"{a}")
+        ax[0].plot(t, pd[:, i] - pd[0, i], "k--", lw=0.5, label=f"{a}_des" if i == 0 else None)
+    ax[0].set_ylabel("TCP - TCP_des(0) [m]")
+    err = np.linalg.norm(p - pd, axis=1)
+    ax[1].plot(t, err * 1e3, lw=0.9, label="|x - x_des| (estimate)")
+    if d.has_truth:
+        ax[1].plot(t, np.linalg.norm(d.truth["tcp_pos"] - pd, axis=1) * 1e3, lw=0.8, ls=":",
+                   label="(truth)")
+    ax[1].set_ylabel("TCP error [mm]")
+    ax[2].plot(t, d.cycle["base_xytheta"][:, 0], lw=0.9, label="base x (estimate)")
+    if d.has_truth:
+        ax[2].plot(t, d.truth["base_xytheta"][:, 0], lw=0.8, ls=":", label="base x (truth)")
+    ax[2].set_ylabel("base x [m]")
+    for i in range(6):
+        ax[3].plot(t, d.cycle["dq_arm"][:, i], lw=0.7, label=f"q̇{i + 1}")
+    ax[3].set_ylabel("arm joint speed [rad/s]")
+    if d.has_truth and np.any(d.truth["ext_wrench"]):
+        ax2 = ax[2].twinx()
+        ax2.plot(t, d.truth["ext_wrench"][:, 0], color="grey", lw=0.6)
+        ax2.set_ylabel("ext. F_x [N]", fontsize=7)
+        ax2.tick_params(labelsize=6)
+    return _save(fig, out / f"{stem}_tcp.png")
+
+
+def _torque_panels(d: RunData, out: Path, stem: str, title: str) -> Path:
+    t = d.t
+    fig, ax = _figure(4, f"{title}: arm torques and allocation")
+    u, lo, hi = d.cycle["u"], d.cycle["u_min"], d.cycle["u_max"]
+    for j in range(6):
+        line = ax[0].plot(t, u[:, 4 + j], lw=0.8, label=f"u_{j + 1}")[0]
+        if j == 1:
+            ax[0].plot(t, hi[:, 5], ls="--", lw=0.6, color=line.get_color(), label="±u_2,max")
+            ax[0].plot(t, lo[:, 5], ls="--", lw=0.6, color=line.get_color())
+    ax[0].set_ylabel("arm torque u [Nm]")
+    n = d.cycle["tau_R"].shape[1]
+    for j in range(n - 6, n):
+        ax[1].plot(t, d.cycle["tau_R"][:, j], lw=0.7, label=f"τ_R,{j - n + 7}")
+    ax[1].set_ylabel("range-space τ_R [Nm]")
+    for j in range(n - 6, n):
+        line = ax[2].plot(t, d.cycle["tau_N"][:, j], lw=0.7, label=f"τ_N,{j - n + 7}")[0]
+        ax[2].plot(t, d.cycle["tau_N_des"][:, j], lw=0.4, ls=":", color=line.get_color())
+    ax[2].set_ylabel("null-space τ_N (: desired) [Nm]")
+    ax[3].plot(t, np.sqrt(np.maximum(d.cycle["J_R"], 0.0)), lw=0.9, label="√J_R")
+    ax[3].plot(t, np.sqrt(np.maximum(d.cycle["J_N"], 0.0)), lw=0.9, label="√J_N")
+    ax[3].set_ylabel("√J [√(Q) N, √(Q) Nm]")
+    return _save(fig, out / f"{stem}_torques.png")
+
+
+def plot_run(d: RunData, out_dir: str | Path, *, stem: str | None = None,
+             title: str | None = None) -> list[Path]:
+    """Write the PNGs of one run into ``out_dir`` (created); returns their paths.
+
+    Platform mode: ``<stem>_platform.png`` and ``<stem>_wheels.png``; whole-body mode:
+    ``<stem>_tcp.png``, ``<stem>_torques.png`` and ``<stem>_wheels.png``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = stem or (d.scenario or "run")
+    title = title or stem
+    if len(d.t) < 2:
+        raise PlotError(f"run {stem} has {len(d.t)} cycles; need at least 2 to plot")
+    if d.mode == "platform":
+        paths = [_platform_panels(d, out, stem, title)]
+    elif d.mode == "whole_body":
+        paths = [_tcp_panels(d, out, stem, title), _torque_panels(d, out, stem, title)]
+    else:
+        raise PlotError(f"controller mode {d.mode!r} unknown; valid: ['platform', 'whole_body']")
+    paths.append(_wheel_panels(d, out, stem, title))
+    return paths
+
+
+def plot_log(path: str | Path, out_dir: str | Path, *, stem: str | None = None) -> list[Path]:
+    """``rover-hil plot LOG -o DIR``: load the log and write its PNGs; returns their paths."""
+    d = load_run(path)
+    return plot_run(d, out_dir, stem=stem or d.scenario or Path(path).stem)
+
+
+def _names(paths: Iterable[Path]) -> str:  # for log lines
+    return ", ".join(p.name for p in paths)
