@@ -148,6 +148,7 @@ class _NodeState:
         self.hb_state: int | None = None
         self.last_hb_ns = now_ns
         self.oe_streak = 0
+        self.cw_at_reset = -1
         self.tpdo2_phase: int | None = 0 if spec.tpdo2_every == 1 else None
 
 
@@ -369,6 +370,7 @@ class DriveBus:
             if n not in self._nodes:
                 raise SpecError(f"bus {self.name}: unknown node {n}; nodes: {sorted(self._nodes)}")
             self._nodes[n].fault_reset_cycles = _FAULT_RESET_HOLD_CYCLES
+            self._nodes[n].cw_at_reset = self._nodes[n].cw
 
     def pre_operational(self) -> None:
         """NMT pre-operational to every node now (PDOs stop)."""
@@ -559,7 +561,8 @@ class DriveBus:
                 st.fault_reset_cycles -= 1
                 if (is_fresh and state is not Cia402State.FAULT) or st.fault_reset_cycles == 0:
                     st.fault_reset_cycles = 0
-                    st.cw = CW_DISABLE_VOLTAGE
+                    if st.cw == st.cw_at_reset:  # keep a controlword set since (e.g. by enable())
+                        st.cw = CW_DISABLE_VOLTAGE
             stale = (now - st.last_hb_ns > self.heartbeat_timeout_ns
                      or now - st.last_tpdo1_ns > self.heartbeat_timeout_ns)
             nodes[n] = NodeFeedback(

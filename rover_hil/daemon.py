@@ -46,7 +46,8 @@ from rover_hil.timing import LoopTiming
 log = logging.getLogger(__name__)
 
 Clock = Literal["realtime", "fast"]
-FAST_RECEIVE_TIMEOUT_NS = 250_000_000  # lock-step: wait this long for a snapshot before calling it incomplete
+FAST_RECEIVE_TIMEOUT_NS = 250_000_000  # lock-step: wait at most this long for a complete snapshot ...
+FAST_TIMEOUT_SHARE = 0.25  # ... and never more than this share of the drives' master-heartbeat time
 SAFE_ARM_DAMPING_NMS_RAD = 2.0
 NOTABLE_BUS_EVENTS = frozenset({"error_passive", "send_failed", "error_frame"})  # logged; others counted
 STEER_TOLERANCE_RAD = 0.05  # measured steering this far from the static set is counted
@@ -198,6 +199,7 @@ class Daemon:
         }
         self._topics_registered = False
         self._steer_static = np.asarray(cfg.controller.steering_rad, dtype=float)
+        self._fast_timeout_ns = int(min(FAST_RECEIVE_TIMEOUT_NS, FAST_TIMEOUT_SHARE * cfg.safety.master_heartbeat_ms * 1e6))
 
     # ------------------------------------------------------------------ set-up
     def _actuator_table(self) -> list[_Act]:
@@ -259,7 +261,7 @@ class Daemon:
         """Send RPDOs + SYNC + heartbeat on all buses, then collect all snapshots."""
         now = time.monotonic_ns()
         if self.clock == "fast":
-            deadline = now + FAST_RECEIVE_TIMEOUT_NS
+            deadline = now + self._fast_timeout_ns
         else:
             deadline = now + int(self.cfg.loop.receive_timeout_ms * 1e6)
         for name, bus in self.buses.items():
@@ -548,6 +550,7 @@ class Daemon:
         self._commands = cmds
 
     def _enter_safe(self, fired: list[tuple[Trigger, str]]) -> None:
+        """Trip the supervisor; on the transition quick-stop the wheels and say why (once)."""
         if self.supervisor.trip(fired):
             self.counters["safe_entries"] += 1
             for name, bus in self.buses.items():
@@ -599,9 +602,7 @@ class Daemon:
             return False
         self._estop = False
         try:
-            for bus in self.buses.values():
-                bus.fault_reset()
-                bus.enable()
+            self._on_all_buses("enable")  # fault reset of faulted nodes, then the enable sequence
         except Exception as err:  # start-up phase errors: stay safe, say why
             self._event("error", "safety", f"fault reset failed: {err}")
             return False
@@ -733,16 +734,31 @@ class Daemon:
         return s
 
     def stop(self) -> None:
-        """Orderly stop (idempotent): quick-stop, disable, NMT pre-operational, close buses."""
+        """Orderly stop (idempotent): quick-stop, disable, NMT pre-operational, close buses.
+
+        Controlword changes travel in RPDOs, so each step is followed by two SYNC exchanges (the
+        drives apply RPDOs at SYNC); the master heartbeat keeps flowing until NMT pre-operational.
+        """
         if self._closed:
             return
         self._closed = True
-        for name, bus in self.buses.items():
-            for step in ("quick_stop", "disable", "pre_operational"):
+        for step in ("quick_stop", "disable"):
+            for name, bus in self.buses.items():
                 try:
                     getattr(bus, step)()
                 except Exception as err:  # shutdown must go on for the other buses
                     log.warning("bus %s: %s failed: %s", name, step, err)
+            for _ in range(2):
+                try:
+                    self._exchange(armed=False)
+                except Exception as err:
+                    log.warning("exchange during %s failed: %s", step, err)
+                    break
+        for name, bus in self.buses.items():
+            try:
+                bus.pre_operational()
+            except Exception as err:
+                log.warning("bus %s: pre_operational failed: %s", name, err)
         if self.supervisor.mode is not Mode.SAFE:
             self.supervisor.advance(Mode.STOPPED)
         self._event("info", "lifecycle", "stopped")

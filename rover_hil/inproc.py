@@ -41,10 +41,13 @@ def virtual_config(cfg: RoverConfig) -> RoverConfig:
 def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None = None,
                   recorder: Any | None = None, truth_sink: Callable[[int, int, dict], None] | None = None,
                   watchdog: str = "quick_stop", daemon_hook: Callable[[Any], None] | None = None,
-                  max_cycles: int | None = None) -> InprocRun:
+                  max_cycles: int | None = None, progress: Callable[[int], None] | None = None,
+                  daemon_cls: type | None = None) -> InprocRun:
     """Run ``scenario`` (its overrides already applied to ``cfg``) to the end; returns the summary.
 
-    ``daemon_hook(daemon)`` is called once the daemon runs (tests use it to inject commands).
+    ``daemon_hook(daemon)`` is called after start-up, before the loop; ``progress(cycle)`` after every
+    cycle (tests use both to inject commands); ``daemon_cls`` replaces :class:`rover_hil.daemon.Daemon`
+    (e.g. a subclass with another controller).
     """
     from drivers.bus import open_bus
     from drivers.master import DriveBus
@@ -79,13 +82,13 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
                         master_heartbeat_consumer_ms=vcfg.safety.master_heartbeat_ms,
                         receive_timeout_s=vcfg.loop.receive_timeout_ms / 1000.0)
 
-    daemon = Daemon(cfg, scenario=scenario, clock="fast", bus_factory=factory, recorder=recorder)
+    daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_factory=factory, recorder=recorder)
     try:
         daemon.start()
         if daemon_hook is not None:
             daemon_hook(daemon)
         dur = duration_s if duration_s is not None else scenario.duration_s
-        summary = daemon.run(duration_s=dur, max_cycles=max_cycles)
+        summary = daemon.run(duration_s=dur, max_cycles=max_cycles, progress=progress)
     finally:
         daemon.stop()
         stop.set()

@@ -103,7 +103,8 @@ class SafetySupervisor:
         if not fired:
             return False
         was = self.mode
-        self.reasons.extend(fired)
+        known = {t for t, _ in self.reasons}
+        self.reasons.extend((t, w) for t, w in fired if t not in known)  # each trigger once
         self.mode = Mode.SAFE
         return was is not Mode.SAFE
 

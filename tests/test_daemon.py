@@ -1,0 +1,235 @@
+"""The daemon against the pybullet emulator over python-can virtual buses (real frames, one process).
+
+Behaviour, not structure: the TCP step converges, every cycle is recorded, and each safety trigger of
+DESIGN.md section 7 puts the rover in ``safe`` within its bound, with the wheel drives quick-stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from drivers import codec
+from rover_hil.config import load_config
+from rover_hil.inproc import run_inprocess
+from rover_hil.scenario import load_scenario, parse_scenario
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+class MemRecorder:
+    """In-memory stand-in with the Recorder's interface (register / record / close / stats)."""
+
+    def __init__(self) -> None:
+        self.messages: dict[str, list[tuple[int, Any]]] = defaultdict(list)
+        self.stats = {"recorded": 0}
+
+    def register(self, topic: str, schema_name: str, schema: dict) -> None:
+        del topic, schema_name, schema
+
+    def record(self, topic: str, log_time_ns: int, message: Any) -> bool:
+        if isinstance(message, bytes | bytearray):
+            message = json.loads(message)
+        self.messages[topic].append((log_time_ns, message))
+        self.stats["recorded"] += 1
+        return True
+
+    def close(self) -> None:
+        pass
+
+    def cycles(self) -> list[dict]:
+        return [m for _, m in self.messages["/rover/lru/tlm/cycle"]]
+
+    def raw(self, bus: str) -> list[dict]:
+        return [m for _, m in self.messages[f"/rover/lru/raw/can/{bus}"]]
+
+
+def _scenario(name: str, **changes: Any):
+    sc = load_scenario(name)
+    if not changes:
+        return sc
+    data = yaml.safe_load(sc.source_yaml)
+    data.update(changes)
+    return parse_scenario(yaml.safe_dump(data), stem=name)
+
+
+def _run(sc, duration_s: float, **kw: Any) -> tuple[Any, MemRecorder]:
+    cfg = sc.apply(load_config(CONFIGS / "sim.yaml"))
+    rec = MemRecorder()
+    res = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec, **kw)
+    return res, rec
+
+
+def _first_safe(cycles: list[dict]) -> int | None:
+    return next((c["cycle"] for c in cycles if c["mode"] == "safe"), None)
+
+
+def _wheel_rpdos_after(rec: MemRecorder, cycle: int) -> list[tuple[int, int, int]]:
+    """(cycle, controlword, torque permille) of every wheel-drive RPDO sent after ``cycle``."""
+    out = []
+    for m in rec.raw("wheels"):
+        if m["cycle"] <= cycle:
+            continue
+        for f in m["frames"]:
+            if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x204:
+                r = codec.decode_rpdo1_cst(bytes.fromhex(f["data"]))
+                out.append((m["cycle"], r.controlword, r.target_torque_permille))
+    return out
+
+
+def test_tcp_regulation_converges_and_records_every_cycle() -> None:
+    res, rec = _run(load_scenario("tcp-regulation"), 3.0)
+    cyc = rec.cycles()
+    assert [c["cycle"] for c in cyc] == list(range(1, 751))
+    assert all(c["mode"] == "running" for c in cyc)
+    err = [math.dist(c["tcp_pos"], c["tcp_des_pos"]) for c in cyc]
+    moved = np.array(cyc[-1]["tcp_pos"]) - np.array(cyc[0]["tcp_pos"])
+    assert moved[0] == pytest.approx(0.12, abs=0.01)  # the 0.12 m step in x is really done
+    assert abs(moved[1]) < 0.005 and abs(moved[2]) < 0.01
+    assert max(err[int(0.5 * 250):int(1.5 * 250)]) > 0.005  # it lags behind the ramp ...
+    assert np.mean(err[-50:]) < 0.005  # ... and settles (impedance: a small static error remains)
+    assert all(c["qp_status"].startswith("ok") for c in cyc)
+    u = np.array([c["u"] for c in cyc])
+    lo, hi = np.array([c["u_min"] for c in cyc]), np.array([c["u_max"] for c in cyc])
+    assert np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
+    # the raw CAN input of replay is there for cycle 0 (unarmed) and every cycle
+    assert [m["cycle"] for m in rec.raw("arm")] == list(range(0, 751))
+    assert res.summary.final_mode == "running"
+
+
+def _last_tpdo1(rec: MemRecorder, bus: str, node: int) -> int:
+    """The last cycle whose received frames hold a TPDO1 of ``node``."""
+    return max(m["cycle"] for m in rec.raw(bus)
+               if any(f["dir"] == "rx" and f["id"] == 0x180 + node for f in m["frames"]))
+
+
+def test_silent_node_enters_safe_within_stale_cycles() -> None:
+    sc = _scenario("tcp-regulation", faults=[{"kind": "node_silent", "bus": "wheels", "node": 3, "t_s": 0.6}])
+    res, rec = _run(sc, 1.2)
+    cfg = load_config(CONFIGS / "sim.yaml")
+    first = _first_safe(rec.cycles())
+    last_seen = _last_tpdo1(rec, "wheels", 3)
+    assert 100 < last_seen < 250
+    assert first is not None
+    # feedback missing for stale_cycles cycles -> safe in the cycle that notices it
+    assert last_seen < first <= last_seen + cfg.safety.stale_cycles
+    assert any("stale_feedback" in r[0] for r in res.summary.safety_reasons)
+    rp = _wheel_rpdos_after(rec, first + 1)
+    assert rp, "wheel RPDOs keep coming (the master still feeds the watchdogs)"
+    assert all(t == 0 for _, _, t in rp)
+    assert all(cw == 0x0002 for _, cw, _ in rp)  # quick stop
+    assert all(c["mode"] == "safe" for c in rec.cycles() if c["cycle"] >= first)  # latched
+
+
+def test_drive_fault_emcy_enters_safe() -> None:
+    sc = _scenario("tcp-regulation", faults=[{"kind": "drive_fault", "bus": "arm", "node": 2, "t_s": 0.4,
+                                              "error_code": 0x2310}])
+    res, rec = _run(sc, 0.8)
+    first = _first_safe(rec.cycles())
+    emcy_cycle = min(m["cycle"] for m in rec.raw("arm")
+                     if any(f["dir"] == "rx" and f["id"] == 0x82 for f in m["frames"]))
+    assert first == emcy_cycle  # the cycle that reads the EMCY enters safe
+    reasons = " ".join(f"{a} {b}" for a, b in res.summary.safety_reasons)
+    assert "0x2310" in reasons
+
+
+def test_estop_is_safe_next_cycle_and_latched_until_fault_reset() -> None:
+    seen: dict[str, Any] = {}
+
+    def hook(d: Any) -> None:
+        seen["daemon"] = d
+
+    def progress(k: int) -> None:
+        d = seen["daemon"]
+        if k == 100:
+            d.estop()
+        if k == 200:
+            seen["reset"] = d.fault_reset()
+
+    _, rec = _run(load_scenario("tcp-regulation"), 1.4, daemon_hook=hook, progress=progress)
+    modes = {c["cycle"]: c["mode"] for c in rec.cycles()}
+    assert modes[100] == "running" and modes[101] == "safe"
+    assert all(modes[k] == "safe" for k in range(101, 201))  # latched: nothing resumes by itself
+    assert seen["reset"] is True
+    assert modes[201] == "running"
+    wheels = [t for k, _, t in _wheel_rpdos_after(rec, 102) if k <= 200]
+    assert wheels and all(t == 0 for t in wheels)
+
+
+def test_rejected_commands_change_nothing_and_are_counted() -> None:
+    """Operator commands through the daemon's inbox: bad ones are counted and move nothing."""
+    from rover_hil.commands import CommandValidator
+    from rover_hil.telemetry import CommandInbox
+
+    state: dict[str, Any] = {}
+
+    def hook(d: Any) -> None:
+        d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
+                                       workspace_radius_m=1.2)
+        d.inbox = CommandInbox(64)
+        state["d"] = d
+
+    def progress(k: int) -> None:
+        import time
+
+        d = state["d"]
+        now = time.time_ns()
+        key = "rover/lru/cmd/setpoint"
+        good = {"seq": 5, "issued_ns": now, "ttl_s": 0.5, "kind": "tcp", "pos_m": [0.5, 0.0, 0.75],
+                "quat_wxyz": [1, 0, 0, 0]}
+        if k == 50:
+            for payload in (
+                {**good, "pos_m": [float("nan"), 0, 0]},          # non-finite
+                {**good, "issued_ns": now - 5_000_000_000},        # expired
+                {**good, "pos_m": [9.0, 0.0, 0.0]},                # out of workspace
+                {**good, "extra": 1},                              # unknown field
+                b"\xff\x00garbage",
+            ):
+                data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
+                d.inbox.put(key, data, None, now)
+
+    _, rec = _run(load_scenario("tcp-regulation"), 0.6, daemon_hook=hook, progress=progress)
+    d = state["d"]
+    assert d.counters["commands_rejected"] == 5
+    assert d.counters["commands_accepted"] == 0
+    cyc = rec.cycles()
+    assert all(c["mode"] == "running" for c in cyc)
+    # the setpoint stayed the scenario's (no jump to any commanded pose)
+    des = np.array([c["tcp_des_pos"] for c in cyc if 50 <= c["cycle"] <= 120])
+    assert np.ptp(des[:, 1]) < 1e-9 and np.ptp(des[:, 2]) < 1e-9
+    events = [m["message"] for _, m in rec.messages["/rover/lru/evt/command"]]
+    assert len(events) == 5 and all(e.startswith("rejected") for e in events)
+
+
+@pytest.mark.parametrize("code", [0x8130])
+def test_estop_command_over_inbox(code: int) -> None:
+    """An accepted E-stop command puts the rover in safe on the cycle it is read."""
+    import time
+
+    from rover_hil.commands import CommandValidator
+    from rover_hil.telemetry import CommandInbox
+
+    state: dict[str, Any] = {}
+
+    def hook(d: Any) -> None:
+        d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
+                                       workspace_radius_m=1.2)
+        d.inbox = CommandInbox(8)
+        state["d"] = d
+
+    def progress(k: int) -> None:
+        if k == 60:
+            payload = json.dumps({"seq": 1, "issued_ns": time.time_ns(), "reason": "test"}).encode()
+            state["d"].inbox.put("rover/lru/cmd/estop", payload, None, time.time_ns())
+
+    _, rec = _run(load_scenario("tcp-regulation"), 0.4, daemon_hook=hook, progress=progress)
+    modes = {c["cycle"]: c["mode"] for c in rec.cycles()}
+    assert modes[60] == "running" and modes[61] == "safe"
+    del code
