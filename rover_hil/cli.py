@@ -327,5 +327,85 @@ def _tmpdir() -> str:
     return tempfile.mkdtemp(prefix="rover-hil-")
 
 
+# ---------------------------------------------------------------------------------- replay, golden
+# (owned by the replay/golden-log work: rover_hil/replay.py, rover_hil/golden.py)
+PROGRESS_MIN_CYCLES = 1000  # logs with at least this many cycles get a progress bar
+
+
+@main.command()
+@click.argument("log", type=click.Path(exists=True, dir_okay=False))
+@click.option("--check", is_flag=True, help="Compare the replayed RPDOs, modes and events with the recorded ones (exit 1 if they differ).")
+@click.option("--config", "config", default=None, type=click.Path(exists=True, dir_okay=False),
+              help="Replace the config stored in the log (the scenario's overrides still apply).")
+@click.option("--report", "report_path", type=click.Path(dir_okay=False), default=None, help="Write the report as JSON here.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None, help="Also record the replay as MCAP here.")
+@click.option("--transport", type=click.Choice(["virtual", "udp_multicast"]), default="virtual", show_default=True,
+              help="Buses between player and daemon (udp_multicast only inside a loopback-only namespace).")
+def replay(log: str, check: bool, config: str | None, report_path: str | None, out_path: str | None,
+           transport: str) -> None:
+    """Re-run the daemon (lock-step) against the drive answers recorded in LOG."""
+    from rover_hil.replay import ReplayError, load_replay_input, summary_lines
+
+    try:
+        inp = load_replay_input(log, config_path=config)
+    except ConfigError as err:
+        _fail_config(err)
+        return
+    except ReplayError as err:
+        err_console.print(f"[red]{err}[/]")
+        sys.exit(EXIT_USAGE)
+    rep = _run_replay_with_progress(log, inp, transport, out_path)
+    for line in summary_lines(rep, max_channels=None if check else 0):
+        console.print(line, markup=False)
+    if report_path:
+        Path(report_path).write_text(json.dumps(rep.as_dict(), indent=2) + "\n")
+        console.print(f"wrote {report_path}")
+    if check:
+        sys.exit(rep.exit_code)
+    sys.exit(EXIT_FAILURE if any(n.startswith("player:") for n in rep.notes) else EXIT_OK)
+
+
+def _run_replay_with_progress(log: str, inp: Any, transport: str, out_path: str | None) -> Any:
+    from rover_hil.replay import replay_log
+
+    cycles = inp.cycles
+    if cycles < PROGRESS_MIN_CYCLES or not console.is_terminal:
+        return replay_log(log, inp=inp, transport=transport, out_path=out_path)[0]
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(TextColumn("[bold]replay"), BarColumn(), TextColumn("{task.completed}/{task.total} cycles"),
+                  TimeRemainingColumn(), console=console, transient=True) as bar:
+        task = bar.add_task("replay", total=cycles)
+        return replay_log(log, inp=inp, transport=transport, out_path=out_path,
+                          progress=lambda k: bar.update(task, completed=k) if k % 25 == 0 else None)[0]
+
+
+@main.command()
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="logs", show_default=True,
+              help="Folder of the golden logs.")
+@click.option("--duration", type=float, default=None,
+              help="Seconds of control time for every scenario (default: per scenario, 2-3 s).")
+@click.option("--scenario", "scenarios", multiple=True, help="Only these scenarios (repeatable; default: all shipped).")
+def golden(out_dir: str, duration: float | None, scenarios: tuple[str, ...]) -> None:
+    """Regenerate the golden logs (one short lock-step run per shipped scenario) and their sidecars."""
+    from rover_hil.golden import MAX_LOG_BYTES, regenerate
+
+    try:
+        results = regenerate(out_dir, duration, scenarios=scenarios or None,
+                             progress=lambda n: console.print(f"running {n} ...", markup=False))
+    except ConfigError as err:
+        _fail_config(err)
+        return
+    too_big = False
+    for r in results:
+        m = r.sidecar.get("measured", {})
+        console.print(f"{r.log_path}: {r.sidecar['cycles']} cycles, {r.size_bytes / 1e6:.2f} MB, "
+                      f"final mode {m.get('final_mode')}", markup=False)
+        too_big = too_big or r.size_bytes >= MAX_LOG_BYTES
+    if too_big:
+        err_console.print(f"[red]a golden log is larger than {MAX_LOG_BYTES} bytes[/]")
+        sys.exit(EXIT_FAILURE)
+
+
 if __name__ == "__main__":
     main()

@@ -772,11 +772,16 @@ def compare(inp: ReplayInput, run: ReplayRun) -> ReplayReport:
 
 def replay_log(log_path: str | Path, *, config_path: str | Path | None = None,
                transport: str = "virtual", progress: Callable[[int], None] | None = None,
-               out_path: str | Path | None = None) -> tuple[ReplayReport, ReplayRun]:
-    """Load, replay and compare ``log_path``; ``out_path`` also writes the replay as MCAP."""
+               out_path: str | Path | None = None, inp: ReplayInput | None = None
+               ) -> tuple[ReplayReport, ReplayRun]:
+    """Load, replay and compare ``log_path``; ``out_path`` also writes the replay as MCAP.
+
+    ``inp``: an already loaded :func:`load_replay_input` of the same log (its ``workdir`` is
+    removed afterwards either way)."""
     import shutil
 
-    inp = load_replay_input(log_path, config_path=config_path)
+    if inp is None:
+        inp = load_replay_input(log_path, config_path=config_path)
     forward = None
     try:
         if out_path is not None:
