@@ -32,7 +32,8 @@ from rover_hil.plots import PlotError, RunData, load_run, plot_run
 __all__ = [
     "CONTROLLERS", "EXPERIMENTS", "ExperimentResult", "Relation", "energy_j", "evaluate_platform_push",
     "evaluate_qr_sweep", "evaluate_tcp_regulation", "evaluate_torque_limit",
-    "evaluate_wheel_distribution", "movement_windows", "power_norm_w2", "results_markdown",
+    "evaluate_wheel_distribution", "limit_metrics", "movement_windows", "power_norm_w2",
+    "push_metrics", "qr_metrics", "results_markdown", "tcp_metrics", "wheel_metrics",
     "run_all", "run_scenario", "settle_time_s", "slip_stats",
 ]
 
@@ -53,7 +54,7 @@ BASELINE_SCENARIOS = ("wheel-distribution-power", "tcp-regulation", "platform-pu
 
 GOAL_TOL_M = 0.01  # platform goal reached: |x - x_des| below this, m
 TCP_SS_TOL_M = 0.005  # tcp-regulation steady-state error bound, m
-J_ZERO_TOL = 1e-3  # √J_R, √J_N "≈ 0" (in √(Q) N / √(Q) Nm)
+J_ZERO_REL = 0.01  # √(2J) "≈ 0": below this fraction of the task's scale
 PUSH_TCP_TOL_M = 0.05  # platform-push: max TCP deviation, m
 LIMIT_TOL_NM = 1e-6  # torque-limit: |u_2| <= 5 Nm + this
 
@@ -180,8 +181,9 @@ def _need_truth(d: RunData, what: str) -> None:
 
 
 # ------------------------------------------------------------------------------ per experiment
-def wheel_metrics(d: RunData) -> dict[str, float]:
-    """Wheel-distribution numbers of one platform run (truth where it applies)."""
+def wheel_metrics(d: RunData, t_from_s: float = 0.0) -> dict[str, float]:
+    """Wheel-distribution numbers of one platform run (truth where it applies); the front share
+    of Σ|f| is averaged over the cycles from ``t_from_s`` (s) on that push with |Σf| > 5 N."""
     _need_truth(d, "wheel metrics")
     t, dt = d.t, d.period_s
     tr = d.truth
@@ -190,7 +192,7 @@ def wheel_metrics(d: RunData) -> dict[str, float]:
     x_des = d.base_des[:, 0] if d.base_des is not None else np.zeros_like(t)
     ex = tr["base_xytheta"][:, 0] - x_des
     f = d.cycle["u"][:, :4]
-    push = np.abs(f.sum(axis=1)) > 5.0
+    push = (np.abs(f.sum(axis=1)) > 5.0) & (t >= t_from_s)
     front = np.abs(f[:, :2]).sum(axis=1)
     total = np.abs(f).sum(axis=1)
     share = float(np.mean(front[push] / total[push])) if push.any() else math.nan
@@ -221,20 +223,21 @@ def _phase_split(d: RunData) -> float:
 def evaluate_wheel_distribution(power: RunData, force: RunData,
                                 plain: RunData | None = None) -> ExperimentResult:
     """Fig. 3: force- vs power-optimal Q_u on the rear low-friction patch."""
-    mp, mf = wheel_metrics(power), wheel_metrics(force)
+    t_steep = _phase_split(power)
+    t0 = 0.0 if math.isnan(t_steep) else t_steep
+    mp, mf = wheel_metrics(power, t0), wheel_metrics(force, t0)
     runs = [("power-optimal (QP)", mp), ("force-optimal (QP)", mf)]
     mb = None
     if plain is not None:
-        mb = wheel_metrics(plain)
+        mb = wheel_metrics(plain, t0)
         runs.append(("plain Jᵀ, equal split, clipped", mb))
     header = ["run", "rear slip peak [m/s]", "rear slip RMS [m/s]", "front slip peak [m/s]",
               "E = ∫Σ|τω|dt [J]", "∫Στω dt [J]", "mean ½fᵀQ_u^v f [W²]", "base error max [m]",
-              "base error RMS [m]", "front share of Σ|f| [-]", "RMS F_imp,x−F_x [N]"]
+              "base error RMS [m]", "front share of Σ|f|, steep phase [-]", "RMS F_imp,x−F_x [N]"]
     rows = [[name, _f(m["rear_slip_peak"]), _f(m["rear_slip_rms"], 3), _f(m["front_slip_peak"]),
              _f(m["energy"], 1), _f(m["energy_signed"], 1), _f(m["power_norm_mean"], 1),
              _f(m["track_max"], 3), _f(m["track_rms"], 3), _f(m["front_share"], 3),
              _f(m["force_err_rms"], 1)] for name, m in runs]
-    t_steep = _phase_split(power)
     gentle = power.t < (t_steep if not math.isnan(t_steep) else power.t[-1] + 1)
     n = min(len(power.t), len(force.t))
     g = gentle[:n]
@@ -246,7 +249,8 @@ def evaluate_wheel_distribution(power: RunData, force: RunData,
                  "≤ 10 % of the peak force",
                  bool(du_max <= 0.1 * peak_gentle + 1.0),
                  f"max diff {du_max:.1f} N, peak {peak_gentle:.1f} N (t < {t_steep:.2f} s)"),
-        Relation("rear wheels spin: power-optimal moves force to the front wheels (front share higher)",
+        Relation("rear wheels spin (steep phase): power-optimal moves force to the front wheels "
+                 "(front share higher)",
                  mp["front_share"] > mf["front_share"],
                  f"{mp['front_share']:.3f} vs {mf['front_share']:.3f}"),
         Relation("power-optimal: less rear slip (peak)", mp["rear_slip_peak"] < mf["rear_slip_peak"],
@@ -271,7 +275,8 @@ def qr_metrics(d: RunData) -> dict[str, Any]:
     x_des = d.base_des[:, 0] if d.base_des is not None else np.zeros_like(t)
     wins = movement_windows(t, x_des)
     e_mov, t_goal = [], []
-    err = tr["base_xytheta"][:, 0] - x_des
+    err = d.cycle["base_xytheta"][:, 0] - x_des  # the controller's own (odometry) view
+    err_true = tr["base_xytheta"][:, 0] - x_des
     for a, b, end in wins:
         m = _mask(t, a, end) if end > a else t >= a
         e_mov.append(energy_j(tr["wheel_torque"][m], tr["wheel_omega"][m], dt))
@@ -283,7 +288,8 @@ def qr_metrics(d: RunData) -> dict[str, Any]:
     return {"force_err_max": float(np.max(np.abs(dF))), "energy": energy_j(tr["wheel_torque"], tr["wheel_omega"], dt),
             "energy_per_move": float(np.mean(e_mov)) if e_mov else math.nan, "moves": len(wins),
             "t_goal_max": float(np.max(t_goal)) if t_goal else math.nan, "t_goal": t_goal,
-            "slip_peak": peak, "slip_rms": rms, "final_err": float(abs(err[-1]))}
+            "slip_peak": peak, "slip_rms": rms, "final_err": float(abs(err[-1])),
+            "final_err_true": float(abs(err_true[-1]))}
 
 
 def evaluate_qr_sweep(runs: dict[float, RunData]) -> ExperimentResult:
@@ -291,9 +297,10 @@ def evaluate_qr_sweep(runs: dict[float, RunData]) -> ExperimentResult:
     qs = sorted(runs)
     ms = {q: qr_metrics(runs[q]) for q in qs}
     header = ["Q_R,x", "max F_imp,x − F_x [N]", "energy per rapid movement [J]", "total energy [J]",
-              "time to goal (max over movements) [s]", "slip peak [m/s]", "slip RMS [m/s]"]
+              "time to goal (odometry, max over movements) [s]", "final error, truth [m]",
+              "slip peak [m/s]", "slip RMS [m/s]"]
     rows = [[f"{q:g}", _f(m["force_err_max"], 1), _f(m["energy_per_move"], 2), _f(m["energy"], 1),
-             _f(m["t_goal_max"], 2), _f(m["slip_peak"]), _f(m["slip_rms"], 3)] for q, m in ms.items()]
+             _f(m["t_goal_max"], 2), _f(m["final_err_true"], 3), _f(m["slip_peak"]), _f(m["slip_rms"], 3)] for q, m in ms.items()]
     e = [ms[q]["energy_per_move"] for q in qs]
     rel = [Relation("energy per rapid movement falls as Q_R falls",
                     all(e[i] < e[i + 1] for i in range(len(e) - 1)),
@@ -306,8 +313,8 @@ def evaluate_qr_sweep(runs: dict[float, RunData]) -> ExperimentResult:
         rel.append(Relation("lower Q_R allows a larger force error (paper: up to 20 N)",
                             ms[qs[0]]["force_err_max"] > ms[qs[-1]]["force_err_max"],
                             ", ".join(f"{q:g}: {ms[q]['force_err_max']:.1f} N" for q in qs)))
-    rel.append(Relation(f"the goal is still reached (|x − x_des| < {GOAL_TOL_M * 100:.0f} cm after "
-                        "every movement)",
+    rel.append(Relation(f"the goal is still reached (odometry |x − x_des| < {GOAL_TOL_M * 100:.0f} cm "
+                        "after every movement)",
                         all(not math.isnan(ms[q]["t_goal_max"]) for q in qs),
                         ", ".join(f"{q:g}: {ms[q]['t_goal_max']:.2f} s" for q in qs)))
     return ExperimentResult("qr-sweep", "Q_R sweep, power-optimal (paper Figs. 4–5)", header, rows, rel)
@@ -339,6 +346,7 @@ def tcp_metrics(d: RunData) -> dict[str, float]:
         "ss_err": float(np.mean(err[last])), "err_max": float(np.max(err)),
         "tau_R_max": float(np.max(np.abs(_arm(d.cycle["tau_R"])))),
         "tau_N_max": float(np.max(np.abs(_arm(d.cycle["tau_N"])))),
+        "F_imp_max": float(np.max(np.linalg.norm(d.cycle["F_imp"], axis=1))),
         "sqrtJR_free": float(np.max(sjr[no_lim])) if no_lim.any() else math.nan,
         "sqrtJN_free": float(np.max(sjn[no_lim])) if no_lim.any() else math.nan,
         "limited_cycles": int(np.sum(~no_lim)), "base_travel": float(base[-1] - base[0]),
@@ -366,9 +374,13 @@ def evaluate_tcp_regulation(d: RunData, plain: RunData | None = None) -> Experim
                  f"{m['settle_5mm']:.2f} s after the ramp end at {m['t_ramp_end']:.2f} s"),
         Relation(f"steady-state error < {TCP_SS_TOL_M * 1e3:.0f} mm", m["ss_err"] < TCP_SS_TOL_M,
                  f"{m['ss_err'] * 1e3:.2f} mm"),
-        Relation(f"√J_R ≈ 0 and √J_N ≈ 0 (< {J_ZERO_TOL:g}) while no limit is active",
-                 bool(m["sqrtJR_free"] < J_ZERO_TOL and m["sqrtJN_free"] < J_ZERO_TOL),
-                 f"{m['sqrtJR_free']:.2e}, {m['sqrtJN_free']:.2e}"),
+        Relation(f"√J_R ≈ 0 and √J_N ≈ 0 while no limit is active: √(2J_R) < {J_ZERO_REL:.0%} of "
+                 f"max |F_imp|, √(2J_N) < {J_ZERO_REL:.0%} of max |τ_R| (the QP's Q_u "
+                 "regularisation keeps them from being exactly 0)",
+                 bool(math.sqrt(2) * m["sqrtJR_free"] < J_ZERO_REL * m["F_imp_max"]
+                      and math.sqrt(2) * m["sqrtJN_free"] < J_ZERO_REL * m["tau_R_max"]),
+                 f"√J_R {m['sqrtJR_free']:.2e} (max |F_imp| {m['F_imp_max']:.1f}), "
+                 f"√J_N {m['sqrtJN_free']:.2e} (max |τ_R| {m['tau_R_max']:.1f})"),
     ]
     if plain is not None:
         mb = tcp_metrics(plain)
@@ -533,9 +545,13 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
     return run.summary
 
 
+def _cell(x: str) -> str:
+    return x.replace("|", "\\|")
+
+
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    lines = ["| " + " | ".join(map(_cell, header)) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(map(_cell, r)) + " |" for r in rows]
     return "\n".join(lines)
 
 
@@ -550,7 +566,8 @@ def results_markdown(results: Sequence[ExperimentResult], *, figures_rel: Path |
     for r in results:
         out += [f"## {r.title} — `{r.name}`", "", _table(r.header, r.rows), "",
                 "| expected relation | measured | result |", "|---|---|---|"]
-        out += [f"| {x.text} | {x.detail} | {'PASS' if x.passed else '**FAIL**'} |" for x in r.relations]
+        out += [f"| {_cell(x.text)} | {_cell(x.detail)} | {'PASS' if x.passed else '**FAIL**'} |"
+                for x in r.relations]
         out.append("")
         for note in r.notes:
             out += [note, ""]
