@@ -461,15 +461,19 @@ class DriveServer:
         t0 = now_ns()
         deadline = t0 + int(timeout_s * 1e9)
         while True:
-            t = now_ns()
-            self._tick(t)
-            remaining_ns = deadline - t
-            if remaining_ns <= 0:
-                return None
-            wait_ns = min(remaining_ns, max(self._next_tick_ns - t, 0))
-            msg = self.bus.recv(wait_ns / 1e9)
+            # Frames already queued (e.g. the master's heartbeat after this process stalled) are
+            # handled before any watchdog check, so a stall of the drive side never trips it.
+            msg = self.bus.recv(0.0)
             if msg is None:
-                continue
+                t = now_ns()
+                self._tick(t)
+                remaining_ns = deadline - t
+                if remaining_ns <= 0:
+                    return None
+                wait_ns = min(remaining_ns, max(self._next_tick_ns - t, 0))
+                msg = self.bus.recv(wait_ns / 1e9)
+                if msg is None:
+                    continue
             t = now_ns()
             kind, node = codec.classify(msg.arbitration_id)
             if kind in (FrameKind.NMT, FrameKind.SYNC, FrameKind.HEARTBEAT):

@@ -318,38 +318,9 @@ class DriveBus:
     def enable(self) -> None:
         """Fault reset (if needed), then controlword 0x06 -> 0x07 -> 0x0F, each step waiting
         (by exchanging SYNC cycles, torque 0) for statusword & 0x6F = 0x21 / 0x23 / 0x27 at
-        most ``enable_step_timeout_s``. Raises :class:`StartupError` naming node and step."""
-        snap = self.exchange({}, armed=False)
-        faulted = [n for n, fb in snap.nodes.items() if fb.state is Cia402State.FAULT]
-        steps: list[tuple[str, int, Cia402State, list[int]]] = []
-        if faulted:
-            steps.append(("fault reset 0x0080", CW_FAULT_RESET, Cia402State.SWITCH_ON_DISABLED,
-                          faulted))
-        everyone = list(self._nodes)
-        steps += [
-            ("shutdown 0x0006", CW_SHUTDOWN, Cia402State.READY_TO_SWITCH_ON, everyone),
-            ("switch on 0x0007", CW_SWITCH_ON, Cia402State.SWITCHED_ON, everyone),
-            ("enable operation 0x000F", CW_ENABLE_OPERATION, Cia402State.OPERATION_ENABLED,
-             everyone),
-        ]
-        for label, cw, target, nodes in steps:
-            for n in nodes:
-                self._nodes[n].cw = cw
-            t_end = time.monotonic() + self.enable_step_timeout_s
-            while True:
-                snap = self.exchange({}, armed=False)
-                waiting = [n for n in nodes
-                           if not (snap.nodes[n].fresh and snap.nodes[n].state is target)]
-                if not waiting:
-                    break
-                if time.monotonic() > t_end:
-                    fb = snap.nodes[waiting[0]]
-                    raise StartupError(
-                        f"bus {self.name}: node(s) {waiting} did not reach {target.value} after "
-                        f"{label} within {self.enable_step_timeout_s} s (node {waiting[0]}: "
-                        f"statusword 0x{fb.statusword:04X}, state {fb.state.value}, "
-                        f"fresh {fb.fresh})")
-        log.info("bus %s: all nodes operation enabled", self.name)
+        most ``enable_step_timeout_s``. Raises :class:`StartupError` naming node and step.
+        Several buses: :func:`enable_buses` (the same sequence, in lock-step on all of them)."""
+        enable_buses([self])
 
     # --- commands that change the controlword of the following exchanges --------------------
     def quick_stop(self) -> None:
@@ -602,3 +573,56 @@ def exchange_all(items: Sequence[tuple[DriveBus, Mapping[int, NodeCommand]]], *,
     for bus, commands in items:
         bus.begin_exchange(commands, armed=armed)
     return [bus.finish_exchange(deadline_ns=deadline_ns) for bus, _ in items]
+
+
+def _exchange_together(buses: Sequence[DriveBus]) -> list[BusSnapshot]:
+    """One SYNC cycle on every bus: all send first, then all collect (torque 0)."""
+    for b in buses:
+        b.begin_exchange({}, armed=False)
+    return [b.finish_exchange() for b in buses]
+
+
+def enable_buses(buses: Sequence[DriveBus]) -> None:
+    """The enable sequence of :meth:`DriveBus.enable` on several buses in lock-step.
+
+    Every step exchanges one SYNC on *every* bus, so all buses see the same number of SYNCs (a
+    drive side that steps on the SYNCs of all buses, like the emulator, stays in step) and no
+    bus goes without master heartbeats while another one is enabled. Fault reset of faulted
+    nodes first, then 0x06 -> 0x07 -> 0x0F, each step bounded by the buses' step timeout.
+    """
+    if not buses:
+        return
+    snaps = _exchange_together(buses)
+    faulted = {b.name: [n for n, fb in s.nodes.items() if fb.state is Cia402State.FAULT]
+               for b, s in zip(buses, snaps, strict=True)}
+    steps: list[tuple[str, int, Cia402State, dict[str, list[int]]]] = []
+    if any(faulted.values()):
+        steps.append(("fault reset 0x0080", CW_FAULT_RESET, Cia402State.SWITCH_ON_DISABLED, faulted))
+    everyone = {b.name: list(b._nodes) for b in buses}
+    steps += [
+        ("shutdown 0x0006", CW_SHUTDOWN, Cia402State.READY_TO_SWITCH_ON, everyone),
+        ("switch on 0x0007", CW_SWITCH_ON, Cia402State.SWITCHED_ON, everyone),
+        ("enable operation 0x000F", CW_ENABLE_OPERATION, Cia402State.OPERATION_ENABLED, everyone),
+    ]
+    timeout_s = max(b.enable_step_timeout_s for b in buses)
+    for label, cw, target, nodes in steps:
+        for b in buses:
+            for n in nodes.get(b.name, []):
+                b._nodes[n].cw = cw
+        t_end = time.monotonic() + timeout_s
+        while True:
+            snaps = _exchange_together(buses)
+            waiting = {b.name: [n for n in nodes.get(b.name, [])
+                                if not (s.nodes[n].fresh and s.nodes[n].state is target)]
+                       for b, s in zip(buses, snaps, strict=True)}
+            if not any(waiting.values()):
+                break
+            if time.monotonic() > t_end:
+                name, ns = next((k, v) for k, v in waiting.items() if v)
+                fb = next(s for s in snaps if s.bus == name).nodes[ns[0]]
+                raise StartupError(
+                    f"bus {name}: node(s) {ns} did not reach {target.value} after {label} within "
+                    f"{timeout_s} s (node {ns[0]}: statusword 0x{fb.statusword:04X}, state "
+                    f"{fb.state.value}, fresh {fb.fresh})")
+    for b in buses:
+        log.info("bus %s: all nodes operation enabled", b.name)

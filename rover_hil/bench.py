@@ -24,44 +24,13 @@ from rover_hil.config import N_U, RoverConfig
 from rover_hil.control import TcpSetpoint, WholeBodyController
 from rover_hil.control.qp import DaqpSolver, PiqpSolver
 from rover_hil.model import RoverModel, forward_tcp, update_model
+from rover_hil.realtime import limit_blas_threads
 
-__all__ = ["QPSOLVERS_BACKENDS", "limit_blas_threads", "run_bench", "stats_us"]
+__all__ = ["QPSOLVERS_BACKENDS", "run_bench", "stats_us"]
 
 QPSOLVERS_BACKENDS = ("quadprog", "daqp", "proxqp", "osqp", "piqp")
 
 
-_BLAS_SETTERS = ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_",
-                 "openblas_set_num_threads", "openblas_set_num_threads64_")
-
-
-def limit_blas_threads(n: int = 1) -> list[str]:
-    """Set the thread count of every loaded OpenBLAS (numpy's and scipy's are separate) to n.
-
-    On 2 cores the control cycle's tiny LAPACK/BLAS calls are several times slower (and far
-    more jittery) with OpenBLAS' thread pool than single-threaded. Same effect as
-    ``OPENBLAS_NUM_THREADS=1`` before numpy is imported (what threadpoolctl does). Linux only;
-    returns the libraries changed.
-    """
-    import ctypes
-
-    changed: list[str] = []
-    try:
-        with open("/proc/self/maps") as fh:
-            paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and "/" in ln})
-    except OSError:
-        return changed
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in _BLAS_SETTERS:
-            fn = getattr(lib, name, None)
-            if fn is not None:
-                fn(ctypes.c_int(n))
-                changed.append(path)
-                break
-    return changed
 
 
 def stats_us(samples_us: np.ndarray | list[float]) -> dict[str, float]:

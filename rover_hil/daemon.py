@@ -26,7 +26,6 @@ from __future__ import annotations
 import gc
 import json
 import logging
-import os
 import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
@@ -77,6 +76,7 @@ class RunSummary:
     telemetry: dict[str, int] = field(default_factory=dict)
     counters: dict[str, int] = field(default_factory=dict)
     log_path: str | None = None
+    sync_offset: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__slots__}  # type: ignore[attr-defined]
@@ -186,6 +186,7 @@ class Daemon:
         self.controller: Any = None
         self.estimator: OdometryEstimator | None = None
         self.cycle_no = 0
+        self.sync_offset: int | None = None
         self._t0_ns = 0
         self._last_cycle_ns = 0
         self._last_good: dict[str, np.ndarray] = {}
@@ -234,7 +235,7 @@ class Daemon:
             self._on_all_buses("configure")
             self.supervisor.advance(Mode.CONFIGURED)
             self._event("info", "lifecycle", "configured")
-            self._on_all_buses("enable")
+            self._enable_all()
             self.supervisor.advance(Mode.ENABLED)
             self._event("info", "lifecycle", "enabled")
         except Exception as err:
@@ -242,6 +243,15 @@ class Daemon:
             if isinstance(err, StartupError):
                 raise
             raise StartupError(f"drive start-up failed: {err}") from err
+
+    def _enable_all(self) -> None:
+        """The enable sequence on all buses in lock-step (the same SYNC count on every bus)."""
+        from drivers.master import enable_buses
+
+        try:
+            enable_buses(list(self.buses.values()))
+        except Exception as err:
+            raise StartupError(f"enable failed: {err}") from err
 
     def _on_all_buses(self, method: str) -> None:
         """Run a start-up step (``configure``/``enable``) on every bus concurrently; re-raise the first error."""
@@ -357,6 +367,8 @@ class Daemon:
         if max_cycles is None and duration_s is not None:
             max_cycles = int(round(duration_s * self.cfg.rate_hz))
         self._register_topics()
+        # SYNCs already sent (start-up): a drive side counting SYNCs is this far ahead of cycle 0.
+        self.sync_offset = int(getattr(next(iter(self.buses.values())), "cycle", 0))
         # First exchange unarmed: read the initial state, build the controller around it.
         snaps = self._exchange(armed=False)
         self._record_raw(0, snaps)
@@ -602,7 +614,7 @@ class Daemon:
             return False
         self._estop = False
         try:
-            self._on_all_buses("enable")  # fault reset of faulted nodes, then the enable sequence
+            self._enable_all()  # fault reset of faulted nodes, then the enable sequence
         except Exception as err:  # start-up phase errors: stay safe, say why
             self._event("error", "safety", f"fault reset failed: {err}")
             return False
@@ -728,7 +740,8 @@ class Daemon:
         s = RunSummary(cycles=self.cycle_no, duration_s=self.cycle_no * self.cfg.period_s, wall_s=wall_s,
                        final_mode=self.supervisor.mode.value,
                        safety_reasons=[(t.value, w) for t, w in self.supervisor.reasons],
-                       tcp_error_m=self._tcp_err, timing=self.timing.summary(), counters=dict(self.counters))
+                       tcp_error_m=self._tcp_err, timing=self.timing.summary(), counters=dict(self.counters),
+                       sync_offset=self.sync_offset or 0)
         if self.telemetry is not None:
             s.telemetry = dict(self.telemetry.stats)
         return s
@@ -778,6 +791,15 @@ class Daemon:
         self.stop()
 
 
+def emulator_cycle_to_daemon(emu_cycle: int, sync_offset: int) -> int:
+    """Daemon cycle of the emulator's truth record ``emu_cycle`` (negative: before cycle 0).
+
+    The emulator steps once per SYNC set and labels the state after SYNC ``j`` (0-based) as
+    cycle ``j + 1``; the daemon reads that state in its exchange ``j = sync_offset + k``.
+    """
+    return emu_cycle - 1 - sync_offset
+
+
 def _is_fault(state: Any) -> bool:
     v = str(getattr(state, "value", state)).lower()
     return "fault" in v and "reaction" not in v or v == "fault_reaction_active"
@@ -787,22 +809,6 @@ def _replace(facts: CycleFacts, **kw: Any) -> CycleFacts:
     from dataclasses import replace
 
     return replace(facts, **kw)
-
-
-def apply_realtime_settings(cpu: int | None, sched_fifo: bool, priority: int) -> list[str]:
-    """Optional CPU pinning and SCHED_FIFO; returns warnings for what was not permitted."""
-    warnings: list[str] = []
-    if cpu is not None:
-        try:
-            os.sched_setaffinity(0, {cpu})
-        except (OSError, AttributeError) as err:
-            warnings.append(f"CPU pinning to {cpu} skipped: {err}")
-    if sched_fifo:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except (OSError, AttributeError) as err:
-            warnings.append(f"SCHED_FIFO skipped: {err}")
-    return warnings
 
 
 def default_log_path(scenario: str | None) -> Path:

@@ -51,16 +51,28 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
     """
     from drivers.bus import open_bus
     from drivers.master import DriveBus
-    from rover_hil.daemon import Daemon
+    from rover_hil.daemon import Daemon, emulator_cycle_to_daemon
+    from rover_hil.realtime import limit_blas_threads
     from sim_backend.emulator import Emulator
 
+    limit_blas_threads(1)
     vcfg = virtual_config(cfg)
     truth: list[dict[str, Any]] = []
+    holder: dict[str, Any] = {}
 
     def sink(cycle: int, t_ns: int, rec: dict) -> None:
+        """Relabel the emulator's truth with the daemon's cycle numbers (start-up ones dropped)."""
+        del t_ns
+        d = holder.get("daemon")
+        if d is None or d.sync_offset is None:
+            return
+        k = emulator_cycle_to_daemon(cycle, d.sync_offset)
+        if k < 0:
+            return
+        rec = {**rec, "cycle": k, "t": k * cfg.period_s}
         truth.append(rec)
         if truth_sink is not None:
-            truth_sink(cycle, t_ns, rec)
+            truth_sink(k, k * cfg.period_ns, rec)
 
     emu_buses = {name: open_bus(bus_spec(name, b)) for name, b in vcfg.buses.items()}
     emu = Emulator(vcfg, scenario, buses=emu_buses, truth_sink=sink, watchdog=watchdog)
@@ -83,6 +95,7 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
                         receive_timeout_s=vcfg.loop.receive_timeout_ms / 1000.0)
 
     daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_factory=factory, recorder=recorder)
+    holder["daemon"] = daemon
     try:
         daemon.start()
         if daemon_hook is not None:

@@ -1,14 +1,14 @@
 """Merge MCAP logs (the daemon's and the emulator's ground truth) into one indexed file.
 
-Messages are written in ``(log_time, source index, sequence)`` order, so ties in time are ordered
-deterministically, never by wall clock. Metadata and attachments of every source are kept
+Messages are written in ``(log_time, source index, sequence)`` order of the sources, so ties in time
+are ordered deterministically, never by wall clock. Metadata and attachments of every source are kept
 (first source wins on a name clash). Sources are read with the official reader.
 """
 
 from __future__ import annotations
 
 import heapq
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 from mcap.reader import make_reader
@@ -22,8 +22,17 @@ def _iter(path: Path, idx: int) -> Iterator[tuple[int, int, int, object, object,
             yield (msg.log_time, idx, msg.sequence, schema, channel, msg)
 
 
-def merge_logs(dst: str | Path, srcs: Sequence[str | Path]) -> int:
-    """Write ``dst`` from ``srcs``; returns the number of messages written."""
+Rewrite = Callable[[int, bytes], "tuple[int, bytes] | None"]
+
+
+def merge_logs(dst: str | Path, srcs: Sequence[str | Path], *,
+               rewrite: Mapping[str, Rewrite] | None = None) -> int:
+    """Write ``dst`` from ``srcs``; returns the number of messages written.
+
+    ``rewrite[topic](log_time_ns, data)`` may relabel a message (new log time and payload) or drop
+    it (None), e.g. to put the emulator's truth on the daemon's cycle numbers.
+    """
+    rewrite = rewrite or {}
     paths = [Path(s) for s in srcs]
     n = 0
     with open(dst, "wb") as out:
@@ -52,8 +61,14 @@ def merge_logs(dst: str | Path, srcs: Sequence[str | Path]) -> int:
             if channel.topic not in channel_ids:
                 channel_ids[channel.topic] = w.register_channel(
                     channel.topic, channel.message_encoding, schema_ids[key], dict(channel.metadata))
-            w.add_message(channel_ids[channel.topic], msg.log_time, msg.data, msg.publish_time,
-                          sequence=msg.sequence)
+            log_time, data = msg.log_time, msg.data
+            fn = rewrite.get(channel.topic)
+            if fn is not None:
+                out = fn(log_time, data)
+                if out is None:
+                    continue
+                log_time, data = out
+            w.add_message(channel_ids[channel.topic], log_time, data, log_time, sequence=msg.sequence)
             n += 1
         w.finish()
     return n

@@ -115,7 +115,10 @@ def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: str, duration_s
                progress: Callable[[int], None] | None = None, startup_wait_s: float = 20.0,
                telemetry: bool = True) -> RunResult:
     """Start the daemon, run it, stop it in order. Never leaves a drive enabled on error."""
-    from rover_hil.daemon import Daemon, apply_realtime_settings
+    from rover_hil.daemon import Daemon
+    from rover_hil.realtime import apply_realtime_settings, limit_blas_threads
+
+    limit_blas_threads(1)
 
     for w in apply_realtime_settings(cfg.loop.cpu, cfg.loop.sched_fifo, cfg.loop.sched_priority):
         log.warning(w)

@@ -6,13 +6,16 @@ daemon's log (``/rover/<id>/sim/truth``, every cycle), so the final file holds b
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
 
 from rover_hil.config import load_config
+from rover_hil.daemon import emulator_cycle_to_daemon
 from rover_hil.logmerge import merge_logs
 from rover_hil.scenario import load_scenario
+from rover_hil.schemas import topic
 from rover_hil.session import EXIT_FAILURE, RunResult, run_daemon, spawn_emulator, stop_child
 
 log = logging.getLogger(__name__)
@@ -52,8 +55,9 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
     if not part.exists():
         return RunResult(EXIT_FAILURE, res.summary, None, res.message or "no log written")
     srcs = [part] + ([truth] if truth.exists() and truth.stat().st_size > 0 else [])
+    offset = res.summary.sync_offset if res.summary is not None else 0
     try:
-        merge_logs(log_path, srcs)
+        merge_logs(log_path, srcs, rewrite={topic(cfg.rover_id, "sim", "truth"): truth_relabel(offset, cfg.period_ns)})
     except Exception as err:  # keep the parts: nothing recorded is lost
         log.error("merging %s failed (%s); the parts are kept", srcs, err)
         return RunResult(res.exit_code, res.summary, part, f"merge failed: {err}")
@@ -63,3 +67,19 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
         res.summary.log_path = str(log_path)
     res.log_path = log_path
     return res
+
+
+def truth_relabel(sync_offset: int, period_ns: int):
+    """Merge rewrite: the emulator's truth record on the daemon's cycle numbers (start-up dropped)."""
+
+    def fn(log_time_ns: int, data: bytes) -> tuple[int, bytes] | None:
+        del log_time_ns
+        rec = json.loads(data)
+        k = emulator_cycle_to_daemon(int(rec["cycle"]), sync_offset)
+        if k < 0:
+            return None
+        rec["cycle"] = k
+        rec["t"] = k * period_ns / 1e9
+        return k * period_ns, json.dumps(rec, separators=(",", ":")).encode()
+
+    return fn

@@ -1,0 +1,58 @@
+"""Process set-up for a control loop: single-threaded BLAS, CPU pinning, SCHED_FIFO.
+
+Everything here is optional and best-effort: what the machine does not permit is skipped and
+returned as a warning, never an error.
+"""
+
+from __future__ import annotations
+
+import os
+
+_BLAS_SETTERS = ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_",
+                 "openblas_set_num_threads", "openblas_set_num_threads64_")
+
+
+def limit_blas_threads(n: int = 1) -> list[str]:
+    """Set the thread count of every loaded OpenBLAS (numpy's and scipy's are separate) to n.
+
+    On 2 cores the control cycle's tiny LAPACK/BLAS calls are several times slower (and far
+    more jittery) with OpenBLAS' thread pool than single-threaded. Same effect as
+    ``OPENBLAS_NUM_THREADS=1`` before numpy is imported (what threadpoolctl does). Linux only;
+    returns the libraries changed.
+    """
+    import ctypes
+
+    changed: list[str] = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and "/" in ln})
+    except OSError:
+        return changed
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SETTERS:
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(ctypes.c_int(n))
+                changed.append(path)
+                break
+    return changed
+
+
+def apply_realtime_settings(cpu: int | None, sched_fifo: bool, priority: int) -> list[str]:
+    """Optional CPU pinning and SCHED_FIFO; returns warnings for what was not permitted."""
+    warnings: list[str] = []
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except (OSError, AttributeError) as err:
+            warnings.append(f"CPU pinning to {cpu} skipped: {err}")
+    if sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError) as err:
+            warnings.append(f"SCHED_FIFO skipped: {err}")
+    return warnings
