@@ -65,12 +65,20 @@ __all__ = [
     "TORQUE_TOLERANCE_PERMILLE",
     "POSITION_TOLERANCE_COUNTS",
     "COMPARED_EVENTS",
+    "REPLAY_HEARTBEAT_TIMEOUT_MS",
 ]
 
 TORQUE_TOLERANCE_PERMILLE = 1  # one quantisation step of the CST target torque [‰ of rated]
 POSITION_TOLERANCE_COUNTS = 1  # one quantisation step of the CSP target position [counts]
 COMPARED_EVENTS = ("safety", "lifecycle")  # event topics /rover/<id>/evt/<name> that must match
-KEEPALIVE_HEARTBEAT_S = 0.05  # playback: a drive heartbeat at least this often [s] (timeout 100 ms)
+#: Wall-clock heartbeat/TPDO timeout of the replay's master [ms]. Lock-step replay has no wall
+#: clock to honour (a loaded machine may pause it for 100 ms); staleness comes from the recorded
+#: frames instead (a node missing from the log for ``safety.stale_cycles`` cycles).
+REPLAY_HEARTBEAT_TIMEOUT_MS = 60_000
+#: ``safety.master_heartbeat_ms`` of the replayed daemon [ms]: it only sets the drives' watchdog
+#: (the player's is off) and caps the daemon's lock-step receive timeout at a quarter of it, so a
+#: replay paused by a loaded machine waits for the player (250 ms) instead of calling it late.
+REPLAY_MASTER_HEARTBEAT_MS = 60_000
 _COB_RPDO1 = 0x200
 _COB_SYNC = 0x080
 _COB_NMT = 0x000
@@ -397,9 +405,7 @@ class RecordedDrivePlayer:
     and send heartbeats; on SYNC they answer with the feedback of the recorded cycle 0 (CSP nodes
     report the position the daemon commanded in cycle 0, i.e. the last position it had read).
     Playback (after :meth:`begin_playback`): SYNC ``j`` is answered with the recorded rx frames of
-    cycle ``j`` (after its SYNC) and then those found queued at the start of cycle ``j + 1``. A
-    heartbeat per node is added only if the bus saw none for :data:`KEEPALIVE_HEARTBEAT_S` of
-    wall time (a slow replay must not look like dead drives); it carries no control data.
+    cycle ``j`` (after its SYNC) and then those found queued at the start of cycle ``j + 1``.
 
     SYNCs beyond the recorded cycles (the daemon's shutdown exchanges) are answered by the drive
     models, which tracked the daemon's RPDOs silently during playback; ``syncs_unmatched`` counts them.
@@ -418,7 +424,6 @@ class RecordedDrivePlayer:
         self._nodes: dict[str, dict[int, Any]] = {}
         self._fb0: dict[str, dict[int, Any]] = {}
         self._sync_no: dict[str, int] = {}
-        self._last_hb: dict[str, float] = {}
         self._threads: list[threading.Thread] = []
         self._errors: list[str] = []
         for name in cfg.buses:
@@ -431,7 +436,6 @@ class RecordedDrivePlayer:
             self._fb0[name] = self._feedback0(name, {a.node: actuator_spec(a) for a in acts})
             self._buses[name] = bus_factory(name)
             self._sync_no[name] = 0
-            self._last_hb[name] = time.monotonic()
 
     def _feedback0(self, bus: str, specs: Mapping[int, Any]) -> dict[int, Any]:
         """Start-up feedback per node from the recorded cycle 0 (OUTPUT side units)."""
@@ -517,8 +521,6 @@ class RecordedDrivePlayer:
                     for n in nodes.values():
                         for m in n.tick(t):
                             bus.send(m)
-                if playing:
-                    self._keepalive(name, t)
                 if msg is None or msg.is_error_frame or msg.is_remote_frame:
                     continue
                 kind, node = codec.classify(msg.arbitration_id)
@@ -532,10 +534,7 @@ class RecordedDrivePlayer:
                             for m in replies:
                                 bus.send(m)
                     if kind is codec.FrameKind.SYNC:
-                        fb = self._fb0[name]
-                        for nid, n in nodes.items():
-                            for m in n.on_sync(fb[nid], t):
-                                bus.send(m)
+                        self._startup_answer(name, t)
                     continue
                 target = nodes.get(node)
                 if target is not None:  # in playback the nodes track the commands, silently
@@ -546,6 +545,26 @@ class RecordedDrivePlayer:
         except Exception as err:  # noqa: BLE001 - reported with the result, never silent
             log.exception("replay player bus %s failed", name)
             self._errors.append(f"bus {name}: {err}")
+
+    def _startup_answer(self, name: str, t_ns: int) -> None:
+        """Start-up SYNC: TPDO1 + TPDO2 of every operational node with the cycle-0 feedback.
+
+        TPDO2 goes out on *every* start-up SYNC (also for nodes mapped to every N-th): the master
+        then expects the N-th-SYNC TPDO2 at a fixed place relative to run cycle 0 (4 for N = 5)
+        whatever the length of the start-up, and re-learns the recorded phase from the first
+        recorded TPDO2 of the playback, so no cycle waits for a TPDO2 the log does not have."""
+        from drivers import codec
+
+        bus = self._buses[name]
+        fb = self._fb0[name]
+        for nid, n in self._nodes[name].items():
+            msgs = n.on_sync(fb[nid], t_ns)
+            cob2 = n.get(0x1801, 1)
+            if n.operational and not cob2 & 0x80000000 and all(m.arbitration_id != cob2 & 0x7FF for m in msgs):
+                vel = n.spec.rad_s_to_counts_s(fb[nid].velocity_rad_s)
+                bus.send_frame(cob2 & 0x7FF, codec.encode_tpdo2(vel, n.get(0x603F, 0), n.get(0x6061, 0)))
+            for m in msgs:
+                bus.send(m)
 
     def _play_sync(self, name: str) -> None:
         j = self._sync_no[name]
@@ -562,19 +581,6 @@ class RecordedDrivePlayer:
             return
         for cid, data in rec.post[j] + rec.pre.get(j + 1, []):
             bus.send_frame(cid, data)
-            if 0x700 < cid < 0x780:
-                self._last_hb[name] = time.monotonic()
-
-    def _keepalive(self, name: str, t_ns: int) -> None:
-        from drivers import codec
-
-        now = t_ns / 1e9
-        if now - self._last_hb[name] < KEEPALIVE_HEARTBEAT_S:
-            return
-        self._last_hb[name] = now
-        bus = self._buses[name]
-        for nid in self._nodes[name]:
-            bus.send_frame(0x700 + nid, codec.encode_heartbeat(codec.HB_OPERATIONAL))
 
 
 # ----------------------------------------------------------------------------- running
@@ -606,7 +612,7 @@ def run_replay(inp: ReplayInput, *, transport: str = "virtual",
 
     if transport not in ("virtual", "udp_multicast"):
         raise ReplayError(f"transport={transport!r}: choose 'virtual' or 'udp_multicast'")
-    cfg = inp.cfg
+    cfg = inp.cfg.with_overrides({"safety.master_heartbeat_ms": REPLAY_MASTER_HEARTBEAT_MS})
     bcfg = virtual_config(cfg) if transport == "virtual" else cfg
     player = RecordedDrivePlayer(bcfg, inp.buses, lambda n: open_bus(bus_spec(n, bcfg.buses[n])))
     eds_dir = bcfg.eds_path("cst").parent
@@ -614,7 +620,7 @@ def run_replay(inp: ReplayInput, *, transport: str = "virtual",
     def factory(name: str) -> Any:
         acts = [actuator_spec(a) for a in bcfg.actuators if a.bus == name]
         return DriveBus(bus_spec(name, bcfg.buses[name]), acts, eds_dir,
-                        heartbeat_timeout_ms=bcfg.safety.heartbeat_timeout_ms,
+                        heartbeat_timeout_ms=REPLAY_HEARTBEAT_TIMEOUT_MS,
                         master_heartbeat_consumer_ms=bcfg.safety.master_heartbeat_ms,
                         receive_timeout_s=bcfg.loop.receive_timeout_ms / 1000.0)
 
