@@ -54,7 +54,7 @@ BASELINE_SCENARIOS = ("wheel-distribution-power", "tcp-regulation", "platform-pu
 
 GOAL_TOL_M = 0.01  # platform goal reached: |x - x_des| below this, m
 TCP_SS_TOL_M = 0.005  # tcp-regulation steady-state error bound, m
-J_ZERO_REL = 0.01  # √(2J) "≈ 0": below this fraction of the task's scale
+J_ZERO_ABS = 0.05  # √J_R, √J_N "≈ 0": below this (√(Q) N, √(Q) Nm)
 PUSH_TCP_TOL_M = 0.05  # platform-push: max TCP deviation, m
 LIMIT_TOL_NM = 1e-6  # torque-limit: |u_2| <= 5 Nm + this
 
@@ -374,11 +374,9 @@ def evaluate_tcp_regulation(d: RunData, plain: RunData | None = None) -> Experim
                  f"{m['settle_5mm']:.2f} s after the ramp end at {m['t_ramp_end']:.2f} s"),
         Relation(f"steady-state error < {TCP_SS_TOL_M * 1e3:.0f} mm", m["ss_err"] < TCP_SS_TOL_M,
                  f"{m['ss_err'] * 1e3:.2f} mm"),
-        Relation(f"√J_R ≈ 0 and √J_N ≈ 0 while no limit is active: √(2J_R) < {J_ZERO_REL:.0%} of "
-                 f"max |F_imp|, √(2J_N) < {J_ZERO_REL:.0%} of max |τ_R| (the QP's Q_u "
-                 "regularisation keeps them from being exactly 0)",
-                 bool(math.sqrt(2) * m["sqrtJR_free"] < J_ZERO_REL * m["F_imp_max"]
-                      and math.sqrt(2) * m["sqrtJN_free"] < J_ZERO_REL * m["tau_R_max"]),
+        Relation(f"√J_R ≈ 0 and √J_N ≈ 0 (< {J_ZERO_ABS:g}) while no limit is active (the Q_u "
+                 "term keeps them from being exactly 0)",
+                 bool(m["sqrtJR_free"] < J_ZERO_ABS and m["sqrtJN_free"] < J_ZERO_ABS),
                  f"√J_R {m['sqrtJR_free']:.2e} (max |F_imp| {m['F_imp_max']:.1f}), "
                  f"√J_N {m['sqrtJN_free']:.2e} (max |τ_R| {m['tau_R_max']:.1f})"),
     ]
@@ -512,7 +510,9 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
 
     ``controller``: 'qp' (the daemon's own) or 'plain' (:mod:`rover_hil.baseline`);
     ``scenario``: a :class:`rover_hil.scenario.Scenario` to use instead of loading ``name``
-    (e.g. a shortened copy). Returns the daemon's run summary.
+    (e.g. a shortened copy). Returns the daemon's run summary. The emulated drives' master-
+    heartbeat watchdog is off: the run is lock-step (physics only advances on SYNC), so a wall-clock
+    stall of a loaded machine must not end an experiment in a quick stop.
     """
     from rover_hil import schemas
     from rover_hil.config import default_config_path, load_config
@@ -537,7 +537,8 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
     try:
         run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec,
                             truth_sink=lambda _c, t_ns, d: rec.record(truth_topic, t_ns, d),
-                            daemon_hook=_plain_hook if controller == "plain" else None)
+                            daemon_hook=_plain_hook if controller == "plain" else None,
+                            watchdog="off")
     finally:
         rec.close()
     log.info("%s (%s): %d cycles, final mode %s -> %s", name, controller, run.summary.cycles,
