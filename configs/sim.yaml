@@ -48,11 +48,11 @@ safety:
   deadline_miss_limit: 5
   heartbeat_timeout_ms: 100
   # The emulator shares 2 cores with the daemon (and CI); the rover itself (lru.yaml) uses 50 ms.
-  master_heartbeat_ms: 200
+  master_heartbeat_ms: 500
   setpoint_ttl_max_s: 1.0
   workspace_radius_m: 1.2
 loop:
-  receive_timeout_ms: 2.0
+  receive_timeout_ms: 3.0
   sched_fifo: false
 telemetry:
   mode: peer

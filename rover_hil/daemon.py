@@ -48,6 +48,7 @@ Clock = Literal["realtime", "fast"]
 FAST_RECEIVE_TIMEOUT_NS = 250_000_000  # lock-step: wait at most this long for a complete snapshot ...
 FAST_TIMEOUT_SHARE = 0.25  # ... and never more than this share of the drives' master-heartbeat time
 SAFE_ARM_DAMPING_NMS_RAD = 2.0
+STARTUP_SNAPSHOT_TRIES = 50  # unarmed exchanges to wait for a first complete snapshot
 NOTABLE_BUS_EVENTS = frozenset({"error_passive", "send_failed", "error_frame"})  # logged; others counted
 STEER_TOLERANCE_RAD = 0.05  # measured steering this far from the static set is counted
 
@@ -368,11 +369,20 @@ class Daemon:
             max_cycles = int(round(duration_s * self.cfg.rate_hz))
         self._register_topics()
         # SYNCs already sent (start-up): a drive side counting SYNCs is this far ahead of cycle 0.
-        self.sync_offset = int(getattr(next(iter(self.buses.values())), "cycle", 0))
+        sync_base = int(getattr(next(iter(self.buses.values())), "cycle", 0))
         # First exchange unarmed: read the initial state, build the controller around it.
         snaps = self._exchange(armed=False)
+        fb, facts, complete = self._feedback(snaps)
+        tries = 1
+        while not complete:  # never build the controller on a partial first state
+            if tries >= STARTUP_SNAPSHOT_TRIES:
+                raise StartupError(f"no complete feedback snapshot in {tries} cycles after enable "
+                                   f"(stale: {', '.join(facts.stale_nodes) or 'none'})")
+            snaps = self._exchange(armed=False)
+            fb, facts, complete = self._feedback(snaps)
+            tries += 1
+        self.sync_offset = sync_base + tries - 1
         self._record_raw(0, snaps)
-        fb, facts, _ = self._feedback(snaps)
         base0 = np.zeros(3)
         if self.scenario is not None:
             base0 = np.asarray(self.scenario.initial.base_xytheta, dtype=float)

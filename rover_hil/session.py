@@ -170,7 +170,7 @@ def _stats_dict(stats: Any) -> dict[str, Any]:
 def spawn_emulator(config_path: Path, scenario: str, truth_log: Path | None, *, watchdog: str = "quick_stop") -> subprocess.Popen:
     """Start ``rover-hil emulator`` as a child process (same interpreter, same namespace)."""
     argv = [sys.executable, "-m", "rover_hil.cli", "emulator", "--config", str(config_path),
-            "--scenario", scenario, "--watchdog", watchdog]
+            "--scenario", scenario, "--watchdog", watchdog, "--idle-timeout", "10"]
     if truth_log is not None:
         argv += ["--truth-log", str(truth_log)]
     return subprocess.Popen(argv, stdin=subprocess.DEVNULL)

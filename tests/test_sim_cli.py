@@ -1,0 +1,90 @@
+"""The real chain: `rover-hil sim` = emulator process + daemon over udp_multicast, in a loopback-only
+network namespace, watched by an independent zenoh subscriber in a third process."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from pathlib import Path
+
+import pytest
+from netns import netns_shell, requires_netns
+
+from rover_hil.logtools import info, read_messages, recover
+
+SUBSCRIBER = textwrap.dedent("""
+    import json, sys, time, zenoh
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("connect/endpoints", json.dumps(["tcp/127.0.0.1:7447"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    got = []
+    with zenoh.open(conf) as s:
+        sub = s.declare_subscriber("rover/lru/tlm/cycle", lambda smp: got.append(json.loads(bytes(smp.payload.to_bytes()))["cycle"]))
+        t_end = time.time() + float(sys.argv[2])
+        while time.time() < t_end:
+            time.sleep(0.2)
+            open(sys.argv[1] + ".tmp", "w").write(json.dumps(got))
+            import os; os.replace(sys.argv[1] + ".tmp", sys.argv[1])
+""")
+
+
+@requires_netns
+def test_sim_fast_end_to_end_with_independent_subscriber(tmp_path: Path) -> None:
+    log = tmp_path / "run.mcap"
+    sub = tmp_path / "sub.py"
+    sub.write_text(SUBSCRIBER)
+    got = tmp_path / "got.json"
+    script = f"""
+        $PYTHON {sub} {got} 40 &
+        SUB=$!
+        $PYTHON -m rover_hil.cli sim --no-isolate --scenario tcp-regulation --fast --duration 5 --log {log}
+        CODE=$?
+        kill $SUB 2>/dev/null; wait $SUB
+        exit $CODE
+    """
+    r = netns_shell(script, timeout_s=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    li = info(log)
+    assert li.complete
+    cycles = [m["cycle"] for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])]
+    assert cycles == list(range(1, 1251))  # every cycle, no gap
+    last = [m for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])][-50:]
+    err = [sum((a - b) ** 2 for a, b in zip(m["tcp_pos"], m["tcp_des_pos"], strict=True)) ** 0.5 for m in last]
+    assert max(err) < 0.01 and all(m["mode"] == "running" for m in last)
+    truth = [m["cycle"] for _, _, m in read_messages(log, topics=["/rover/lru/sim/truth"])]
+    assert set(range(1, 1251)) <= set(truth)  # ground truth of every cycle, on the daemon's numbers
+    seen = json.loads(got.read_text())
+    assert len(seen) >= 20 and all(c % 10 == 0 for c in seen)  # decimated telemetry arrived
+
+
+@requires_netns
+@pytest.mark.parametrize("sig", ["TERM", "KILL"])
+def test_sim_signal_leaves_a_readable_log(tmp_path: Path, sig: str) -> None:
+    log = tmp_path / "run.mcap"
+    script = f"""
+        $PYTHON -m rover_hil.cli sim --no-isolate --scenario tcp-regulation --fast --duration 120 --log {log} &
+        PID=$!
+        for i in $(seq 1 200); do [ -e {log}.daemon.part ] && break; sleep 0.1; done
+        sleep 4
+        kill -{sig} $PID
+        wait $PID
+        echo "exit=$?"
+        pkill -f "rover_hil.cli emulator" || true
+    """
+    r = netns_shell(script, timeout_s=120)
+    out = r.stdout + r.stderr
+    if sig == "TERM":
+        assert "exit=0" in out, out[-3000:]
+        li = info(log)  # the orderly stop closed and merged the file
+        assert li.complete and li.topics["/rover/lru/tlm/cycle"] > 100
+        cycles = [m["cycle"] for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])]
+        assert cycles == list(range(1, len(cycles) + 1))
+    else:
+        part = Path(f"{log}.daemon.part")
+        assert part.exists(), out[-3000:]
+        rep = recover(part, tmp_path / "recovered.mcap")
+        assert rep.messages_kept > 0
+        li = info(tmp_path / "recovered.mcap")
+        n = li.topics.get("/rover/lru/tlm/cycle", 0)
+        assert n > 100  # the cycles up to the last complete chunk survive
