@@ -26,6 +26,7 @@ from __future__ import annotations
 import gc
 import json
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
@@ -108,6 +109,17 @@ class SetpointSource:
         self.anchor_R: np.ndarray | None = None
         self.anchor_base: np.ndarray | None = None
         self.command: Any | None = None  # latest accepted SetpointCommand
+        self.hold: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # frozen (pos, R, base)
+
+    def set_hold(self, t_s: float, on: bool) -> None:
+        """Operator mode ``hold`` freezes the setpoint where it is now; ``track`` follows again."""
+        if not on:
+            self.hold = None
+            return
+        if self.hold is None:
+            pos, R = self.tcp(t_s) if self.anchor_pos is not None else (np.zeros(3), np.eye(3))
+            base = self.platform(t_s) if (self.anchor_base is not None or self.scenario is not None) else np.zeros(3)
+            self.hold = (pos.copy(), R.copy(), np.asarray(base, dtype=float).copy())
 
     def anchor(self, tcp_pos: np.ndarray, tcp_R: np.ndarray, base_xytheta: np.ndarray) -> None:
         self.anchor_pos = tcp_pos.copy()
@@ -118,6 +130,8 @@ class SetpointSource:
         """Desired TCP position (3,) and rotation (3, 3), world frame."""
         if self.anchor_pos is None or self.anchor_R is None:
             raise RuntimeError("SetpointSource.tcp() before anchor()")
+        if self.hold is not None:
+            return self.hold[0].copy(), self.hold[1].copy()
         if self.command is not None and getattr(self.command, "kind", "") == "tcp":
             q = self.command.quat_wxyz
             R = pin.Quaternion(q[0], q[1], q[2], q[3]).normalized().toRotationMatrix()
@@ -129,6 +143,8 @@ class SetpointSource:
 
     def platform(self, t_s: float) -> np.ndarray:
         """Desired base pose (x, y, theta), world frame."""
+        if self.hold is not None:
+            return self.hold[2].copy()
         if self.command is not None and getattr(self.command, "kind", "") == "platform":
             return np.asarray(self.command.xytheta, dtype=float)
         if self.scenario is not None and self.scenario.setpoint.kind == "platform":
@@ -201,6 +217,7 @@ class Daemon:
         }
         self._topics_registered = False
         self._steer_static = np.asarray(cfg.controller.steering_rad, dtype=float)
+        self._shoulder_B = _shoulder_in_base(self.model)
         self._fast_timeout_ns = int(min(FAST_RECEIVE_TIMEOUT_NS, FAST_TIMEOUT_SHARE * cfg.safety.master_heartbeat_ms * 1e6))
 
     # ------------------------------------------------------------------ set-up
@@ -590,8 +607,11 @@ class Daemon:
         if self.inbox is None or self.validator is None:
             return
         now = time.time_ns()
-        for key, payload, _att, _recv in self.inbox.drain():
-            res = self.validator.validate(key, payload, now)
+        items = self.inbox.drain()
+        if items and self.estimator is not None:
+            self.validator.workspace_center_m = self._workspace_center_W()
+        for key, payload, _att, _recv in items:
+            res = self.validator.validate(key, bytes(payload), now)
             kind = type(res).__name__
             if kind == "Rejected":
                 self.counters["commands_rejected"] += 1
@@ -604,10 +624,19 @@ class Daemon:
                 self._fault_reset_requested = True
             elif kind == "SetpointCommand":
                 self.setpoints.command = res
-                self._setpoint_cmd_time_ns = now
+            elif kind == "ModeCommand":
+                self.setpoints.set_hold(self.cycle_no * self.cfg.period_s, res.mode == "hold")
+                self._event("info", "command", f"mode {res.mode}")
         if self._fault_reset_requested:
             self._fault_reset_requested = False
             self.fault_reset()
+
+    def _workspace_center_W(self) -> tuple[float, float, float]:
+        """The arm's shoulder (joint 2) in W at the current base estimate: the workspace centre."""
+        x, y, th = (float(v) for v in self.estimator.pose)  # type: ignore[union-attr]
+        p = self._shoulder_B
+        c, s_ = math.cos(th), math.sin(th)
+        return (x + c * p[0] - s_ * p[1], y + s_ * p[0] + c * p[1], float(p[2]))
 
     def _setpoint_stale(self) -> bool:
         cmd = self.setpoints.command
@@ -799,6 +828,18 @@ class Daemon:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def _shoulder_in_base(model: Any) -> np.ndarray:
+    """Position of arm joint 2 (the shoulder) in the base frame at the neutral arm pose, m."""
+    pm = model.pin_model
+    d = pm.createData()
+    q = model.configuration(np.zeros(3), np.zeros(6))
+    pin.forwardKinematics(pm, d, q)
+    jid = pm.getJointId("arm_joint_2")
+    if jid >= pm.njoints:
+        return np.array([0.0, 0.0, float(model.base_height_m)])
+    return np.asarray(d.oMi[jid].translation, dtype=float).copy()
 
 
 def emulator_cycle_to_daemon(emu_cycle: int, sync_offset: int) -> int:

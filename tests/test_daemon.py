@@ -88,7 +88,7 @@ def test_tcp_regulation_converges_and_records_every_cycle() -> None:
     res, rec = _run(load_scenario("tcp-regulation"), 3.0)
     cyc = rec.cycles()
     assert [c["cycle"] for c in cyc] == list(range(1, 751))
-    assert all(c["mode"] == "running" for c in cyc)
+    assert all(c["mode"] == "running" for c in cyc), res.summary.safety_reasons
     err = [math.dist(c["tcp_pos"], c["tcp_des_pos"]) for c in cyc]
     moved = np.array(cyc[-1]["tcp_pos"]) - np.array(cyc[0]["tcp_pos"])
     assert moved[0] == pytest.approx(0.12, abs=0.01)  # the 0.12 m step in x is really done
