@@ -1,0 +1,218 @@
+"""Log-driven regression: every golden log replays equal; a changed config diverges; replay is
+deterministic; the comparison names the first divergent cycle, node and field.
+
+Real parts throughout: the daemon, pinocchio, daqp/piqp, python-can ``virtual`` buses, real
+``DriveNode`` state machines in the player, the MCAP reader.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import re
+import struct
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from rover_hil.cli import main
+from rover_hil.replay import (
+    MemoryRecorder,
+    ReplayError,
+    ReplayRun,
+    ReplayStatus,
+    compare,
+    load_replay_input,
+    replay_log,
+    rpdo_stream,
+    run_replay,
+)
+from rover_hil.scenario import list_scenarios
+
+ROOT = Path(__file__).resolve().parent.parent
+LOGS = ROOT / "logs"
+GOLDEN = sorted(LOGS.glob("*.mcap"))
+SHORT_LOG = LOGS / "qr-sweep-1.mcap"  # 2 s, 500 cycles
+
+
+def test_every_shipped_scenario_has_a_golden_log_and_sidecar() -> None:
+    names = {p.stem for p in GOLDEN}
+    assert names == set(list_scenarios())
+    for p in GOLDEN:
+        assert p.stat().st_size < 2 * 1024 * 1024, p
+        side = json.loads(p.with_suffix(".json").read_text())
+        assert side["scenario"] == p.stem
+        assert 2.0 <= side["duration_s"] <= 5.0
+        assert side["cycles"] == round(side["duration_s"] * side["rate_hz"])
+        assert "rover-hil golden" in side["regenerate"]
+
+
+@pytest.mark.parametrize("log", GOLDEN, ids=[p.stem for p in GOLDEN])
+def test_golden_log_replays_equal(log: Path) -> None:
+    inp = load_replay_input(log)
+    side = json.loads(log.with_suffix(".json").read_text())
+    assert inp.cfg.config_hash == side["config_hash"]
+    assert inp.cycles == side["cycles"]
+    report, _run = replay_log(log, inp=inp)
+    assert report.status is ReplayStatus.EQUAL, report.as_dict()["first_divergence"]
+    assert report.exit_code == 0
+    assert report.cycles_replayed == inp.cycles
+    assert report.modes_compared == inp.cycles
+    n_nodes = len(inp.cfg.actuators)
+    # every node: controlword + one target field, every cycle 0..N
+    assert len(report.channels) == 2 * n_nodes
+    assert all(ch.cycles_compared == inp.cycles + 1 for ch in report.channels.values())
+    assert report.events_compared >= 4  # configured, enabled, running, stopped
+
+
+def _changed_config(tmp_path: Path, old: str, new: str) -> Path:
+    """configs/sim.yaml with one line changed and absolute model paths (it lives in tmp_path)."""
+    text = (ROOT / "configs" / "sim.yaml").read_text()
+    assert old in text
+    text = text.replace(old, new)
+    text = text.replace("urdf: urdf/lru.urdf", f"urdf: {ROOT / 'configs/urdf/lru.urdf'}")
+    text = text.replace("cst: eds/cia402_cst.eds", f"cst: {ROOT / 'configs/eds/cia402_cst.eds'}")
+    text = text.replace("csp: eds/cia402_csp.eds", f"csp: {ROOT / 'configs/eds/cia402_csp.eds'}")
+    p = tmp_path / "changed.yaml"
+    p.write_text(text)
+    return p
+
+
+def test_changed_gain_fails_check_and_names_first_divergent_cycle(tmp_path: Path) -> None:
+    log = LOGS / "torque-limit.mcap"  # its scenario does not override the TCP stiffness
+    cfg = _changed_config(tmp_path, "stiffness_trans_n_m: 450.0", "stiffness_trans_n_m: 600.0")
+    report_path = tmp_path / "report.json"
+    res = CliRunner().invoke(main, ["replay", str(log), "--check", "--config", str(cfg),
+                                    "--report", str(report_path)])
+    assert res.exit_code == 1, res.output
+    rep = json.loads(report_path.read_text())
+    assert rep["status"] == "diverged" and rep["config_replaced"] is True
+    fd = rep["first_divergence"]
+    assert fd["kind"] == "rpdo" and fd["bus"] == "arm" and fd["field"] == "torque_permille"
+    assert abs(fd["recorded"] - fd["replayed"]) > 1
+    assert 1 <= fd["cycle"] <= 750
+    flat = " ".join(res.output.split())
+    assert f"first divergence: cycle {fd['cycle']}: arm:{fd['node']}" in flat
+    # channels that diverged are summarised with their max deviation
+    bad = {k: v for k, v in rep["channels"].items() if v["mismatches"]}
+    assert bad and all(v["max_abs_dev"] > 1 for v in bad.values())
+
+
+def test_unchanged_copied_config_passes(tmp_path: Path) -> None:
+    """Control for the test above: the same copy without the change replays equal."""
+    cfg = _changed_config(tmp_path, "stiffness_trans_n_m: 450.0", "stiffness_trans_n_m: 450.0")
+    res = CliRunner().invoke(main, ["replay", str(SHORT_LOG), "--check", "--config", str(cfg)])
+    assert res.exit_code == 0, res.output
+    assert "equal" in res.output
+
+
+@pytest.fixture(scope="module")
+def short_replay() -> tuple[object, ReplayRun]:
+    inp = load_replay_input(SHORT_LOG)
+    return inp, run_replay(inp)
+
+
+def _recorded_stream(inp: object) -> bytes:
+    out = bytearray()
+    buses = inp.buses  # type: ignore[attr-defined]
+    for k in sorted({k for b in buses.values() for k in b.rpdo}):
+        for bus in sorted(buses):
+            for node, data in sorted(buses[bus].rpdo.get(k, {}).items()):
+                out += struct.pack("<I", k) + bus.encode() + b"\0"
+                out += struct.pack("<HB", 0x200 + node, len(data)) + data
+    return bytes(out)
+
+
+def test_two_replays_give_byte_identical_rpdo_streams(short_replay: tuple[object, ReplayRun]) -> None:
+    inp, run1 = short_replay
+    run2 = run_replay(inp)  # type: ignore[arg-type]
+    s1, s2 = rpdo_stream(run1), rpdo_stream(run2)
+    assert len(s1) > 500 * 14 * 8
+    assert s1 == s2
+    # and (same code, same inputs) byte-identical to what the recording daemon sent
+    assert s1 == _recorded_stream(inp)
+
+
+def _mutated(run: ReplayRun, bus: str, cycle: int, node: int, delta_permille: int) -> ReplayRun:
+    """A copy of ``run`` whose RPDO1 (CST) of ``node`` in ``cycle`` has ``delta`` ‰ more torque."""
+    rec = MemoryRecorder()
+    for topic, lt, m in run.recorder.messages:
+        if topic.endswith(f"/raw/can/{bus}"):
+            msg = json.loads(m) if isinstance(m, (bytes, bytearray)) else copy.deepcopy(m)
+            if msg["cycle"] == cycle:
+                for fr in msg["frames"]:
+                    if fr["dir"] == "tx" and fr["id"] == 0x200 + node:
+                        data = bytearray.fromhex(fr["data"])
+                        cw, tq = struct.unpack("<Hh", bytes(data))
+                        fr["data"] = struct.pack("<Hh", cw, tq + delta_permille).hex()
+            m = msg
+        rec.messages.append((topic, lt, m))
+    return ReplayRun(rec, run.summary, run.wall_s, run.cycles, [], 0)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cycle=st.integers(1, 500), node=st.integers(1, 6), delta=st.integers(-4, 4))
+def test_compare_tolerance_is_one_quantisation_step(short_replay: tuple[object, ReplayRun], cycle: int,
+                                                     node: int, delta: int) -> None:
+    inp, run = short_replay
+    tq = struct.unpack("<h", inp.buses["arm"].rpdo[cycle][node][2:4])[0]  # type: ignore[attr-defined]
+    if not -32768 <= tq + delta <= 32767:
+        return
+    rep = compare(inp, _mutated(run, "arm", cycle, node, delta))  # type: ignore[arg-type]
+    if abs(delta) <= 1:
+        assert rep.status is ReplayStatus.EQUAL
+        assert rep.channels[f"arm:{node} arm_{node}.torque_permille"].max_abs_dev == abs(delta)
+    else:
+        assert rep.status is ReplayStatus.DIVERGED and rep.exit_code == 1
+        fd = rep.first_divergence
+        assert fd is not None
+        assert (fd.cycle, fd.bus, fd.node, fd.field) == (cycle, "arm", node, "torque_permille")
+        assert (fd.recorded, fd.replayed) == (tq, tq + delta)
+        assert rep.divergences == 1
+
+
+def test_compare_reports_mode_and_event_differences(short_replay: tuple[object, ReplayRun]) -> None:
+    inp, run = short_replay
+    rec = MemoryRecorder()
+    for topic, lt, m in run.recorder.messages:
+        msg = json.loads(m) if isinstance(m, (bytes, bytearray)) else m
+        if topic.endswith("/tlm/cycle") and msg["cycle"] == 321:
+            msg = {**msg, "mode": "safe"}
+        rec.messages.append((topic, lt, msg))
+    rep = compare(inp, ReplayRun(rec, run.summary, run.wall_s, run.cycles, [], 0))  # type: ignore[arg-type]
+    assert rep.status is ReplayStatus.DIVERGED
+    fd = rep.first_divergence
+    assert fd is not None and (fd.cycle, fd.kind, fd.recorded, fd.replayed) == (321, "mode", "running", "safe")
+    # dropping the "stopped" lifecycle event is an event divergence
+    rec2 = MemoryRecorder()
+    rec2.messages = [x for x in run.recorder.messages
+                     if not (x[0].endswith("/evt/lifecycle") and "stopped" in json.dumps(x[2], default=str))]
+    rep2 = compare(inp, ReplayRun(rec2, run.summary, run.wall_s, run.cycles, [], 0))  # type: ignore[arg-type]
+    assert rep2.first_divergence is not None and rep2.first_divergence.kind == "event"
+    assert "stopped" in str(rep2.first_divergence.recorded) and rep2.first_divergence.replayed is None
+
+
+def test_misuse_raises_replay_error(tmp_path: Path) -> None:
+    with pytest.raises(ReplayError, match="no such log file"):
+        load_replay_input(tmp_path / "missing.mcap")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(ReplayError):
+        load_replay_input(bad)
+
+
+def test_golden_command_regenerates_a_log_that_replays_equal(tmp_path: Path) -> None:
+    out = tmp_path / "golden"
+    res = CliRunner().invoke(main, ["golden", "--out", str(out), "--scenario", "tcp-regulation",
+                                    "--duration", "0.4"])
+    assert res.exit_code == 0, res.output
+    log = out / "tcp-regulation.mcap"
+    side = json.loads((out / "tcp-regulation.json").read_text())
+    assert side["cycles"] == 100 and side["size_bytes"] == log.stat().st_size
+    assert re.search(r"--duration 0\.4\b", side["regenerate"])
+    assert side["measured"]["final_mode"] == "running"
+    res2 = CliRunner().invoke(main, ["replay", str(log), "--check"])
+    assert res2.exit_code == 0, res2.output
