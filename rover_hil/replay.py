@@ -79,6 +79,9 @@ REPLAY_HEARTBEAT_TIMEOUT_MS = 60_000
 #: (the player's is off) and caps the daemon's lock-step receive timeout at a quarter of it, so a
 #: replay paused by a loaded machine waits for the player (250 ms) instead of calling it late.
 REPLAY_MASTER_HEARTBEAT_MS = 60_000
+#: Receive window of the replay's master during start-up (SDO/enable exchanges) [s]: the log's
+#: own window (2-3 ms) is for drives that answer in microseconds; the player shares the CPU.
+REPLAY_STARTUP_RECEIVE_TIMEOUT_S = 0.1
 _COB_RPDO1 = 0x200
 _COB_SYNC = 0x080
 _COB_NMT = 0x000
@@ -408,7 +411,7 @@ class RecordedDrivePlayer:
     cycle ``j`` (after its SYNC) and then those found queued at the start of cycle ``j + 1``.
 
     SYNCs beyond the recorded cycles (the daemon's shutdown exchanges) are answered by the drive
-    models, which tracked the daemon's RPDOs silently during playback; ``syncs_unmatched`` counts them.
+    models, fed with the daemon's latest RPDO of each node; ``syncs_unmatched`` counts them.
     """
 
     def __init__(self, cfg: Any, buses: Mapping[str, _BusRecord], bus_factory: Callable[[str], Any]) -> None:
@@ -424,6 +427,7 @@ class RecordedDrivePlayer:
         self._nodes: dict[str, dict[int, Any]] = {}
         self._fb0: dict[str, dict[int, Any]] = {}
         self._sync_no: dict[str, int] = {}
+        self._last_rpdo: dict[str, dict[int, Any]] = {name: {} for name in cfg.buses}
         self._threads: list[threading.Thread] = []
         self._errors: list[str] = []
         for name in cfg.buses:
@@ -537,11 +541,13 @@ class RecordedDrivePlayer:
                         self._startup_answer(name, t)
                     continue
                 target = nodes.get(node)
-                if target is not None:  # in playback the nodes track the commands, silently
-                    replies = target.handle(msg, t)
-                    if not playing:
-                        for m in replies:
-                            bus.send(m)
+                if target is None:
+                    continue
+                if playing:  # kept for the live answers after the log (shutdown exchanges)
+                    self._last_rpdo[name][node] = msg
+                    continue
+                for m in target.handle(msg, t):
+                    bus.send(m)
         except Exception as err:  # noqa: BLE001 - reported with the result, never silent
             log.exception("replay player bus %s failed", name)
             self._errors.append(f"bus {name}: {err}")
@@ -576,6 +582,9 @@ class RecordedDrivePlayer:
             t = time.monotonic_ns()
             fb = self._fb0[name]
             for nid, n in self._nodes[name].items():
+                last = self._last_rpdo[name].pop(nid, None)
+                if last is not None:
+                    n.handle(last, t)
                 for m in n.on_sync(fb[nid], t):
                     bus.send(m)
             return
@@ -622,7 +631,7 @@ def run_replay(inp: ReplayInput, *, transport: str = "virtual",
         return DriveBus(bus_spec(name, bcfg.buses[name]), acts, eds_dir,
                         heartbeat_timeout_ms=REPLAY_HEARTBEAT_TIMEOUT_MS,
                         master_heartbeat_consumer_ms=bcfg.safety.master_heartbeat_ms,
-                        receive_timeout_s=bcfg.loop.receive_timeout_ms / 1000.0)
+                        receive_timeout_s=REPLAY_STARTUP_RECEIVE_TIMEOUT_S)
 
     period_source = None
     if inp.clock == "realtime" and inp.period_ns:
