@@ -56,6 +56,11 @@ GOAL_TOL_M = 0.01  # platform goal reached: |x - x_des| below this, m
 TCP_SS_TOL_M = 0.005  # tcp-regulation steady-state error bound, m
 J_ZERO_ABS = 0.05  # √J_R, √J_N "≈ 0": below this (√(Q) N, √(Q) Nm)
 PUSH_TCP_TOL_M = 0.05  # platform-push: max TCP deviation, m
+#: config overrides of every experiment run (lock-step: wait for the emulator, never time out on a
+#: loaded machine's scheduling)
+LOCKSTEP_OVERRIDES: dict[str, Any] = {"loop.receive_timeout_ms": 200.0,
+                                      "safety.heartbeat_timeout_ms": 2000}
+STARTUP_ATTEMPTS = 3  # run_scenario: fresh starts when the enable sequence times out
 LIMIT_TOL_NM = 1e-6  # torque-limit: |u_2| <= 5 Nm + this
 
 
@@ -512,10 +517,15 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
     ``scenario``: a :class:`rover_hil.scenario.Scenario` to use instead of loading ``name``
     (e.g. a shortened copy). Returns the daemon's run summary. The emulated drives' master-
     heartbeat watchdog is off: the run is lock-step (physics only advances on SYNC), so a wall-clock
-    stall of a loaded machine must not end an experiment in a quick stop.
+    stall of a loaded machine must not end an experiment in a quick stop. For the same reason
+    the daemon waits up to 200 ms for a cycle's TPDOs and 2 s for drive heartbeats
+    (:data:`LOCKSTEP_OVERRIDES`): a complete snapshot arrives as soon as the emulator answered, so
+    this only matters on a loaded machine, where a 3 ms deadline made cycles use stale
+    feedback, which made runs irreproducible and could end them in ``safe``.
     """
     from rover_hil import schemas
     from rover_hil.config import default_config_path, load_config
+    from rover_hil.errors import StartupError
     from rover_hil.inproc import run_inprocess
     from rover_hil.scenario import load_scenario
     from rover_hil.session import open_recorder
@@ -526,21 +536,28 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
         raise ControlError(f"controller {controller!r} invalid; valid: {list(CONTROLLERS)}")
     base = load_config(Path(config_path) if config_path else default_config_path("sim.yaml"))
     sc = scenario if scenario is not None else load_scenario(name)
-    cfg = sc.apply(base)
+    cfg = sc.apply(base).with_overrides(LOCKSTEP_OVERRIDES)
     p = Path(log_path)
     p.parent.mkdir(parents=True, exist_ok=True)
     if p.exists():
         p.unlink()
-    rec = open_recorder(cfg, p, sc, "fast", base.source_yaml)
     truth_topic = schemas.topic(cfg.rover_id, "sim", "truth")
-    rec.register(truth_topic, "rover_hil.Truth", schemas.TRUTH_SCHEMA)
-    try:
-        run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec,
-                            truth_sink=lambda _c, t_ns, d: rec.record(truth_topic, t_ns, d),
-                            daemon_hook=_plain_hook if controller == "plain" else None,
-                            watchdog="off")
-    finally:
-        rec.close()
+    for attempt in range(1, STARTUP_ATTEMPTS + 1):
+        rec = open_recorder(cfg, p, sc, "fast", base.source_yaml)
+        rec.register(truth_topic, "rover_hil.Truth", schemas.TRUTH_SCHEMA)
+        try:
+            run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec,
+                                truth_sink=lambda _c, t_ns, d, r=rec: r.record(truth_topic, t_ns, d),
+                                daemon_hook=_plain_hook if controller == "plain" else None,
+                                watchdog="off")
+            break
+        except StartupError as err:  # the enable sequence is bounded in wall time; a loaded
+            if attempt == STARTUP_ATTEMPTS:  # machine can miss it: start the run afresh
+                raise
+            log.warning("%s: start-up failed (%s), attempt %d of %d", name, err, attempt,
+                        STARTUP_ATTEMPTS)
+        finally:
+            rec.close()
     log.info("%s (%s): %d cycles, final mode %s -> %s", name, controller, run.summary.cycles,
              run.summary.final_mode, p)
     return run.summary
