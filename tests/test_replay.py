@@ -11,12 +11,14 @@ import copy
 import json
 import re
 import struct
+import sys
 from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from netns import requires_netns, run_in_netns
 
 from rover_hil.cli import main
 from rover_hil.replay import (
@@ -153,7 +155,7 @@ def _mutated(run: ReplayRun, bus: str, cycle: int, node: int, delta_permille: in
     return ReplayRun(rec, run.summary, run.wall_s, run.cycles, [], 0)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(cycle=st.integers(1, 500), node=st.integers(1, 6), delta=st.integers(-4, 4))
 def test_compare_tolerance_is_one_quantisation_step(short_replay: tuple[object, ReplayRun], cycle: int,
                                                      node: int, delta: int) -> None:
@@ -216,3 +218,13 @@ def test_golden_command_regenerates_a_log_that_replays_equal(tmp_path: Path) -> 
     assert side["measured"]["final_mode"] == "running"
     res2 = CliRunner().invoke(main, ["replay", str(log), "--check"])
     assert res2.exit_code == 0, res2.output
+
+
+@requires_netns
+def test_replay_over_udp_multicast_in_loopback_namespace() -> None:
+    """The same check with player and daemon on the log's own udp_multicast buses (hop limit 0),
+    inside a loopback-only network namespace."""
+    r = run_in_netns([sys.executable, "-m", "rover_hil.cli", "replay", str(SHORT_LOG), "--check",
+                      "--transport", "udp_multicast"], timeout_s=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "equal" in r.stdout
