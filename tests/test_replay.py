@@ -220,10 +220,13 @@ def test_golden_command_regenerates_a_log_that_replays_equal(tmp_path: Path) -> 
     assert res2.exit_code == 0, res2.output
 
 
+@pytest.mark.long
 @requires_netns
 def test_replay_over_udp_multicast_in_loopback_namespace() -> None:
     """The same check with player and daemon on the log's own udp_multicast buses (hop limit 0),
-    inside a loopback-only network namespace."""
+    inside a loopback-only network namespace. Long (not in the default run): on a heavily loaded
+    machine udp_multicast may drop or delay a frame past the lock-step window, which replay then
+    rightly reports as a divergence (the daemon saw different input)."""
     r = run_in_netns([sys.executable, "-m", "rover_hil.cli", "replay", str(SHORT_LOG), "--check",
                       "--transport", "udp_multicast"], timeout_s=120)
     assert r.returncode == 0, r.stdout + r.stderr
