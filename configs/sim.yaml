@@ -46,8 +46,9 @@ controller:
 safety:
   stale_cycles: 3
   deadline_miss_limit: 5
-  heartbeat_timeout_ms: 100
-  # The emulator shares 2 cores with the daemon (and CI); the rover itself (lru.yaml) uses 50 ms.
+  # The emulator shares 2 cores with the daemon (and CI): wall-clock timeouts are longer than on
+  # the rover itself (lru.yaml: 100 ms / 50 ms); lock-step staleness is still stale_cycles.
+  heartbeat_timeout_ms: 500
   master_heartbeat_ms: 500
   setpoint_ttl_max_s: 1.0
   workspace_radius_m: 1.2
