@@ -285,10 +285,13 @@ class Daemon:
             log.info("bus %s: %s done", name, method)
 
     # ------------------------------------------------------------------ the cycle
-    def _exchange(self, armed: bool) -> dict[str, Any]:
-        """Send RPDOs + SYNC + heartbeat on all buses, then collect all snapshots."""
+    def _exchange(self, armed: bool, *, patient: bool = False) -> dict[str, Any]:
+        """Send RPDOs + SYNC + heartbeat on all buses, then collect all snapshots.
+
+        ``patient``: wait as long as in lock-step (start-up and shutdown exchanges, not the loop).
+        """
         now = time.monotonic_ns()
-        if self.clock == "fast":
+        if self.clock == "fast" or patient:
             deadline = now + self._fast_timeout_ns
         else:
             deadline = now + int(self.cfg.loop.receive_timeout_ms * 1e6)
@@ -388,14 +391,14 @@ class Daemon:
         # SYNCs already sent (start-up): a drive side counting SYNCs is this far ahead of cycle 0.
         sync_base = int(getattr(next(iter(self.buses.values())), "cycle", 0))
         # First exchange unarmed: read the initial state, build the controller around it.
-        snaps = self._exchange(armed=False)
+        snaps = self._exchange(armed=False, patient=True)
         fb, facts, complete = self._feedback(snaps)
         tries = 1
         while not complete:  # never build the controller on a partial first state
             if tries >= STARTUP_SNAPSHOT_TRIES:
                 raise StartupError(f"no complete feedback snapshot in {tries} cycles after enable "
                                    f"(stale: {', '.join(facts.stale_nodes) or 'none'})")
-            snaps = self._exchange(armed=False)
+            snaps = self._exchange(armed=False, patient=True)
             fb, facts, complete = self._feedback(snaps)
             tries += 1
         self.sync_offset = sync_base + tries - 1
@@ -802,7 +805,7 @@ class Daemon:
                     log.warning("bus %s: %s failed: %s", name, step, err)
             for _ in range(2):
                 try:
-                    self._exchange(armed=False)
+                    self._exchange(armed=False, patient=True)
                 except Exception as err:
                     log.warning("exchange during %s failed: %s", step, err)
                     break
