@@ -84,6 +84,20 @@ def _wheel_rpdos_after(rec: MemRecorder, cycle: int) -> list[tuple[int, int, int
     return out
 
 
+def _commands_hook(state: dict[str, Any], queue_size: int):
+    """A daemon hook that gives the daemon an operator-command inbox and validator."""
+    from rover_hil.commands import CommandValidator
+    from rover_hil.telemetry import CommandInbox
+
+    def hook(d: Any) -> None:
+        d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
+                                       workspace_radius_m=1.2)
+        d.inbox = CommandInbox(queue_size)
+        state["d"] = d
+
+    return hook
+
+
 def test_tcp_regulation_converges_and_records_every_cycle() -> None:
     res, rec = _run(load_scenario("tcp-regulation"), 3.0)
     cyc = rec.cycles()
@@ -165,16 +179,9 @@ def test_estop_is_safe_next_cycle_and_latched_until_fault_reset() -> None:
 
 def test_rejected_commands_change_nothing_and_are_counted() -> None:
     """Operator commands through the daemon's inbox: bad ones are counted and move nothing."""
-    from rover_hil.commands import CommandValidator
-    from rover_hil.telemetry import CommandInbox
-
     state: dict[str, Any] = {}
 
-    def hook(d: Any) -> None:
-        d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
-                                       workspace_radius_m=1.2)
-        d.inbox = CommandInbox(64)
-        state["d"] = d
+    hook = _commands_hook(state, 64)
 
     def progress(k: int) -> None:
         import time
@@ -213,16 +220,9 @@ def test_estop_command_over_inbox(code: int) -> None:
     """An accepted E-stop command puts the rover in safe on the cycle it is read."""
     import time
 
-    from rover_hil.commands import CommandValidator
-    from rover_hil.telemetry import CommandInbox
-
     state: dict[str, Any] = {}
 
-    def hook(d: Any) -> None:
-        d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
-                                       workspace_radius_m=1.2)
-        d.inbox = CommandInbox(8)
-        state["d"] = d
+    hook = _commands_hook(state, 8)
 
     def progress(k: int) -> None:
         if k == 60:
