@@ -1,0 +1,179 @@
+"""Shared helpers of the fault suite: in-memory recorder, scenario variants, in-process runs, and a
+third participant on a run's virtual CAN bus (injector / sniffer).
+
+Everything here drives real parts: the daemon, the pybullet emulator and python-can ``virtual`` buses
+(``rover_hil.inproc.run_inprocess``). The third participant is a real ``VirtualBus`` on the same
+channel, so whatever it sends reaches the daemon *and* the emulator like any other frame.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import can
+import yaml
+from can.interfaces.virtual import VirtualBus
+
+from drivers import codec
+from rover_hil.config import load_config
+from rover_hil.daemon import Daemon
+from rover_hil.inproc import run_inprocess
+from rover_hil.scenario import load_scenario, parse_scenario
+
+REPO = Path(__file__).resolve().parents[2]
+CONFIGS = REPO / "configs"
+CYCLE_TOPIC = "/rover/lru/tlm/cycle"
+# Lock-step runs on a loaded 2-core machine: wall-clock supervision (heartbeat age, master
+# heartbeat) relaxed where the criterion is not about time, so scheduling noise cannot trip it.
+ROBUST = {"safety.heartbeat_timeout_ms": 2000, "safety.master_heartbeat_ms": 4000}
+
+
+class MemRecorder:
+    """In-memory stand-in with the Recorder's interface (register / record / close / stats)."""
+
+    def __init__(self, keep_raw: bool = True) -> None:
+        self.messages: dict[str, list[tuple[int, Any]]] = defaultdict(list)
+        self.stats = {"recorded": 0}
+        self.keep_raw = keep_raw
+
+    def register(self, topic: str, schema_name: str, schema: dict) -> None:
+        del topic, schema_name, schema
+
+    def record(self, topic: str, log_time_ns: int, message: Any) -> bool:
+        self.stats["recorded"] += 1
+        if not self.keep_raw and "/raw/" in topic:
+            return True
+        if isinstance(message, bytes | bytearray):
+            message = json.loads(message)
+        self.messages[topic].append((log_time_ns, message))
+        return True
+
+    def close(self) -> None:
+        pass
+
+    def cycles(self) -> list[dict]:
+        return [m for _, m in self.messages[CYCLE_TOPIC]]
+
+    def raw(self, bus: str) -> list[dict]:
+        return [m for _, m in self.messages[f"/rover/lru/raw/can/{bus}"]]
+
+    def events(self, name: str) -> list[str]:
+        return [m["message"] for _, m in self.messages[f"/rover/lru/evt/{name}"]]
+
+
+def scenario(name: str = "tcp-regulation", **changes: Any):
+    """A shipped scenario with top-level fields replaced (e.g. ``faults=[...]``)."""
+    sc = load_scenario(name)
+    if not changes:
+        return sc
+    data = yaml.safe_load(sc.source_yaml)
+    data.update(changes)
+    return parse_scenario(yaml.safe_dump(data), stem=name)
+
+
+def config(sc: Any, overrides: dict[str, Any] | None = None):
+    cfg = sc.apply(load_config(CONFIGS / "sim.yaml"))
+    return cfg.with_overrides(overrides) if overrides else cfg
+
+
+def run(sc: Any, duration_s: float, *, overrides: dict[str, Any] | None = ROBUST,
+        recorder: MemRecorder | None = None, **kw: Any) -> tuple[Any, MemRecorder]:
+    """``run_inprocess`` (lock-step) of ``sc`` with an in-memory recorder."""
+    rec = recorder if recorder is not None else MemRecorder()
+    res = run_inprocess(config(sc, overrides), sc, duration_s=duration_s, recorder=rec, **kw)
+    return res, rec
+
+
+class RealtimeDaemon(Daemon):
+    """The daemon on its ``realtime`` clock (``run_inprocess`` builds it with ``fast``)."""
+
+    def __init__(self, *args: Any, **kw: Any) -> None:
+        kw["clock"] = "realtime"
+        super().__init__(*args, **kw)
+
+
+def first_safe(cycles: list[dict]) -> int | None:
+    return next((c["cycle"] for c in cycles if c["mode"] == "safe"), None)
+
+
+def wheel_rpdos(rec: MemRecorder, after: int = -1) -> list[tuple[int, int, int, int]]:
+    """(cycle, node, controlword, torque permille) of every wheel-drive RPDO sent after ``after``."""
+    out = []
+    for m in rec.raw("wheels"):
+        if m["cycle"] <= after:
+            continue
+        for f in m["frames"]:
+            if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x204:
+                r = codec.decode_rpdo1_cst(bytes.fromhex(f["data"]))
+                out.append((m["cycle"], f["id"] - 0x200, r.controlword, r.target_torque_permille))
+    return out
+
+
+def cst_rpdos(rec: MemRecorder, bus: str, nodes: range) -> list[tuple[int, int, int, int]]:
+    """(cycle, node, controlword, torque permille) of every CST RPDO the daemon sent on ``bus``."""
+    out = []
+    for m in rec.raw(bus):
+        for f in m["frames"]:
+            if f["dir"] == "tx" and f["id"] - 0x200 in nodes:
+                r = codec.decode_rpdo1_cst(bytes.fromhex(f["data"]))
+                out.append((m["cycle"], f["id"] - 0x200, r.controlword, r.target_torque_permille))
+    return out
+
+
+def reasons(res: Any) -> list[str]:
+    return [t for t, _ in res.summary.safety_reasons]
+
+
+class Peer:
+    """A third participant on a run's virtual bus: sends frames and records everything it hears.
+
+    ``frames`` holds ``(t_wall_s, arbitration_id, bytes, is_error_frame)`` of every frame heard (the
+    virtual bus stamps each frame with ``time.time()`` when it is sent).
+    """
+
+    def __init__(self, channel: str, *, listen: bool = True) -> None:
+        self.bus = VirtualBus(channel=channel, receive_own_messages=False, rx_queue_size=0,
+                              preserve_timestamps=False, protocol=can.CanProtocol.CAN_20)
+        self.frames: list[tuple[float, int, bytes, bool]] = []
+        self.sent = 0
+        self._stop = threading.Event()
+        self._th: threading.Thread | None = None
+        if listen:
+            self._th = threading.Thread(target=self._listen, name="faults-peer", daemon=True)
+            self._th.start()
+
+    @classmethod
+    def on(cls, daemon: Any, bus: str, **kw: Any) -> Peer:
+        return cls(daemon.buses[bus].spec.channel, **kw)
+
+    def _listen(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.05)
+            if msg is not None:
+                self.frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data), msg.is_error_frame))
+
+    def send(self, arbitration_id: int, data: bytes, *, dlc: int | None = None, error: bool = False) -> None:
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False,
+                          is_error_frame=error, dlc=len(data) if dlc is None else dlc)
+        self.bus.send(msg)
+        self.sent += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._th is not None:
+            self._th.join(2)
+        self.bus.shutdown()
+
+
+def wait_until(pred: Any, timeout_s: float, step_s: float = 0.01) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step_s)
+    return bool(pred())
