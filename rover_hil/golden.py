@@ -69,20 +69,26 @@ def _measure(log_path: Path, rover_id: str) -> dict[str, Any]:
     tcp_des = np.array([r["tcp_des_pos"] for r in recs], dtype=float)
     base = np.array([r["base_xytheta"] for r in recs], dtype=float)
     modes = sorted({str(r["mode"]) for r in recs})
+    platform = "base_des_xytheta" in recs[-1]
     out: dict[str, Any] = {
         "cycles": int(recs[-1]["cycle"]),
         "final_mode": str(recs[-1]["mode"]),
         "modes_seen": modes,
-        "final_tcp_error_m": round(float(np.linalg.norm(tcp[-1] - tcp_des[-1])), 5),
-        "max_tcp_error_m": round(float(np.max(np.linalg.norm(tcp - tcp_des, axis=1))), 5),
+    }
+    if not platform:  # in platform mode the TCP has no setpoint of its own
+        out["final_tcp_error_m"] = round(float(np.linalg.norm(tcp[-1] - tcp_des[-1])), 5)
+        out["max_tcp_error_m"] = round(float(np.max(np.linalg.norm(tcp - tcp_des, axis=1))), 5)
+    out.update({
         "max_abs_wheel_force_n": round(float(np.max(np.abs(u[:, :4]))), 3),
         "max_abs_arm_torque_nm": round(float(np.max(np.abs(u[:, 4:]))), 3),
         "base_travel_x_m": round(float(base[-1, 0] - base[0, 0]), 4),
         "max_sqrt_J_R": round(float(np.sqrt(max(float(r["J_R"]) for r in recs))), 4),
         "qp_not_ok_cycles": int(sum(1 for r in recs if r["qp_status"] != "ok")),
-    }
-    if "base_des_xytheta" in recs[-1]:
-        out["final_base_error_x_m"] = round(float(recs[-1]["base_des_xytheta"][0] - base[-1, 0]), 5)
+    })
+    if platform:
+        bdes = np.array([r["base_des_xytheta"] for r in recs], dtype=float)
+        out["final_base_error_x_m"] = round(float(bdes[-1, 0] - base[-1, 0]), 5)
+        out["max_abs_base_error_x_m"] = round(float(np.max(np.abs(bdes[:, 0] - base[:, 0]))), 5)
     return out
 
 

@@ -215,7 +215,7 @@ def test_golden_command_regenerates_a_log_that_replays_equal(tmp_path: Path) -> 
     side = json.loads((out / "tcp-regulation.json").read_text())
     assert side["cycles"] == 100 and side["size_bytes"] == log.stat().st_size
     assert re.search(r"--duration 0\.4\b", side["regenerate"])
-    assert side["measured"]["final_mode"] == "running"
+    assert side["measured"]["final_mode"] == "running" and "final_tcp_error_m" in side["measured"]
     res2 = CliRunner().invoke(main, ["replay", str(log), "--check"])
     assert res2.exit_code == 0, res2.output
 
