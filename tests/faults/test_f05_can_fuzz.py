@@ -20,8 +20,8 @@ from faultkit import Peer, cst_rpdos, first_safe, run, scenario
 from drivers import codec
 from drivers.codec import FrameKind
 
-FRAMES_PER_CYCLE = 50
-CYCLES = 1000  # x 2 buses x 50 = 100 000 frames
+FRAMES_PER_CYCLE = 51
+CYCLES = 1000  # x 2 buses x 51 = 101 898 frames (none after the last cycle)
 DRIVE_SIDE_KINDS = {FrameKind.NMT, FrameKind.SYNC, FrameKind.RPDO1, FrameKind.RPDO2, FrameKind.SDO_RX}
 GOOD_DLC = {FrameKind.TPDO1: 8, FrameKind.TPDO2: 7, FrameKind.EMCY: 8, FrameKind.HEARTBEAT: 1}
 MASTER_HB = codec.COB_HEARTBEAT + codec.MASTER_NODE_ID
@@ -82,7 +82,7 @@ def test_can_fuzz_100k_frames_change_nothing(figures: Any) -> None:
             p.close()
     sent = sum(p.sent for p in state["peers"].values())
     c = res.summary.counters
-    assert sent >= 99_000
+    assert sent >= 100_000
     assert res.summary.cycles == CYCLES and res.summary.final_mode == "running", (first_safe(rec.cycles()), c)
     assert c["dropped_frames"] == sent  # every injected frame counted and dropped ...
     assert c.get("ev_bad_frame", 0) == sent
