@@ -119,10 +119,11 @@ def test_plain_baseline_clips_at_the_bound(torque_runs: dict) -> None:
     assert mb["active_cycles"] > 0
 
 
-@pytest.mark.xfail(reason="torque-limit as tuned is unstable for both controllers (the 30 N push "
-                   "at the TCP needs more than 5 Nm on joint 2; the arm folds and the run diverges "
-                   "chaotically, so which controller is worse varies run to run). See "
-                   "docs/results.md.", strict=False)
+@pytest.mark.xfail(reason="torque-limit as tuned: Q_N's base entry is 0 (the paper's default), so "
+                   "the QP gives the base no null-space task and the TCP push rolls the whole rover "
+                   "away (the emulator has no rolling resistance), while the plain B⁺ mapping "
+                   "applies N τ_N,des on the base too and holds it. See docs/results.md.",
+                   strict=False)
 def test_qp_keeps_the_wrench_better_than_clipping(torque_runs: dict) -> None:
     mq, mb = limit_metrics(torque_runs["qp"]), limit_metrics(torque_runs["plain"])
     assert mb["sqrtJR_max"] > 2 * mq["sqrtJR_max"]
