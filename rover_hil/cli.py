@@ -354,7 +354,11 @@ def replay(log: str, check: bool, config: str | None, report_path: str | None, o
     except ReplayError as err:
         err_console.print(f"[red]{err}[/]")
         sys.exit(EXIT_USAGE)
-    rep = _run_replay_with_progress(log, inp, transport, out_path)
+    try:
+        rep = _run_replay_with_progress(log, inp, transport, out_path)
+    except RoverHilError as err:  # e.g. a --config whose drives the player cannot bring up
+        err_console.print(f"[red]replay failed:[/] {err}")
+        sys.exit(EXIT_FAILURE)
     for line in summary_lines(rep, max_channels=None if check else 0):
         console.print(line, markup=False)
     if report_path:

@@ -275,6 +275,7 @@ class ReplayInput:
     config_replaced: bool
     workdir: Path
     metadata: dict[str, dict[str, str]]
+    incomplete_cycles: list[int] = field(default_factory=list)
 
 
 def _read_metadata_and_attachments(path: Path) -> tuple[dict[str, dict[str, str]], dict[str, bytes]]:
@@ -392,12 +393,28 @@ def load_replay_input(log_path: str | Path, *, config_path: str | Path | None = 
         raise ReplayError(f"{p}: the config has buses {sorted(cfg.buses)}, the log has raw frames "
                           f"of {sorted(buses)} only (missing: {missing})")
     cycles = max(max(br.rpdo) for br in buses.values())
+    incomplete = _incomplete_cycles(cfg, buses)
+    if incomplete:
+        log.warning("%s: %d recorded cycle(s) lack a TPDO1 after their SYNC (first: %d); replay of "
+                    "those is approximate", p, len(incomplete), incomplete[0])
     # (cycle, sequence) order; read_messages gives (log time, sequence) and log time is cycle-based
     events = [e for _i, e in sorted(enumerate(events), key=lambda ie: (ie[1][1], ie[0]))]
     return ReplayInput(log_path=p, cfg=cfg, scenario=scenario, clock=meta.get("clock", "fast"),
                        cycles=cycles, buses=buses, modes=modes, events=events,
                        period_ns=period_ns, config_replaced=config_path is not None, workdir=wd,
-                       metadata=md)
+                       metadata=md, incomplete_cycles=incomplete)
+
+
+def _incomplete_cycles(cfg: Any, buses: Mapping[str, _BusRecord]) -> list[int]:
+    """Recorded cycles in which some node's TPDO1 did not arrive after that cycle's SYNC."""
+    want = {name: {a.node for a in cfg.actuators if a.bus == name} for name in buses}
+    out = set()
+    for name, br in buses.items():
+        for k, post in br.post.items():
+            got = {cid - 0x180 for cid, _d in post if 0x180 < cid < 0x200}
+            if not want.get(name, set()) <= got:
+                out.add(k)
+    return sorted(out)
 
 
 # ----------------------------------------------------------------------------- the player
@@ -772,6 +789,10 @@ def compare(inp: ReplayInput, run: ReplayRun) -> ReplayReport:
     if run.syncs_unmatched:
         notes.append(f"{run.syncs_unmatched} SYNC(s) after the recorded cycles (shutdown) were answered "
                      f"by the drive models")
+    if inp.incomplete_cycles:
+        notes.append(f"{len(inp.incomplete_cycles)} recorded cycle(s) had an incomplete snapshot (first: "
+                     f"{inp.incomplete_cycles[0]}); there the lock-step master waits its whole window and may "
+                     f"take late frames as fresh, so differences at those cycles may come from replay itself")
     replayed_cycles = int(getattr(run.summary, "cycles", 0) or 0)
     if replayed_cycles != inp.cycles:
         notes.append(f"replay ran {replayed_cycles} cycles, the log has {inp.cycles}")

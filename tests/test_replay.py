@@ -55,6 +55,7 @@ def test_every_shipped_scenario_has_a_golden_log_and_sidecar() -> None:
 @pytest.mark.parametrize("log", GOLDEN, ids=[p.stem for p in GOLDEN])
 def test_golden_log_replays_equal(log: Path) -> None:
     inp = load_replay_input(log)
+    assert inp.incomplete_cycles == []  # lock-step recording: every snapshot complete, replay exact
     side = json.loads(log.with_suffix(".json").read_text())
     assert inp.cfg.config_hash == side["config_hash"]
     assert inp.cycles == side["cycles"]
@@ -231,3 +232,18 @@ def test_replay_over_udp_multicast_in_loopback_namespace() -> None:
                       "--transport", "udp_multicast"], timeout_s=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "equal" in r.stdout
+
+
+def test_realtime_log_periods_drive_the_replayed_estimator(short_replay: tuple[object, ReplayRun]) -> None:
+    """For a log recorded in real time, the recorded period of each cycle is the daemon's dt:
+    the golden periods replay equal through that path, 25 % longer periods diverge."""
+    import dataclasses
+
+    inp, _run = short_replay
+    same = dataclasses.replace(inp, clock="realtime")  # type: ignore[type-var]
+    assert set(same.period_ns.values()) == {4_000_000}
+    assert compare(same, run_replay(same)).status is ReplayStatus.EQUAL
+    longer = dataclasses.replace(same, period_ns={k: 5_000_000 for k in same.period_ns})
+    rep = compare(longer, run_replay(longer))
+    assert rep.status is ReplayStatus.DIVERGED
+    assert rep.first_divergence is not None and rep.first_divergence.kind == "rpdo"
