@@ -189,12 +189,14 @@ def _wheel_panels(d: RunData, out: Path, stem: str, title: str) -> Path:
     ax[1].plot(t, d.cycle["u_min"][:, 0], "k--", lw=0.5)
     ax[0].set_ylabel("wheel speed [rad/s]")
     ax[1].set_ylabel("wheel force u [N]")
-    v = d.cycle["wheel_vel"]
-    # power-based norm ½ fᵀ diag(v²) f with v the wheel speed (rad/s → as measured; rim speed
-    # only scales it by r²): drawn per wheel as ½ f_i² ω_i²
-    pw = 0.5 * (d.cycle["u"][:, :4] * v) ** 2
-    ax[2].plot(t, pw.sum(axis=1), lw=0.8, color="k", label="Σ")
-    ax[2].set_ylabel("½ fᵀ diag(ω²) f [N² rad²/s²]")
+    if d.has_truth:  # power-based norm ½ fᵀ diag(v²) f = ½ Σ (f_i v_i)² = ½ Σ (τ_i ω_i)²
+        p = d.truth["wheel_torque"] * d.truth["wheel_omega"]
+        ax[2].plot(t, 0.5 * np.sum(p * p, axis=1), lw=0.8, color="k", label="truth τω")
+        ax[2].set_ylabel("½ fᵀ diag(v²) f [W²]")
+    else:  # commanded force and measured wheel speed (rim speed = r ω: scaled by r²)
+        q = d.cycle["u"][:, :4] * d.cycle["wheel_vel"]
+        ax[2].plot(t, 0.5 * np.sum(q * q, axis=1), lw=0.8, color="k", label="u ω")
+        ax[2].set_ylabel("½ Σ (u_i ω_i)² [N² rad²/s²]")
     if d.has_truth:
         for i, w in enumerate(WHEELS):
             ax[3].plot(t, d.truth["wheel_slip"][:, i], lw=0.8, label=w)
