@@ -196,3 +196,21 @@ def test_clipped_allocation_in_bounds_and_exact_when_unclipped(tau: np.ndarray, 
     if np.all(np.abs(np.linalg.pinv(B) @ tau + g) < lim - 1e-9):
         np.testing.assert_allclose(B @ x, tau, atol=1e-9)
         np.testing.assert_allclose(x[:4], tau[0] / 4, atol=1e-9)  # equal split over the wheels
+
+
+def test_cli_experiments_writes_results_and_figures(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from rover_hil.cli import main
+
+    res = CliRunner().invoke(main, ["experiments", "--out", str(tmp_path), "--only", "tcp-regulation",
+                                    "--duration-scale", "0.25", "--no-baseline"])
+    assert res.exit_code in (0, 1), res.output  # 1: a relation failed on the shortened run
+    md = (tmp_path / "results.md").read_text()
+    assert "## TCP regulation" in md and "| expected relation |" in md
+    assert ("PASS" in md) or ("FAIL" in md)
+    figs = sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
+    assert figs == ["tcp-regulation_tcp.png", "tcp-regulation_torques.png", "tcp-regulation_wheels.png"]
+    assert (tmp_path / "logs" / "tcp-regulation.mcap").stat().st_size > 10_000
+    bad = CliRunner().invoke(main, ["experiments", "--out", str(tmp_path), "--only", "nope"])
+    assert bad.exit_code == 2 and "valid" in bad.output
