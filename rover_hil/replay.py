@@ -793,6 +793,12 @@ def compare(inp: ReplayInput, run: ReplayRun) -> ReplayReport:
         notes.append(f"{len(inp.incomplete_cycles)} recorded cycle(s) had an incomplete snapshot (first: "
                      f"{inp.incomplete_cycles[0]}); there the lock-step master waits its whole window and may "
                      f"take late frames as fresh, so differences at those cycles may come from replay itself")
+    counters = getattr(run.summary, "counters", {}) or {}
+    n_inc = int(counters.get("incomplete_snapshots", 0))
+    if n_inc > len(inp.incomplete_cycles):
+        notes.append(f"the replayed daemon saw {n_inc} incomplete snapshot(s), the recording "
+                     f"{len(inp.incomplete_cycles)}: the player answered after the lock-step window "
+                     f"(an overloaded machine?); divergences there come from replay timing")
     replayed_cycles = int(getattr(run.summary, "cycles", 0) or 0)
     if replayed_cycles != inp.cycles:
         notes.append(f"replay ran {replayed_cycles} cycles, the log has {inp.cycles}")

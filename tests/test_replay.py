@@ -60,7 +60,7 @@ def test_golden_log_replays_equal(log: Path) -> None:
     assert inp.cfg.config_hash == side["config_hash"]
     assert inp.cycles == side["cycles"]
     report, _run = replay_log(log, inp=inp)
-    assert report.status is ReplayStatus.EQUAL, report.as_dict()["first_divergence"]
+    assert report.status is ReplayStatus.EQUAL, (report.as_dict()["first_divergence"], report.notes)
     assert report.exit_code == 0
     assert report.cycles_replayed == inp.cycles
     assert report.modes_compared == inp.cycles
