@@ -177,3 +177,68 @@ def wait_until(pred: Any, timeout_s: float, step_s: float = 0.01) -> bool:
             return True
         time.sleep(step_s)
     return bool(pred())
+
+
+class FakeRun:
+    """The daemon against ``drivers.fake.FakeDrives`` (no physics) on run-unique virtual buses.
+
+    For drive-side states the emulator cannot be put in (a drive that starts in fault, a drive whose
+    heartbeat stops while its TPDOs go on). ``fakes[bus]`` are the drive sides; ``peers[bus]`` sniff
+    every frame; ``daemon`` is built but not started.
+    """
+
+    def __init__(self, overrides: dict[str, Any] | None = None, *, clock: str = "fast",
+                 recorder: MemRecorder | None = None) -> None:
+        from drivers.bus import open_bus
+        from drivers.fake import FakeDrives
+        from drivers.master import DriveBus
+        from rover_hil.drive_specs import actuator_spec, bus_spec
+        from rover_hil.inproc import virtual_config
+
+        cfg = load_config(CONFIGS / "sim.yaml")
+        if overrides:
+            cfg = cfg.with_overrides(overrides)
+        self.cfg = vcfg = virtual_config(cfg)
+        self.rec = recorder if recorder is not None else MemRecorder()
+        self.fake_buses = {n: open_bus(bus_spec(n, b)) for n, b in vcfg.buses.items()}
+        self.fakes = {n: FakeDrives(self.fake_buses[n], [actuator_spec(a) for a in vcfg.actuators if a.bus == n])
+                      for n in vcfg.buses}
+        self.peers = {n: Peer(b.channel) for n, b in vcfg.buses.items()}
+        sc = load_scenario("tcp-regulation")  # its initial arm pose: away from singularities
+        arm = [a for a in vcfg.actuators if a.bus == "arm"]
+        for a, q in zip(arm, sc.initial.q_arm_rad, strict=True):
+            self.fakes["arm"]._q[a.node] = float(q)
+        eds_dir = vcfg.eds_path("cst").parent
+
+        def factory(name: str) -> Any:
+            acts = [actuator_spec(a) for a in vcfg.actuators if a.bus == name]
+            return DriveBus(bus_spec(name, vcfg.buses[name]), acts, eds_dir,
+                            heartbeat_timeout_ms=vcfg.safety.heartbeat_timeout_ms,
+                            master_heartbeat_consumer_ms=vcfg.safety.master_heartbeat_ms,
+                            receive_timeout_s=vcfg.loop.receive_timeout_ms / 1000.0)
+
+        self.daemon = Daemon(vcfg, scenario=sc, clock=clock, bus_factory=factory, recorder=self.rec)  # type: ignore[arg-type]
+
+    def node(self, bus: str, node_id: int) -> Any:
+        return self.fakes[bus].server.nodes[node_id]
+
+    def start_drives(self) -> None:
+        for f in self.fakes.values():
+            f.start()
+
+    def close(self) -> None:
+        try:
+            self.daemon.stop()
+        finally:
+            for f in self.fakes.values():
+                f.stop()
+            for b in self.fake_buses.values():
+                b.shutdown()
+            for p in self.peers.values():
+                p.close()
+
+    def __enter__(self) -> FakeRun:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
