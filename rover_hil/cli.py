@@ -440,15 +440,17 @@ def plot_cmd(log: str, out_dir: str) -> None:
 @click.option("--baseline/--no-baseline", default=True, show_default=True,
               help="Also run the plain clipped-Jacobian baseline (no QP) for comparison.")
 @click.option("--only", multiple=True, help="Run only these experiments (repeatable).")
+@click.option("--reuse-logs", is_flag=True, default=False,
+              help="Evaluate the logs already in the logs directory instead of running again.")
 def experiments_cmd(out_dir: str, logs_dir: str | None, duration_scale: float, baseline: bool,
-                    only: tuple[str, ...]) -> None:
+                    only: tuple[str, ...], reuse_logs: bool) -> None:
     """Run the paper's experiments (in-process, fast) and write OUT/results.md with PASS/FAIL."""
     from rover_hil.experiments import run_all
     from rover_hil.plots import PlotError
 
     try:
         results = run_all(out_dir, duration_scale=duration_scale, baseline=baseline,
-                          logs_dir=logs_dir, only=list(only) or None,
+                          logs_dir=logs_dir, only=list(only) or None, reuse_logs=reuse_logs,
                           progress=lambda msg: err_console.print(msg))
     except PlotError as err:
         err_console.print(f"[bold red]experiments error:[/] {err}")

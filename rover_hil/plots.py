@@ -56,7 +56,8 @@ class RunData:
     ``base_des``: (K, 3) platform setpoint (x m, y m, θ rad) or None. ``truth[name]``: (K, w)
     emulator ground truth aligned to the cycles (W frame; wheel_slip m/s, wheel_force N,
     wheel_torque Nm, wheel_omega rad/s, ext_wrench [N; Nm]), or empty. ``period_s``: control
-    period, s. ``meta``: the log's ``rover_hil`` metadata.
+    period, s. ``meta``: the log's ``rover_hil`` metadata. ``final_mode``: the safety mode of
+    the last cycle record ("running", "safe", ...).
     """
 
     cycle: dict[str, np.ndarray]
@@ -67,6 +68,7 @@ class RunData:
     truth_offset: int | None = None
     meta: dict[str, str] = field(default_factory=dict)
     scenario: str = ""
+    final_mode: str = ""
 
     @property
     def t(self) -> np.ndarray:
@@ -145,7 +147,8 @@ def load_run(path: str | Path, rover_id: str | None = None) -> RunData:
         sel = tru[off:off + len(cyc)]
         truth = {k: _stack(sel, k, w) for k, w in TRUTH_FIELDS.items()}
     return RunData(cycle=cycle, mode=mode, period_s=period, base_des=base_des, truth=truth,
-                   truth_offset=off, meta=meta, scenario=meta.get("scenario", ""))
+                   truth_offset=off, meta=meta, scenario=meta.get("scenario", ""),
+                   final_mode=str(cyc[-1].get("mode", "")))
 
 
 # ------------------------------------------------------------------------------------ plotting
