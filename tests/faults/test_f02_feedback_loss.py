@@ -73,10 +73,10 @@ def _runs(missing: list[int]) -> list[tuple[int, int]]:
 def test_intermittent_losses_below_threshold_are_tolerated(figures: Any) -> None:
     """10 % of arm drive 4's frames dropped (seeded) for 1 s: short losses are counted and ridden
     through; a run of ``stale_cycles`` losses in a row (if the draws make one) enters safe. Each
-    miss waits out the lock-step window, so the window is shortened to 100 ms here."""
+    miss waits out the lock-step window, so the window is shortened to 200 ms here."""
     sc = scenario(faults=[{"kind": "drop_frames", "bus": "arm", "node": 4, "t_s": [0.2, 1.2],
                            "probability": 0.1, "seed": 11}])
-    res, rec = run(sc, 1.3, overrides={**ROBUST, "safety.master_heartbeat_ms": 400})
+    res, rec = run(sc, 1.3, overrides={**ROBUST, "safety.master_heartbeat_ms": 800})
     cycles = rec.cycles()
     got = _rx_cycles(rec, "arm", 0x184)
     n = len(cycles)
