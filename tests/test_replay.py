@@ -107,9 +107,16 @@ def test_changed_gain_fails_check_and_names_first_divergent_cycle(tmp_path: Path
 def test_unchanged_copied_config_passes(tmp_path: Path) -> None:
     """Control for the test above: the same copy without the change replays equal."""
     cfg = _changed_config(tmp_path, "stiffness_trans_n_m: 450.0", "stiffness_trans_n_m: 450.0")
-    res = CliRunner().invoke(main, ["replay", str(SHORT_LOG), "--check", "--config", str(cfg)])
+    out = tmp_path / "replayed.mcap"
+    res = CliRunner().invoke(main, ["replay", str(SHORT_LOG), "--check", "--config", str(cfg),
+                                    "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert "equal" in res.output
+    # --out: the replay as a complete MCAP log of its own
+    from rover_hil.logtools import info
+
+    li = info(out)
+    assert li.complete and li.cycles == 500 and li.cycles_missing == 0
 
 
 @pytest.fixture(scope="module")
