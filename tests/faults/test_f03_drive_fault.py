@@ -1,0 +1,121 @@
+"""Item 3: a drive faults with EMCY; a drive starts in fault and pre-operational.
+
+Pass: ``safe`` in the cycle that reads the EMCY; no torque reaches a drive until it is enabled (two
+consecutive "operation enabled" statuswords) and the daemon armed; a fault reset walks the CiA 402
+state machine again (0x0080 -> 0x0006 -> 0x0007 -> 0x000F) before any torque flows.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from faultkit import FakeRun, Peer, first_safe, run, scenario
+
+from drivers import codec
+from drivers.cia402 import Cia402State, state_from_statusword
+
+ENABLE_CWS = [0x0080, 0x0006, 0x0007, 0x000F]
+
+
+def _dedup(xs: list[int]) -> list[int]:
+    return [x for i, x in enumerate(xs) if i == 0 or x != xs[i - 1]]
+
+
+def _torque_only_after_two_oe(frames: list[tuple[float, int, bytes, bool]], node: int) -> tuple[int, int]:
+    """Check on the wire: every non-zero torque RPDO to ``node`` follows two consecutive
+    operation-enabled TPDO1 of that node since its last non-enabled one. Returns (torque RPDOs, OE)."""
+    oe_streak = 0
+    n_torque = 0
+    for _, cob, data, _ in frames:
+        if cob == codec.COB_TPDO1 + node and len(data) == 8:
+            st = state_from_statusword(codec.decode_tpdo1(data).statusword)
+            oe_streak = oe_streak + 1 if st is Cia402State.OPERATION_ENABLED else 0
+        elif cob == codec.COB_RPDO1 + node and len(data) == 4:
+            r = codec.decode_rpdo1_cst(data)
+            if r.target_torque_permille != 0:
+                n_torque += 1
+                assert oe_streak >= 2 and r.controlword == 0x000F, (oe_streak, r)
+    return n_torque, oe_streak
+
+
+def test_drive_starting_in_fault_and_pre_operational(figures: Any) -> None:
+    with FakeRun() as fr:
+        fr.start_drives()
+        time.sleep(0.2)
+        fr.fakes["arm"].inject_fault(3, 0x5530)  # arm drive 3 is in fault before the daemon starts
+        time.sleep(0.2)
+        assert fr.node("arm", 3).state is Cia402State.FAULT
+        assert all(n.nmt_state == codec.HB_PRE_OPERATIONAL for n in fr.fakes["wheels"].nodes)
+        fr.daemon.start()
+        summary = fr.daemon.run(max_cycles=60)
+        frames = list(fr.peers["arm"].frames)
+        wframes = list(fr.peers["wheels"].frames)
+    cws = _dedup([codec.decode_rpdo1_cst(d).controlword for _, i, d, _ in frames if i == 0x203 and len(d) == 4])
+    assert cws[:5] == [0x0000, *ENABLE_CWS], [hex(c) for c in cws]
+    states = _dedup([state_from_statusword(codec.decode_tpdo1(d).statusword).value
+                     for _, i, d, _ in frames if i == 0x183 and len(d) == 8])
+    assert states[:5] == ["fault", "switch_on_disabled", "ready_to_switch_on", "switched_on", "operation_enabled"]
+    n3, _ = _torque_only_after_two_oe(frames, 3)
+    assert n3 > 10  # torque did flow once enabled and armed
+    # pre-operational: no TPDO and no torque before the NMT start
+    t_start = min(t for t, i, d, _ in wframes if i == 0 and d[:1] == b"\x01")
+    assert not [1 for t, i, _, _ in wframes if 0x181 <= i <= 0x188 and t < t_start]
+    pre = [t for t, i, d, _ in wframes if 0x701 <= i <= 0x708 and d == b"\x7f"]
+    assert pre and min(pre) < t_start
+    for n in range(1, 5):
+        _torque_only_after_two_oe(wframes, n)
+    assert summary.final_mode == "running"
+    figures("3", {
+        "title": "Drive starts in fault (arm 3, 0x5530) and all drives pre-operational (drivers.fake)",
+        "injected": "fault before start-up; NMT state pre-operational until the daemon's NMT start",
+        "daemon": "controlwords to arm 3: " + " -> ".join(f"0x{c:04X}" for c in cws[:5])
+                  + "; statusword states: " + " -> ".join(states[:5]) + "; no TPDO before NMT start",
+        "lost": f"nothing: {n3} torque RPDOs to arm 3, every one after two consecutive operation-enabled "
+                "statuswords",
+    })
+
+
+def test_emcy_fault_safe_and_fault_reset_walks_state_machine(figures: Any) -> None:
+    sc = scenario(faults=[{"kind": "drive_fault", "bus": "arm", "node": 2, "t_s": 0.4, "error_code": 0x2310}])
+    st: dict[str, Any] = {}
+
+    def hook(d: Any) -> None:
+        st["d"], st["peer"] = d, Peer.on(d, "arm")
+
+    def progress(k: int) -> None:
+        if k == 150:
+            st["t_reset"] = time.time()
+            st["reset"] = st["d"].fault_reset()
+
+    try:
+        res, rec = run(sc, 0.9, daemon_hook=hook, progress=progress)
+    finally:
+        st["peer"].close()
+    frames = st["peer"].frames
+    cycles = rec.cycles()
+    first = first_safe(cycles)
+    emcy_cycle = min(m["cycle"] for m in rec.raw("arm")
+                     if any(f["dir"] == "rx" and f["id"] == 0x82 for f in m["frames"]))
+    assert first == emcy_cycle
+    del res  # the reasons were cleared by the reset; the safety events keep them
+    why = [e for e in rec.events("safety") if e.startswith("safe:")]
+    assert any("emcy" in e and "0x2310" in e for e in why), why
+    assert st["reset"] is True
+    modes = {c["cycle"]: c["mode"] for c in cycles}
+    assert all(modes[k] == "safe" for k in range(first, 151))  # latched until the reset
+    assert all(modes[k] == "running" for k in range(151, len(cycles) + 1))
+    after = [f for f in frames if f[0] >= st["t_reset"]]
+    cws = _dedup([codec.decode_rpdo1_cst(d).controlword for _, i, d, _ in after if i == 0x202 and len(d) == 4])
+    assert cws[1:5] == ENABLE_CWS, [hex(c) for c in cws]
+    n2, _ = _torque_only_after_two_oe(frames, 2)
+    assert n2 > 0
+    faulted = [d for _, i, d, _ in frames if i == 0x202 and len(d) == 4]
+    figures("3", {
+        "title": "Drive fault with EMCY (arm 2, 0x2310 at t = 0.4 s), fault reset in cycle 150",
+        "injected": "drive_fault: FAULT state, 0x603F, EMCY",
+        "daemon": f"EMCY read in cycle {emcy_cycle}, safe in cycle {first} ({'; '.join(why)}); latched to cycle 150; reset walks "
+                  + " -> ".join(f"0x{c:04X}" for c in cws[1:5]) + "; running from cycle 151",
+        "lost": f"no torque to arm 2 between the fault and two operation-enabled statuswords "
+                f"({len(faulted)} RPDOs checked)",
+    })
