@@ -27,15 +27,20 @@ def _torque_only_after_two_oe(frames: list[tuple[float, int, bytes, bool]], node
     operation-enabled TPDO1 of that node since its last non-enabled one. Returns (torque RPDOs, OE)."""
     oe_streak = 0
     n_torque = 0
+    hist: list[str] = []
     for _, cob, data, _ in frames:
         if cob == codec.COB_TPDO1 + node and len(data) == 8:
             st = state_from_statusword(codec.decode_tpdo1(data).statusword)
             oe_streak = oe_streak + 1 if st is Cia402State.OPERATION_ENABLED else 0
+            hist.append(f"T:{st.value}")
+        elif cob == codec.COB_SYNC:
+            hist.append("S")
         elif cob == codec.COB_RPDO1 + node and len(data) == 4:
             r = codec.decode_rpdo1_cst(data)
+            hist.append(f"R:{r.controlword:x}/{r.target_torque_permille}")
             if r.target_torque_permille != 0:
                 n_torque += 1
-                assert oe_streak >= 2 and r.controlword == 0x000F, (oe_streak, r)
+                assert oe_streak >= 2 and r.controlword == 0x000F, (oe_streak, r, " ".join(hist[-40:]))
     return n_torque, oe_streak
 
 
@@ -108,9 +113,10 @@ def test_emcy_fault_safe_and_fault_reset_walks_state_machine(figures: Any) -> No
     after = [f for f in frames if f[0] >= st["t_reset"]]
     cws = _dedup([codec.decode_rpdo1_cst(d).controlword for _, i, d, _ in after if i == 0x202 and len(d) == 4])
     assert cws[1:5] == ENABLE_CWS, [hex(c) for c in cws]
-    n2, _ = _torque_only_after_two_oe(frames, 2)
+    t_emcy = min(t for t, i, _, _ in frames if i == 0x82)  # the sniffer joined after start-up
+    n2, _ = _torque_only_after_two_oe([f for f in frames if f[0] >= t_emcy], 2)
     assert n2 > 0
-    faulted = [d for _, i, d, _ in frames if i == 0x202 and len(d) == 4]
+    faulted = [d for t, i, d, _ in frames if i == 0x202 and len(d) == 4 and t >= t_emcy]
     figures("3", {
         "title": "Drive fault with EMCY (arm 2, 0x2310 at t = 0.4 s), fault reset in cycle 150",
         "injected": "drive_fault: FAULT state, 0x603F, EMCY",
