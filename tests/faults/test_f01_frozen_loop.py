@@ -1,0 +1,68 @@
+"""Item 1: the daemon's loop freezes while its process lives; nothing keeps the drives fed.
+
+The loop thread is stopped for 1.5 s between two cycles (the emulator's threads, the recorder and
+everything else of the process keep running). A third participant on both buses hears every frame.
+Pass: no master heartbeat and no SYNC during the freeze (no background sender keeps the drives'
+watchdogs fed); every drive's watchdog trips (EMCY 0x8130) within ``safety.master_heartbeat_ms`` of
+the last master heartbeat plus scheduling slack; the wheels' torque is zero afterwards (quick stop);
+the daemon, resumed, enters ``safe``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from faultkit import Peer, config, first_safe, run, scenario
+
+FREEZE_S = 1.5
+SLACK_MS = 200  # the drive side checks its watchdog every few ms; the machine is shared
+
+
+def test_frozen_loop_starves_the_drive_watchdogs(figures: Any) -> None:
+    sc = scenario()
+    hb_ms = config(sc).safety.master_heartbeat_ms
+    st: dict[str, Any] = {}
+
+    def hook(d: Any) -> None:
+        st["peers"] = {b: Peer.on(d, b) for b in ("wheels", "arm")}
+
+    def progress(k: int) -> None:
+        if k == 100:
+            st["t0"] = time.time()
+            time.sleep(FREEZE_S)  # the loop thread is frozen; the process lives
+            st["t1"] = time.time()
+
+    try:
+        res, rec = run(sc, 0.6, daemon_hook=hook, progress=progress,
+                       overrides={"safety.heartbeat_timeout_ms": 2000})  # master_heartbeat_ms as configured
+    finally:
+        for p in st.get("peers", {}).values():
+            p.close()
+    t0, t1 = st["t0"], st["t1"]
+    delays: dict[str, float] = {}
+    for bus, peer in st["peers"].items():
+        fr = peer.frames
+        last_hb = max(t for t, i, _, _ in fr if i == 0x77F and t <= t0 + 0.001)
+        fed = [i for t, i, _, _ in fr if t0 + 0.001 < t < t1 and i in (0x77F, 0x080)]
+        assert fed == [], f"{bus}: something fed the drives during the freeze"
+        nodes = range(1, 9) if bus == "wheels" else range(1, 7)
+        for n in nodes:
+            emcy = [t for t, i, d, _ in fr if i == 0x80 + n and d[:2] == b"\x30\x81" and t > t0]
+            assert emcy, f"{bus}:{n} never reported the heartbeat loss"
+            delays[f"{bus}:{n}"] = (emcy[0] - last_hb) * 1000
+    assert all(hb_ms <= v <= hb_ms + SLACK_MS for v in delays.values()), delays
+    assert all(t1 - t0 > (v / 1000) for v in delays.values())  # they tripped during the freeze
+    first = first_safe(rec.cycles())
+    assert first == 101  # the cycle after the freeze reads the EMCYs
+    truth = [t for t in res.truth if t["cycle"] > first + 1]
+    assert truth and all(max(abs(x) for x in t["wheel_torque"]) == 0.0 for t in truth)
+    reasons = sorted({t for t, _ in res.summary.safety_reasons})
+    figures("1", {
+        "title": f"Loop frozen {FREEZE_S} s between cycles 100 and 101 (process alive)",
+        "injected": "the loop thread sleeps; emulator, recorder and all other threads run",
+        "daemon": f"no SYNC / master heartbeat during the freeze; all 14 drives quick-stopped with EMCY 0x8130 "
+                  f"{min(delays.values()):.0f}-{max(delays.values()):.0f} ms after the last master heartbeat "
+                  f"(master_heartbeat_ms {hb_ms}); resumed: safe in cycle {first} ({', '.join(reasons)})",
+        "lost": f"wheel torque 0 (emulator truth) in all {len(truth)} later cycles",
+    })
