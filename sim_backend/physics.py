@@ -13,6 +13,8 @@ Actuation (what the drives do to the joints, per sub-step):
 * a *brake* (drive not enabled, or the watchdog's brake reaction): a velocity motor with target 0
   and the drive's torque limit, which holds the joint against gravity;
 * arm joint friction: Coulomb ``arm_friction_nm`` as an implicit velocity motor (sticks at rest);
+* wheel drive-train friction: Coulomb ``wheel_friction_nm`` the same way (a pushed rover rolls out
+  and stops, as a real geared rover does; the controller's model has no such term);
 * arm joint viscous damping ``arm_damping_nms_rad`` (the JACO's large intrinsic damping): applied
   *implicitly*, ``tau_d = -(I + dt D A)^-1 D (qd + dt a0)``, with ``A`` the arm block of the
   inverse mass matrix (once per control period) and ``a0`` the arm acceleration of the previous
@@ -68,6 +70,8 @@ class SimParams:
     Attributes:
         arm_damping_nms_rad: viscous damping of each arm joint, Nms/rad.
         arm_friction_nm: Coulomb friction of each arm joint, Nm.
+        wheel_friction_nm: Coulomb friction of each wheel drive train (gear + bearing), Nm at the
+            wheel; the "unmodeled friction" the paper's controller does not know about (Sec. III-B).
         wheel_torque_limit_nm: wheel drive saturation, Nm (4,).
         arm_torque_limit_nm: arm drive saturation, Nm (6,).
         steer_torque_limit_nm: steering drive torque limit, Nm.
@@ -80,6 +84,7 @@ class SimParams:
 
     arm_damping_nms_rad: float = 1.5
     arm_friction_nm: float = 0.05
+    wheel_friction_nm: float = 0.2
     wheel_torque_limit_nm: tuple[float, ...] = (30.0, 30.0, 30.0, 30.0)
     arm_torque_limit_nm: tuple[float, ...] = (18.0, 18.0, 18.0, 6.8, 6.8, 6.8)
     steer_torque_limit_nm: float = 30.0
@@ -247,7 +252,7 @@ class RoverSim:
         d[brk[4:]] = 0.0
         gain = np.linalg.solve(np.eye(6) + self.dt_s * (d[:, None] * a_arm), np.diag(d))
         joints = self._wheels + self._arm
-        motor_force = np.concatenate([np.zeros(4), np.full(6, p.arm_friction_nm)])
+        motor_force = np.concatenate([np.full(4, p.wheel_friction_nm), np.full(6, p.arm_friction_nm)])
         motor_force = np.where(brk, np.concatenate([self._wheel_lim, self._arm_lim]), motor_force)
         motor_force_l = motor_force.tolist()
         zeros10 = [0.0] * 10

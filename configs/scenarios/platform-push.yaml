@@ -1,8 +1,8 @@
 name: platform-push
 description: >-
   Paper Fig. 7: whole-body impedance with the TCP setpoint fixed at its initial pose; an external
-  force on the base (a user) pushes it forward (half-sine, 12 N peak, 1-3 s) and pulls it back
-  (half-sine, -12 N peak, 4-6 s), so the base moves in the null space of the TCP task while the
+  force on the base (a user) pushes it forward (half-sine, 20 N peak, 1-3 s; the wheel drive trains take 8 N of it) and pulls it back
+  (half-sine, -20 N peak, 4-6 s), so the base moves in the null space of the TCP task while the
   arm keeps the TCP in place. A 5 s run shows the push and half of the pull.
 duration_s: 8.0
 config_overrides:
@@ -18,5 +18,5 @@ setpoint:
 terrain:
   default_friction: 1.0
 wrenches:
-  - {body: base, t_s: [1.0, 3.0], force_n: [12.0, 0.0, 0.0], profile: half_sine}
-  - {body: base, t_s: [4.0, 6.0], force_n: [-12.0, 0.0, 0.0], profile: half_sine}
+  - {body: base, t_s: [1.0, 3.0], force_n: [20.0, 0.0, 0.0], profile: half_sine}
+  - {body: base, t_s: [4.0, 6.0], force_n: [-20.0, 0.0, 0.0], profile: half_sine}

@@ -9,7 +9,7 @@ duration_s: 8.0
 config_overrides:
   controller.mode: whole_body
   controller.limits.arm_torque_nm: [18.0, 5.0, 18.0, 6.8, 6.8, 6.8]
-  controller.allocation.q_n: [0.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]
+  controller.allocation.q_n: [0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]
 initial:
   base_xytheta: [0.0, 0.0, 0.0]
   q_arm_rad: [0.0, -0.35, 1.9, 0.0, 1.0, 0.0]
