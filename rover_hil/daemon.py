@@ -168,13 +168,20 @@ class Daemon:
         bus_factory: builds a ``DriveBus`` per bus name (tests pass virtual buses); default opens
             the buses of the config.
         recorder: optional ``rover_hil.recorder.Recorder``; telemetry: optional publisher.
+        period_source: ``k -> period_ns`` of cycle k (replay of a real-time log).
+        controller_factory: ``qp_controller -> controller`` applied once the QP controller is built
+            (e.g. the plain transposed-Jacobian baseline).
+        fast_receive_timeout_s: lock-step receive window (default: a quarter of the drives'
+            master-heartbeat time, at most 0.25 s).
     """
 
     def __init__(self, cfg: RoverConfig, *, scenario: Any | None = None, clock: Clock = "realtime",
                  bus_factory: Callable[[str], Any] | None = None, recorder: Any | None = None,
                  telemetry: Any | None = None, record_raw: bool = True,
                  command_validator: Any | None = None,
-                 period_source: Callable[[int], int] | None = None) -> None:
+                 period_source: Callable[[int], int] | None = None,
+                 controller_factory: Callable[..., Any] | None = None,
+                 fast_receive_timeout_s: float | None = None) -> None:
         from rover_hil.control import make_controller  # noqa: F401  (import check early)
         from rover_hil.model import RoverModel
 
@@ -193,10 +200,15 @@ class Daemon:
         self.setpoints = SetpointSource(scenario, cfg.controller.mode)
         self.validator = command_validator
         self.period_source = period_source  # replay: the recorded period of cycle k (ns)
+        self._controller_factory = controller_factory  # (model, ctrl_cfg, q_arm0) -> controller
         self.inbox = None
         if telemetry is not None and cfg.telemetry.commands.enabled:
             self.inbox = telemetry.subscribe_commands()
-        self._bus_factory = bus_factory or self._open_drive_bus
+        if bus_factory is None:
+            from rover_hil.drive_specs import drive_bus_factory
+
+            bus_factory = drive_bus_factory(cfg)
+        self._bus_factory = bus_factory
         self.buses: dict[str, Any] = {}
         self._acts = self._actuator_table()
         self._commands: dict[str, dict[int, Any]] = {}
@@ -218,7 +230,8 @@ class Daemon:
         self._topics_registered = False
         self._steer_static = np.asarray(cfg.controller.steering_rad, dtype=float)
         self._shoulder_B = _shoulder_in_base(self.model)
-        self._fast_timeout_ns = int(min(FAST_RECEIVE_TIMEOUT_NS, FAST_TIMEOUT_SHARE * cfg.safety.master_heartbeat_ms * 1e6))
+        self._fast_timeout_ns = (int(fast_receive_timeout_s * 1e9) if fast_receive_timeout_s is not None else
+                                 int(min(FAST_RECEIVE_TIMEOUT_NS, FAST_TIMEOUT_SHARE * cfg.safety.master_heartbeat_ms * 1e6)))
 
     # ------------------------------------------------------------------ set-up
     def _actuator_table(self) -> list[_Act]:
@@ -227,18 +240,6 @@ class Daemon:
             for i, a in enumerate(acts):
                 out.append(_Act(a.name, a.bus, a.node, role, i))
         return out
-
-    def _open_drive_bus(self, bus_name: str) -> Any:
-        from drivers.master import DriveBus
-        from rover_hil.drive_specs import actuator_spec, bus_spec
-
-        acts = [a for a in self.cfg.actuators if a.bus == bus_name]
-        specs = [actuator_spec(a) for a in acts]
-        eds_dir = self.cfg.eds_path("cst").parent  # holds cia402_cst.eds and cia402_csp.eds
-        return DriveBus(bus_spec(bus_name, self.cfg.buses[bus_name]), specs, eds_dir,
-                        heartbeat_timeout_ms=self.cfg.safety.heartbeat_timeout_ms,
-                        master_heartbeat_consumer_ms=self.cfg.safety.master_heartbeat_ms,
-                        receive_timeout_s=self.cfg.loop.receive_timeout_ms / 1000.0)
 
     def start(self) -> None:
         """init -> configured -> enabled: open buses, SDO configuration, enable sequence.
@@ -378,6 +379,8 @@ class Daemon:
         target = self.cfg.controller.nullspace.target_rad
         q0 = np.asarray(target, dtype=float) if target is not None else est.q_arm_rad.copy()
         self.controller = make_controller(self.model, self.cfg.controller, q_arm0=q0)
+        if self._controller_factory is not None:  # e.g. the plain baseline of `rover-hil experiments`
+            self.controller = self._controller_factory(self.controller)
         self._hold_commands(terms)
 
     def run(self, *, duration_s: float | None = None, max_cycles: int | None = None,

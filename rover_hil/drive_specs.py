@@ -2,15 +2,19 @@
 
 :func:`actuator_spec` and :func:`bus_spec` turn :class:`rover_hil.config.ActuatorConfig` /
 :class:`rover_hil.config.BusConfig` into the frozen :class:`drivers.spec.ActuatorSpec` /
-:class:`drivers.spec.BusSpec`. Pure functions, no I/O.
+:class:`drivers.spec.BusSpec`. Pure functions, no I/O; :func:`drive_bus_factory` builds (but does
+not open) the master side of each bus from them.
 """
 
 from __future__ import annotations
 
-from drivers.spec import ActuatorSpec, BusSpec
-from rover_hil.config import ActuatorConfig, BusConfig
+from collections.abc import Callable
 
-__all__ = ["actuator_spec", "bus_spec"]
+from drivers.master import DriveBus
+from drivers.spec import ActuatorSpec, BusSpec
+from rover_hil.config import ActuatorConfig, BusConfig, RoverConfig
+
+__all__ = ["actuator_spec", "bus_spec", "drive_bus_factory"]
 
 
 def actuator_spec(a: ActuatorConfig) -> ActuatorSpec:
@@ -40,3 +44,24 @@ def bus_spec(name: str, b: BusConfig) -> BusSpec:
         bitrate=int(b.bitrate),
         receive_own_messages=False,
     )
+
+
+def drive_bus_factory(cfg: RoverConfig, *, heartbeat_timeout_ms: int | None = None,
+                      receive_timeout_s: float | None = None) -> Callable[[str], DriveBus]:
+    """``name -> DriveBus`` for the buses of ``cfg`` (the daemon's master side of each bus).
+
+    Timeouts default to the config (``safety.heartbeat_timeout_ms``, ``loop.receive_timeout_ms``);
+    the drives' master-heartbeat time is ``safety.master_heartbeat_ms``. The EDS directory is the
+    one of ``eds.cst`` (it holds ``cia402_cst.eds`` and ``cia402_csp.eds``).
+    """
+    eds_dir = cfg.eds_path("cst").parent
+    hb = cfg.safety.heartbeat_timeout_ms if heartbeat_timeout_ms is None else heartbeat_timeout_ms
+    rx = cfg.loop.receive_timeout_ms / 1000.0 if receive_timeout_s is None else receive_timeout_s
+
+    def factory(name: str) -> DriveBus:
+        acts = [actuator_spec(a) for a in cfg.actuators if a.bus == name]
+        return DriveBus(bus_spec(name, cfg.buses[name]), acts, eds_dir, heartbeat_timeout_ms=hb,
+                        master_heartbeat_consumer_ms=cfg.safety.master_heartbeat_ms,
+                        receive_timeout_s=rx)
+
+    return factory

@@ -495,17 +495,11 @@ def evaluate_torque_limit(d: RunData, plain: RunData | None = None,
 
 
 # ------------------------------------------------------------------------------ running
-def _plain_hook(daemon: Any) -> None:
-    """Swap the daemon's QP controller for its plain counterpart once the daemon built it."""
+def _plain(qp_controller: Any) -> Any:
+    """The daemon's controller factory for the plain baseline (same gains, no QP)."""
     from rover_hil.baseline import make_plain_controller
 
-    original = daemon._init_control
-
-    def init_control(est: Any) -> None:
-        original(est)
-        daemon.controller = make_plain_controller(daemon.controller)
-
-    daemon._init_control = init_control
+    return make_plain_controller(qp_controller)
 
 
 def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
@@ -548,7 +542,7 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
         try:
             run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec,
                                 truth_sink=lambda _c, t_ns, d, r=rec: r.record(truth_topic, t_ns, d),
-                                daemon_hook=_plain_hook if controller == "plain" else None,
+                                controller_factory=_plain if controller == "plain" else None,
                                 watchdog="off")
             break
         except StartupError as err:  # the enable sequence is bounded in wall time; a loaded

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from rover_hil.config import RoverConfig
-from rover_hil.drive_specs import actuator_spec, bus_spec
+from rover_hil.drive_specs import bus_spec, drive_bus_factory
 
 _run_ids = itertools.count()
 
@@ -42,15 +42,14 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
                   recorder: Any | None = None, truth_sink: Callable[[int, int, dict], None] | None = None,
                   watchdog: str = "quick_stop", daemon_hook: Callable[[Any], None] | None = None,
                   max_cycles: int | None = None, progress: Callable[[int], None] | None = None,
-                  daemon_cls: type | None = None) -> InprocRun:
+                  daemon_cls: type | None = None, **daemon_kwargs: Any) -> InprocRun:
     """Run ``scenario`` (its overrides already applied to ``cfg``) to the end; returns the summary.
 
     ``daemon_hook(daemon)`` is called after start-up, before the loop; ``progress(cycle)`` after every
     cycle (tests use both to inject commands); ``daemon_cls`` replaces :class:`rover_hil.daemon.Daemon`
-    (e.g. a subclass with another controller).
+    (e.g. a subclass); ``daemon_kwargs`` go to the daemon (e.g. ``controller_factory=``).
     """
     from drivers.bus import open_bus
-    from drivers.master import DriveBus
     from rover_hil.daemon import Daemon, emulator_cycle_to_daemon
     from rover_hil.realtime import limit_blas_threads
     from sim_backend.emulator import Emulator
@@ -85,16 +84,10 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
     th = threading.Thread(target=serve, name="rover_hil-emulator", daemon=True)
     th.start()
 
-    eds_dir = vcfg.eds_path("cst").parent
+    factory = drive_bus_factory(vcfg)
 
-    def factory(name: str) -> Any:
-        acts = [actuator_spec(a) for a in vcfg.actuators if a.bus == name]
-        return DriveBus(bus_spec(name, vcfg.buses[name]), acts, eds_dir,
-                        heartbeat_timeout_ms=vcfg.safety.heartbeat_timeout_ms,
-                        master_heartbeat_consumer_ms=vcfg.safety.master_heartbeat_ms,
-                        receive_timeout_s=vcfg.loop.receive_timeout_ms / 1000.0)
-
-    daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_factory=factory, recorder=recorder)
+    daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_factory=factory, recorder=recorder,
+                                    **daemon_kwargs)
     holder["daemon"] = daemon
     try:
         daemon.start()

@@ -631,9 +631,8 @@ def run_replay(inp: ReplayInput, *, transport: str = "virtual",
     ``progress(k)`` is called after every cycle ``k``; ``forward`` is an optional real recorder.
     """
     from drivers.bus import open_bus
-    from drivers.master import DriveBus
     from rover_hil.daemon import Daemon
-    from rover_hil.drive_specs import actuator_spec, bus_spec
+    from rover_hil.drive_specs import bus_spec, drive_bus_factory
     from rover_hil.inproc import virtual_config
 
     if transport not in ("virtual", "udp_multicast"):
@@ -641,14 +640,8 @@ def run_replay(inp: ReplayInput, *, transport: str = "virtual",
     cfg = inp.cfg.with_overrides({"safety.master_heartbeat_ms": REPLAY_MASTER_HEARTBEAT_MS})
     bcfg = virtual_config(cfg) if transport == "virtual" else cfg
     player = RecordedDrivePlayer(bcfg, inp.buses, lambda n: open_bus(bus_spec(n, bcfg.buses[n])))
-    eds_dir = bcfg.eds_path("cst").parent
-
-    def factory(name: str) -> Any:
-        acts = [actuator_spec(a) for a in bcfg.actuators if a.bus == name]
-        return DriveBus(bus_spec(name, bcfg.buses[name]), acts, eds_dir,
-                        heartbeat_timeout_ms=REPLAY_HEARTBEAT_TIMEOUT_MS,
-                        master_heartbeat_consumer_ms=bcfg.safety.master_heartbeat_ms,
-                        receive_timeout_s=REPLAY_STARTUP_RECEIVE_TIMEOUT_S)
+    factory = drive_bus_factory(bcfg, heartbeat_timeout_ms=REPLAY_HEARTBEAT_TIMEOUT_MS,
+                                receive_timeout_s=REPLAY_STARTUP_RECEIVE_TIMEOUT_S)
 
     period_source = None
     if inp.clock == "realtime" and inp.period_ns:
