@@ -52,6 +52,7 @@ safety:
   workspace_radius_m: 1.2
 loop:
   receive_timeout_ms: 2.0
+  realtime_feedback: same_sync
   sched_fifo: false
 telemetry:
   mode: peer

@@ -54,6 +54,8 @@ safety:
   workspace_radius_m: 1.2
 loop:
   receive_timeout_ms: 3.0
+  # real time against the emulator: it answers in 2-5 ms here, so use the previous SYNC's answers
+  realtime_feedback: previous_sync
   sched_fifo: false
 telemetry:
   mode: peer

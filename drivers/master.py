@@ -152,6 +152,13 @@ class _NodeState:
         self.tpdo2_phase: int | None = 0 if spec.tpdo2_every == 1 else None
 
 
+#: When an exchange takes its feedback: ``same_sync`` waits (up to the deadline) for the TPDOs that
+#: answer this exchange's SYNC; ``previous_sync`` takes the TPDOs that answered the previous SYNC
+#: (they arrived during the last period) and does not wait at all -- the classic cyclic process
+#: image, one period older, for drive sides slower than the receive window (an emulator).
+FEEDBACK_MODES = ("same_sync", "previous_sync")
+
+
 def _resolve_eds(eds_path: str | Path, mode: str) -> Path:
     p = Path(eds_path)
     if p.is_dir():
@@ -213,7 +220,8 @@ class DriveBus:
                  *, heartbeat_timeout_ms: int = 100, receive_timeout_s: float = 0.002,
                  sdo_timeout_s: float = 0.5, enable_step_timeout_s: float = 0.5,
                  bus: DriveCanBus | None = None,
-                 master_heartbeat_consumer_ms: int = HEARTBEAT_CONSUMER_MS) -> None:
+                 master_heartbeat_consumer_ms: int = HEARTBEAT_CONSUMER_MS,
+                 feedback: str = "same_sync") -> None:
         ids = [a.node_id for a in actuators]
         if len(set(ids)) != len(ids):
             raise SpecError(f"DriveBus {spec.name!r}: duplicate node ids {sorted(ids)}")
@@ -224,6 +232,9 @@ class DriveBus:
         if not 1 <= int(master_heartbeat_consumer_ms) <= 0xFFFF:
             raise SpecError(f"master_heartbeat_consumer_ms={master_heartbeat_consumer_ms}: choose 1..65535")
         self.master_heartbeat_consumer_ms = int(master_heartbeat_consumer_ms)
+        if feedback not in FEEDBACK_MODES:
+            raise SpecError(f"feedback={feedback!r}: choose one of {FEEDBACK_MODES}")
+        self.feedback = feedback
         self.spec = spec
         self.name = spec.name
         self.actuators = tuple(actuators)
@@ -475,14 +486,16 @@ class DriveBus:
         fresh: set[int] = set()
         got2: set[int] = set()
         dropped = 0
-        # 1. frames that arrived after the previous deadline belong to earlier SYNCs
+        # 1. frames that arrived since the previous exchange: late answers of earlier SYNCs, or
+        #    (feedback="previous_sync") this exchange's feedback
+        late = self.feedback == "same_sync"
         while True:
             msg = self.bus.recv(0.0)
             if msg is None:
                 break
             t = time.monotonic_ns()
             frames.append(RawFrame(t, "rx", msg.arbitration_id, msg.dlc, bytes(msg.data)))
-            if not self._receive(msg, t, True, fresh, got2, events):
+            if not self._receive(msg, t, late, fresh, got2, events):
                 dropped += 1
         # 2. outputs, SYNC, master heartbeat
         for n, st in self._nodes.items():
@@ -501,6 +514,8 @@ class DriveBus:
         frames, events, fresh, got2, dropped = self._open
         deadline = deadline_ns if deadline_ns is not None else (
             self._t_sync + self.receive_timeout_ns)
+        if self.feedback == "previous_sync":
+            deadline = 0  # the feedback came in the drain; never wait
         want1 = set(self._nodes)
         want2 = {n for n, st in self._nodes.items() if self._tpdo2_due(st)}
         # 3. collect (blocking receive; no spinning)

@@ -127,13 +127,18 @@ def run(config: str, scenario: str | None, duration: float | None, log_path: str
               help="Rover config (default: the shipped configs/sim.yaml).")
 @click.option("--scenario", default="tcp-regulation", show_default=True, help="Scenario name or file.")
 @click.option("--duration", type=float, default=None, help="Seconds of control time (default: the scenario's).")
-@click.option("--realtime/--fast", default=True, show_default=True, help="Real-time clock or lock-step.")
+@click.option("--realtime/--fast", default=False, show_default=True,
+              help="Real-time clock, or lock-step (default: reproducible at any wall-clock speed).")
 @click.option("--log", "log_path", type=click.Path(dir_okay=False), default=None, help="MCAP log path.")
 @click.option("--isolate/--no-isolate", default=True, show_default=True,
               help="Run inside a loopback-only network namespace when the machine allows it.")
 def sim(config: str | None, scenario: str, duration: float | None, realtime: bool, log_path: str | None,
         isolate: bool) -> None:
-    """Emulator (child process) + daemon over udp_multicast: the embedded default, no argument needed."""
+    """Emulator (child process) + daemon over udp_multicast: the embedded default, no argument needed.
+
+    Lock-step (--fast) by default: the emulator steps on every SYNC, so the run is the same at any
+    wall-clock speed. --realtime runs the daemon on its real-time clock against the emulator.
+    """
     from rover_hil import netns
 
     if isolate and not netns.inside() and netns.available():

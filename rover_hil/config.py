@@ -168,6 +168,11 @@ class SafetyConfig(_Frozen):
 
 class LoopConfig(_Frozen):
     receive_timeout_ms: PosFloat = Field(default=2.0, description="wait for TPDOs after SYNC")
+    realtime_feedback: Literal["same_sync", "previous_sync"] = Field(
+        default="same_sync",
+        description="real-time clock: wait for the answers to this cycle's SYNC (drives answer in "
+                    "well under the window) or use those of the previous SYNC without waiting "
+                    "(a drive side slower than the window, e.g. the emulator). Lock-step is always same_sync.")
     cpu: int | None = Field(default=None, ge=0)
     sched_fifo: bool = False
     sched_priority: int = Field(default=80, ge=1, le=99)

@@ -207,7 +207,8 @@ class Daemon:
         if bus_factory is None:
             from rover_hil.drive_specs import drive_bus_factory
 
-            bus_factory = drive_bus_factory(cfg)
+            bus_factory = drive_bus_factory(
+                cfg, feedback=cfg.loop.realtime_feedback if clock == "realtime" else "same_sync")
         self._bus_factory = bus_factory
         self.buses: dict[str, Any] = {}
         self._acts = self._actuator_table()

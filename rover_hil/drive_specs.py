@@ -47,12 +47,14 @@ def bus_spec(name: str, b: BusConfig) -> BusSpec:
 
 
 def drive_bus_factory(cfg: RoverConfig, *, heartbeat_timeout_ms: int | None = None,
-                      receive_timeout_s: float | None = None) -> Callable[[str], DriveBus]:
+                      receive_timeout_s: float | None = None,
+                      feedback: str = "same_sync") -> Callable[[str], DriveBus]:
     """``name -> DriveBus`` for the buses of ``cfg`` (the daemon's master side of each bus).
 
     Timeouts default to the config (``safety.heartbeat_timeout_ms``, ``loop.receive_timeout_ms``);
     the drives' master-heartbeat time is ``safety.master_heartbeat_ms``. The EDS directory is the
-    one of ``eds.cst`` (it holds ``cia402_cst.eds`` and ``cia402_csp.eds``).
+    one of ``eds.cst`` (it holds ``cia402_cst.eds`` and ``cia402_csp.eds``). ``feedback``: see
+    :data:`drivers.master.FEEDBACK_MODES`.
     """
     eds_dir = cfg.eds_path("cst").parent
     hb = cfg.safety.heartbeat_timeout_ms if heartbeat_timeout_ms is None else heartbeat_timeout_ms
@@ -62,6 +64,6 @@ def drive_bus_factory(cfg: RoverConfig, *, heartbeat_timeout_ms: int | None = No
         acts = [actuator_spec(a) for a in cfg.actuators if a.bus == name]
         return DriveBus(bus_spec(name, cfg.buses[name]), acts, eds_dir, heartbeat_timeout_ms=hb,
                         master_heartbeat_consumer_ms=cfg.safety.master_heartbeat_ms,
-                        receive_timeout_s=rx)
+                        receive_timeout_s=rx, feedback=feedback)
 
     return factory

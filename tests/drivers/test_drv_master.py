@@ -229,3 +229,35 @@ def test_late_frames_are_not_fresh(rig):
     assert s.complete
     assert sum(e.kind == "late_frame" for e in s.events) >= 8
     assert codec.COB_TPDO1 + 1 in [f.id for f in s.frames if f.dir == "rx"]
+
+
+def test_previous_sync_feedback_never_waits_and_uses_last_periods_answers(vspec):
+    """feedback="previous_sync": the TPDOs that answered SYNC k-1 (arrived during the period) are the
+    fresh feedback of exchange k; the exchange does not wait for the answers to its own SYNC."""
+    drive_bus = open_bus(vspec)
+    fake = FakeDrives(drive_bus, wheels_actuators()).start()
+    master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=500,
+                      receive_timeout_s=0.05, enable_step_timeout_s=1.0)
+    try:
+        master.configure()
+        master.enable()
+        master.close()  # release the bus object; reopen the master in previous-SYNC mode
+        master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=500,
+                          receive_timeout_s=0.5, feedback="previous_sync", bus=None)
+        first = master.exchange({})
+        assert not first.complete  # nothing answered a SYNC before the first one
+        for _ in range(20):
+            time.sleep(0.005)  # the "period": the drives answer meanwhile
+            s = master.exchange({})
+            assert s.complete and all(fb.fresh for fb in s.nodes.values())
+            assert not any(e.kind == "late_frame" for e in s.events)
+        fake.stop()  # nobody answers any more: the exchange still does not wait its 0.5 s window
+        t0 = time.monotonic_ns()
+        master.exchange({})
+        assert time.monotonic_ns() - t0 < 0.2e9
+        with pytest.raises(Exception, match="feedback"):
+            DriveBus(vspec, wheels_actuators(), EDS_DIR, feedback="sometimes")
+    finally:
+        master.close()
+        fake.stop()
+        drive_bus.shutdown()
