@@ -58,6 +58,9 @@ def _scenario(name: str | None, cfg: Any) -> tuple[Any | None, Any]:
 def _setup_logging(verbose: int) -> None:
     level = logging.WARNING if verbose == 0 else (logging.INFO if verbose == 1 else logging.DEBUG)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if verbose < 2:
+        # canopen logs every SDO timeout at ERROR; start-up retries them and reports its own error
+        logging.getLogger("canopen").setLevel(logging.CRITICAL)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
