@@ -222,6 +222,7 @@ class Daemon:
         self._last_good: dict[str, np.ndarray] = {}
         self._estop = False
         self._fault_reset_requested = False
+        self._setpoint_expiry_mono_ns = 0
         self._closed = False
         self._tcp_err = float("nan")
         self.counters: dict[str, int] = {
@@ -631,6 +632,9 @@ class Daemon:
                 self._fault_reset_requested = True
             elif kind == "SetpointCommand":
                 self.setpoints.command = res
+                # the TTL runs on the monotonic clock from here: a wall-clock jump cannot stretch it
+                remaining_ns = max(0, int(res.issued_ns + res.ttl_s * 1e9) - now)
+                self._setpoint_expiry_mono_ns = time.monotonic_ns() + remaining_ns
             elif kind == "ModeCommand":
                 self.setpoints.set_hold(self.cycle_no * self.cfg.period_s, res.mode == "hold")
                 self._event("info", "command", f"mode {res.mode}")
@@ -646,14 +650,16 @@ class Daemon:
         return (x + c * p[0] - s_ * p[1], y + s_ * p[0] + c * p[1], float(p[2]))
 
     def _setpoint_stale(self) -> bool:
-        cmd = self.setpoints.command
-        if cmd is None or self.validator is None:
+        """True once (then the setpoint is dropped) when the operator's setpoint outlived its TTL.
+
+        The TTL left at receipt is counted on ``time.monotonic_ns``, never on the wall clock.
+        """
+        if self.setpoints.command is None:
             return False
-        if self.validator.is_expired(cmd, time.time_ns()):
+        if time.monotonic_ns() >= self._setpoint_expiry_mono_ns:
             self.setpoints.command = None
             return True
         return False
-
     def fault_reset(self) -> bool:
         """Leave ``safe``: drive fault reset + enable sequence, re-anchor setpoints at the current pose."""
         if self.supervisor.mode is not Mode.SAFE:

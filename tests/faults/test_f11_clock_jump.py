@@ -103,9 +103,12 @@ def test_wall_clock_jump_no_burst_no_stall(monkeypatch: pytest.MonkeyPatch, figu
     modes = [c["mode"] for c in r["cycles"]]
     assert all(m == "running" for m in modes[:JUMP_CYCLE]), (modes.index("safe"), r["res"].summary.safety_reasons)
     reasons = [t for t, _ in r["res"].summary.safety_reasons]
-    if jump_s > 0:  # the accepted setpoint is now an hour old: the stale-setpoint trigger, next cycle
+    if jump_s > 0:  # later setpoints are rejected as expired: the last accepted one runs out its TTL
+        # (0.5 s, counted on the monotonic clock from receipt) and the stale-setpoint trigger fires
         first = modes.index("safe") + 1
-        assert first <= JUMP_CYCLE + 2 and reasons[0] == "setpoint_stale"
+        assert first > JUMP_CYCLE and reasons[0] == "setpoint_stale"
+        t_s = np.cumsum(np.array([c["period_us"] for c in r["cycles"]]) / 1e6)
+        assert t_s[first - 1] - t_s[JUMP_CYCLE - 1] <= 0.5 + 0.1
     figures("11", {
         "title": f"Wall clock jump {jump_s / 3600:+.0f} h in cycle {JUMP_CYCLE} (realtime loop, setpoint stream, TTL 0.5 s)",
         "injected": "time.time_ns/time.time of the daemon offset; time.monotonic_ns untouched",
@@ -117,9 +120,6 @@ def test_wall_clock_jump_no_burst_no_stall(monkeypatch: pytest.MonkeyPatch, figu
     })
 
 
-@pytest.mark.xfail(strict=True, reason="needs: setpoint TTL expiry measured from receipt on time.monotonic_ns "
-                   "(Daemon._setpoint_stale uses validator.is_expired(cmd, time.time_ns())); after a backward "
-                   "wall-clock jump the last accepted setpoint never expires")
 def test_backward_jump_does_not_stretch_the_setpoint_ttl(monkeypatch: pytest.MonkeyPatch) -> None:
     """After -1 h every new setpoint is rejected (future), so the stream is lost: the last accepted
     setpoint must still run out after its 0.5 s TTL (125 cycles) and the daemon enter ``safe``."""
