@@ -26,7 +26,37 @@ from rover_hil.control.types import (
 )
 from rover_hil.model import ModelTerms, RoverModel
 
-__all__ = ["WholeBodyController"]
+__all__ = ["WholeBodyController", "wrench_error_weights"]
+
+
+def wrench_error_weights(q_r: tuple[float, ...] | np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Stiffness-consistent diag(Q_R) (6,) for (17): ``q_r`` on the stiffness-normalised wrench error.
+
+    The controller uses ``allocation.q_r`` as given; this helper computes the weights a config
+    should set (scenario ``torque-limit`` sets [1, 1, 1, 36, 36, 36] = this of q_r = 1 at the
+    paper's stiffness).
+
+    J_R = ½ (F_imp - F)ᵀ diag(q_r ⊙ k_ref / k) (F_imp - F) with k (6,) the impedance stiffness
+    (N/m ×3, Nm/rad ×3) and k_ref = k[0] (translational, N/m), so J_R is ``q_r`` times k_ref times
+    the potential energy ½ δFᵀK⁻¹δF (J) that the wrench error δF would store in the impedance
+    spring: a unit-consistent measure in which 1 N and 1 Nm of error are compared by the pose
+    error they stand for. The translational entries are ``q_r`` unchanged (1/N²); with the
+    paper's 450 N/m and 12.5 Nm/rad the rotational entries are 36 ``q_r`` (1/(Nm)²), so 1 Nm of
+    moment error weighs like 6 N of force error. Entries with k = 0 keep ``q_r``.
+
+    Why: with the raw Q_R = I, a moment error costs the same as a force error of the same number,
+    i.e. 36× less per pose error. When a joint bound is active (paper Fig. 8, joint 2 at 5 Nm),
+    the QP then gives up almost only the TCP moment: the TCP orientation loses its stiffness and
+    damping, the wrist rotates by > 1 rad under the push, the null-space joint springs (W = M:
+    projected onto the base direction) drive the platform, and the run diverges
+    (``tests/test_torque_limit.py``).
+    """
+    q = np.asarray(q_r, dtype=float).reshape(6)
+    k = np.asarray(k, dtype=float).reshape(6)
+    scale = np.ones(6)
+    pos = k > 0.0
+    scale[pos] = k[0] / k[pos] if k[0] > 0.0 else 1.0
+    return q * scale
 
 
 class _Buffers:
