@@ -188,7 +188,7 @@ class FakeRun:
     """
 
     def __init__(self, overrides: dict[str, Any] | None = None, *, clock: str = "fast",
-                 recorder: MemRecorder | None = None) -> None:
+                 recorder: MemRecorder | None = None, sniff: bool = True) -> None:
         from drivers.bus import open_bus
         from drivers.fake import FakeDrives
         from drivers.master import DriveBus
@@ -203,7 +203,7 @@ class FakeRun:
         self.fake_buses = {n: open_bus(bus_spec(n, b)) for n, b in vcfg.buses.items()}
         self.fakes = {n: FakeDrives(self.fake_buses[n], [actuator_spec(a) for a in vcfg.actuators if a.bus == n])
                       for n in vcfg.buses}
-        self.peers = {n: Peer(b.channel) for n, b in vcfg.buses.items()}
+        self.peers = {n: Peer(b.channel) for n, b in vcfg.buses.items()} if sniff else {}
         sc = load_scenario("tcp-regulation")  # its initial arm pose: away from singularities
         arm = [a for a in vcfg.actuators if a.bus == "arm"]
         for a, q in zip(arm, sc.initial.q_arm_rad, strict=True):

@@ -34,7 +34,8 @@ def main() -> int:
     def prog(k: int) -> None:
         os.pwrite(fd, k.to_bytes(8, "little"), 0)
         now = time.monotonic()
-        worst[0] = max(worst[0], now - last[0])
+        if k > 1:  # from cycle 1 on (start-up excluded)
+            worst[0] = max(worst[0], now - last[0])
         last[0] = now
 
     try:

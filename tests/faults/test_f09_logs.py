@@ -103,7 +103,7 @@ def test_disk_full_never_stalls_the_loop(tmp_path: Path, figures: Any) -> None:
         "injected": f"3 s run; the file system filled after cycle ~{kept[-1]}",
         "daemon": f"all {summ['cycles']} cycles run, mode {summ['final_mode']}; recorder: {rs['write_errors']} write "
                   f"error(s) counted, {rs['dropped']} messages dropped, {rs['written']} written; longest gap between "
-                  f"two cycles {summ['worst_cycle_gap_s'] * 1000:.0f} ms (lock-step, includes start-up)",
+                  f"two cycles {summ['worst_cycle_gap_s'] * 1000:.0f} ms (lock-step, wall clock)",
         "lost": f"everything after the disk filled; recover kept cycles 1-{kept[-1]} ({rep.chunks_kept} chunks)",
     })
 
