@@ -10,7 +10,6 @@ import json
 import logging
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -329,10 +328,6 @@ def log_export(log: str, candump: str | None, csv_path: str | None) -> None:
             console.print(f"wrote {p}")
     if csv_path:
         console.print(f"wrote {export_csv(log, csv_path)}")
-
-
-def _tmpdir() -> str:
-    return tempfile.mkdtemp(prefix="rover-hil-")
 
 
 # ---------------------------------------------------------------------------------- replay, golden
