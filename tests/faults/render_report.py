@@ -55,28 +55,31 @@ whose criterion is not about time, so that scheduling noise on the loaded machin
 FINDINGS = """
 ## Findings and open changes
 
-Observed while building the suite (the tests above pin the current behaviour; the xfail tests
-fail until the change is made):
+Observed while building the suite (the tests above pin the current behaviour; an xfail test
+fails until its change is made):
 
-- **Setpoint TTL on the wall clock** (item 11, `test_backward_jump_does_not_stretch_the_setpoint_ttl`,
-  xfail strict): `Daemon._setpoint_stale` expires the accepted setpoint with
-  `validator.is_expired(cmd, time.time_ns())`. After the wall clock jumps back, every new setpoint is
-  rejected (`future`), but the last accepted one never expires: the stale-setpoint trigger is
-  defeated and the rover keeps tracking a target nobody is sending. Needed: measure the TTL from
-  receipt on `time.monotonic_ns` (keep the wall-clock check for acceptance only).
+- **Setpoint TTL on the wall clock** (item 11): found by `test_backward_jump_does_not_stretch_the_setpoint_ttl`
+  (then an xfail): after a backward wall-clock jump the last accepted setpoint never expired, so the
+  stale-setpoint trigger was defeated. Fixed in 4e55847 (TTL counted on `time.monotonic_ns` from
+  receipt); the test now passes and the +1 h case enters `safe` one TTL after the jump instead of
+  at once.
 - **No trigger for an illegal or non-enabled drive state while running** (item 5, impostor test):
   a drive reporting a statusword that is no CiA 402 state gets no torque (the master's "two
-  consecutive operation enabled" rule), but the daemon does not enter `safe` for it; in the test
-  `safe` came from `stale_feedback`. A drive that leaves "operation enabled" without faulting
+  consecutive operation enabled" rule), but the daemon has no trigger for it (`CycleFacts` carries
+  fault states only; `_is_fault` does not match `unknown`); in the test `safe` came from
+  `stale_feedback`. A drive that leaves "operation enabled" without faulting
   (e.g. to switch-on-disabled) is likewise only withheld torque. Suggested: a trigger for
   "drive not operation-enabled for N cycles while running".
 - **Lock-step runs are not bit-reproducible on a loaded machine**: two clean in-process runs of
   `tcp-regulation` (4 s) differed by up to 3.4 N in `u` and 36 mm in TCP position, with different
   counts of `late_frame` events; the fuzz test therefore compares behaviour (mode, settled error,
   drops), not bits.
-- **In-process realtime runs miss the 3 ms receive window** under load (the emulator shares the GIL
-  with the loop); realtime tests here use `drivers.fake` or relax feedback supervision, and the soak
-  uses the two-process chain.
+- **250 Hz realtime is not held on this machine** (item 12, xfail strict): the two-process
+  `rover-hil sim --realtime` overran its deadline on most cycles and entered `safe` by
+  `deadline_misses` (figures in the item 12 table, from a shortened soak, `ROVER_HIL_SOAK_S=40`);
+  in-process realtime runs also miss the 3 ms receive window under load (the emulator shares the
+  GIL with the loop), so the realtime tests here use `drivers.fake` or relax feedback supervision.
+  Memory and file handles stayed flat in that run.
 """
 
 
