@@ -11,9 +11,13 @@ the daemon, resumed, enters ``safe``.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 from faultkit import Peer, config, first_safe, run, scenario
+from netns import netns_shell, requires_netns
+
+from rover_hil.logtools import read_messages
 
 FREEZE_S = 1.5
 SLACK_MS = 200  # the drive side checks its watchdog every few ms; the machine is shared
@@ -64,5 +68,54 @@ def test_frozen_loop_starves_the_drive_watchdogs(figures: Any) -> None:
         "daemon": f"no SYNC / master heartbeat during the freeze; all 14 drives quick-stopped with EMCY 0x8130 "
                   f"{min(delays.values()):.0f}-{max(delays.values()):.0f} ms after the last master heartbeat "
                   f"(master_heartbeat_ms {hb_ms}); resumed: safe in cycle {first} ({', '.join(reasons)})",
+        "lost": f"wheel torque 0 (emulator truth) in all {len(truth)} later cycles",
+    })
+
+
+@requires_netns
+def test_sigstop_of_the_daemon_process_trips_the_drives(tmp_path: Path, figures: Any) -> None:
+    """The real chain (`rover-hil sim`: daemon in the sim process, emulator in its child) in a
+    loopback-only namespace; the sim process alone gets SIGSTOP for 1.5 s, then SIGCONT, then SIGTERM."""
+    log = tmp_path / "run.mcap"
+    script = f"""
+        $PYTHON -m rover_hil.cli sim --no-isolate --scenario tcp-regulation --fast --duration 120 --log {log} &
+        PID=$!
+        for i in $(seq 1 300); do [ -e {log}.daemon.part ] && break; sleep 0.1; done
+        sleep 3
+        kill -STOP $PID; sleep {FREEZE_S}; kill -CONT $PID
+        sleep 2
+        kill -TERM $PID
+        wait $PID
+        echo "exit=$?"
+    """
+    r = netns_shell(script, timeout_s=180)
+    out = r.stdout + r.stderr
+    assert "exit=" in out, out[-3000:]
+    assert log.exists(), out[-3000:]
+    cycles = [m for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])]
+    first = first_safe(cycles)
+    assert first is not None, out[-2000:]
+    emcy: dict[str, int] = {}
+    for bus in ("wheels", "arm"):
+        for _, _, m in read_messages(log, topics=[f"/rover/lru/raw/can/{bus}"]):
+            for f in m["frames"]:
+                if f["dir"] == "rx" and 0x81 <= f["id"] <= 0x88 and f["data"].startswith("3081"):
+                    emcy.setdefault(f"{bus}:{f['id'] - 0x80}", m["cycle"])
+    assert len(emcy) == 14, emcy  # every drive's watchdog tripped (EMCY 0x8130) ...
+    # ... and the daemon read them right after it resumed (the first resumed cycle may already trip on
+    # the drives' stale heartbeats)
+    assert all(first <= k <= first + 2 for k in emcy.values()), (first, emcy)
+    assert all(c["mode"] == "running" for c in cycles if c["cycle"] < first)
+    modes_after = {c["mode"] for c in cycles if c["cycle"] >= first}
+    assert modes_after == {"safe"}
+    truth = [m for _, _, m in read_messages(log, topics=["/rover/lru/sim/truth"]) if m["cycle"] > first + 1]
+    assert truth and all(max(abs(x) for x in t["wheel_torque"]) == 0.0 for t in truth)
+    figures("1", {
+        "title": f"SIGSTOP of the daemon process for {FREEZE_S} s (rover-hil sim, emulator in its own process, netns)",
+        "injected": "kill -STOP on the sim process only, kill -CONT, then SIGTERM",
+        "daemon": f"all 14 drives reported EMCY 0x8130 (master heartbeat lost), read by the daemon in cycle(s) "
+                  f"{sorted(set(emcy.values()))} after SIGCONT; safe from cycle {first} "
+                  f"({', '.join(sorted({m['message'].split(':')[1].strip() for _, _, m in read_messages(log, topics=['/rover/lru/evt/safety']) if m['message'].startswith('safe:')}))}); "
+                  f"sim {next(x for x in out.splitlines() if x.startswith('exit='))} after SIGTERM",
         "lost": f"wheel torque 0 (emulator truth) in all {len(truth)} later cycles",
     })
