@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 from faultkit import Peer, cst_rpdos, first_safe, run, scenario
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers import codec
 from drivers.codec import FrameKind
@@ -165,3 +167,20 @@ def test_illegal_statusword_gets_no_torque(figures: Any) -> None:
                   f"reasons {sorted(set(t for t, _ in res.summary.safety_reasons))}",
         "lost": f"no torque to drive 1 in {len(after)} RPDOs after the illegal state was seen",
     })
+
+
+DECODERS = [getattr(codec, n) for n in dir(codec) if n.startswith("decode_")]
+
+
+@settings(max_examples=2000, deadline=None)
+@given(cob=st.integers(0, 0x7FF), data=st.binary(max_size=8))
+def test_codec_decoders_return_or_raise_frame_error(cob: int, data: bytes) -> None:
+    """Property: every decoder of the wire format, on any payload, returns a value or raises
+    ``codec.FrameError`` (never another exception); ``classify`` maps any 11-bit ID."""
+    kind, node = codec.classify(cob)
+    assert isinstance(kind, FrameKind) and 0 <= node <= 127
+    for dec in DECODERS:
+        try:
+            dec(data)
+        except codec.FrameError:
+            pass
