@@ -7,13 +7,16 @@ state machine again (0x0080 -> 0x0006 -> 0x0007 -> 0x000F) before any torque flo
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any
 
+import pytest
 from faultkit import FakeRun, Peer, first_safe, run, scenario
 
 from drivers import codec
 from drivers.cia402 import Cia402State, state_from_statusword
+from rover_hil.errors import StartupError
 
 ENABLE_CWS = [0x0080, 0x0006, 0x0007, 0x000F]
 
@@ -125,3 +128,33 @@ def test_emcy_fault_safe_and_fault_reset_walks_state_machine(figures: Any) -> No
         "lost": f"no torque to arm 2 between the fault and two operation-enabled statuswords "
                 f"({len(faulted)} RPDOs checked)",
     })
+
+
+@pytest.mark.xfail(strict=True, raises=StartupError, reason="needs: drivers.master.enable_buses to find faulted nodes from fresh "
+                   "feedback - it takes them from the first start-up snapshot only, so a drive in fault whose "
+                   "first TPDO1 is late (not fresh, state unknown) gets no fault reset and the enable times out "
+                   "(StartupError 'did not reach ready_to_switch_on after shutdown 0x0006'); e.g. fault-reset "
+                   "every node seen in FAULT during any step, or wait for one fresh TPDO1 of every node first")
+def test_drive_in_fault_with_a_late_first_tpdo_is_still_reset() -> None:
+    """Arm drive 3 is in fault and misses the first SYNC of the enable sequence (it answers from the
+    second SYNC on): the enable must still reset it."""
+    with FakeRun() as fr:
+        fake = fr.fakes["arm"]
+        fake.silent.add(3)
+        fr.start_drives()
+        time.sleep(0.2)
+        fake.inject_fault(3, 0x5530)
+        time.sleep(0.2)
+        seen = {"syncs": 0}
+
+        def unsilence() -> None:  # after the first SYNC was answered without node 3
+            while seen["syncs"] < 2:
+                seen["syncs"] = sum(1 for _, i, _, _ in list(fr.peers["arm"].frames) if i == codec.COB_SYNC)
+                time.sleep(0.0005)
+            fake.silent.discard(3)
+
+        th = threading.Thread(target=unsilence, daemon=True)
+        th.start()
+        fr.daemon.start()  # raises StartupError today
+        th.join(5)
+        assert fr.node("arm", 3).state is Cia402State.OPERATION_ENABLED
