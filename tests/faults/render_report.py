@@ -70,6 +70,14 @@ fails until its change is made):
   `stale_feedback`. A drive that leaves "operation enabled" without faulting
   (e.g. to switch-on-disabled) is likewise only withheld torque. Suggested: a trigger for
   "drive not operation-enabled for N cycles while running".
+- **Enable sequence misses a faulted drive whose first TPDO1 is late** (item 3,
+  `test_drive_in_fault_with_a_late_first_tpdo_is_still_reset`, xfail strict):
+  `drivers.master.enable_buses` decides which nodes need the 0x0080 fault reset from the first
+  start-up snapshot only; a node in FAULT that misses that one SYNC window is never reset and the
+  enable times out (`StartupError ... did not reach ready_to_switch_on after shutdown 0x0006`).
+  Under heavy load this also makes `test_drive_starting_in_fault_and_pre_operational` fail now and
+  then (seen once in about ten runs). Needed: fault-reset every node seen in FAULT during any step
+  (or wait for one fresh TPDO1 of every node before choosing).
 - **Lock-step runs are not bit-reproducible on a loaded machine**: two clean in-process runs of
   `tcp-regulation` (4 s) differed by up to 3.4 N in `u` and 36 mm in TCP position, with different
   counts of `late_frame` events; the fuzz test therefore compares behaviour (mode, settled error,
