@@ -607,9 +607,25 @@ def enable_buses(buses: Sequence[DriveBus]) -> None:
     """
     if not buses:
         return
-    snaps = _exchange_together(buses)
-    faulted = {b.name: [n for n, fb in s.nodes.items() if fb.state is Cia402State.FAULT]
-               for b, s in zip(buses, snaps, strict=True)}
+    timeout_s = max(b.enable_step_timeout_s for b in buses)
+    # Which nodes need a fault reset: decided on a fresh TPDO1 of *every* node (a drive whose first
+    # answer misses one window would otherwise never be reset).
+    last: dict[str, dict[int, Cia402State]] = {b.name: {} for b in buses}
+    t_end = time.monotonic() + timeout_s
+    while True:
+        for b, snap in zip(buses, _exchange_together(buses), strict=True):
+            for n, fb in snap.nodes.items():
+                if fb.fresh:
+                    last[b.name][n] = fb.state
+        unseen = {b.name: [n for n in b._nodes if n not in last[b.name]] for b in buses}
+        if not any(unseen.values()):
+            break
+        if time.monotonic() > t_end:
+            name, ns = next((k, v) for k, v in unseen.items() if v)
+            raise StartupError(f"bus {name}: node(s) {ns} sent no TPDO1 within {timeout_s} s of SYNCs "
+                               f"(not operational? check NMT state and PDO mapping)")
+    faulted = {name: [n for n, st in states.items() if st is Cia402State.FAULT]
+               for name, states in last.items()}
     steps: list[tuple[str, int, Cia402State, dict[str, list[int]]]] = []
     if any(faulted.values()):
         steps.append(("fault reset 0x0080", CW_FAULT_RESET, Cia402State.SWITCH_ON_DISABLED, faulted))
@@ -619,7 +635,6 @@ def enable_buses(buses: Sequence[DriveBus]) -> None:
         ("switch on 0x0007", CW_SWITCH_ON, Cia402State.SWITCHED_ON, everyone),
         ("enable operation 0x000F", CW_ENABLE_OPERATION, Cia402State.OPERATION_ENABLED, everyone),
     ]
-    timeout_s = max(b.enable_step_timeout_s for b in buses)
     for label, cw, target, nodes in steps:
         for b in buses:
             for n in nodes.get(b.name, []):

@@ -223,6 +223,7 @@ class Daemon:
         self._estop = False
         self._fault_reset_requested = False
         self._setpoint_expiry_mono_ns = 0
+        self._not_enabled: dict[str, int] = {}  # cycles a running drive was not operation enabled
         self._closed = False
         self._tcp_err = float("nan")
         self.counters: dict[str, int] = {
@@ -309,7 +310,7 @@ class Daemon:
         steer = self._last_good.get("steer", np.zeros(4)).copy()
         wheel = self._last_good.get("wheel", np.zeros(4)).copy()
         tau = self._last_good.get("tau", np.zeros(10)).copy()
-        stale, faults, emcy, bus_off, overspeed = [], [], [], [], []
+        stale, faults, emcy, bus_off, overspeed, not_enabled = [], [], [], [], [], []
         complete = True
         states: dict[str, str] = {}
         for a in self._acts:
@@ -337,6 +338,13 @@ class Daemon:
                 stale.append(tag)
             if _is_fault(nf.state):
                 faults.append(tag)
+            elif self.supervisor.mode is Mode.RUNNING and nf.fresh:
+                # a drive that left "operation enabled" without a fault (or reports no CiA 402 state)
+                oe = str(getattr(nf.state, "value", nf.state)) == "operation_enabled"
+                n_off = 0 if oe else self._not_enabled.get(tag, 0) + 1
+                self._not_enabled[tag] = n_off
+                if n_off >= self.cfg.safety.stale_cycles:
+                    not_enabled.append(f"{tag} {getattr(nf.state, 'value', nf.state)}")
             if a.role == "wheel" and abs(nf.velocity_rad_s) > self.cfg.safety.max_wheel_speed_rad_s:
                 overspeed.append(f"{a.name} {nf.velocity_rad_s:.1f} rad/s")
         for bus_name, snap in snaps.items():
@@ -365,7 +373,7 @@ class Daemon:
             self._last_good.update({k: v for k, v in fb.items() if k != "states"})
         facts = CycleFacts(stale_nodes=tuple(stale), fault_nodes=tuple(faults), emcy=tuple(emcy),
                            bus_off=tuple(bus_off), non_finite_state=not finite,
-                           overspeed=tuple(overspeed))
+                           overspeed=tuple(overspeed), not_enabled=tuple(not_enabled))
         if not complete:
             self.counters["incomplete_snapshots"] += 1
         return fb, facts, complete
@@ -672,6 +680,7 @@ class Daemon:
             return False
         self.supervisor.fault_reset()
         self.supervisor.advance(Mode.RUNNING)
+        self._not_enabled.clear()
         self.setpoints.command = None
         if self.estimator is not None:
             est_pose = self.estimator.pose

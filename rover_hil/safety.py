@@ -32,6 +32,7 @@ class Trigger(str, Enum):
     SETPOINT_STALE = "setpoint_stale"
     NON_FINITE_STATE = "non_finite_state"
     OVERSPEED = "overspeed"
+    DRIVE_NOT_ENABLED = "drive_not_enabled"
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,6 +49,7 @@ class CycleFacts:
     setpoint_stale: bool = False
     non_finite_state: bool = False
     overspeed: tuple[str, ...] = ()
+    not_enabled: tuple[str, ...] = ()
 
 
 @dataclass(slots=True)
@@ -96,6 +98,8 @@ class SafetySupervisor:
             fired.append((Trigger.NON_FINITE_STATE, "non-finite feedback"))
         if facts.overspeed:
             fired.append((Trigger.OVERSPEED, ", ".join(facts.overspeed)))
+        if facts.not_enabled:
+            fired.append((Trigger.DRIVE_NOT_ENABLED, ", ".join(facts.not_enabled)))
         return fired
 
     def trip(self, fired: list[tuple[Trigger, str]]) -> bool:

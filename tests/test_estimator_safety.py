@@ -87,6 +87,7 @@ def test_supervisor_lifecycle_and_latching() -> None:
     (CycleFacts(estop=True), Trigger.ESTOP),
     (CycleFacts(setpoint_stale=True), Trigger.SETPOINT_STALE),
     (CycleFacts(non_finite_state=True), Trigger.NON_FINITE_STATE),
+    (CycleFacts(not_enabled=("arm:3 switch_on_disabled",)), Trigger.DRIVE_NOT_ENABLED),
 ])
 def test_each_trigger(facts: CycleFacts, trig: Trigger) -> None:
     sup = SafetySupervisor(deadline_miss_limit=5)

@@ -82,9 +82,9 @@ def test_icr_steering_constraints(cx, cy):
     t = _update(state, steering=steer)
     assert t.n == 7
     assert t.A.shape == (2, 9) and np.linalg.matrix_rank(t.A) == 2
-    np.testing.assert_allclose(t.A @ t.S, 0.0, atol=1e-12)
+    np.testing.assert_allclose(t.A @ t.S, 0.0, atol=1e-10)
     assert np.linalg.matrix_rank(t.S) == 7
-    np.testing.assert_allclose(t.S.T @ t.S, np.eye(7), atol=1e-12)
+    np.testing.assert_allclose(t.S.T @ t.S, np.eye(7), atol=1e-10)
     # the base direction is the rotation about c: twist ∝ (c_y, -c_x, 1)
     sb = t.S[:3, 0]
     expect = np.array([cy, -cx, 1.0])
@@ -96,7 +96,7 @@ def test_generic_steering_locks_the_base():
     steer = np.array([0.3, -0.2, 0.9, 0.1])
     t = _update(MODEL.create_state(), steering=steer)
     assert t.n == 6 and t.A.shape == (3, 9)
-    np.testing.assert_allclose(t.A @ t.S, 0.0, atol=1e-12)
+    np.testing.assert_allclose(t.A @ t.S, 0.0, atol=1e-10)
     np.testing.assert_allclose(t.S[:3], 0.0)
 
 

@@ -203,7 +203,7 @@ def test_enable_timeout_names_node(vspec):
                       receive_timeout_s=0.005) as m:
             m.configure()
             fake.silent = {2}
-            with pytest.raises(StartupError, match=r"\[2\].*ready_to_switch_on"):
+            with pytest.raises(StartupError, match=r"node\(s\) \[2\] sent no TPDO1"):
                 m.enable()
     finally:
         fake.stop()

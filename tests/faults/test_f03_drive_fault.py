@@ -11,12 +11,10 @@ import threading
 import time
 from typing import Any
 
-import pytest
 from faultkit import FakeRun, Peer, first_safe, run, scenario
 
 from drivers import codec
 from drivers.cia402 import Cia402State, state_from_statusword
-from rover_hil.errors import StartupError
 
 ENABLE_CWS = [0x0080, 0x0006, 0x0007, 0x000F]
 
@@ -130,11 +128,6 @@ def test_emcy_fault_safe_and_fault_reset_walks_state_machine(figures: Any) -> No
     })
 
 
-@pytest.mark.xfail(strict=True, raises=StartupError, reason="needs: drivers.master.enable_buses to find faulted nodes from fresh "
-                   "feedback - it takes them from the first start-up snapshot only, so a drive in fault whose "
-                   "first TPDO1 is late (not fresh, state unknown) gets no fault reset and the enable times out "
-                   "(StartupError 'did not reach ready_to_switch_on after shutdown 0x0006'); e.g. fault-reset "
-                   "every node seen in FAULT during any step, or wait for one fresh TPDO1 of every node first")
 def test_drive_in_fault_with_a_late_first_tpdo_is_still_reset() -> None:
     """Arm drive 3 is in fault and misses the first SYNC of the enable sequence (it answers from the
     second SYNC on): the enable must still reset it."""
