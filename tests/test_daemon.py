@@ -8,56 +8,23 @@ from __future__ import annotations
 
 import json
 import math
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-import yaml
 
-from drivers import codec
 from rover_hil.config import load_config
 from rover_hil.inproc import run_inprocess
-from rover_hil.scenario import load_scenario, parse_scenario
+from rover_hil.scenario import load_scenario
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
-
-class MemRecorder:
-    """In-memory stand-in with the Recorder's interface (register / record / close / stats)."""
-
-    def __init__(self) -> None:
-        self.messages: dict[str, list[tuple[int, Any]]] = defaultdict(list)
-        self.stats = {"recorded": 0}
-
-    def register(self, topic: str, schema_name: str, schema: dict) -> None:
-        del topic, schema_name, schema
-
-    def record(self, topic: str, log_time_ns: int, message: Any) -> bool:
-        if isinstance(message, bytes | bytearray):
-            message = json.loads(message)
-        self.messages[topic].append((log_time_ns, message))
-        self.stats["recorded"] += 1
-        return True
-
-    def close(self) -> None:
-        pass
-
-    def cycles(self) -> list[dict]:
-        return [m for _, m in self.messages["/rover/lru/tlm/cycle"]]
-
-    def raw(self, bus: str) -> list[dict]:
-        return [m for _, m in self.messages[f"/rover/lru/raw/can/{bus}"]]
+from daemonkit import MemRecorder, first_safe, scenario, wheel_rpdos  # noqa: E402
 
 
 def _scenario(name: str, **changes: Any):
-    sc = load_scenario(name)
-    if not changes:
-        return sc
-    data = yaml.safe_load(sc.source_yaml)
-    data.update(changes)
-    return parse_scenario(yaml.safe_dump(data), stem=name)
+    return scenario(name, **changes)
 
 
 def _run(sc, duration_s: float, **kw: Any) -> tuple[Any, MemRecorder]:
@@ -68,20 +35,12 @@ def _run(sc, duration_s: float, **kw: Any) -> tuple[Any, MemRecorder]:
 
 
 def _first_safe(cycles: list[dict]) -> int | None:
-    return next((c["cycle"] for c in cycles if c["mode"] == "safe"), None)
+    return first_safe(cycles)
 
 
 def _wheel_rpdos_after(rec: MemRecorder, cycle: int) -> list[tuple[int, int, int]]:
     """(cycle, controlword, torque permille) of every wheel-drive RPDO sent after ``cycle``."""
-    out = []
-    for m in rec.raw("wheels"):
-        if m["cycle"] <= cycle:
-            continue
-        for f in m["frames"]:
-            if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x204:
-                r = codec.decode_rpdo1_cst(bytes.fromhex(f["data"]))
-                out.append((m["cycle"], r.controlword, r.target_torque_permille))
-    return out
+    return [(k, cw, t) for k, _node, cw, t in wheel_rpdos(rec, after=cycle)]
 
 
 def _commands_hook(state: dict[str, Any], queue_size: int):

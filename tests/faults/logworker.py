@@ -16,7 +16,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from faultkit import ROBUST, config, scenario  # noqa: E402
+from daemonkit import ROBUST, config, scenario  # noqa: E402
 
 from rover_hil.inproc import run_inprocess  # noqa: E402
 from rover_hil.session import open_recorder  # noqa: E402

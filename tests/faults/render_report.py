@@ -43,7 +43,7 @@ module docstring. Regenerate with `pytest tests/faults && python tests/faults/re
 
 How faults are injected: real parts throughout. Most tests run the daemon and the pybullet emulator
 in one process over python-can `virtual` buses, lock-step (`rover_hil.inproc.run_inprocess`); a
-third participant (a real `VirtualBus` on the same channel, `tests/faults/faultkit.py`) injects
+third participant (a real `VirtualBus` on the same channel, `tests/daemonkit.py`) injects
 frames and hears everything on the wire. Drive-side states the emulator cannot produce (a drive
 that starts in fault, a heartbeat that stops while TPDOs go on) use `drivers.fake`. Log tests run
 the daemon in a subprocess with the real MCAP recorder; zenoh tests use a real operator peer process

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from faultkit import Peer, config, first_safe, run, scenario
+from daemonkit import Peer, config, first_safe, run, scenario
 from netns import netns_shell, requires_netns
 
 from rover_hil.logtools import read_messages

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from faultkit import ROBUST, FakeRun, config, first_safe, reasons, run, scenario, wheel_rpdos
+from daemonkit import ROBUST, FakeRun, config, first_safe, reasons, run, scenario, wheel_rpdos
 
 STALE = config(scenario()).safety.stale_cycles
 

@@ -11,7 +11,7 @@ import threading
 import time
 from typing import Any
 
-from faultkit import FakeRun, Peer, first_safe, run, scenario
+from daemonkit import FakeRun, Peer, first_safe, run, scenario
 
 from drivers import codec
 from drivers.cia402 import Cia402State, state_from_statusword

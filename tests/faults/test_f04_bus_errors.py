@@ -10,7 +10,7 @@ import errno
 from typing import Any
 
 import can
-from faultkit import Peer, first_safe, reasons, run, scenario, wheel_rpdos
+from daemonkit import Peer, first_safe, reasons, run, scenario, wheel_rpdos
 
 _CAN_ERR_CRTL = 0x004
 _CAN_ERR_BUSOFF = 0x040

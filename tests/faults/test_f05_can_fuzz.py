@@ -15,7 +15,7 @@ import random
 from typing import Any
 
 import numpy as np
-from faultkit import Peer, cst_rpdos, first_safe, run, scenario
+from daemonkit import Peer, cst_rpdos, first_safe, run, scenario
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-from faultkit import RealtimeDaemon, run, scenario
+from daemonkit import RealtimeDaemon, run, scenario
 
 from rover_hil.commands import CommandValidator
 from rover_hil.telemetry import TelemetryPublisher

@@ -17,7 +17,7 @@ from collections import Counter
 from typing import Any
 
 import numpy as np
-from faultkit import run, scenario
+from daemonkit import run, scenario
 
 from rover_hil.commands import CommandValidator, RejectReason
 from rover_hil.telemetry import CommandInbox

@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 import yaml
 from click.testing import CliRunner
-from faultkit import CONFIGS
+from daemonkit import CONFIGS
 
 from rover_hil import cli
 from rover_hil.config import load_config

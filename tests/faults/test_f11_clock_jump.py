@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 import pytest
-from faultkit import RealtimeDaemon, run, scenario
+from daemonkit import RealtimeDaemon, run, scenario
 
 import rover_hil.daemon as daemon_mod
 from rover_hil.commands import CommandValidator

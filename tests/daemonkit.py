@@ -25,7 +25,7 @@ from rover_hil.daemon import Daemon
 from rover_hil.inproc import run_inprocess
 from rover_hil.scenario import load_scenario, parse_scenario
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 CYCLE_TOPIC = "/rover/lru/tlm/cycle"
 # Lock-step runs on a loaded 2-core machine: wall-clock supervision (heartbeat age, master
