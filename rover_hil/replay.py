@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from rover_hil.errors import RoverHilError
+from rover_hil.recorder import RecorderStats
 
 log = logging.getLogger(__name__)
 
@@ -179,17 +180,6 @@ class ReplayReport:
 
 
 # ----------------------------------------------------------------------------- in-memory recorder
-@dataclass(frozen=True)
-class _MemStats:
-    recorded: int = 0
-    written: int = 0
-    dropped: int = 0
-    bytes: int = 0
-    write_errors: int = 0
-    chunks: int = 0
-    queue_high_water: int = 0
-
-
 class MemoryRecorder:
     """Duck type of :class:`rover_hil.recorder.Recorder` that keeps every message in memory.
 
@@ -225,9 +215,9 @@ class MemoryRecorder:
             self.forward.close()
 
     @property
-    def stats(self) -> _MemStats:
+    def stats(self) -> RecorderStats:
         n = len(self.messages)
-        return _MemStats(recorded=n, written=n)
+        return RecorderStats(recorded=n, written=n)
 
     def decoded(self, topics: Iterable[str] | None = None) -> list[tuple[str, int, dict[str, Any]]]:
         """The messages of ``topics`` (all if None) decoded to dicts, in record order."""
