@@ -23,6 +23,7 @@ snapshot is complete, and control time is ``cycle * period``.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import json
 import logging
@@ -37,9 +38,12 @@ from typing import Any, Literal
 import numpy as np
 import pinocchio as pin
 
+from drivers.master import NodeCommand
 from rover_hil.config import RoverConfig
+from rover_hil.control import PlatformSetpoint, TcpSetpoint, make_controller
 from rover_hil.errors import StartupError
 from rover_hil.estimator import OdometryEstimator, RoverEstimate
+from rover_hil.model import RoverModel, update_model
 from rover_hil.safety import CycleFacts, Mode, SafetySupervisor, Trigger
 from rover_hil.timing import LoopTiming
 
@@ -182,9 +186,6 @@ class Daemon:
                  period_source: Callable[[int], int] | None = None,
                  controller_factory: Callable[..., Any] | None = None,
                  fast_receive_timeout_s: float | None = None) -> None:
-        from rover_hil.control import make_controller  # noqa: F401  (import check early)
-        from rover_hil.model import RoverModel
-
         if clock not in ("realtime", "fast"):
             raise ValueError(f"clock={clock!r}: choose 'realtime' or 'fast'")
         self.cfg = cfg
@@ -379,9 +380,6 @@ class Daemon:
         return fb, facts, complete
 
     def _init_control(self, est: RoverEstimate) -> None:
-        from rover_hil.control import make_controller
-        from rover_hil.model import update_model
-
         terms = update_model(self.model, self.mstate, base_xytheta=est.base_xytheta,
                              twist_base_b=est.twist_base_b, q_arm=est.q_arm_rad,
                              dq_arm=est.dq_arm_rad_s, steering_rad=est.steer_rad)
@@ -474,9 +472,6 @@ class Daemon:
 
     def cycle(self) -> CycleStatus:
         """One read -> estimate -> control -> allocate -> write cycle. Never raises for bus trouble."""
-        from rover_hil.control import PlatformSetpoint, TcpSetpoint
-        from rover_hil.model import update_model
-
         self.cycle_no += 1
         k = self.cycle_no
         tm = self.timing
@@ -564,9 +559,7 @@ class Daemon:
         return CycleStatus(k, self.supervisor.mode, complete, qp_status, tuple(fired))
 
     # ------------------------------------------------------------------ commands to drives
-    def _node_command(self, **kw: Any) -> Any:
-        from drivers.master import NodeCommand
-
+    def _node_command(self, **kw: Any) -> NodeCommand:
         return NodeCommand(**kw)
 
     def _set_commands(self, u: np.ndarray) -> None:
@@ -874,14 +867,12 @@ def emulator_cycle_to_daemon(emu_cycle: int, sync_offset: int) -> int:
 
 
 def _is_fault(state: Any) -> bool:
-    v = str(getattr(state, "value", state)).lower()
-    return "fault" in v and "reaction" not in v or v == "fault_reaction_active"
+    """CiA 402 ``fault`` or ``fault_reaction_active``."""
+    return "fault" in str(getattr(state, "value", state)).lower()
 
 
 def _replace(facts: CycleFacts, **kw: Any) -> CycleFacts:
-    from dataclasses import replace
-
-    return replace(facts, **kw)
+    return dataclasses.replace(facts, **kw)
 
 
 def default_log_path(scenario: str | None) -> Path:
