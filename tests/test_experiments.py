@@ -119,11 +119,6 @@ def test_plain_baseline_clips_at_the_bound(torque_runs: dict) -> None:
     assert mb["active_cycles"] > 0
 
 
-@pytest.mark.xfail(reason="torque-limit as tuned: Q_N's base entry is 0 (the paper's default), so "
-                   "the QP gives the base no null-space task and the TCP push rolls the whole rover "
-                   "away (the emulator has no rolling resistance), while the plain B⁺ mapping "
-                   "applies N τ_N,des on the base too and holds it. See docs/results.md.",
-                   strict=False)
 def test_qp_keeps_the_wrench_better_than_clipping(torque_runs: dict) -> None:
     mq, mb = limit_metrics(torque_runs["qp"]), limit_metrics(torque_runs["plain"])
     assert mb["sqrtJR_max"] > 2 * mq["sqrtJR_max"]
@@ -131,7 +126,7 @@ def test_qp_keeps_the_wrench_better_than_clipping(torque_runs: dict) -> None:
 
 
 def test_platform_push_keeps_the_tcp(tmp_path: Path) -> None:
-    # the push phase only (1-3 s): the full scenario fails later, see docs/results.md
+    # the push phase only (1-3 s), to keep the test short
     d, _ = _run("platform-push", tmp_path, duration_s=3.0)
     m = push_metrics(d)
     assert m["base_max"] > 0.2  # the base is pushed away ...
