@@ -1,7 +1,8 @@
 """The daemon against the pybullet emulator over python-can virtual buses (real frames, one process).
 
-Behaviour, not structure: the TCP step converges, every cycle is recorded, and each safety trigger of
-DESIGN.md section 7 puts the rover in ``safe`` within its bound, with the wheel drives quick-stopped.
+Behaviour, not structure: the TCP step converges, every cycle is recorded, E-stop and operator
+commands behave. The other safety triggers of DESIGN.md section 7 (silent node, EMCY, bus errors,
+flood, ...) are tested with their bounds in ``tests/faults/``.
 """
 
 from __future__ import annotations
@@ -75,42 +76,6 @@ def test_tcp_regulation_converges_and_records_every_cycle() -> None:
     # the raw CAN input of replay is there for cycle 0 (unarmed) and every cycle
     assert [m["cycle"] for m in rec.raw("arm")] == list(range(0, 751))
     assert res.summary.final_mode == "running"
-
-
-def _last_tpdo1(rec: MemRecorder, bus: str, node: int) -> int:
-    """The last cycle whose received frames hold a TPDO1 of ``node``."""
-    return max(m["cycle"] for m in rec.raw(bus)
-               if any(f["dir"] == "rx" and f["id"] == 0x180 + node for f in m["frames"]))
-
-
-def test_silent_node_enters_safe_within_stale_cycles() -> None:
-    sc = _scenario("tcp-regulation", faults=[{"kind": "node_silent", "bus": "wheels", "node": 3, "t_s": 0.6}])
-    res, rec = _run(sc, 1.2)
-    cfg = load_config(CONFIGS / "sim.yaml")
-    first = _first_safe(rec.cycles())
-    last_seen = _last_tpdo1(rec, "wheels", 3)
-    assert 100 < last_seen < 250
-    assert first is not None
-    # feedback missing for stale_cycles cycles -> safe in the cycle that notices it
-    assert last_seen < first <= last_seen + cfg.safety.stale_cycles
-    assert any("stale_feedback" in r[0] for r in res.summary.safety_reasons)
-    rp = _wheel_rpdos_after(rec, first + 1)
-    assert rp, "wheel RPDOs keep coming (the master still feeds the watchdogs)"
-    assert all(t == 0 for _, _, t in rp)
-    assert all(cw == 0x0002 for _, cw, _ in rp)  # quick stop
-    assert all(c["mode"] == "safe" for c in rec.cycles() if c["cycle"] >= first)  # latched
-
-
-def test_drive_fault_emcy_enters_safe() -> None:
-    sc = _scenario("tcp-regulation", faults=[{"kind": "drive_fault", "bus": "arm", "node": 2, "t_s": 0.4,
-                                              "error_code": 0x2310}])
-    res, rec = _run(sc, 0.8)
-    first = _first_safe(rec.cycles())
-    emcy_cycle = min(m["cycle"] for m in rec.raw("arm")
-                     if any(f["dir"] == "rx" and f["id"] == 0x82 for f in m["frames"]))
-    assert first == emcy_cycle  # the cycle that reads the EMCY enters safe
-    reasons = " ".join(f"{a} {b}" for a, b in res.summary.safety_reasons)
-    assert "0x2310" in reasons
 
 
 def test_estop_is_safe_next_cycle_and_latched_until_fault_reset() -> None:
