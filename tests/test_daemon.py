@@ -21,11 +21,7 @@ from rover_hil.scenario import load_scenario
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
-from daemonkit import MemRecorder, first_safe, scenario, wheel_rpdos  # noqa: E402
-
-
-def _scenario(name: str, **changes: Any):
-    return scenario(name, **changes)
+from daemonkit import MemRecorder, wheel_rpdos  # noqa: E402
 
 
 def _run(sc, duration_s: float, **kw: Any) -> tuple[Any, MemRecorder]:
@@ -33,10 +29,6 @@ def _run(sc, duration_s: float, **kw: Any) -> tuple[Any, MemRecorder]:
     rec = MemRecorder()
     res = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec, **kw)
     return res, rec
-
-
-def _first_safe(cycles: list[dict]) -> int | None:
-    return first_safe(cycles)
 
 
 def _wheel_rpdos_after(rec: MemRecorder, cycle: int) -> list[tuple[int, int, int]]:
