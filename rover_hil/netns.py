@@ -17,7 +17,7 @@ import subprocess
 from collections.abc import Sequence
 
 NETNS_ENV = "ROVER_HIL_NETNS"
-_SETUP = "ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo"
+SETUP = "ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo"
 
 
 def inside() -> bool:
@@ -33,7 +33,7 @@ def available() -> bool:
             _AVAILABLE = False
         else:
             try:
-                r = subprocess.run(["unshare", "-rn", "sh", "-c", _SETUP], capture_output=True, timeout=10)
+                r = subprocess.run(["unshare", "-rn", "sh", "-c", SETUP], capture_output=True, timeout=10)
                 _AVAILABLE = r.returncode == 0
             except (OSError, subprocess.TimeoutExpired):
                 _AVAILABLE = False
@@ -45,7 +45,7 @@ _AVAILABLE: bool | None = None
 
 def wrap(argv: Sequence[str]) -> list[str]:
     """The argv that runs ``argv`` inside a fresh loopback-only namespace."""
-    return ["unshare", "-rn", "sh", "-c", f'{_SETUP} && exec "$@"', "sh", *argv]
+    return ["unshare", "-rn", "sh", "-c", f'{SETUP} && exec "$@"', "sh", *argv]
 
 
 def env() -> dict[str, str]:

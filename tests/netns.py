@@ -38,7 +38,6 @@ from __future__ import annotations
 import functools
 import os
 import shlex
-import shutil
 import socket
 import subprocess
 import sys
@@ -47,8 +46,10 @@ from pathlib import Path
 
 import pytest
 
-ENV_FLAG = "ROVER_HIL_NETNS"
-SETUP = "ip link set lo up multicast on && ip route add 224.0.0.0/4 dev lo"
+from rover_hil.netns import NETNS_ENV as ENV_FLAG  # noqa: E402 - the product's own namespace recipe
+from rover_hil.netns import SETUP  # noqa: E402
+from rover_hil.netns import available as _available  # noqa: E402
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -66,16 +67,9 @@ def _env(extra: Mapping[str, str] | None) -> dict[str, str]:
     return env
 
 
-@functools.lru_cache(maxsize=1)
 def netns_available() -> bool:
     """True if ``unshare -rn`` plus the loopback multicast setup works here."""
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return False
-    try:
-        r = subprocess.run(_wrap("true"), capture_output=True, timeout=10, check=False)
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-    return r.returncode == 0
+    return _available()
 
 
 def in_netns() -> bool:
