@@ -121,10 +121,7 @@ class PlainPlatformController(PlatformController):
              wheel_rim_speed_m_s: np.ndarray) -> ControlResult:
         t0 = time.perf_counter_ns()
         F_t = np.nan_to_num(planar_impedance_b(base_xytheta, twist_base_b, setpoint, self.k, self.d))
-        ns = self.ctrl.nullspace
-        arm = terms.g_u[N_WHEELS:] + ns.stiffness_nm_rad * (self.q_hold - q_arm)
-        if ns.damping_nms_rad:
-            arm = arm - ns.damping_nms_rad * dq_arm
+        arm = self.arm_hold(terms, q_arm, dq_arm)
         t1 = time.perf_counter_ns()
         B_t = terms.B_bar[:3, :N_WHEELS]
         u = np.zeros(N_U)

@@ -96,16 +96,22 @@ class PlatformController:
             raise ControlError("u_min must be <= u_max element-wise")
         self.u_min, self.u_max = u_min.copy(), u_max.copy()
 
+    def arm_hold(self, terms: ModelTerms, q_arm: np.ndarray, dq_arm: np.ndarray) -> np.ndarray:
+        """Arm torques (6,) Nm that hold the pose in platform mode: gravity compensation plus the
+        null-space joint impedance (stiffness, optional damping) to ``q_hold``; not yet bounded."""
+        ns = self.ctrl.nullspace
+        arm = terms.g_u[N_WHEELS:] + ns.stiffness_nm_rad * (self.q_hold - q_arm)
+        if ns.damping_nms_rad:
+            arm = arm - ns.damping_nms_rad * dq_arm
+        return arm
+
     def step(self, terms: ModelTerms, setpoint: PlatformSetpoint, *, base_xytheta: np.ndarray,
              twist_base_b: np.ndarray, q_arm: np.ndarray, dq_arm: np.ndarray,
              wheel_rim_speed_m_s: np.ndarray) -> ControlResult:
         """One cycle of (26)-(28) plus the arm hold. Never NaN, never out of bounds."""
         t0 = time.perf_counter_ns()
         F_t = planar_impedance_b(base_xytheta, twist_base_b, setpoint, self.k, self.d)
-        ns = self.ctrl.nullspace
-        arm = terms.g_u[N_WHEELS:] + ns.stiffness_nm_rad * (self.q_hold - q_arm)
-        if ns.damping_nms_rad:
-            arm = arm - ns.damping_nms_rad * dq_arm
+        arm = self.arm_hold(terms, q_arm, dq_arm)
         t1 = time.perf_counter_ns()
         B_t = terms.B_bar[:3, :N_WHEELS]
         qu = input_weights(self.alloc, wheel_rim_speed_m_s, out=self._qu)[:N_WHEELS]
