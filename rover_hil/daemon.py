@@ -634,7 +634,7 @@ class Daemon:
             elif kind == "SetpointCommand":
                 self.setpoints.command = res
                 # the TTL runs on the monotonic clock from here: a wall-clock jump cannot stretch it
-                remaining_ns = max(0, int(res.issued_ns + res.ttl_s * 1e9) - now)
+                remaining_ns = max(0, res.expires_ns - now)
                 self._setpoint_expiry_mono_ns = time.monotonic_ns() + remaining_ns
             elif kind == "ModeCommand":
                 self.setpoints.set_hold(self.cycle_no * self.cfg.period_s, res.mode == "hold")
