@@ -41,7 +41,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import lapack
 
-from rover_hil.config import N_ARM, N_U, N_WHEELS, WHEEL_KEYS, RoverConfig
+from rover_hil.config.rover import N_ARM, N_U, N_WHEELS, WHEEL_KEYS, RoverConfig
 from rover_hil.errors import ModelError
 
 __all__ = [

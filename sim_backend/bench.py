@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from rover_hil.config import default_config_path, load_config
-from rover_hil.scenario import load_scenario
+from rover_hil.config.rover import default_config_path, load_config
+from rover_hil.config.scenario import load_scenario
 from sim_backend.emulator import sim_params_from_config
 from sim_backend.physics import ExternalWrench, RoverSim
 

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import pybullet as pb
 
-from rover_hil.scenario import Initial, TerrainSpec
+from rover_hil.config.scenario import Initial, TerrainSpec
 from sim_backend.errors import SimError
 
 WHEEL_KEYS = ("fl", "fr", "rl", "rr")

@@ -20,10 +20,10 @@ import yaml
 from can.interfaces.virtual import VirtualBus
 
 from drivers import codec
-from rover_hil.config import load_config
-from rover_hil.daemon import Daemon
-from rover_hil.inproc import run_inprocess
-from rover_hil.scenario import load_scenario, parse_scenario
+from rover_hil.config.rover import load_config
+from rover_hil.config.scenario import load_scenario, parse_scenario
+from rover_hil.daemon.loop import Daemon
+from rover_hil.sim.inproc import run_inprocess
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -192,8 +192,8 @@ class FakeRun:
         from drivers.bus import open_bus
         from drivers.fake import FakeDrives
         from drivers.master import DriveBus
-        from rover_hil.drive_specs import actuator_spec, bus_spec
-        from rover_hil.inproc import virtual_config
+        from rover_hil.config.drives import actuator_spec, bus_spec
+        from rover_hil.sim.inproc import virtual_config
 
         cfg = load_config(CONFIGS / "sim.yaml")
         if overrides:

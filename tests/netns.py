@@ -46,9 +46,9 @@ from pathlib import Path
 
 import pytest
 
-from rover_hil.netns import NETNS_ENV as ENV_FLAG
-from rover_hil.netns import SETUP
-from rover_hil.netns import available as _available
+from rover_hil.sim.netns import NETNS_ENV as ENV_FLAG
+from rover_hil.sim.netns import SETUP
+from rover_hil.sim.netns import available as _available
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rover_hil.config import load_config
+from rover_hil.config.rover import load_config
 from rover_hil.control import (
     DaqpSolver,
     PiqpSolver,
@@ -291,7 +291,7 @@ def test_joint_range_constraint_keeps_the_predicted_pose_in_range():
 
 
 def test_bench_smoke():
-    from rover_hil.bench import run_bench
+    from rover_hil.bench.compute import run_bench
 
     r = run_bench(CFG, cycles=40, seed=1)
     assert r["cycles"] == 40 and r["rate_hz"] == CFG.rate_hz

@@ -9,7 +9,7 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
-from rover_hil.cli import main
+from rover_hil.cli.app import main
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

@@ -11,7 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rover_hil.commands import (
+from rover_hil.config.rover import CommandsConfig, TelemetryConfig
+from rover_hil.errors import ConfigError, RoverHilError
+from rover_hil.telemetry.commands import (
     SCHEMAS,
     CommandError,
     CommandValidator,
@@ -26,8 +28,6 @@ from rover_hil.commands import (
     load_zenoh_config,
     parse_json5,
 )
-from rover_hil.config import CommandsConfig, TelemetryConfig
-from rover_hil.errors import ConfigError, RoverHilError
 
 REPO = Path(__file__).resolve().parents[1]
 ZENOH_DIR = REPO / "configs" / "zenoh"

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from rover_hil.config import RoverConfig, load_config, parse_config
+from rover_hil.config.rover import RoverConfig, load_config, parse_config
 from rover_hil.errors import ConfigError
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"

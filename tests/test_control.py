@@ -9,7 +9,7 @@ import scipy.linalg as sla
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rover_hil.config import load_config
+from rover_hil.config.rover import load_config
 from rover_hil.control import (
     ControlError,
     PlatformController,

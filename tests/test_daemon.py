@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from rover_hil.config import load_config
-from rover_hil.inproc import run_inprocess
-from rover_hil.scenario import load_scenario
+from rover_hil.config.rover import load_config
+from rover_hil.config.scenario import load_scenario
+from rover_hil.sim.inproc import run_inprocess
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -38,8 +38,8 @@ def _wheel_rpdos_after(rec: MemRecorder, cycle: int) -> list[tuple[int, int, int
 
 def _commands_hook(state: dict[str, Any], queue_size: int):
     """A daemon hook that gives the daemon an operator-command inbox and validator."""
-    from rover_hil.commands import CommandValidator
-    from rover_hil.telemetry import CommandInbox
+    from rover_hil.telemetry.commands import CommandValidator
+    from rover_hil.telemetry.link import CommandInbox
 
     def hook(d: Any) -> None:
         d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),

@@ -20,8 +20,8 @@ from drivers import codec
 from drivers.bus import open_bus
 from drivers.codec import FrameKind
 from drivers.spec import BusSpec
-from rover_hil.config import RoverConfig, load_config
-from rover_hil.scenario import Scenario, load_scenario, parse_scenario
+from rover_hil.config.rover import RoverConfig, load_config
+from rover_hil.config.scenario import Scenario, load_scenario, parse_scenario
 from sim_backend.emulator import Emulator, EmulatorStats
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -238,7 +238,7 @@ def test_emulator_process_writes_truth_mcap(tmp_path: Path) -> None:
     import yaml
     from mcap.reader import make_reader
 
-    from sim_backend.emulator import run_emulator_process
+    from rover_hil.sim.emulator_process import run_emulator_process
 
     data = yaml.safe_load((ROOT / "configs" / "sim.yaml").read_text())
     tag = uuid.uuid4().hex[:8]

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rover_hil.estimator import OdometryEstimator
-from rover_hil.safety import CycleFacts, Mode, SafetySupervisor, Trigger
-from rover_hil.timing import LoopTiming
+from rover_hil.daemon.estimator import OdometryEstimator
+from rover_hil.daemon.safety import CycleFacts, Mode, SafetySupervisor, Trigger
+from rover_hil.daemon.timing import LoopTiming
 
 WHEELS = np.array([[0.35, 0.30], [0.35, -0.30], [-0.35, 0.30], [-0.35, -0.30]])
 R = 0.1

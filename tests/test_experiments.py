@@ -16,8 +16,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from rover_hil.baseline import clipped_allocation
-from rover_hil.experiments import (
+from rover_hil.config.scenario import Waypoint, load_scenario
+from rover_hil.experiments.baseline import clipped_allocation
+from rover_hil.experiments.plots import load_run
+from rover_hil.experiments.run import (
     PUSH_TCP_TOL_M,
     energy_j,
     evaluate_tcp_regulation,
@@ -34,8 +36,6 @@ from rover_hil.experiments import (
     tcp_metrics,
     wheel_metrics,
 )
-from rover_hil.plots import load_run
-from rover_hil.scenario import Waypoint, load_scenario
 
 
 def _shortened_platform(name: str, waypoints: list[tuple[float, float]], duration_s: float):
@@ -196,7 +196,7 @@ def test_clipped_allocation_in_bounds_and_exact_when_unclipped(tau: np.ndarray, 
 def test_cli_experiments_writes_results_and_figures(tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from rover_hil.cli import main
+    from rover_hil.cli.app import main
 
     res = CliRunner().invoke(main, ["experiments", "--out", str(tmp_path), "--only", "tcp-regulation",
                                     "--duration-scale", "0.25", "--no-baseline"])

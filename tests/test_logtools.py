@@ -19,8 +19,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
-from rover_hil import schemas as S
-from rover_hil.logtools import (
+from rover_hil.recorder.logtools import (
     LogError,
     export_candump,
     export_csv,
@@ -29,7 +28,8 @@ from rover_hil.logtools import (
     read_messages,
     recover,
 )
-from rover_hil.recorder import Recorder
+from rover_hil.recorder.writer import Recorder
+from rover_hil.telemetry import schemas as S
 
 CYCLE = S.topic("lru", "tlm", "cycle")
 EVT = S.topic("lru", "evt", "safety")

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rover_hil.config import load_config
+from rover_hil.config.rover import load_config
 from rover_hil.errors import ModelError
 from rover_hil.model import (
     RoverModel,

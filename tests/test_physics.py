@@ -9,7 +9,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from rover_hil.scenario import Initial, TerrainPatch, TerrainSpec
+from rover_hil.config.scenario import Initial, TerrainPatch, TerrainSpec
 from sim_backend.physics import ExternalWrench, RoverSim, SimParams
 
 URDF = Path(__file__).resolve().parents[1] / "configs" / "urdf" / "lru.urdf"

@@ -11,11 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from matplotlib.image import imread
 
-from rover_hil import schemas
-from rover_hil.cli import main
-from rover_hil.experiments import run_scenario
-from rover_hil.plots import PlotError, load_run, plot_log, truth_offset
-from rover_hil.recorder import Recorder
+from rover_hil.cli.app import main
+from rover_hil.experiments.plots import PlotError, load_run, plot_log, truth_offset
+from rover_hil.experiments.run import run_scenario
+from rover_hil.recorder.writer import Recorder
+from rover_hil.telemetry import schemas
 
 
 @pytest.fixture(scope="module")

@@ -16,9 +16,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
-from rover_hil import schemas as S
-from rover_hil.logtools import info, recover
-from rover_hil.recorder import Recorder, RecorderError, register_rover_topics
+from rover_hil.recorder.logtools import info, recover
+from rover_hil.recorder.writer import Recorder, RecorderError, register_rover_topics
+from rover_hil.telemetry import schemas as S
 
 CYCLE_TOPIC = S.topic("lru", "tlm", "cycle")
 RAW_TOPIC = S.topic("lru", "raw", "can", "wheels")
@@ -266,8 +266,8 @@ def test_any_json_record_roundtrips(tmp_path_factory: pytest.TempPathFactory,
 CHILD = textwrap.dedent(
     """
     import sys, time
-    from rover_hil import schemas as S
-    from rover_hil.recorder import Recorder
+    from rover_hil.telemetry import schemas as S
+    from rover_hil.recorder.writer import Recorder
     path = sys.argv[1]
     r = Recorder(path, metadata={"rover_hil": {"rover_id": "lru"}},
                  attachments={"lru.yaml": b"rate_hz: 250"}, max_chunk_duration_ns=500_000_000)

@@ -20,8 +20,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from netns import requires_netns, run_in_netns
 
-from rover_hil.cli import main
-from rover_hil.replay import (
+from rover_hil.cli.app import main
+from rover_hil.config.scenario import list_scenarios
+from rover_hil.replay.run import (
     MemoryRecorder,
     ReplayError,
     ReplayRun,
@@ -32,7 +33,6 @@ from rover_hil.replay import (
     rpdo_stream,
     run_replay,
 )
-from rover_hil.scenario import list_scenarios
 
 ROOT = Path(__file__).resolve().parent.parent
 LOGS = ROOT / "logs"
@@ -113,7 +113,7 @@ def test_unchanged_copied_config_passes(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     assert "equal" in res.output
     # --out: the replay as a complete MCAP log of its own
-    from rover_hil.logtools import info
+    from rover_hil.recorder.logtools import info
 
     li = info(out)
     assert li.complete and li.cycles == 500 and li.cycles_missing == 0

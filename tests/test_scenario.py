@@ -9,9 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rover_hil.config import load_config
-from rover_hil.errors import ConfigError
-from rover_hil.scenario import (
+from rover_hil.config.rover import load_config
+from rover_hil.config.scenario import (
     DEFAULT_SCENARIO,
     TerrainPatch,
     TerrainSpec,
@@ -20,6 +19,7 @@ from rover_hil.scenario import (
     load_scenario,
     parse_scenario,
 )
+from rover_hil.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ["wheel-distribution-force", "wheel-distribution-power", "qr-sweep-0.1", "qr-sweep-1",

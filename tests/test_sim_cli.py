@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from netns import netns_shell, requires_netns
 
-from rover_hil.logtools import info, read_messages, recover
+from rover_hil.recorder.logtools import info, read_messages, recover
 
 SUBSCRIBER = textwrap.dedent("""
     import json, sys, time, zenoh

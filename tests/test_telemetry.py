@@ -16,9 +16,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from rich.console import Console
 
-from rover_hil import schemas as S
-from rover_hil.monitor import MonitorState, render, run_monitor
-from rover_hil.telemetry import CommandInbox, TelemetryPublisher, open_session
+from rover_hil.telemetry import schemas as S
+from rover_hil.telemetry.link import CommandInbox, TelemetryPublisher, open_session
+from rover_hil.telemetry.monitor import MonitorState, render, run_monitor
 
 
 def free_endpoint() -> str:
@@ -71,7 +71,7 @@ def test_publisher_misuse_names_choices() -> None:
 SUBSCRIBER = textwrap.dedent(
     """
     import json, sys, time
-    from rover_hil.telemetry import open_session
+    from rover_hil.telemetry.link import open_session
     ep, want = sys.argv[1], int(sys.argv[2])
     s = open_session(mode="peer", listen=(), connect=[ep], multicast_scouting=False)
     got = []
@@ -213,7 +213,7 @@ MONITOR = textwrap.dedent(
     """
     import sys
     from rich.console import Console
-    from rover_hil.monitor import run_monitor
+    from rover_hil.telemetry.monitor import run_monitor
     console = Console(file=sys.stdout, width=120, color_system=None, force_terminal=False)
     sys.exit(run_monitor("lru", [sys.argv[1]], duration_s=float(sys.argv[2]), console=console))
     """

@@ -16,11 +16,11 @@ import math
 import numpy as np
 import pytest
 
-from rover_hil.config import load_config
+from rover_hil.config.rover import load_config
+from rover_hil.config.scenario import load_scenario
 from rover_hil.control import TcpSetpoint, WholeBodyController
 from rover_hil.control.whole_body import wrench_error_weights
 from rover_hil.model import RoverModel, forward_tcp, update_model
-from rover_hil.scenario import load_scenario
 
 CFG = load_config("configs/sim.yaml")
 MODEL = RoverModel.from_config(CFG)

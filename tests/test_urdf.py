@@ -7,7 +7,7 @@ import pinocchio as pin
 import pybullet as pb
 import pytest
 
-from rover_hil.config import load_config
+from rover_hil.config.rover import load_config
 
 CFG = load_config("configs/sim.yaml")
 URDF = str(CFG.urdf_path)

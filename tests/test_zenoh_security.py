@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from rover_hil.commands import (
+from rover_hil.telemetry.commands import (
     CommandValidator,
     Rejected,
     RejectReason,

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rover_hil.config import ControllerConfig
+from rover_hil.config.rover import ControllerConfig
 from rover_hil.control.platform import PlatformController
 from rover_hil.control.qp import (
     ControlError,

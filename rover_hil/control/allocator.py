@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 import piqp
 
-from rover_hil.config import N_ARM, N_U, N_WHEELS, AllocationConfig
+from rover_hil.config.rover import N_ARM, N_U, N_WHEELS, AllocationConfig
 from rover_hil.control.qp import QpSolver, SolverStatus, make_solver
 from rover_hil.control.types import QpStatus
 

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import piqp
 
-from rover_hil.config import N_ARM, N_U, N_WHEELS, ControllerConfig
+from rover_hil.config.rover import N_ARM, N_U, N_WHEELS, ControllerConfig
 from rover_hil.control.allocator import SolverChain, input_weights
 from rover_hil.control.qp import ControlError
 from rover_hil.control.types import ControlResult, PlatformSetpoint, QpStatus, limits_vectors

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rover_hil.config import N_U, N_WHEELS, LimitsConfig
+from rover_hil.config.rover import N_U, N_WHEELS, LimitsConfig
 
 __all__ = ["ControlResult", "PlatformSetpoint", "QpStatus", "TcpSetpoint", "gravity_hold_command",
            "limits_vectors"]

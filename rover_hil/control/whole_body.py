@@ -13,7 +13,7 @@ from typing import Literal
 import numpy as np
 import pinocchio as pin
 
-from rover_hil.config import N_ARM, N_U, ControllerConfig
+from rover_hil.config.rover import N_ARM, N_U, ControllerConfig
 from rover_hil.control.allocator import SolverChain, input_weights, q_n_weights, solve_literal
 from rover_hil.control.impedance import DampingDesign, spd_inverse
 from rover_hil.control.qp import ControlError

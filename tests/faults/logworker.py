@@ -18,8 +18,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: daemonki
 
 from daemonkit import ROBUST, config, scenario  # noqa: E402
 
-from rover_hil.inproc import run_inprocess  # noqa: E402
-from rover_hil.session import open_recorder  # noqa: E402
+from rover_hil.daemon.session import open_recorder  # noqa: E402
+from rover_hil.sim.inproc import run_inprocess  # noqa: E402
 
 
 def main() -> int:

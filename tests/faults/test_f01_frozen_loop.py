@@ -17,7 +17,7 @@ from typing import Any
 from daemonkit import Peer, config, first_safe, run, scenario
 from netns import netns_shell, requires_netns
 
-from rover_hil.logtools import read_messages
+from rover_hil.recorder.logtools import read_messages
 
 FREEZE_S = 1.5
 SLACK_MS = 200  # the drive side checks its watchdog every few ms; the machine is shared

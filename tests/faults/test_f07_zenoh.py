@@ -25,8 +25,8 @@ import numpy as np
 import pinocchio as pin
 from daemonkit import RealtimeDaemon, run, scenario
 
-from rover_hil.commands import CommandValidator
-from rover_hil.telemetry import TelemetryPublisher
+from rover_hil.telemetry.commands import CommandValidator
+from rover_hil.telemetry.link import TelemetryPublisher
 
 COMMANDER = Path(__file__).resolve().parent / "commander.py"
 RT_OVERRIDES = {"safety.heartbeat_timeout_ms": 60_000, "safety.master_heartbeat_ms": 4000,

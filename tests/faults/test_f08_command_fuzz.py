@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 from daemonkit import run, scenario
 
-from rover_hil.commands import CommandValidator, RejectReason
-from rover_hil.telemetry import CommandInbox
+from rover_hil.telemetry.commands import CommandValidator, RejectReason
+from rover_hil.telemetry.link import CommandInbox
 
 PER_CYCLE = 100
 CYCLES = 1012  # fuzz from cycle 10 on: 1002 x 100 = 100 200 payloads

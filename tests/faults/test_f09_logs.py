@@ -22,8 +22,8 @@ import pytest
 from click.testing import CliRunner
 from mcap.reader import make_reader
 
-from rover_hil import cli
-from rover_hil.logtools import info, read_messages, recover
+from rover_hil.cli import app as cli
+from rover_hil.recorder.logtools import info, read_messages, recover
 
 WORKER = Path(__file__).resolve().parent / "logworker.py"
 CYCLE = "/rover/lru/tlm/cycle"

@@ -19,8 +19,8 @@ import yaml
 from click.testing import CliRunner
 from daemonkit import CONFIGS
 
-from rover_hil import cli
-from rover_hil.config import load_config
+from rover_hil.cli import app as cli
+from rover_hil.config.rover import load_config
 
 BAD_SCALAR = "#not-valid#"
 

@@ -20,9 +20,9 @@ import pinocchio as pin
 import pytest
 from daemonkit import RealtimeDaemon, run, scenario
 
-import rover_hil.daemon as daemon_mod
-from rover_hil.commands import CommandValidator
-from rover_hil.telemetry import CommandInbox
+import rover_hil.daemon.loop as daemon_mod
+from rover_hil.telemetry.commands import CommandValidator
+from rover_hil.telemetry.link import CommandInbox
 
 JUMP_CYCLE = 250
 CYCLES = 500

@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 from netns import popen_in_netns, requires_netns
 
-from rover_hil.logtools import info, read_messages
+from rover_hil.recorder.logtools import info, read_messages
 
 SOAK_S = float(os.environ.get("ROVER_HIL_SOAK_S", "600"))
 

@@ -341,13 +341,20 @@ def parse_config(text: str, *, base_dir: str | Path = ".", source: str = "<strin
     return _validate(data, base_dir=str(Path(base_dir).resolve()), source_yaml=text, source=source)
 
 
+def shipped_configs_dir() -> Path:
+    """The shipped ``configs/`` folder of the source tree (configs, URDF, EDS, scenarios)."""
+    cand = Path(__file__).resolve().parents[2] / "configs"
+    if not cand.is_dir():
+        raise ConfigError(f"shipped configs folder not found at {cand}")
+    return cand
+
+
 def default_config_path(name: str = "sim.yaml") -> Path:
     """The shipped config ``configs/<name>`` (the embedded default is ``sim.yaml``)."""
-    here = Path(__file__).resolve().parent
-    for cand in (here.parent / "configs" / name, here / "_configs" / name):
-        if cand.exists():
-            return cand
-    raise ConfigError(f"shipped config '{name}' not found next to the package")
+    cand = shipped_configs_dir() / name
+    if not cand.exists():
+        raise ConfigError(f"shipped config '{name}' not found in {cand.parent}")
+    return cand
 
 
 def load_config(path: str | Path) -> RoverConfig:

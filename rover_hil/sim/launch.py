@@ -11,12 +11,12 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from rover_hil.config import load_config
-from rover_hil.daemon import emulator_cycle_to_daemon
-from rover_hil.logmerge import merge_logs
-from rover_hil.scenario import load_scenario
-from rover_hil.schemas import topic
-from rover_hil.session import EXIT_FAILURE, RunResult, run_daemon, spawn_emulator, stop_child
+from rover_hil.config.rover import load_config
+from rover_hil.config.scenario import load_scenario
+from rover_hil.daemon.loop import emulator_cycle_to_daemon
+from rover_hil.daemon.session import EXIT_FAILURE, RunResult, run_daemon, spawn_emulator, stop_child
+from rover_hil.recorder.merge import merge_logs
+from rover_hil.telemetry.schemas import topic
 
 log = logging.getLogger(__name__)
 

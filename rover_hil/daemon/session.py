@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from rover_hil import __version__
-from rover_hil.config import RoverConfig
+from rover_hil.config.rover import RoverConfig
+from rover_hil.daemon.safety import Mode
 from rover_hil.errors import StartupError
-from rover_hil.safety import Mode
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ def log_attachments(cfg: RoverConfig) -> dict[str, bytes]:
 
 
 def open_recorder(cfg: RoverConfig, path: Path, scenario: Any | None, clock: str, base_yaml: str) -> Any:
-    from rover_hil.recorder import Recorder
+    from rover_hil.recorder.writer import Recorder
 
     return Recorder(path, metadata=log_metadata(cfg, scenario, clock, base_yaml),
                     attachments=log_attachments(cfg), chunk_size_bytes=cfg.recorder.chunk_size_bytes,
@@ -71,7 +71,7 @@ def open_recorder(cfg: RoverConfig, path: Path, scenario: Any | None, clock: str
 def open_telemetry(cfg: RoverConfig) -> Any | None:
     if not cfg.telemetry.enabled:
         return None
-    from rover_hil.telemetry import TelemetryPublisher
+    from rover_hil.telemetry.link import TelemetryPublisher
 
     t = cfg.telemetry
     return TelemetryPublisher(cfg.rover_id, mode=t.mode, listen=t.listen, connect=t.connect,
@@ -82,7 +82,7 @@ def open_telemetry(cfg: RoverConfig) -> Any | None:
 def make_validator(cfg: RoverConfig) -> Any | None:
     if not cfg.telemetry.commands.enabled:
         return None
-    from rover_hil.commands import CommandValidator
+    from rover_hil.telemetry.commands import CommandValidator
 
     return CommandValidator(rover_id=cfg.rover_id, ttl_max_s=cfg.safety.setpoint_ttl_max_s,
                             workspace_center_m=(0.0, 0.0, 0.6),  # moved with the base every cycle by the daemon
@@ -116,8 +116,8 @@ def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: str, duration_s
                progress: Callable[[int], None] | None = None, startup_wait_s: float = 20.0,
                telemetry: bool = True) -> RunResult:
     """Start the daemon, run it, stop it in order. Never leaves a drive enabled on error."""
-    from rover_hil.daemon import Daemon
-    from rover_hil.realtime import apply_realtime_settings, limit_blas_threads
+    from rover_hil.daemon.loop import Daemon
+    from rover_hil.daemon.realtime import apply_realtime_settings, limit_blas_threads
 
     limit_blas_threads(1)
 

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from rover_hil.config import N_ARM, N_U, N_WHEELS
+from rover_hil.config.rover import N_ARM, N_U, N_WHEELS
 from rover_hil.control import (
     ControlResult,
     PlatformController,

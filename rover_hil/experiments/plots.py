@@ -103,7 +103,7 @@ def load_run(path: str | Path, rover_id: str | None = None) -> RunData:
     """
     from mcap.reader import make_reader
 
-    from rover_hil.logtools import read_messages
+    from rover_hil.recorder.logtools import read_messages
 
     p = Path(path)
     if not p.is_file():

@@ -44,8 +44,8 @@ from mcap.records import (
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from rover_hil.recorder import STATS_METADATA_NAME
-from rover_hil.schemas import CYCLE_FIELDS, TelemetryError, flatten_record
+from rover_hil.recorder.writer import STATS_METADATA_NAME
+from rover_hil.telemetry.schemas import CYCLE_FIELDS, TelemetryError, flatten_record
 
 __all__ = [
     "LogError",

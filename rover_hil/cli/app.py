@@ -30,7 +30,7 @@ def _fail_config(err: Exception) -> None:
 
 
 def _load(config: str | None) -> tuple[Any, Path]:
-    from rover_hil.config import default_config_path, load_config
+    from rover_hil.config.rover import default_config_path, load_config
 
     path = Path(config) if config else default_config_path("sim.yaml")
     try:
@@ -43,7 +43,7 @@ def _load(config: str | None) -> tuple[Any, Path]:
 def _scenario(name: str | None, cfg: Any) -> tuple[Any | None, Any]:
     if name is None:
         return None, cfg
-    from rover_hil.scenario import load_scenario
+    from rover_hil.config.scenario import load_scenario
 
     try:
         sc = load_scenario(name)
@@ -110,12 +110,12 @@ def _print_summary(res: Any, title: str) -> None:
 @click.option("--fast/--realtime", default=False, help="Lock-step clock (only against an emulator).")
 def run(config: str, scenario: str | None, duration: float | None, log_path: str | None, fast: bool) -> None:
     """The daemon on real CAN (the rover): `rover-hil run --config configs/lru.yaml`."""
-    from rover_hil.session import run_daemon
+    from rover_hil.daemon.session import run_daemon
 
     cfg, _ = _load(config)
     base_yaml = cfg.source_yaml
     sc, cfg = _scenario(scenario, cfg)
-    from rover_hil.daemon import default_log_path
+    from rover_hil.daemon.loop import default_log_path
 
     lp = Path(log_path) if log_path else default_log_path(scenario)
     res = run_daemon(cfg, scenario=sc, clock="fast" if fast else "realtime", duration_s=duration,
@@ -141,17 +141,17 @@ def sim(config: str | None, scenario: str, duration: float | None, realtime: boo
     Lock-step (--fast) by default: the emulator steps on every SYNC, so the run is the same at any
     wall-clock speed. --realtime runs the daemon on its real-time clock against the emulator.
     """
-    from rover_hil import netns
+    from rover_hil.sim import netns
 
     if isolate and not netns.inside() and netns.available():
         argv = [sys.executable, "-m", "rover_hil.cli", *sys.argv[1:]]
         os.execvpe("unshare", netns.wrap(argv), netns.env())
-    from rover_hil.sim import run_sim
+    from rover_hil.sim.launch import run_sim
 
     cfg, cfg_path = _load(config)
     sc, _ = _scenario(scenario, cfg)
     dur = duration if duration is not None else sc.duration_s
-    from rover_hil.daemon import default_log_path
+    from rover_hil.daemon.loop import default_log_path
 
     lp = Path(log_path) if log_path else default_log_path(sc.name)
     res = run_sim(cfg_path, sc.name, duration_s=dur, clock="realtime" if realtime else "fast", log_path=lp,
@@ -170,7 +170,7 @@ def sim(config: str | None, scenario: str, duration: float | None, realtime: boo
 @click.option("--idle-timeout", type=float, default=30.0, show_default=True, help="Exit after this long without SYNC.")
 def emulator(config: str | None, scenario: str, truth_log: str | None, watchdog: str, idle_timeout: float) -> None:
     """The pybullet emulator: all 14 drives on the config's buses, lock-step on SYNC."""
-    from sim_backend.emulator import run_emulator_process
+    from rover_hil.sim.emulator_process import run_emulator_process
 
     cfg, cfg_path = _load(config)
     _scenario(scenario, cfg)
@@ -185,7 +185,7 @@ def emulator(config: str | None, scenario: str, truth_log: str | None, watchdog:
 @click.option("--duration", type=float, default=None, help="Exit after this many seconds.")
 def monitor(rover_id: str, connect: tuple[str, ...], duration: float | None) -> None:
     """Live telemetry table from zenoh (another process or machine)."""
-    from rover_hil.monitor import run_monitor
+    from rover_hil.telemetry.monitor import run_monitor
 
     sys.exit(run_monitor(rover_id, list(connect), duration_s=duration, console=console))
 
@@ -198,7 +198,7 @@ def check_config(path: str) -> None:
     from rich.table import Table
 
     from drivers.load import bus_frame_set, bus_load, max_rate_hz
-    from rover_hil.drive_specs import actuator_spec
+    from rover_hil.config.drives import actuator_spec
 
     cfg, _ = _load(path)
     ok = True
@@ -215,7 +215,7 @@ def check_config(path: str) -> None:
         t.add_row(name, f"{bus.bitrate}", f"[{'red' if bad else 'green'}]{load * 100:.1f} %[/]",
                   f"{bus.load_budget * 100:.0f} %", f"{top:.0f} Hz")
     console.print(t)
-    from rover_hil.commands import check_zenoh_security, load_zenoh_config
+    from rover_hil.telemetry.commands import check_zenoh_security, load_zenoh_config
 
     try:
         zc = load_zenoh_config(cfg.resolve(cfg.telemetry.zenoh_config)) if cfg.telemetry.zenoh_config else None
@@ -241,7 +241,7 @@ def bench(config: str | None, cycles: int, json_path: str | None, no_baselines: 
     """Control compute per stage (median/p99) against QP baselines on the same problem sequence."""
     from rich.table import Table
 
-    from rover_hil.bench import run_bench
+    from rover_hil.bench.compute import run_bench
 
     cfg, _ = _load(config)
     res = run_bench(cfg, cycles=cycles, baselines=not no_baselines)
@@ -270,7 +270,7 @@ def log_info(log: str) -> None:
     """Topics, counts, duration, config summary, drops and cycle gaps."""
     from rich.table import Table
 
-    from rover_hil.logtools import info
+    from rover_hil.recorder.logtools import info
 
     try:
         li = info(log)
@@ -306,7 +306,7 @@ def _log_info_extras(li: Any) -> dict[str, Any]:
 @click.argument("out", type=click.Path(dir_okay=False))
 def log_recover(log: str, out: str) -> None:
     """Rewrite a truncated log (as after a crash) into a complete, indexed file."""
-    from rover_hil.logtools import recover
+    from rover_hil.recorder.logtools import recover
 
     rep = recover(log, out)
     console.print(rep)
@@ -318,7 +318,7 @@ def log_recover(log: str, out: str) -> None:
 @click.option("--csv", "csv_path", type=click.Path(dir_okay=False), default=None, help="CSV of the cycle topic.")
 def log_export(log: str, candump: str | None, csv_path: str | None) -> None:
     """Export raw CAN (candump -l format, for canplayer) or the cycle topic (CSV)."""
-    from rover_hil.logtools import export_candump, export_csv
+    from rover_hil.recorder.logtools import export_candump, export_csv
 
     if not candump and not csv_path:
         err_console.print("give --candump DIR and/or --csv FILE")
@@ -347,7 +347,7 @@ PROGRESS_MIN_CYCLES = 1000  # logs with at least this many cycles get a progress
 def replay(log: str, check: bool, config: str | None, report_path: str | None, out_path: str | None,
            transport: str) -> None:
     """Re-run the daemon (lock-step) against the drive answers recorded in LOG."""
-    from rover_hil.replay import ReplayError, load_replay_input, summary_lines
+    from rover_hil.replay.run import ReplayError, load_replay_input, summary_lines
 
     try:
         inp = load_replay_input(log, config_path=config)
@@ -373,7 +373,7 @@ def replay(log: str, check: bool, config: str | None, report_path: str | None, o
 
 
 def _run_replay_with_progress(log: str, inp: Any, transport: str, out_path: str | None) -> Any:
-    from rover_hil.replay import replay_log
+    from rover_hil.replay.run import replay_log
 
     cycles = inp.cycles
     if cycles < PROGRESS_MIN_CYCLES or not console.is_terminal:
@@ -395,7 +395,7 @@ def _run_replay_with_progress(log: str, inp: Any, transport: str, out_path: str 
 @click.option("--scenario", "scenarios", multiple=True, help="Only these scenarios (repeatable; default: all shipped).")
 def golden(out_dir: str, duration: float | None, scenarios: tuple[str, ...]) -> None:
     """Regenerate the golden logs (one short lock-step run per shipped scenario) and their sidecars."""
-    from rover_hil.golden import MAX_LOG_BYTES, regenerate
+    from rover_hil.replay.golden import MAX_LOG_BYTES, regenerate
 
     try:
         results = regenerate(out_dir, duration, scenarios=scenarios or None,
@@ -422,7 +422,7 @@ def golden(out_dir: str, duration: float | None, scenarios: tuple[str, ...]) -> 
               help="Directory for the PNGs (created).")
 def plot_cmd(log: str, out_dir: str) -> None:
     """PNGs of a run log: trajectories vs setpoints, wheels, torques, sqrt(J_R), sqrt(J_N)."""
-    from rover_hil.plots import PlotError, plot_log
+    from rover_hil.experiments.plots import PlotError, plot_log
 
     try:
         paths = plot_log(log, out_dir)
@@ -448,8 +448,8 @@ def plot_cmd(log: str, out_dir: str) -> None:
 def experiments_cmd(out_dir: str, logs_dir: str | None, duration_scale: float, baseline: bool,
                     only: tuple[str, ...], reuse_logs: bool) -> None:
     """Run the paper's experiments (in-process, fast) and write OUT/results.md with PASS/FAIL."""
-    from rover_hil.experiments import run_all
-    from rover_hil.plots import PlotError
+    from rover_hil.experiments.plots import PlotError
+    from rover_hil.experiments.run import run_all
 
     try:
         results = run_all(out_dir, duration_scale=duration_scale, baseline=baseline,

@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 from drivers.master import DriveBus
 from drivers.spec import ActuatorSpec, BusSpec
-from rover_hil.config import ActuatorConfig, BusConfig, RoverConfig
+from rover_hil.config.rover import ActuatorConfig, BusConfig, RoverConfig
 
 __all__ = ["actuator_spec", "bus_spec", "drive_bus_factory"]
 

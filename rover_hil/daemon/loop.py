@@ -39,13 +39,13 @@ import numpy as np
 import pinocchio as pin
 
 from drivers.master import NodeCommand
-from rover_hil.config import RoverConfig
+from rover_hil.config.rover import RoverConfig
 from rover_hil.control import PlatformSetpoint, TcpSetpoint, make_controller
+from rover_hil.daemon.estimator import OdometryEstimator, RoverEstimate
+from rover_hil.daemon.safety import CycleFacts, Mode, SafetySupervisor, Trigger
+from rover_hil.daemon.timing import LoopTiming
 from rover_hil.errors import StartupError
-from rover_hil.estimator import OdometryEstimator, RoverEstimate
 from rover_hil.model import RoverModel, update_model
-from rover_hil.safety import CycleFacts, Mode, SafetySupervisor, Trigger
-from rover_hil.timing import LoopTiming
 
 log = logging.getLogger(__name__)
 
@@ -206,7 +206,7 @@ class Daemon:
         if telemetry is not None and cfg.telemetry.commands.enabled:
             self.inbox = telemetry.subscribe_commands()
         if bus_factory is None:
-            from rover_hil.drive_specs import drive_bus_factory
+            from rover_hil.config.drives import drive_bus_factory
 
             bus_factory = drive_bus_factory(
                 cfg, feedback=cfg.loop.realtime_feedback if clock == "realtime" else "same_sync")
@@ -690,7 +690,7 @@ class Daemon:
         if self._topics_registered or self.recorder is None:
             self._topics_registered = True
             return
-        from rover_hil import schemas
+        from rover_hil.telemetry import schemas
 
         rid = self.cfg.rover_id
         self.recorder.register(schemas.topic(rid, "tlm", "cycle"), "rover_hil.Cycle", schemas.CYCLE_SCHEMA)
@@ -705,7 +705,7 @@ class Daemon:
         self._topics_registered = True
 
     def _event(self, level: str, name: str, message: str) -> None:
-        from rover_hil import schemas
+        from rover_hil.telemetry import schemas
 
         t_ns = self.cycle_no * self.cfg.period_ns
         rec = schemas.log_record(t_ns, level, message, name=f"rover_hil.{name}")
@@ -722,7 +722,7 @@ class Daemon:
                 compute_us: float, period_us: float) -> None:
         if self.recorder is None and self.telemetry is None:
             return
-        from rover_hil import schemas
+        from rover_hil.telemetry import schemas
 
         t_ns = k * self.cfg.period_ns
         tcp_pos = terms.tcp_pos_W
@@ -764,7 +764,7 @@ class Daemon:
         """Raw frames of cycle ``k`` per bus, wire order (the input of replay regression)."""
         if self.recorder is None or not self.record_raw:
             return
-        from rover_hil import schemas
+        from rover_hil.telemetry import schemas
 
         t_ns = k * self.cfg.period_ns
         for name, snap in snaps.items():
@@ -774,7 +774,7 @@ class Daemon:
                                  {"cycle": k, "frames": frames})
 
     def _record_transforms(self, t_ns: int, est: RoverEstimate) -> None:
-        from rover_hil import schemas
+        from rover_hil.telemetry import schemas
 
         sec, nsec = divmod(t_ns, 1_000_000_000)
         x, y, th = (float(v) for v in est.base_xytheta)

@@ -37,8 +37,8 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
-from rover_hil import schemas as S
-from rover_hil.schemas import TelemetryError
+from rover_hil.telemetry import schemas as S
+from rover_hil.telemetry.schemas import TelemetryError
 
 __all__ = [
     "Recorder",

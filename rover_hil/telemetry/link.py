@@ -30,7 +30,7 @@ from typing import Any
 
 import zenoh
 
-from rover_hil.schemas import KINDS, TelemetryError, key
+from rover_hil.telemetry.schemas import KINDS, TelemetryError, key
 
 __all__ = ["TelemetryPublisher", "CommandInbox", "open_session", "MODES", "Command"]
 

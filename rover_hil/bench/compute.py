@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from rover_hil.config import N_U, RoverConfig
+from rover_hil.config.rover import N_U, RoverConfig
 from rover_hil.control import TcpSetpoint, WholeBodyController
 from rover_hil.control.qp import DaqpSolver, PiqpSolver
+from rover_hil.daemon.realtime import limit_blas_threads
 from rover_hil.model import RoverModel, forward_tcp, update_model
-from rover_hil.realtime import limit_blas_threads
 
 __all__ = ["QPSOLVERS_BACKENDS", "run_bench", "stats_us"]
 

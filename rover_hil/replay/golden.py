@@ -58,7 +58,7 @@ def golden_duration_s(scenario: str, duration_s: float | None = None) -> float:
 
 def _measure(log_path: Path, rover_id: str) -> dict[str, Any]:
     """A few numbers from the cycle topic of a finished log (what the run shows)."""
-    from rover_hil.logtools import read_messages
+    from rover_hil.recorder.logtools import read_messages
 
     recs = [m for _t, _lt, m in read_messages(log_path, [f"/rover/{rover_id}/tlm/cycle"])]
     recs.sort(key=lambda r: int(r["cycle"]))
@@ -102,10 +102,10 @@ def regenerate_one(scenario: str, out_dir: str | Path, *, duration_s: float | No
         duration_s: control time [s]; default :func:`golden_duration_s`.
         config_path: base config; default the shipped ``configs/sim.yaml``.
     """
-    from rover_hil.config import default_config_path, load_config
-    from rover_hil.inproc import run_inprocess
-    from rover_hil.scenario import load_scenario
-    from rover_hil.session import open_recorder
+    from rover_hil.config.rover import default_config_path, load_config
+    from rover_hil.config.scenario import load_scenario
+    from rover_hil.daemon.session import open_recorder
+    from rover_hil.sim.inproc import run_inprocess
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -161,8 +161,8 @@ def regenerate(out_dir: str | Path = "logs", duration_s: float | None = None, *,
     ``duration_s`` [s] overrides the per-scenario duration of :func:`golden_duration_s`;
     ``progress(name)`` is called before each run.
     """
+    from rover_hil.config.scenario import list_scenarios
     from rover_hil.errors import ConfigError
-    from rover_hil.scenario import list_scenarios
 
     names = list(scenarios) if scenarios else list_scenarios()
     known = list_scenarios()

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from rover_hil.errors import RoverHilError
-from rover_hil.recorder import RecorderStats
+from rover_hil.recorder.writer import RecorderStats
 
 log = logging.getLogger(__name__)
 
@@ -291,7 +291,7 @@ def _materialise_config(yaml_text: str, attachments: Mapping[str, bytes], workdi
     ``workdir`` at the relative paths the config names."""
     import yaml
 
-    from rover_hil.config import parse_config
+    from rover_hil.config.rover import parse_config
 
     data = yaml.safe_load(yaml_text) or {}
     rels = [str(data.get("urdf", "urdf/lru.urdf"))]
@@ -322,9 +322,9 @@ def load_replay_input(log_path: str | Path, *, config_path: str | Path | None = 
             still applied); default: the log's own config and model files.
         workdir: where the log's model files are written (default: a new temporary folder).
     """
-    from rover_hil.config import load_config
-    from rover_hil.logtools import RAW_CAN_TOPIC_RE, read_messages
-    from rover_hil.scenario import parse_scenario
+    from rover_hil.config.rover import load_config
+    from rover_hil.config.scenario import parse_scenario
+    from rover_hil.recorder.logtools import RAW_CAN_TOPIC_RE, read_messages
 
     p = Path(log_path)
     if not p.is_file():
@@ -423,7 +423,7 @@ class RecordedDrivePlayer:
 
     def __init__(self, cfg: Any, buses: Mapping[str, _BusRecord], bus_factory: Callable[[str], Any]) -> None:
         from drivers.drive import DriveNode
-        from rover_hil.drive_specs import actuator_spec
+        from rover_hil.config.drives import actuator_spec
 
         self.cfg = cfg
         self.records = buses
@@ -621,9 +621,9 @@ def run_replay(inp: ReplayInput, *, transport: str = "virtual",
     ``progress(k)`` is called after every cycle ``k``; ``forward`` is an optional real recorder.
     """
     from drivers.bus import open_bus
-    from rover_hil.daemon import Daemon
-    from rover_hil.drive_specs import bus_spec, drive_bus_factory
-    from rover_hil.inproc import virtual_config
+    from rover_hil.config.drives import bus_spec, drive_bus_factory
+    from rover_hil.daemon.loop import Daemon
+    from rover_hil.sim.inproc import virtual_config
 
     if transport not in ("virtual", "udp_multicast"):
         raise ReplayError(f"transport={transport!r}: choose 'virtual' or 'udp_multicast'")
@@ -658,7 +658,7 @@ def run_replay(inp: ReplayInput, *, transport: str = "virtual",
 
 # ----------------------------------------------------------------------------- comparing
 def _replayed_rpdos(run: ReplayRun, rover_id: str) -> dict[str, dict[int, dict[int, bytes]]]:
-    from rover_hil.logtools import RAW_CAN_TOPIC_RE
+    from rover_hil.recorder.logtools import RAW_CAN_TOPIC_RE
 
     out: dict[str, dict[int, dict[int, bytes]]] = {}
     for topic, _lt, m in run.recorder.decoded():
@@ -810,7 +810,7 @@ def replay_log(log_path: str | Path, *, config_path: str | Path | None = None,
     forward = None
     try:
         if out_path is not None:
-            from rover_hil.session import open_recorder
+            from rover_hil.daemon.session import open_recorder
 
             forward = open_recorder(inp.cfg, Path(out_path), inp.scenario, "fast",
                                     inp.cfg.source_yaml)

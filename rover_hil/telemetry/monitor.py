@@ -27,8 +27,8 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from rover_hil.schemas import TelemetryError, key
-from rover_hil.telemetry import open_session
+from rover_hil.telemetry.link import open_session
+from rover_hil.telemetry.schemas import TelemetryError, key
 
 __all__ = ["MonitorState", "render", "run_monitor", "EXIT_OK", "EXIT_NO_DATA", "EXIT_USAGE"]
 

@@ -34,7 +34,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from rover_hil.config import RoverConfig, _format_validation
+from rover_hil.config.rover import RoverConfig, _format_validation, shipped_configs_dir
 from rover_hil.errors import ConfigError
 
 __all__ = [
@@ -317,11 +317,10 @@ def _interp(ts: Sequence[float], values: Sequence[Sequence[float]], t_s: float) 
 # --- loading ------------------------------------------------------------------------------
 def scenario_dir() -> Path:
     """The shipped scenario folder ``configs/scenarios``."""
-    here = Path(__file__).resolve().parent
-    for cand in (here.parent / "configs" / "scenarios", here / "_configs" / "scenarios"):
-        if cand.is_dir():
-            return cand
-    raise ConfigError("shipped scenario folder configs/scenarios not found next to the package")
+    cand = shipped_configs_dir() / "scenarios"
+    if not cand.is_dir():
+        raise ConfigError(f"shipped scenario folder not found at {cand}")
+    return cand
 
 
 def list_scenarios() -> list[str]:

@@ -13,11 +13,10 @@ import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-from rover_hil.config import RoverConfig
-from rover_hil.drive_specs import bus_spec, drive_bus_factory
+from rover_hil.config.drives import bus_spec, drive_bus_factory
+from rover_hil.config.rover import RoverConfig
 
 _run_ids = itertools.count()
 
@@ -50,8 +49,8 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
     (e.g. a subclass); ``daemon_kwargs`` go to the daemon (e.g. ``controller_factory=``).
     """
     from drivers.bus import open_bus
-    from rover_hil.daemon import Daemon, emulator_cycle_to_daemon
-    from rover_hil.realtime import limit_blas_threads
+    from rover_hil.daemon.loop import Daemon, emulator_cycle_to_daemon
+    from rover_hil.daemon.realtime import limit_blas_threads
     from sim_backend.emulator import Emulator
 
     limit_blas_threads(1)
@@ -103,7 +102,3 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
         for b in emu_buses.values():
             b.shutdown()
     return InprocRun(summary, stats.get("emu"), truth)
-
-
-def default_configs_dir() -> Path:
-    return Path(__file__).resolve().parent.parent / "configs"

@@ -1,0 +1,5 @@
+"""``python -m rover_hil.cli``: the same as the ``rover-hil`` command."""
+
+from rover_hil.cli.app import main
+
+main()
