@@ -25,7 +25,8 @@ I32_MIN, I32_MAX = -(1 << 31), (1 << 31) - 1
 
 _TWO_PI = 2.0 * math.pi
 MODES = ("cst", "csp")
-INTERFACES = ("socketcan", "udp_multicast", "virtual")
+INTERFACES = ("socketcan", "rover_hil_burst", "udp_multicast", "virtual")
+MULTICAST_INTERFACES = ("rover_hil_burst", "udp_multicast")  # UDP multicast on the host: need a port
 
 
 def _clamp_int(x: float, lo: int, hi: int) -> tuple[int, bool]:
@@ -54,6 +55,9 @@ class ActuatorSpec:
         max_torque_permille: clamp for the target torque, ‰ of rated (1..32767, object 0x6072).
         position_limits_rad: output-side (lo, hi) clamp of CSP targets, rad, or None.
         tpdo2_every: TPDO2 transmission type N: sent on every N-th SYNC (1..240).
+        command_limit_nm: output-side bound of the torque *command* [Nm] (the controller's
+            bound), or None: the master's quantisation rounds toward zero at it, so an encoded
+            command never leaves it (:meth:`joint_torque_nm_to_permille_checked`).
     """
 
     name: str
@@ -65,6 +69,7 @@ class ActuatorSpec:
     max_torque_permille: int
     position_limits_rad: tuple[float, float] | None = None
     tpdo2_every: int = 1
+    command_limit_nm: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -91,6 +96,11 @@ class ActuatorSpec:
             if (len(lim) != 2 or not all(math.isfinite(v) for v in lim) or not lim[0] < lim[1]):
                 raise SpecError("ActuatorSpec.position_limits_rad must be None or finite (lo, hi) "
                                 f"with lo < hi, got {lim!r}")
+        if self.command_limit_nm is not None and not (
+                isinstance(self.command_limit_nm, (int, float)) and math.isfinite(self.command_limit_nm)
+                and self.command_limit_nm > 0):
+            raise SpecError("ActuatorSpec.command_limit_nm must be None or finite and > 0, "
+                            f"got {self.command_limit_nm!r}")
         if not isinstance(self.tpdo2_every, int) or not 1 <= self.tpdo2_every <= 240:
             raise SpecError(
                 f"ActuatorSpec.tpdo2_every must be an int in 1..240, got {self.tpdo2_every!r}")
@@ -151,13 +161,30 @@ class ActuatorSpec:
         return v_counts_s / self.counts_per_output_rad
 
     # --- torque -----------------------------------------------------------------------
-    def joint_torque_nm_to_permille_checked(self, tau_nm: float) -> tuple[int, bool]:
-        """Output torque (Nm) -> target torque ‰, clamped to ±max_torque_permille.
-
-        Returns (permille, clamped); NaN maps to 0 (counted as clamped).
-        """
+    @property
+    def command_limit_permille(self) -> int:
+        """Largest |target torque| ‰ a command may carry: ``max_torque_permille``, and (with
+        ``command_limit_nm``) the largest step that stays within that bound (toward zero)."""
         m = self.max_torque_permille
-        return _clamp_int(tau_nm / self.joint_nm_per_permille, -m, m)
+        if self.command_limit_nm is None:
+            return m
+        return min(m, math.floor(self.command_limit_nm / self.joint_nm_per_permille + 1e-9))
+
+    def joint_torque_nm_to_permille_checked(self, tau_nm: float) -> tuple[int, bool]:
+        """Output torque (Nm) -> target torque ‰, nearest step, within ±command_limit_permille.
+
+        A command at (or beyond) the bound is rounded toward zero, so the encoded value never
+        leaves the bound (5.0 Nm at 18 mNm/‰ is 277 ‰ = 4.986 Nm, never 278 ‰ = 5.004 Nm).
+        Returns (permille, clamped); NaN maps to 0 (counted as clamped); a command within the
+        bound that only lost its rounding is not counted.
+        """
+        m = self.command_limit_permille
+        x = tau_nm / self.joint_nm_per_permille
+        if self.command_limit_nm is not None and not math.isnan(x):
+            lim = self.command_limit_nm / self.joint_nm_per_permille
+            if -lim - 1e-9 <= x <= lim + 1e-9:  # within the bound: never counted as clamped
+                return min(max(round(x), -m), m), False
+        return _clamp_int(x, -m, m)
 
     def joint_torque_nm_to_permille(self, tau_nm: float) -> int:
         """Output torque (Nm) -> target torque ‰ (clamped to ±max_torque_permille)."""
@@ -178,15 +205,15 @@ class BusSpec:
 
     Attributes:
         name: bus name, e.g. ``"wheels"`` or ``"arm"``.
-        interface: ``"socketcan"``, ``"udp_multicast"`` or ``"virtual"``.
+        interface: ``"socketcan"``, ``"rover_hil_burst"``, ``"udp_multicast"`` or ``"virtual"``.
         channel: ``"can0"`` / multicast group ``"239.74.163.2"`` / any virtual channel name.
-        port: UDP port (udp_multicast only, required there; each bus its own port).
+        port: UDP port (the two multicast interfaces only, required there; each bus its own).
         bitrate: nominal bit rate, bit/s (used by the load model; socketcan sets it outside).
         receive_own_messages: python-can ``receive_own_messages`` (must be False on udp_multicast).
     """
 
     name: str
-    interface: Literal["socketcan", "udp_multicast", "virtual"]
+    interface: Literal["socketcan", "rover_hil_burst", "udp_multicast", "virtual"]
     channel: str
     port: int | None = None
     bitrate: int = 1_000_000
@@ -200,15 +227,15 @@ class BusSpec:
                 f"BusSpec.interface must be one of {INTERFACES}, got {self.interface!r}")
         if not isinstance(self.channel, str) or not self.channel:
             raise SpecError("BusSpec.channel must be a non-empty string")
-        if self.interface == "udp_multicast":
+        if self.interface in MULTICAST_INTERFACES:
             if not isinstance(self.port, int) or not 1 <= self.port <= 65535:
-                raise SpecError(
-                    f"BusSpec.port must be an int in 1..65535 for udp_multicast, got {self.port!r}")
+                raise SpecError(f"BusSpec.port must be an int in 1..65535 for {self.interface}, "
+                                f"got {self.port!r}")
             if self.receive_own_messages:
-                raise SpecError("BusSpec.receive_own_messages must be False for udp_multicast")
+                raise SpecError(f"BusSpec.receive_own_messages must be False for {self.interface}")
         elif self.port is not None:
-            raise SpecError(f"BusSpec.port is only valid for udp_multicast, got {self.port!r} "
-                            f"with interface {self.interface!r}")
+            raise SpecError(f"BusSpec.port is only valid for {MULTICAST_INTERFACES}, got "
+                            f"{self.port!r} with interface {self.interface!r}")
         if not isinstance(self.bitrate, int) or not 10_000 <= self.bitrate <= 1_000_000:
             raise SpecError(
                 f"BusSpec.bitrate must be an int in 10000..1000000 bit/s, got {self.bitrate!r}")

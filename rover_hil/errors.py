@@ -26,6 +26,10 @@ class ModelError(RoverHilError):
     """The robot description cannot be turned into the controller's model (missing joint, frame...)."""
 
 
+class ControlError(RoverHilError):
+    """Misuse of ``rover_hil.control`` or the model (bad shapes, unknown solver, ...)."""
+
+
 class StartupError(RoverHilError):
     """Bringing the drives up failed (SDO read-back, enable sequence timeout...). Exit code 1."""
 

@@ -42,9 +42,9 @@ def _commands_hook(state: dict[str, Any], queue_size: int):
     from rover_hil.telemetry.link import CommandInbox
 
     def hook(d: Any) -> None:
-        d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
+        d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
                                        workspace_radius_m=1.2)
-        d.inbox = CommandInbox(queue_size)
+        d.operator.inbox = CommandInbox(queue_size)
         state["d"] = d
 
     return hook
@@ -116,7 +116,7 @@ def test_rejected_commands_change_nothing_and_are_counted() -> None:
                 b"\xff\x00garbage",
             ):
                 data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
-                d.inbox.put(key, data, None, now)
+                d.operator.inbox.put(key, data, None, now)
 
     _, rec = _run(load_scenario("tcp-regulation"), 0.6, daemon_hook=hook, progress=progress)
     d = state["d"]
@@ -143,7 +143,7 @@ def test_estop_command_over_inbox(code: int) -> None:
     def progress(k: int) -> None:
         if k == 60:
             payload = json.dumps({"seq": 1, "issued_ns": time.time_ns(), "reason": "test"}).encode()
-            state["d"].inbox.put("rover/lru/cmd/estop", payload, None, time.time_ns())
+            state["d"].operator.inbox.put("rover/lru/cmd/estop", payload, None, time.time_ns())
 
     _, rec = _run(load_scenario("tcp-regulation"), 0.4, daemon_hook=hook, progress=progress)
     modes = {c["cycle"]: c["mode"] for c in rec.cycles()}

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from drivers.master import DriveBus
-from drivers.spec import ActuatorSpec, BusSpec
+from drivers.spec import MULTICAST_INTERFACES, ActuatorSpec, BusSpec
 from rover_hil.config.rover import ActuatorConfig, BusConfig, RoverConfig
 
 __all__ = ["actuator_spec", "bus_spec", "drive_bus_factory"]
@@ -40,7 +40,7 @@ def bus_spec(name: str, b: BusConfig) -> BusSpec:
         name=name,
         interface=b.interface,
         channel=b.channel,
-        port=b.port if b.interface == "udp_multicast" else None,
+        port=b.port if b.interface in MULTICAST_INTERFACES else None,
         bitrate=int(b.bitrate),
         receive_own_messages=False,
     )

@@ -21,11 +21,13 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from drivers.spec import MULTICAST_INTERFACES
 from rover_hil.errors import ConfigError
 
 N_WHEELS = 4
 N_ARM = 6
 N_U = N_WHEELS + N_ARM
+N_STEER = N_WHEELS  # one steering drive per wheel
 WHEEL_KEYS = ("fl", "fr", "rl", "rr")  # paper numbering 1..4: wheels 3 and 4 are the rear ones
 
 PosFloat = Annotated[float, Field(gt=0.0)]
@@ -39,16 +41,17 @@ class _Frozen(BaseModel):
 class BusConfig(_Frozen):
     """One physical CAN bus."""
 
-    interface: Literal["socketcan", "udp_multicast", "virtual"]
+    interface: Literal["socketcan", "rover_hil_burst", "udp_multicast", "virtual"]
     channel: str = Field(min_length=1, description="can0 / multicast group 239.x.y.z / virtual name")
-    port: int | None = Field(default=None, ge=1024, le=65535, description="udp_multicast only")
+    port: int | None = Field(default=None, ge=1024, le=65535,
+                             description="rover_hil_burst / udp_multicast only (each bus its own)")
     bitrate: int = Field(default=1_000_000, ge=10_000, le=1_000_000)
     load_budget: float = Field(default=0.70, gt=0.0, le=1.0, description="max. wire load share")
 
     @model_validator(mode="after")
     def _port_for_udp(self) -> BusConfig:
-        if self.interface == "udp_multicast" and self.port is None:
-            raise ValueError("udp_multicast needs a 'port' (give each bus its own)")
+        if self.interface in MULTICAST_INTERFACES and self.port is None:
+            raise ValueError(f"{self.interface} needs a 'port' (give each bus its own)")
         return self
 
 
@@ -164,6 +167,8 @@ class SafetyConfig(_Frozen):
     setpoint_ttl_max_s: PosFloat = 1.0
     workspace_radius_m: PosFloat = Field(default=1.2, description="TCP setpoints beyond this from the arm base are rejected")
     max_wheel_speed_rad_s: PosFloat = 80.0
+    safe_arm_damping_nms_rad: PosFloat = Field(
+        default=2.0, description="joint damping of the arm's gravity hold in safe [Nms/rad]")
 
 
 class LoopConfig(_Frozen):

@@ -102,7 +102,7 @@ def solve_literal(*, q_u: np.ndarray, q_r: np.ndarray, q_n: np.ndarray, N: np.nd
 
     Returns: (u (10,), F (6,), τ_N (n,)). Raises ControlError if piqp does not solve it.
     """
-    from rover_hil.control.qp import ControlError
+    from rover_hil.errors import ControlError
 
     n = B.shape[0]
     nv = N_U + 6 + n

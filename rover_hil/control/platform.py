@@ -20,8 +20,8 @@ import piqp
 
 from rover_hil.config.rover import N_ARM, N_U, N_WHEELS, ControllerConfig
 from rover_hil.control.allocator import SolverChain, input_weights
-from rover_hil.control.qp import ControlError
 from rover_hil.control.types import ControlResult, PlatformSetpoint, QpStatus, limits_vectors
+from rover_hil.errors import ControlError
 from rover_hil.model import ModelTerms, RoverModel
 
 __all__ = ["PlatformController", "planar_impedance_b", "solve_platform_literal"]

@@ -24,14 +24,10 @@ import daqp
 import numpy as np
 import piqp
 
-from rover_hil.errors import RoverHilError
+from rover_hil.errors import ControlError
 
 __all__ = ["SOLVERS", "ControlError", "DaqpSolver", "PiqpSolver", "QpResult", "QpSolver",
            "SolverStatus", "make_solver"]
-
-
-class ControlError(RoverHilError):
-    """Misuse of ``rover_hil.control`` (bad shapes, unknown solver, ...)."""
 
 
 class SolverStatus(str, enum.Enum):

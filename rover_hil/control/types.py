@@ -14,7 +14,7 @@ __all__ = ["ControlResult", "PlatformSetpoint", "QpStatus", "TcpSetpoint", "grav
 
 
 def _vec(x: object, n: int, name: str) -> np.ndarray:
-    from rover_hil.control.qp import ControlError
+    from rover_hil.errors import ControlError
 
     a = np.array(x, dtype=float).reshape(-1)
     if a.shape != (n,):
@@ -41,7 +41,7 @@ class TcpSetpoint:
         q = _vec(self.quat_wxyz, 4, "quat_wxyz")
         nq = float(np.linalg.norm(q))
         if not np.isfinite(nq) or nq < 1e-9:
-            from rover_hil.control.qp import ControlError
+            from rover_hil.errors import ControlError
 
             raise ControlError(f"quat_wxyz must be a non-zero finite quaternion, got {q}")
         q = q / nq

@@ -16,7 +16,6 @@ import pinocchio as pin
 from rover_hil.config.rover import N_ARM, N_U, ControllerConfig
 from rover_hil.control.allocator import SolverChain, input_weights, q_n_weights, solve_literal
 from rover_hil.control.impedance import DampingDesign, spd_inverse
-from rover_hil.control.qp import ControlError
 from rover_hil.control.types import (
     ControlResult,
     QpStatus,
@@ -24,6 +23,7 @@ from rover_hil.control.types import (
     gravity_hold_command,
     limits_vectors,
 )
+from rover_hil.errors import ControlError
 from rover_hil.model import ModelTerms, RoverModel
 
 __all__ = ["WholeBodyController", "wrench_error_weights"]

@@ -163,7 +163,7 @@ def make_plain_controller(qp_controller: WholeBodyController | PlatformControlle
                                     q_arm_hold=qp_controller.q_hold)
         p.set_limits(qp_controller.u_min, qp_controller.u_max)
         return p
-    from rover_hil.control import ControlError
+    from rover_hil.errors import ControlError
 
     raise ControlError(f"no plain counterpart of {type(qp_controller).__name__}; valid: "
                        "['WholeBodyController', 'PlatformController']")

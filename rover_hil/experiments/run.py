@@ -525,7 +525,7 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
     from rover_hil.telemetry import schemas
 
     if controller not in CONTROLLERS:
-        from rover_hil.control import ControlError
+        from rover_hil.errors import ControlError
 
         raise ControlError(f"controller {controller!r} invalid; valid: {list(CONTROLLERS)}")
     base = load_config(Path(config_path) if config_path else default_config_path("sim.yaml"))

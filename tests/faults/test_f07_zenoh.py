@@ -51,8 +51,8 @@ def test_link_cut_ttl_stops_motion_and_no_stale_command_after_reconnect(tmp_path
 
     def hook(d: Any) -> None:
         d.telemetry = TelemetryPublisher("lru", listen=[ep], decimation=1)
-        d.inbox = d.telemetry.subscribe_commands(64)
-        d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
+        d.operator.inbox = d.telemetry.subscribe_commands(64)
+        d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
                                        workspace_radius_m=1.2)
         st["d"] = d
 

@@ -104,23 +104,23 @@ def test_command_fuzz_100k_payloads_nothing_moves(figures: Any) -> None:
     st: dict[str, Any] = {"cats": Counter(), "sent": 0}
 
     def hook(d: Any) -> None:
-        d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
+        d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
                                        workspace_radius_m=1.2)
-        d.inbox = CommandInbox(4 * PER_CYCLE)
+        d.operator.inbox = CommandInbox(4 * PER_CYCLE)
         st["d"] = d
 
     def progress(k: int) -> None:
         d = st["d"]
         now = time.time_ns()
         if k == 5:  # two valid commands that change nothing
-            d.inbox.put(PREFIX + "mode", json.dumps({"seq": 1, "issued_ns": now, "mode": "track"}).encode(), None, now)
-            d.inbox.put(PREFIX + "fault_reset", json.dumps({"seq": 1, "issued_ns": now}).encode(), None, now)
+            d.operator.inbox.put(PREFIX + "mode", json.dumps({"seq": 1, "issued_ns": now, "mode": "track"}).encode(), None, now)
+            d.operator.inbox.put(PREFIX + "fault_reset", json.dumps({"seq": 1, "issued_ns": now}).encode(), None, now)
             return
         if k < 10 or k >= CYCLES:
             return
         for _ in range(PER_CYCLE):
             key, payload, cat = fuzz_payload(rng, now)
-            d.inbox.put(key, payload, None, now)
+            d.operator.inbox.put(key, payload, None, now)
             st["cats"][cat] += 1
             st["sent"] += 1
 
@@ -129,10 +129,10 @@ def test_command_fuzz_100k_payloads_nothing_moves(figures: Any) -> None:
     sent = st["sent"]
     c = res.summary.counters
     assert sent >= 100_000
-    assert d.inbox.dropped == 0
+    assert d.operator.inbox.dropped == 0
     assert c["commands_accepted"] == 2
     assert c["commands_rejected"] == sent  # each rejection counted ...
-    vc = dict(d.validator.counters)
+    vc = dict(d.operator.validator.counters)
     assert vc["accepted"] == 2 and sum(vc.values()) == sent + 2
     rejected_events = [e for e in rec.events("command") if e.startswith("rejected")]
     assert len(rejected_events) == sent  # ... and an event for each

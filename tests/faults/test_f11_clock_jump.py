@@ -20,7 +20,7 @@ import pinocchio as pin
 import pytest
 from daemonkit import RealtimeDaemon, run, scenario
 
-import rover_hil.daemon.loop as daemon_mod
+import rover_hil.daemon.operator as daemon_mod
 from rover_hil.telemetry.commands import CommandValidator
 from rover_hil.telemetry.link import CommandInbox
 
@@ -56,9 +56,9 @@ def _run_with_jump(monkeypatch: pytest.MonkeyPatch, jump_s: float) -> dict[str, 
     st: dict[str, Any] = {"seq": 0, "accepted_at": []}
 
     def hook(d: Any) -> None:
-        d.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
+        d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
                                        workspace_radius_m=1.2)
-        d.inbox = CommandInbox(16)
+        d.operator.inbox = CommandInbox(16)
         st["d"] = d
 
     def progress(k: int) -> None:
@@ -71,7 +71,7 @@ def _run_with_jump(monkeypatch: pytest.MonkeyPatch, jump_s: float) -> dict[str, 
         st["seq"] += 1
         payload = {"seq": st["seq"], "issued_ns": time.time_ns(), "ttl_s": 0.5, "kind": "tcp",
                    "pos_m": [float(v) for v in d.setpoints.anchor_pos], "quat_wxyz": [q.w, q.x, q.y, q.z]}
-        d.inbox.put("rover/lru/cmd/setpoint", json.dumps(payload).encode(), None, time.time_ns())
+        d.operator.inbox.put("rover/lru/cmd/setpoint", json.dumps(payload).encode(), None, time.time_ns())
 
     res, rec = run(scenario(), CYCLES / 250, daemon_hook=hook, progress=progress, daemon_cls=RealtimeDaemon,
                    overrides=RT_OVERRIDES)

@@ -1,0 +1,116 @@
+"""Actuation: the controller's ``u`` (or the hold / safe law) as node commands per bus.
+
+Pure mapping, no I/O: the daemon's write step hands the result to the buses. The actuator table
+(:class:`ActuatorTable`) says where each actuator sits (bus, node) and which entry of ``u`` it
+takes; ``u`` is the paper's input vector (10,): 4 wheel forces [N] (fl, fr, rl, rr), then 6 arm
+joint torques [Nm]. Wheel forces become wheel torques ``f * r`` [Nm] at the drive; steering
+drives (CSP) always get the static steering set [rad].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from drivers.master import NodeCommand
+from rover_hil.config.rover import N_U, N_WHEELS, RoverConfig
+
+Role = Literal["wheel", "steer", "arm"]
+NodeCommands = dict[str, dict[int, NodeCommand]]  # bus name -> node id -> command
+
+
+@dataclass(frozen=True, slots=True)
+class Actuator:
+    """One actuator: ``name``, ``bus``, ``node``, ``role`` and ``index`` within its role
+    (wheel 0..3, steer 0..3, arm 0..5); ``u_index`` is its entry in ``u`` (None for steering)."""
+
+    name: str
+    bus: str
+    node: int
+    role: Role
+    index: int
+
+    @property
+    def u_index(self) -> int | None:
+        if self.role == "wheel":
+            return self.index
+        if self.role == "arm":
+            return N_WHEELS + self.index
+        return None
+
+    @property
+    def tag(self) -> str:
+        """``bus:node``, the name safety reasons use."""
+        return f"{self.bus}:{self.node}"
+
+
+class ActuatorTable:
+    """Every actuator of the config, wheels then steering then arm (the config's order in each)."""
+
+    def __init__(self, cfg: RoverConfig) -> None:
+        acts: list[Actuator] = []
+        for role, group in (("wheel", cfg.wheels()), ("steer", cfg.steers()), ("arm", cfg.arm())):
+            for i, a in enumerate(group):
+                acts.append(Actuator(a.name, a.bus, a.node, role, i))  # type: ignore[arg-type]
+        self.all: tuple[Actuator, ...] = tuple(acts)
+        self.buses: tuple[str, ...] = tuple(cfg.buses)
+        self.by_bus: Mapping[str, tuple[Actuator, ...]] = {
+            b: tuple(a for a in acts if a.bus == b) for b in self.buses}
+
+    def __iter__(self):  # noqa: ANN204 - iterator of Actuator
+        return iter(self.all)
+
+    def bus_has(self, bus: str, role: Role) -> bool:
+        """True if ``bus`` carries an actuator of ``role``."""
+        return any(a.role == role for a in self.by_bus.get(bus, ()))
+
+
+class Actuation:
+    """The write step's mapping: running command, start-up hold and the ``safe`` command.
+
+    Args:
+        table: where each actuator sits.
+        cfg: the rover config (static steering set, actuator limits, safe arm damping).
+        wheel_radius_m: wheel radius r [m] (wheel torque = force * r).
+    """
+
+    def __init__(self, table: ActuatorTable, cfg: RoverConfig, wheel_radius_m: float) -> None:
+        self.table = table
+        self._r = float(wheel_radius_m)
+        self._steer = np.asarray(cfg.controller.steering_rad, dtype=float)
+        self._arm_lim = np.asarray(cfg.controller.limits.arm_torque_nm, dtype=float)
+        self._safe_damping = float(cfg.safety.safe_arm_damping_nms_rad)
+
+    def _commands(self, u: np.ndarray, steer_rad: np.ndarray) -> NodeCommands:
+        cmds: NodeCommands = {name: {} for name in self.table.buses}
+        r = self._r
+        for a in self.table:
+            if a.role == "wheel":
+                cmds[a.bus][a.node] = NodeCommand(torque_nm=float(u[a.index]) * r)
+            elif a.role == "arm":
+                cmds[a.bus][a.node] = NodeCommand(torque_nm=float(u[N_WHEELS + a.index]))
+            else:
+                cmds[a.bus][a.node] = NodeCommand(position_rad=float(steer_rad[a.index]))
+        return cmds
+
+    def running(self, u: np.ndarray) -> NodeCommands:
+        """``running``: the controller's total command ``u`` (10,); steering at the static set."""
+        return self._commands(u, self._steer)
+
+    def hold(self, g_u: np.ndarray) -> NodeCommands:
+        """Before the first controlled cycle: wheels 0, arm gravity compensation (clipped to the
+        limits), steering at the static set. ``g_u`` (10,) is the gravity term in ``u``'s layout."""
+        u = np.zeros(N_U)
+        u[N_WHEELS:] = np.clip(np.asarray(g_u, dtype=float)[N_WHEELS:], -self._arm_lim, self._arm_lim)
+        return self._commands(u, self._steer)
+
+    def safe(self, g_u: np.ndarray, dq_arm_rad_s: np.ndarray, steer_rad: np.ndarray) -> NodeCommands:
+        """``safe``: wheels zero torque (their bus is quick-stopped), arm gravity compensation
+        plus joint damping ``safety.safe_arm_damping_nms_rad``, steering held where it is."""
+        u = np.zeros(N_U)
+        tau = np.asarray(g_u, dtype=float)[N_WHEELS:] - self._safe_damping * np.asarray(dq_arm_rad_s)
+        u[N_WHEELS:] = np.clip(tau, -self._arm_lim, self._arm_lim)
+        return self._commands(u, steer_rad)

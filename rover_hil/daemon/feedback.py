@@ -1,0 +1,202 @@
+"""Feedback: the buses' snapshots of one cycle as arrays, safety facts and notable events (values).
+
+:class:`FeedbackReader` is the read step's interpretation, no I/O: it turns the
+:class:`drivers.master.BusSnapshot` of every bus into a :class:`Feedback` (OUTPUT-side units;
+the last good value where a node missed this SYNC), the :class:`~rover_hil.daemon.safety.CycleFacts`
+the supervisor judges, and :class:`Note` values for the event log. It keeps the only state the
+read step needs: last good values, per-node "not operation enabled" counters and counters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rover_hil.config.rover import N_ARM, N_STEER, N_U, N_WHEELS, SafetyConfig
+from rover_hil.daemon.actuation import ActuatorTable
+from rover_hil.daemon.safety import CycleFacts
+
+#: bus events that become a warning in the event log (the others are only counted)
+NOTABLE_BUS_EVENTS = frozenset({"error_passive", "send_failed", "error_frame"})
+
+
+@dataclass(frozen=True, slots=True)
+class DriveStatus:
+    """CiA 402 state of one drive as last reported: ``state`` (e.g. ``operation_enabled``),
+    ``fresh`` (its TPDO1 answered this cycle's SYNC), ``age_cycles`` since its last TPDO1."""
+
+    state: str
+    fresh: bool
+    age_cycles: int
+
+
+@dataclass(frozen=True, slots=True)
+class Feedback:
+    """Drive feedback of one cycle, OUTPUT side (joint / wheel axis).
+
+    Attributes:
+        q_arm_rad, dq_arm_rad_s: (6,) arm joint angles [rad] and velocities [rad/s].
+        steer_rad: (4,) measured steering angles [rad].
+        wheel_omega_rad_s: (4,) wheel angular velocities [rad/s].
+        torque_nm: (10,) drive torques [Nm]: 4 wheels then 6 arm joints.
+        drives: actuator name -> :class:`DriveStatus` (nodes never heard of are absent).
+        complete: every TPDO expected for this SYNC arrived in time on every bus.
+        finite: every value above is finite (else the arrays hold the last finite ones).
+    """
+
+    q_arm_rad: np.ndarray
+    dq_arm_rad_s: np.ndarray
+    steer_rad: np.ndarray
+    wheel_omega_rad_s: np.ndarray
+    torque_nm: np.ndarray
+    drives: Mapping[str, DriveStatus]
+    complete: bool
+    finite: bool
+
+
+@dataclass(frozen=True, slots=True)
+class Note:
+    """Something for the event log: ``level`` (info / warning / error), topic ``name``, text."""
+
+    level: str
+    name: str
+    message: str
+
+
+@dataclass(frozen=True, slots=True)
+class FeedbackRead:
+    """What :meth:`FeedbackReader.read` returns for one cycle."""
+
+    feedback: Feedback
+    facts: CycleFacts
+    notes: tuple[Note, ...] = ()
+
+
+def _state_name(state: Any) -> str:
+    return str(getattr(state, "value", state))
+
+
+def is_fault(state: Any) -> bool:
+    """CiA 402 ``fault`` or ``fault_reaction_active``."""
+    return "fault" in _state_name(state).lower()
+
+
+@dataclass
+class _LastGood:
+    q_arm: np.ndarray = field(default_factory=lambda: np.zeros(N_ARM))
+    dq_arm: np.ndarray = field(default_factory=lambda: np.zeros(N_ARM))
+    steer: np.ndarray = field(default_factory=lambda: np.zeros(N_STEER))
+    wheel: np.ndarray = field(default_factory=lambda: np.zeros(N_WHEELS))
+    tau: np.ndarray = field(default_factory=lambda: np.zeros(N_U))
+
+
+class FeedbackReader:
+    """Snapshots -> :class:`FeedbackRead` (see the module docstring).
+
+    Args:
+        table: where each actuator sits.
+        safety: ``stale_cycles`` (feedback older than this is stale; a running drive out of
+            "operation enabled" this many cycles trips ``drive_not_enabled``) and
+            ``max_wheel_speed_rad_s``.
+    """
+
+    def __init__(self, table: ActuatorTable, safety: SafetyConfig) -> None:
+        self.table = table
+        self._stale_cycles = int(safety.stale_cycles)
+        self._max_wheel = float(safety.max_wheel_speed_rad_s)
+        self._last = _LastGood()
+        self._not_enabled: dict[str, int] = {}
+        self.counters: dict[str, int] = {"incomplete_snapshots": 0, "stale_node_cycles": 0,
+                                         "events": 0, "dropped_frames": 0}
+
+    def reset_enable_counters(self) -> None:
+        """Forget the "not operation enabled" counts (after a fault reset re-enabled the drives)."""
+        self._not_enabled.clear()
+
+    def _count(self, key: str, n: int = 1) -> None:
+        self.counters[key] = self.counters.get(key, 0) + n
+
+    def read(self, snaps: Mapping[str, Any], *, running: bool) -> FeedbackRead:
+        """Interpret one cycle's snapshots (``bus name -> BusSnapshot``).
+
+        ``running``: the daemon is in ``running`` (only then does a drive out of "operation
+        enabled" count towards ``drive_not_enabled``).
+        """
+        last = self._last
+        q_arm, dq_arm, steer = last.q_arm.copy(), last.dq_arm.copy(), last.steer.copy()
+        wheel, tau = last.wheel.copy(), last.tau.copy()
+        stale: list[str] = []
+        faults: list[str] = []
+        overspeed: list[str] = []
+        not_enabled: list[str] = []
+        emcy: list[str] = []
+        bus_off: list[str] = []
+        notes: list[Note] = []
+        drives: dict[str, DriveStatus] = {}
+        complete = True
+        for a in self.table:
+            nf = snaps[a.bus].nodes.get(a.node)
+            tag = a.tag
+            if nf is None:
+                stale.append(tag)
+                continue
+            state = _state_name(nf.state)
+            drives[a.name] = DriveStatus(state, bool(nf.fresh), int(nf.age_cycles))
+            if nf.fresh:
+                if a.role == "arm":
+                    q_arm[a.index] = nf.position_rad
+                    dq_arm[a.index] = nf.velocity_rad_s
+                    tau[N_WHEELS + a.index] = nf.torque_nm
+                elif a.role == "steer":
+                    steer[a.index] = nf.position_rad
+                else:
+                    wheel[a.index] = nf.velocity_rad_s
+                    tau[a.index] = nf.torque_nm
+            else:
+                complete = False
+                self._count("stale_node_cycles")
+            if nf.stale or nf.age_cycles >= self._stale_cycles:
+                stale.append(tag)
+            if is_fault(nf.state):
+                faults.append(tag)
+            elif running and nf.fresh:
+                n_off = 0 if state == "operation_enabled" else self._not_enabled.get(tag, 0) + 1
+                self._not_enabled[tag] = n_off
+                if n_off >= self._stale_cycles:
+                    not_enabled.append(f"{tag} {state}")
+            if a.role == "wheel" and abs(nf.velocity_rad_s) > self._max_wheel:
+                overspeed.append(f"{a.name} {nf.velocity_rad_s:.1f} rad/s")
+        for bus_name, snap in snaps.items():
+            complete = complete and bool(snap.complete)
+            self._count("dropped_frames", int(getattr(snap, "dropped_frames", 0)))
+            for ev in snap.events:
+                kind = getattr(ev, "kind", "")
+                self._count("events")
+                self._count(f"ev_{kind}")
+                if kind == "emcy":
+                    code = ev.emcy.error_code if ev.emcy is not None else 0
+                    if code == 0:  # "error reset / no error" EMCY after a fault reset
+                        continue
+                    emcy.append(f"{bus_name}:{ev.node_id} code 0x{code:04X}")
+                    notes.append(Note("error", "bus", f"{bus_name}: EMCY node {ev.node_id} code "
+                                                      f"0x{code:04X} {ev.detail}"))
+                elif kind == "bus_off":
+                    bus_off.append(bus_name)
+                    notes.append(Note("error", "bus", f"{bus_name}: bus off {ev.detail}"))
+                elif kind in NOTABLE_BUS_EVENTS:
+                    notes.append(Note("warning", "bus", f"{bus_name}: {kind} {ev.detail}".strip()))
+        arrays = (q_arm, dq_arm, steer, wheel, tau)
+        finite = all(bool(np.all(np.isfinite(v))) for v in arrays)
+        if finite:
+            self._last = _LastGood(q_arm, dq_arm, steer, wheel, tau)
+        if not complete:
+            self._count("incomplete_snapshots")
+        fb = Feedback(q_arm_rad=q_arm, dq_arm_rad_s=dq_arm, steer_rad=steer, wheel_omega_rad_s=wheel,
+                      torque_nm=tau, drives=drives, complete=complete, finite=finite)
+        facts = CycleFacts(stale_nodes=tuple(stale), fault_nodes=tuple(faults), emcy=tuple(emcy),
+                           bus_off=tuple(bus_off), non_finite_state=not finite,
+                           overspeed=tuple(overspeed), not_enabled=tuple(not_enabled))
+        return FeedbackRead(fb, facts, tuple(notes))

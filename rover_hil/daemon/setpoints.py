@@ -1,0 +1,88 @@
+"""Setpoints: what the controller is asked for each cycle (scenario trajectory, operator, hold).
+
+:class:`SetpointSource` is pure apart from the control time it is asked at. A scenario's TCP
+trajectory is a displacement from the TCP pose of the first cycle (the *anchor*); a platform
+trajectory is absolute. Rotations are matrices end to end (``R_WD``, W axes).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from rover_hil.control.types import PlatformSetpoint, TcpSetpoint
+from rover_hil.errors import ControlError
+
+
+class SetpointSource:
+    """The controller's setpoint at control time ``t_s``.
+
+    Args:
+        scenario: optional :class:`rover_hil.config.scenario.Scenario` (its setpoint trajectory).
+        mode: the controller mode, ``whole_body`` (TCP setpoints) or ``platform`` (base pose).
+
+    Precedence: operator ``hold`` > the operator's latest setpoint > the scenario's trajectory >
+    the anchor (hold where the first cycle found the rover).
+    """
+
+    def __init__(self, scenario: Any | None, mode: str) -> None:
+        self.scenario = scenario
+        self.mode = mode
+        self.anchor_pos: np.ndarray | None = None
+        self.anchor_R: np.ndarray | None = None
+        self.anchor_base: np.ndarray | None = None
+        self.command: Any | None = None  # latest accepted operator SetpointCommand
+        self.hold: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # frozen (pos, R, base)
+
+    def anchor(self, tcp_pos_W: np.ndarray, R_WT: np.ndarray, base_xytheta: np.ndarray) -> None:
+        """Set the anchor: TCP position (3,) m and rotation (3, 3) in W, base pose (3,)."""
+        self.anchor_pos = np.array(tcp_pos_W, dtype=float)
+        self.anchor_R = np.array(R_WT, dtype=float)
+        self.anchor_base = np.array(base_xytheta, dtype=float)
+
+    def set_hold(self, t_s: float, on: bool) -> None:
+        """Operator mode ``hold`` freezes the setpoint where it is now; ``track`` follows again."""
+        if not on:
+            self.hold = None
+            return
+        if self.hold is None:
+            pos, R = self.tcp(t_s) if self.anchor_pos is not None else (np.zeros(3), np.eye(3))
+            base = self.platform(t_s) if (self.anchor_base is not None or self.scenario is not None) else np.zeros(3)
+            self.hold = (pos.copy(), R.copy(), np.asarray(base, dtype=float).copy())
+
+    def tcp(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Desired TCP position (3,) [m] and rotation R_WD (3, 3), world frame W."""
+        if self.anchor_pos is None or self.anchor_R is None:
+            raise ControlError("SetpointSource.tcp() before anchor()")
+        if self.hold is not None:
+            return self.hold[0].copy(), self.hold[1].copy()
+        if self.command is not None and getattr(self.command, "kind", "") == "tcp":
+            q = self.command.quat_wxyz
+            R = pin.Quaternion(q[0], q[1], q[2], q[3]).normalized().toRotationMatrix()
+            return np.asarray(self.command.pos_m, dtype=float), R
+        if self.scenario is not None and self.scenario.setpoint.kind == "tcp":
+            dp, drot = self.scenario.setpoint_offset(t_s)
+            return self.anchor_pos + dp, pin.exp3(np.asarray(drot, dtype=float)) @ self.anchor_R
+        return self.anchor_pos.copy(), self.anchor_R.copy()
+
+    def platform(self, t_s: float) -> np.ndarray:
+        """Desired base pose (x m, y m, θ rad), world frame W."""
+        if self.hold is not None:
+            return self.hold[2].copy()
+        if self.command is not None and getattr(self.command, "kind", "") == "platform":
+            return np.asarray(self.command.xytheta, dtype=float)
+        if self.scenario is not None and self.scenario.setpoint.kind == "platform":
+            return np.asarray(self.scenario.platform_setpoint(t_s), dtype=float)
+        if self.anchor_base is None:
+            raise ControlError("SetpointSource.platform() before anchor()")
+        return self.anchor_base.copy()
+
+    def at(self, t_s: float) -> TcpSetpoint | PlatformSetpoint:
+        """The setpoint of the controller's mode at control time ``t_s`` [s]."""
+        if self.mode == "platform":
+            return PlatformSetpoint(xytheta=self.platform(t_s))
+        pos, R = self.tcp(t_s)
+        q = pin.Quaternion(R)
+        return TcpSetpoint(pos_W=pos, quat_wxyz=np.array([q.w, q.x, q.y, q.z]))
