@@ -8,6 +8,12 @@ Any python-can program can join once the entry point is registered::
 
     bus = can.Bus(interface="rover_hil_burst", channel="239.74.163.2", port=43113)
 
+From python-can's command-line tools, bus keywords go through ``--bus-kwargs`` (an
+``--port=N`` after the options is handed to the *log writer*, not to the bus, and silently
+ignored by the console printer)::
+
+    python -m can.logger -i rover_hil_burst -c 239.74.163.2 --bus-kwargs port=43113
+
 Transport: IPv4 UDP multicast to ``channel:port``, hop limit (TTL) 0 so datagrams never
 leave the host, multicast loop on (other processes on the host hear them), sent from and
 joined on the loopback interface (``if_address``, default 127.0.0.1). Every bus instance of
@@ -230,8 +236,9 @@ def build_datagram(sender_id: int, seq: int, messages: Iterable[Message]) -> byt
 class BurstMulticastBus(BusABC):
     """A CAN bus shared by processes on one host: bursts of frames in UDP multicast datagrams.
 
-    ``send`` may be called from one thread while another one calls ``recv``. Use as a context
-    manager or call :meth:`shutdown` (idempotent).
+    ``send``/``flush`` may be called from any thread while another one calls ``recv``; frames
+    are received by one thread at a time (as with python-can's own interfaces). Use as a
+    context manager or call :meth:`shutdown` (idempotent).
 
     Args:
         channel: IPv4 multicast group, e.g. ``"239.74.163.2"`` (None: :data:`DEFAULT_GROUP`).

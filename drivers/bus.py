@@ -6,6 +6,10 @@ variables are never consulted.
 
 * ``socketcan``: ``receive_own_messages``, ``local_loopback=True``, ``fd=False``,
   ``ignore_rx_error_frames=False`` (error frames become :class:`BusEvent`).
+* ``rover_hil_burst`` (:mod:`drivers.burst`, the emulated buses of ``sim``/CI): the spec's
+  ``channel`` (group) and ``port``, ``burst=True`` (the frames sent until the next receive or
+  :meth:`DriveCanBus.flush` travel as one datagram), ``receive_own_messages=False`` (own
+  datagrams are dropped before decoding), ``fd=False``; lost datagrams become ``gap`` events.
 * ``udp_multicast``: ``hop_limit=0`` always (frames never leave the host), the spec's
   ``port``, ``fd=False``, ``receive_own_messages=False``. The interface echoes a bus's own
   frames back and may drop frames under bursts, so every sent frame is tagged in its
@@ -135,6 +139,13 @@ class DriveCanBus:
 
     def drain_events(self) -> tuple[BusEvent, ...]:
         """Return and forget all queued events, oldest first."""
+        take_lost = getattr(self.raw, "take_lost", None)  # rover_hil_burst: lost datagrams
+        if take_lost is not None:
+            lost = int(take_lost())
+            if lost:
+                self._gaps += lost
+                self.record(BusEvent("gap", self.name, time.monotonic_ns(), count=lost,
+                                     detail=f"{lost} datagram(s) lost"))
         with self._events_lock:
             out = tuple(self._events)
             self._events.clear()
@@ -169,6 +180,20 @@ class DriveCanBus:
         """Send an 11-bit data frame (see :meth:`send`)."""
         return self.send(can.Message(arbitration_id=arbitration_id, data=data,
                                      is_extended_id=False, is_fd=False))
+
+    def flush(self) -> None:
+        """Put frames the interface holds back (a ``rover_hil_burst`` burst) on the wire now.
+
+        Call it where a sender stops sending without receiving next; a no-op for interfaces that
+        send every frame at once. Transport failures become a ``send_failed`` event."""
+        flush = getattr(self.raw, "flush", None)
+        if flush is None or self._closed:
+            return
+        try:
+            flush()
+        except (can.CanError, OSError) as exc:
+            self._send_failed += 1
+            self.record(BusEvent("send_failed", self.name, time.monotonic_ns(), detail=repr(exc)))
 
     def recv(self, timeout_s: float | None) -> can.Message | None:
         """Next data frame from another node, or None after ``timeout_s`` seconds (blocking)."""
@@ -250,6 +275,11 @@ def open_raw_bus(spec: BusSpec) -> can.BusABC:
                               receive_own_messages=spec.receive_own_messages,
                               rx_queue_size=0, preserve_timestamps=False,
                               protocol=can.CanProtocol.CAN_20)
+        if spec.interface == "rover_hil_burst":
+            from drivers.burst import BurstMulticastBus
+
+            return BurstMulticastBus(channel=spec.channel, port=spec.port, burst=True,
+                                     receive_own_messages=spec.receive_own_messages, fd=False)
         if spec.interface == "udp_multicast":
             from can.interfaces.udp_multicast import UdpMulticastBus
 

@@ -30,6 +30,7 @@ from drivers.errors import FrameError
 # --- COB-IDs ------------------------------------------------------------------------------
 COB_NMT = 0x000
 COB_SYNC = 0x080
+COB_TIME = 0x100  # CANopen TIME (time of day); in lock-step it closes the drive side's answer
 COB_EMCY = 0x080
 COB_TPDO1 = 0x180
 COB_RPDO1 = 0x200
@@ -71,6 +72,7 @@ _TPDO1 = struct.Struct("<Hih")
 _TPDO2 = struct.Struct("<iHb")
 _EMCY = struct.Struct("<HB5s")
 _SDO = struct.Struct("<BHB4s")
+_TIME = struct.Struct("<IH")
 
 DLC_NMT = _NMT.size  # 2
 DLC_SYNC = 0
@@ -81,6 +83,8 @@ DLC_TPDO1 = _TPDO1.size  # 8
 DLC_TPDO2 = _TPDO2.size  # 7
 DLC_EMCY = _EMCY.size  # 8
 DLC_SDO = _SDO.size  # 8
+DLC_TIME = _TIME.size  # 6
+MS_PER_DAY = 86_400_000
 
 
 class FrameKind(str, Enum):
@@ -88,6 +92,7 @@ class FrameKind(str, Enum):
 
     NMT = "nmt"
     SYNC = "sync"
+    TIME = "time"
     EMCY = "emcy"
     TPDO1 = "tpdo1"
     RPDO1 = "rpdo1"
@@ -118,6 +123,8 @@ def classify(arbitration_id: int) -> tuple[FrameKind, int]:
         return FrameKind.NMT, 0
     if arbitration_id == COB_SYNC:
         return FrameKind.SYNC, 0
+    if arbitration_id == COB_TIME:
+        return FrameKind.TIME, 0
     if 0 <= arbitration_id <= 0x7FF:
         base = arbitration_id & 0x780
         node = arbitration_id & 0x7F
@@ -129,11 +136,13 @@ def classify(arbitration_id: int) -> tuple[FrameKind, int]:
 
 
 def cob_id(kind: FrameKind, node_id: int = 0) -> int:
-    """COB-ID of ``kind`` for ``node_id`` (1..127; ignored for NMT and SYNC)."""
+    """COB-ID of ``kind`` for ``node_id`` (1..127; ignored for NMT, SYNC and TIME)."""
     if kind is FrameKind.NMT:
         return COB_NMT
     if kind is FrameKind.SYNC:
         return COB_SYNC
+    if kind is FrameKind.TIME:
+        return COB_TIME
     if kind not in _KIND_BASE:
         raise FrameError(f"no COB-ID for kind {kind!r}; valid kinds: "
                          f"{[k.value for k in FrameKind if k is not FrameKind.UNKNOWN]}")
@@ -253,6 +262,27 @@ def encode_sync() -> bytes:
 
 def decode_sync(data: bytes) -> None:
     _check_len("SYNC", data, DLC_SYNC)
+
+
+def encode_time(ms_since_1984: int) -> bytes:
+    """CANopen TIME_OF_DAY (CiA 301): ms after midnight (28 bits) + days since 1984-01-01 (U16).
+
+    ``ms_since_1984``: milliseconds since 1984-01-01 00:00 (>= 0). In lock-step the emulator
+    sends it after its answers to every SYNC with the *simulated* time of that SYNC.
+    """
+    if not isinstance(ms_since_1984, int) or ms_since_1984 < 0:
+        raise FrameError(f"TIME: ms_since_1984 must be an int >= 0, got {ms_since_1984!r}")
+    days, ms = divmod(ms_since_1984, MS_PER_DAY)
+    if days > U16_MAX:
+        raise FrameError(f"TIME: {days} days since 1984 do not fit in 16 bits")
+    return _TIME.pack(ms, days)
+
+
+def decode_time(data: bytes) -> int:
+    """Milliseconds since 1984-01-01 00:00 of a TIME_OF_DAY frame (the 4 reserved bits ignored)."""
+    _check_len("TIME", data, DLC_TIME)
+    ms, days = _TIME.unpack(data)
+    return days * MS_PER_DAY + (ms & 0x0FFFFFFF)
 
 
 def encode_heartbeat(state: int) -> bytes:

@@ -2,10 +2,31 @@
 
 :class:`DriveBus` is one physical bus. Start-up (:meth:`DriveBus.configure`) runs the
 ``canopen`` library's SDO client and NMT over the bus (with a receive thread that exists only
-during configuration); the cycle (:meth:`DriveBus.exchange`) is plain codec frames on the
-caller's thread: RPDO1 of every node, SYNC, master heartbeat, then a blocking receive of the
-TPDOs of that SYNC until all arrived or the deadline passed. Nothing is sent periodically by
-python-can or the kernel: a hung loop starves the drives' watchdogs, as it must.
+during configuration). The cycle is plain codec frames on the caller's thread, in the order of
+ros2_control's read -> update -> write:
+
+* :meth:`DriveBus.write` encodes the RPDO1 of every node *now* (quantisation, clamping toward
+  zero at the command bound, controlword, arming) and returns what each frame carries
+  (:class:`SentCommand`): what the log says went to a drive is what goes on the wire;
+* :meth:`DriveBus.begin_exchange` sends those frames, SYNC and the master heartbeat;
+* :meth:`DriveBus.finish_exchange` receives the TPDOs of that SYNC (blocking, never spinning).
+
+Nothing is sent periodically by python-can or the kernel: a hung loop starves the drives'
+watchdogs, as it must.
+
+Clocks. On the wall clock (the rover) a window ends at its deadline and staleness is measured
+in ``time.monotonic_ns``. In **lock-step** (``lockstep_period_ns`` set: against the emulator)
+time is the SYNC count times the period, and only that: the window of SYNC ``k`` ends when every
+expected TPDO arrived or the drive side closed its answer with a TIME frame (0x100, sent by the
+emulator after its answers to every SYNC); a wall-clock *hang guard* of seconds only catches a
+peer that is gone (a ``hang`` event). Two lock-step runs therefore exchange the same frames at
+any machine load.
+
+Arming. A drive's torque / position command is applied only once "operation enabled" was seen
+on two consecutive SYNCs after its enable sequence; from then on a late or missing TPDO1 never
+zeroes an enabled drive's command. The arming is lost when a fresh TPDO1 reports another state,
+and on quick stop, disable or fault reset. Every command that was not the caller's is said so
+in :attr:`SentCommand.withheld`.
 
 Units of :class:`NodeCommand` / :class:`NodeFeedback` are OUTPUT (joint / wheel) side:
 rad, rad/s, Nm; the per-actuator conversions are :class:`~drivers.spec.ActuatorSpec`'s.
@@ -14,10 +35,11 @@ rad, rad/s, Nm; the per-actuator conversions are :class:`~drivers.spec.ActuatorS
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Literal
@@ -47,12 +69,15 @@ HEARTBEAT_PRODUCER_MS = 20
 HEARTBEAT_CONSUMER_MS = 50
 ABORT_CONNECTION_QUICK_STOP = 3
 _FAULT_RESET_HOLD_CYCLES = 100
+#: wall clock: the window of a start-up / shutdown exchange is at least this long [ns] (returns
+#: as soon as every answer is in, so fast drives never wait for it)
+STARTUP_WINDOW_NS = 100_000_000
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class RawFrame:
-    """One frame as seen by the master: ``t_ns`` (time.monotonic_ns), direction, COB-ID,
-    DLC, data bytes."""
+    """One frame as seen by the master: ``t_ns`` (unix epoch ns; in lock-step the run's start
+    plus the SYNC count times the period), direction, COB-ID, DLC, data bytes."""
 
     t_ns: int
     dir: Literal["rx", "tx"]
@@ -103,9 +128,10 @@ class BusSnapshot:
         cycle: exchange counter (0, 1, 2, ... per DriveBus).
         nodes: node id -> :class:`NodeFeedback` (read-only mapping).
         complete: every TPDO expected for this SYNC arrived before the deadline.
-        events: EMCY (decoded), bad frames, late frames and bus errors of this exchange.
+        events: EMCY (decoded), bad frames, late frames, hangs and bus errors of this exchange.
         frames: every frame sent/received in this exchange, wire (local) order.
         dropped_frames: malformed or foreign frames dropped in this exchange.
+        sent: node id -> :class:`SentCommand` of the RPDO1 this exchange sent.
     """
 
     bus: str
@@ -115,6 +141,7 @@ class BusSnapshot:
     events: tuple[BusEvent, ...]
     frames: tuple[RawFrame, ...]
     dropped_frames: int
+    sent: Mapping[int, SentCommand] = field(default_factory=lambda: MappingProxyType({}))
 
 
 @dataclass(frozen=True)
@@ -128,9 +155,38 @@ class NodeCommand:
 
 _ZERO = NodeCommand()
 
+#: Why a node's RPDO1 did not carry the caller's command (:attr:`SentCommand.withheld`).
+WITHHELD_REASONS = ("unarmed_exchange", "not_armed", "controlword")
+
+
+@dataclass(frozen=True, slots=True)
+class SentCommand:
+    """What one node's RPDO1 carried, as encoded.
+
+    Attributes:
+        controlword: the controlword sent.
+        raw: target torque [‰ of rated] (CST) or target position [counts] (CSP), as sent.
+        value: ``raw`` in OUTPUT units: Nm (CST) or rad (CSP).
+        withheld: None when the frame carries the caller's command (after quantisation and
+            clamping); else why not: ``unarmed_exchange`` (the exchange was not armed: start-up,
+            shutdown), ``not_armed`` (the drive has not shown "operation enabled" on two
+            consecutive SYNCs since its enable sequence, or reported another state since),
+            ``controlword`` (the bus is quick-stopping, disabled or resetting a fault).
+        clamped: the command was outside the drive's range and was clamped.
+    """
+
+    controlword: int
+    raw: int
+    value: float
+    withheld: str | None
+    clamped: bool = False
+
+
+_NEVER = -(1 << 62)  # "no SYNC yet" (exchange numbers start at 0)
+
 
 class _NodeState:
-    """Mutable per-node bookkeeping of the master (private)."""
+    """Mutable per-node bookkeeping of the master (private). Times are the bus clock's ns."""
 
     def __init__(self, spec: ActuatorSpec, now_ns: int) -> None:
         self.spec = spec
@@ -143,11 +199,14 @@ class _NodeState:
         self.velocity_counts_s = 0
         self.error_code = 0
         self.mode_display = 0
-        self.last_tpdo1_cycle = -1
+        self.tpdo1_sync = _NEVER  # SYNC (exchange number) the latest TPDO1 answered
+        self.fresh1_sync = _NEVER  # ... and the latest one whose TPDO1 came within its window
+        self.fresh2_sync = _NEVER  # SYNC whose TPDO2 came within its window
         self.last_tpdo1_ns = now_ns
         self.hb_state: int | None = None
         self.last_hb_ns = now_ns
         self.oe_streak = 0
+        self.armed = False
         self.cw_at_reset = -1
         self.tpdo2_phase: int | None = 0 if spec.tpdo2_every == 1 else None
 
@@ -214,14 +273,30 @@ def pdo_configuration(a: ActuatorSpec, *, master_heartbeat_consumer_ms: int = HE
 
 
 class DriveBus:
-    """The master of one physical bus (context manager; :meth:`close` is idempotent)."""
+    """The master of one physical bus (context manager; :meth:`close` is idempotent).
+
+    Args:
+        spec: the bus; actuators: its drives; eds_path: an EDS file or a folder with
+            ``cia402_cst.eds`` / ``cia402_csp.eds``.
+        heartbeat_timeout_ms: a node whose heartbeat or TPDO1 is older is ``stale`` [ms].
+        receive_timeout_s: wall-clock window after SYNC for the TPDOs (not in lock-step) [s].
+        sdo_timeout_s / enable_step_timeout_s: start-up bounds [s] (in lock-step the enable
+            steps are bounded in SYNCs: the same time divided by the period).
+        bus: an already open :class:`~drivers.bus.DriveCanBus` (else the spec's is opened).
+        master_heartbeat_consumer_ms: the drives' 0x1016:1 time for the master's heartbeat.
+        feedback: ``same_sync`` or ``previous_sync`` (see :data:`FEEDBACK_MODES`; wall clock only).
+        lockstep_period_ns: lock-step: the period [ns] of one SYNC (simulated time); None: wall clock.
+        hang_guard_s: lock-step: a window still open after this many wall-clock seconds reports
+            a ``hang`` event and closes.
+    """
 
     def __init__(self, spec: BusSpec, actuators: Sequence[ActuatorSpec], eds_path: str | Path,
                  *, heartbeat_timeout_ms: int = 100, receive_timeout_s: float = 0.002,
                  sdo_timeout_s: float = 0.5, enable_step_timeout_s: float = 0.5,
                  bus: DriveCanBus | None = None,
                  master_heartbeat_consumer_ms: int = HEARTBEAT_CONSUMER_MS,
-                 feedback: str = "same_sync") -> None:
+                 feedback: str = "same_sync", lockstep_period_ns: int | None = None,
+                 hang_guard_s: float = 10.0) -> None:
         ids = [a.node_id for a in actuators]
         if len(set(ids)) != len(ids):
             raise SpecError(f"DriveBus {spec.name!r}: duplicate node ids {sorted(ids)}")
@@ -231,10 +306,16 @@ class DriveBus:
             raise SpecError("heartbeat_timeout_ms and receive_timeout_s must be > 0")
         if not 1 <= int(master_heartbeat_consumer_ms) <= 0xFFFF:
             raise SpecError(f"master_heartbeat_consumer_ms={master_heartbeat_consumer_ms}: choose 1..65535")
-        self.master_heartbeat_consumer_ms = int(master_heartbeat_consumer_ms)
         if feedback not in FEEDBACK_MODES:
             raise SpecError(f"feedback={feedback!r}: choose one of {FEEDBACK_MODES}")
+        if lockstep_period_ns is not None and not (isinstance(lockstep_period_ns, int) and lockstep_period_ns > 0):
+            raise SpecError(f"lockstep_period_ns={lockstep_period_ns!r}: give the SYNC period in ns (> 0) or None")
+        if not (math.isfinite(hang_guard_s) and hang_guard_s > 0):
+            raise SpecError(f"hang_guard_s={hang_guard_s!r}: give a finite time > 0 [s]")
+        self.master_heartbeat_consumer_ms = int(master_heartbeat_consumer_ms)
         self.feedback = feedback
+        self.lockstep_period_ns = lockstep_period_ns
+        self.hang_guard_ns = int(hang_guard_s * 1e9)
         self.spec = spec
         self.name = spec.name
         self.actuators = tuple(actuators)
@@ -245,15 +326,41 @@ class DriveBus:
         self.enable_step_timeout_s = enable_step_timeout_s
         self._owns_bus = bus is None
         self.bus = bus if bus is not None else open_bus(spec)
-        now = time.monotonic_ns()
-        self._nodes = {a.node_id: _NodeState(a, now) for a in self.actuators}
         self.cycle = 0
+        self._epoch0_ns = time.time_ns()
+        now = self._now_ns()
+        self._nodes = {a.node_id: _NodeState(a, now) for a in self.actuators}
         self.clamps = ClampCounter()
         self._closed = False
         self._pending_events: list[BusEvent] = []
         self._cycle_open = False
         self._t_sync = 0
         self._open: tuple = ()
+        self._out: tuple[list[tuple[int, bytes]], dict[int, SentCommand]] | None = None
+
+    @property
+    def lockstep(self) -> bool:
+        """True when time is the SYNC count (against an emulator), False on the wall clock."""
+        return self.lockstep_period_ns is not None
+
+    def _now_ns(self) -> int:
+        """The bus clock [ns]: SYNCs times the period in lock-step, else ``time.monotonic_ns``."""
+        if self.lockstep_period_ns is not None:
+            return self.cycle * self.lockstep_period_ns
+        return time.monotonic_ns()
+
+    def _stamp_ns(self) -> int:
+        """Time stamp of a raw frame [unix ns]: the run's start plus simulated time in lock-step."""
+        if self.lockstep_period_ns is not None:
+            return self._epoch0_ns + self.cycle * self.lockstep_period_ns
+        return time.time_ns()
+
+    @property
+    def enable_step_budget(self) -> int | None:
+        """Lock-step: the enable sequence's bound per step in SYNCs; None on the wall clock."""
+        if self.lockstep_period_ns is None:
+            return None
+        return max(1, math.ceil(self.enable_step_timeout_s * 1e9 / self.lockstep_period_ns))
 
     # --- start-up -------------------------------------------------------------------------
     def configure(self) -> None:
@@ -279,7 +386,7 @@ class DriveBus:
         finally:
             stop.set()
             pump.join()
-        now = time.monotonic_ns()
+        now = self._now_ns()
         for st in self._nodes.values():
             st.last_tpdo1_ns = now
             st.last_hb_ns = now if st.hb_state is None else st.last_hb_ns
@@ -293,7 +400,7 @@ class DriveBus:
                 continue
             kind, node = codec.classify(msg.arbitration_id)
             if kind is FrameKind.HEARTBEAT or kind is FrameKind.EMCY:
-                self._note_async(kind, node, bytes(msg.data), time.monotonic_ns(), None)
+                self._note_async(kind, node, bytes(msg.data), self._now_ns(), None)
             network.notify(msg.arbitration_id, bytes(msg.data), msg.timestamp)
 
     def _configure_node(self, a: ActuatorSpec, node: canopen.RemoteNode) -> None:
@@ -334,56 +441,138 @@ class DriveBus:
         enable_buses([self])
 
     # --- commands that change the controlword of the following exchanges --------------------
+    def _disarm(self) -> None:
+        for st in self._nodes.values():
+            st.armed = False
+            st.oe_streak = 0
+
     def quick_stop(self) -> None:
-        """Controlword 0x0002 (quick stop) for every node from the next exchange on."""
+        """Controlword 0x0002 (quick stop) for every node from the next write on."""
+        self._disarm()
         for st in self._nodes.values():
             st.cw = CW_QUICK_STOP
 
     def disable(self) -> None:
-        """Controlword 0x0006 (shutdown: power stage off) from the next exchange on."""
+        """Controlword 0x0006 (shutdown: power stage off) from the next write on."""
+        self._disarm()
         for st in self._nodes.values():
             st.cw = CW_SHUTDOWN
 
     def fault_reset(self, node_id: int | None = None) -> None:
-        """Controlword 0x0080 (rising edge) from the next exchange until the node leaves
+        """Controlword 0x0080 (rising edge) from the next write until the node leaves
         FAULT (at most 100 exchanges); then 0x0000. :meth:`enable` re-enables afterwards."""
         targets = list(self._nodes) if node_id is None else [node_id]
         for n in targets:
             if n not in self._nodes:
                 raise SpecError(f"bus {self.name}: unknown node {n}; nodes: {sorted(self._nodes)}")
-            self._nodes[n].fault_reset_cycles = _FAULT_RESET_HOLD_CYCLES
-            self._nodes[n].cw_at_reset = self._nodes[n].cw
+            st = self._nodes[n]
+            st.fault_reset_cycles = _FAULT_RESET_HOLD_CYCLES
+            st.cw_at_reset = st.cw
+            st.armed = False
+            st.oe_streak = 0
 
     def pre_operational(self) -> None:
         """NMT pre-operational to every node now (PDOs stop)."""
         for n in self._nodes:
             self._send(codec.COB_NMT, codec.encode_nmt(codec.NMT_PRE_OPERATIONAL, n), None)
+        self.bus.flush()
 
     # --- the cycle --------------------------------------------------------------------------
     def _send(self, cob: int, data: bytes, frames: list[RawFrame] | None) -> bool:
         ok = self.bus.send_frame(cob, data)
         if frames is not None:
-            frames.append(RawFrame(time.monotonic_ns(), "tx", cob, len(data), data))
+            frames.append(RawFrame(self._stamp_ns(), "tx", cob, len(data), data))
         return ok
 
-    def _torque_allowed(self, st: _NodeState, armed: bool) -> bool:
-        return armed and st.oe_streak >= 2 and st.cw == CW_ENABLE_OPERATION
-
-    def _rpdo(self, st: _NodeState, cmd: NodeCommand, armed: bool) -> bytes:
+    def _encode(self, st: _NodeState, cmd: NodeCommand, armed: bool) -> tuple[bytes, SentCommand]:
         a = st.spec
         cw = CW_FAULT_RESET if st.fault_reset_cycles > 0 else st.cw
-        allowed = self._torque_allowed(st, armed) and cw == st.cw
+        withheld: str | None = None
+        if not armed:
+            withheld = "unarmed_exchange"
+        elif cw != CW_ENABLE_OPERATION:
+            withheld = "controlword"
+        elif not st.armed:
+            withheld = "not_armed"
+        clamped = False
         if a.mode == "cst":
             permille = 0
-            if allowed:
+            if withheld is None:
                 permille, clamped = a.joint_torque_nm_to_permille_checked(cmd.torque_nm)
                 self.clamps.count += clamped
-            return codec.encode_rpdo1_cst(cw, permille, self.clamps)
+            return (codec.encode_rpdo1_cst(cw, permille, self.clamps),
+                    SentCommand(cw, permille, a.permille_to_joint_torque_nm(permille), withheld, clamped))
         counts = st.position_counts
-        if allowed and cmd.position_rad is not None:
+        if withheld is None and cmd.position_rad is not None:
             counts, clamped = a.position_command_counts(cmd.position_rad)
             self.clamps.count += clamped
-        return codec.encode_rpdo1_csp(cw, counts, self.clamps)
+        return (codec.encode_rpdo1_csp(cw, counts, self.clamps),
+                SentCommand(cw, counts, a.counts_to_rad(counts), withheld, clamped))
+
+    def write(self, commands: Mapping[int, NodeCommand], *, armed: bool = True) -> Mapping[int, SentCommand]:
+        """Encode the RPDO1 of every node for the next exchange (a node missing from
+        ``commands`` gets torque 0 / holds its position). Torque and position are applied only
+        when ``armed`` and the node is armed (see the module docstring); the result says, per
+        node, what the frame carries and why it is not the command where it is not."""
+        frames: list[tuple[int, bytes]] = []
+        sent: dict[int, SentCommand] = {}
+        for n, st in self._nodes.items():
+            data, s = self._encode(st, commands.get(n, _ZERO), armed)
+            frames.append((codec.COB_RPDO1 + n, data))
+            sent[n] = s
+        self._out = (frames, sent)
+        return MappingProxyType(sent)
+
+    def exchange(self, commands: Mapping[int, NodeCommand] | None = None, *,
+                 deadline_ns: int | None = None, armed: bool = True, wait: bool = False) -> BusSnapshot:
+        """One cycle: :meth:`begin_exchange` then :meth:`finish_exchange` (with several buses,
+        call ``begin_exchange`` on all of them first, see :func:`exchange_all`)."""
+        self.begin_exchange(commands, armed=armed, wait=wait)
+        return self.finish_exchange(deadline_ns=deadline_ns)
+
+    def begin_exchange(self, commands: Mapping[int, NodeCommand] | None = None, *, armed: bool = True,
+                       wait: bool = False) -> None:
+        """First half of an exchange: take the frames that arrived since the previous one, send
+        the RPDOs (of ``commands`` if given, else of the last :meth:`write`; neither: torque 0),
+        SYNC and the master heartbeat, and put them on the wire.
+
+        ``wait``: on the wall clock with ``feedback="previous_sync"``, wait for this SYNC's
+        answers all the same (start-up and shutdown exchanges).
+        """
+        if self._closed:
+            raise SpecError(f"bus {self.name}: exchange() after close()")
+        if self._cycle_open:
+            raise SpecError(f"bus {self.name}: begin_exchange() twice without finish_exchange()")
+        if commands is not None:
+            self.write(commands, armed=armed)
+        elif self._out is None:
+            self.write({}, armed=False)
+        out, sent = self._out  # type: ignore[misc]
+        self._out = None
+        self._cycle_open = True
+        frames: list[RawFrame] = []
+        events: list[BusEvent] = self._pending_events
+        self._pending_events = []
+        dropped = 0
+        # 1. frames that arrived since the previous exchange answer the previous SYNC
+        window = self.feedback == "previous_sync" and not self.lockstep
+        while True:
+            msg = self.bus.recv(0.0)
+            if msg is None:
+                break
+            frames.append(RawFrame(self._stamp_ns(), "rx", msg.arbitration_id, msg.dlc, bytes(msg.data)))
+            if self._receive(msg, self.cycle - 1, window, events) is None:
+                dropped += 1
+        # 2. outputs, SYNC, master heartbeat -- one burst on the wire
+        for cob, data in out:
+            self._send(cob, data, frames)
+        self._send(codec.COB_SYNC, codec.encode_sync(), frames)
+        self._t_sync = time.monotonic_ns()
+        self._send(codec.COB_HEARTBEAT + codec.MASTER_NODE_ID,
+                   codec.encode_heartbeat(codec.HB_OPERATIONAL), frames)
+        self.bus.flush()
+        same_sync = self.lockstep or self.feedback == "same_sync" or wait
+        self._open = (frames, events, dropped, same_sync, sent)
 
     def _note_async(self, kind: FrameKind, node: int, data: bytes, t_ns: int,
                     events: list[BusEvent] | None) -> bool:
@@ -410,139 +599,117 @@ class DriveBus:
             return False
         return True
 
-    def _receive(self, msg: can.Message, t_ns: int, late: bool, fresh: set[int],
-                 got2: set[int], events: list[BusEvent]) -> bool:
-        """Process one received frame; returns False if it was dropped."""
+    def _receive(self, msg: can.Message, sync: int, in_window: bool,
+                 events: list[BusEvent]) -> FrameKind | None:
+        """Process one received frame as an answer to SYNC ``sync``; ``in_window``: it came in
+        time for it. Returns its kind, None if it was dropped."""
         kind, node = codec.classify(msg.arbitration_id)
         data = bytes(msg.data)
+        if kind is FrameKind.TIME:
+            return kind  # lock-step: the drive side's answer to a SYNC is complete
+        t_ns = self._now_ns()
         st = self._nodes.get(node)
         if st is None or kind not in (FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY,
                                       FrameKind.HEARTBEAT):
             if kind is FrameKind.SDO_TX and st is not None:
-                return True  # a late SDO answer: harmless
+                return kind  # a late SDO answer: harmless
             events.append(BusEvent("bad_frame", self.name, t_ns, node_id=node or None,
                                    arbitration_id=msg.arbitration_id,
                                    detail=f"foreign or unknown frame ({kind.value})"))
-            return False
+            return None
         if kind in (FrameKind.HEARTBEAT, FrameKind.EMCY):
-            return self._note_async(kind, node, data, t_ns, events)
+            return kind if self._note_async(kind, node, data, t_ns, events) else None
         try:
             if kind is FrameKind.TPDO1:
                 rec = codec.decode_tpdo1(data)
                 st.statusword, st.position_counts, st.torque_permille = rec
                 st.have_position = True
                 st.last_tpdo1_ns = t_ns
-                if not late:
-                    if node in fresh:  # two in one window: the first answered an older SYNC
-                        events.append(BusEvent("late_frame", self.name, t_ns, node_id=node,
-                                               arbitration_id=msg.arbitration_id,
-                                               detail="second TPDO1 in one window"))
-                    fresh.add(node)
-                    st.last_tpdo1_cycle = self.cycle
+                if st.tpdo1_sync == sync:  # two in one window: the first answered an older SYNC
+                    events.append(BusEvent("late_frame", self.name, t_ns, node_id=node,
+                                           arbitration_id=msg.arbitration_id,
+                                           detail="second TPDO1 in one window"))
+                st.tpdo1_sync = sync
+                if in_window:
+                    st.fresh1_sync = sync
             else:
                 rec2 = codec.decode_tpdo2(data)
                 st.velocity_counts_s, st.error_code, st.mode_display = rec2
                 if st.spec.tpdo2_every > 1:  # learn on which SYNCs it comes
-                    st.tpdo2_phase = (self.cycle - late) % st.spec.tpdo2_every
-                if not late:
-                    got2.add(node)
+                    st.tpdo2_phase = sync % st.spec.tpdo2_every
+                if in_window:
+                    st.fresh2_sync = sync
         except codec.FrameError as exc:
             events.append(BusEvent("bad_frame", self.name, t_ns, node_id=node,
                                    arbitration_id=msg.arbitration_id, detail=str(exc)))
-            return False
-        if late:
+            return None
+        if not in_window:
             events.append(BusEvent("late_frame", self.name, t_ns, node_id=node,
                                    arbitration_id=msg.arbitration_id,
-                                   detail="arrived after the deadline of its SYNC"))
-        return True
+                                   detail="arrived after the window of its SYNC"))
+        return kind
 
-    def _tpdo2_due(self, st: _NodeState) -> bool:
+    def _tpdo2_due(self, st: _NodeState, sync: int) -> bool:
         n = st.spec.tpdo2_every
-        return st.tpdo2_phase is not None and self.cycle % n == st.tpdo2_phase
+        return st.tpdo2_phase is not None and sync % n == st.tpdo2_phase
 
-    def exchange(self, commands: Mapping[int, NodeCommand], *, deadline_ns: int | None = None,
-                 armed: bool = True) -> BusSnapshot:
-        """One cycle: RPDO1 of every node, SYNC, master heartbeat; then collect TPDO1/TPDO2/
-        EMCY/heartbeats until all TPDOs expected for this SYNC arrived or ``deadline_ns``
-        (time.monotonic_ns; default: SYNC time + receive_timeout_s). Torque/position
-        commands are applied only when ``armed`` and "operation enabled" was seen on two
-        consecutive SYNCs (else torque 0 / hold position). Never raises for bus trouble.
-
-        Equivalent to :meth:`begin_exchange` followed by :meth:`finish_exchange`; with several buses,
-        call ``begin_exchange`` on all of them first, then ``finish_exchange`` (see :func:`exchange_all`)."""
-        self.begin_exchange(commands, armed=armed)
-        return self.finish_exchange(deadline_ns=deadline_ns)
-
-    def begin_exchange(self, commands: Mapping[int, NodeCommand], *, armed: bool = True) -> None:
-        """First half of :meth:`exchange`: drain late frames, send RPDOs, SYNC, heartbeat."""
-        if self._closed:
-            raise SpecError(f"bus {self.name}: exchange() after close()")
-        if self._cycle_open:
-            raise SpecError(f"bus {self.name}: begin_exchange() twice without finish_exchange()")
-        self._cycle_open = True
-        frames: list[RawFrame] = []
-        events: list[BusEvent] = self._pending_events
-        self._pending_events = []
-        fresh: set[int] = set()
-        got2: set[int] = set()
-        dropped = 0
-        # 1. frames that arrived since the previous exchange: late answers of earlier SYNCs, or
-        #    (feedback="previous_sync") this exchange's feedback
-        late = self.feedback == "same_sync"
-        while True:
-            msg = self.bus.recv(0.0)
-            if msg is None:
-                break
-            t = time.monotonic_ns()
-            frames.append(RawFrame(t, "rx", msg.arbitration_id, msg.dlc, bytes(msg.data)))
-            if not self._receive(msg, t, late, fresh, got2, events):
-                dropped += 1
-        # 2. outputs, SYNC, master heartbeat
-        for n, st in self._nodes.items():
-            self._send(codec.COB_RPDO1 + n, self._rpdo(st, commands.get(n, _ZERO), armed), frames)
-        self._send(codec.COB_SYNC, codec.encode_sync(), frames)
-        self._t_sync = time.monotonic_ns()
-        self._send(codec.COB_HEARTBEAT + codec.MASTER_NODE_ID,
-                   codec.encode_heartbeat(codec.HB_OPERATIONAL), frames)
-        self._open = (frames, events, fresh, got2, dropped)
+    def _complete(self, sync: int) -> bool:
+        return all(st.fresh1_sync == sync and (st.fresh2_sync == sync or not self._tpdo2_due(st, sync))
+                   for st in self._nodes.values())
 
     def finish_exchange(self, *, deadline_ns: int | None = None) -> BusSnapshot:
-        """Second half of :meth:`exchange`: receive until complete or the deadline."""
+        """Second half of an exchange: receive until the snapshot is complete or the window ends.
+
+        The window: lock-step -- the drive side's TIME frame, or the hang guard; wall clock,
+        ``same_sync`` -- ``deadline_ns`` (``time.monotonic_ns``; default SYNC time +
+        ``receive_timeout_s``); ``previous_sync`` -- none (the feedback came before the SYNC).
+        """
         if not self._cycle_open:
             raise SpecError(f"bus {self.name}: finish_exchange() without begin_exchange()")
         self._cycle_open = False
-        frames, events, fresh, got2, dropped = self._open
-        deadline = deadline_ns if deadline_ns is not None else (
-            self._t_sync + self.receive_timeout_ns)
-        if self.feedback == "previous_sync":
-            deadline = 0  # the feedback came in the drain; never wait
-        want1 = set(self._nodes)
-        want2 = {n for n, st in self._nodes.items() if self._tpdo2_due(st)}
-        # 3. collect (blocking receive; no spinning)
-        while not (want1 <= fresh and want2 <= got2):
+        frames, events, dropped, same_sync, sent = self._open
+        c = self.cycle
+        if self.lockstep:
+            deadline = self._t_sync + self.hang_guard_ns
+        elif not same_sync:
+            deadline = 0
+        else:
+            deadline = deadline_ns if deadline_ns is not None else self._t_sync + self.receive_timeout_ns
+        while same_sync and not self._complete(c):
             remaining = deadline - time.monotonic_ns()
             if remaining <= 0:
+                if self.lockstep:
+                    events.append(BusEvent("hang", self.name, time.monotonic_ns(),
+                                           detail=f"lock-step: no complete answer to SYNC {c} within "
+                                                  f"{self.hang_guard_ns / 1e9:.0f} s of wall-clock time "
+                                                  f"(drive side gone or stopped?)"))
                 break
             msg = self.bus.recv(remaining / 1e9)
             if msg is None:
-                break
-            t = time.monotonic_ns()
-            frames.append(RawFrame(t, "rx", msg.arbitration_id, msg.dlc, bytes(msg.data)))
-            if not self._receive(msg, t, False, fresh, got2, events):
+                continue
+            frames.append(RawFrame(self._stamp_ns(), "rx", msg.arbitration_id, msg.dlc, bytes(msg.data)))
+            kind = self._receive(msg, c, True, events)
+            if kind is None:
                 dropped += 1
-        complete = want1 <= fresh and want2 <= got2
-        # 4. snapshot
-        now = time.monotonic_ns()
+            elif kind is FrameKind.TIME and self.lockstep:
+                break  # the drive side closed its answer to this SYNC
+        # the sync whose answers this snapshot holds
+        sync = c if same_sync else c - 1
+        complete = self._complete(sync)
+        # snapshot
+        now = self._now_ns()
         nodes: dict[int, NodeFeedback] = {}
         for n, st in self._nodes.items():
             a = st.spec
-            state = state_from_statusword(st.statusword) if st.last_tpdo1_cycle >= 0 or (
-                st.have_position) else Cia402State.UNKNOWN
-            is_fresh = n in fresh
+            state = state_from_statusword(st.statusword) if st.have_position else Cia402State.UNKNOWN
+            is_fresh = st.fresh1_sync == sync
             if is_fresh and state is Cia402State.OPERATION_ENABLED:
                 st.oe_streak += 1
-            else:
+                if st.oe_streak >= 2:
+                    st.armed = True
+            elif is_fresh:
                 st.oe_streak = 0
+                st.armed = False  # the drive says it is not (or no longer) operation enabled
             if st.fault_reset_cycles > 0:
                 st.fault_reset_cycles -= 1
                 if (is_fresh and state is not Cia402State.FAULT) or st.fault_reset_cycles == 0:
@@ -557,12 +724,12 @@ class DriveBus:
                 velocity_rad_s=a.counts_s_to_rad_s(st.velocity_counts_s),
                 torque_nm=a.permille_to_joint_torque_nm(st.torque_permille),
                 error_code=st.error_code, mode_display=st.mode_display, fresh=is_fresh,
-                age_cycles=0 if is_fresh else self.cycle - st.last_tpdo1_cycle,
+                age_cycles=0 if is_fresh else c - max(st.tpdo1_sync, -1),
                 heartbeat_state=st.hb_state, stale=stale)
         events.extend(self.bus.drain_events())
-        snap = BusSnapshot(bus=self.name, cycle=self.cycle, nodes=MappingProxyType(nodes),
+        snap = BusSnapshot(bus=self.name, cycle=c, nodes=MappingProxyType(nodes),
                            complete=complete, events=tuple(events), frames=tuple(frames),
-                           dropped_frames=dropped)
+                           dropped_frames=dropped, sent=sent)
         self.cycle += 1
         return snap
 
@@ -581,20 +748,42 @@ class DriveBus:
         self.close()
 
 
-def exchange_all(items: Sequence[tuple[DriveBus, Mapping[int, NodeCommand]]], *,
-                 deadline_ns: int | None = None, armed: bool = True) -> list[BusSnapshot]:
-    """Exchange on several buses with overlapping wire time: ``begin_exchange`` on every bus,
-    then ``finish_exchange`` on each (frames of later buses queue up meanwhile). Snapshots in order."""
-    for bus, commands in items:
-        bus.begin_exchange(commands, armed=armed)
-    return [bus.finish_exchange(deadline_ns=deadline_ns) for bus, _ in items]
+def exchange_all(buses: Sequence[DriveBus], *, armed: bool = True, wait: bool = False,
+                 deadline_ns: int | None = None) -> list[BusSnapshot]:
+    """One SYNC cycle on several buses with overlapping wire time: ``begin_exchange`` on every
+    bus (each sends what its last :meth:`DriveBus.write` encoded), then ``finish_exchange`` on
+    each (frames of later buses queue up meanwhile). Snapshots in the order of ``buses``."""
+    for bus in buses:
+        bus.begin_exchange(None, armed=armed, wait=wait)
+    return [bus.finish_exchange(deadline_ns=deadline_ns) for bus in buses]
 
 
 def _exchange_together(buses: Sequence[DriveBus]) -> list[BusSnapshot]:
-    """One SYNC cycle on every bus: all send first, then all collect (torque 0)."""
+    """One start-up SYNC cycle on every bus: all send (torque 0), then all collect, waiting
+    for this SYNC's answers (lock-step: until the window closes; wall clock: the step window)."""
     for b in buses:
-        b.begin_exchange({}, armed=False)
-    return [b.finish_exchange() for b in buses]
+        b.write({}, armed=False)
+    deadline = time.monotonic_ns() + max(STARTUP_WINDOW_NS, *(b.receive_timeout_ns for b in buses))
+    return exchange_all(buses, armed=False, wait=True, deadline_ns=deadline)
+
+
+class _StepClock:
+    """Bound of one enable step: SYNCs in lock-step, wall-clock seconds otherwise."""
+
+    def __init__(self, buses: Sequence[DriveBus], timeout_s: float) -> None:
+        budgets = [b.enable_step_budget for b in buses]
+        self._syncs = max(budgets) if all(x is not None for x in budgets) else None  # type: ignore[type-var]
+        self._n = 0
+        self._t_end = time.monotonic() + timeout_s
+
+    def tick(self) -> None:
+        self._n += 1
+
+    @property
+    def expired(self) -> bool:
+        if self._syncs is not None:
+            return self._n >= self._syncs
+        return time.monotonic() > self._t_end
 
 
 def enable_buses(buses: Sequence[DriveBus]) -> None:
@@ -603,24 +792,28 @@ def enable_buses(buses: Sequence[DriveBus]) -> None:
     Every step exchanges one SYNC on *every* bus, so all buses see the same number of SYNCs (a
     drive side that steps on the SYNCs of all buses, like the emulator, stays in step) and no
     bus goes without master heartbeats while another one is enabled. Fault reset of faulted
-    nodes first, then 0x06 -> 0x07 -> 0x0F, each step bounded by the buses' step timeout.
+    nodes first, then 0x06 -> 0x07 -> 0x0F, each step bounded by the buses' step timeout
+    (in lock-step: that time in SYNCs, so a run never depends on the wall clock).
     """
     if not buses:
         return
     timeout_s = max(b.enable_step_timeout_s for b in buses)
+    for b in buses:
+        b._disarm()
     # Which nodes need a fault reset: decided on a fresh TPDO1 of *every* node (a drive whose first
     # answer misses one window would otherwise never be reset).
     last: dict[str, dict[int, Cia402State]] = {b.name: {} for b in buses}
-    t_end = time.monotonic() + timeout_s
+    clock = _StepClock(buses, timeout_s)
     while True:
         for b, snap in zip(buses, _exchange_together(buses), strict=True):
             for n, fb in snap.nodes.items():
                 if fb.fresh:
                     last[b.name][n] = fb.state
+        clock.tick()
         unseen = {b.name: [n for n in b._nodes if n not in last[b.name]] for b in buses}
         if not any(unseen.values()):
             break
-        if time.monotonic() > t_end:
+        if clock.expired:
             name, ns = next((k, v) for k, v in unseen.items() if v)
             raise StartupError(f"bus {name}: node(s) {ns} sent no TPDO1 within {timeout_s} s of SYNCs "
                                f"(not operational? check NMT state and PDO mapping)")
@@ -639,15 +832,16 @@ def enable_buses(buses: Sequence[DriveBus]) -> None:
         for b in buses:
             for n in nodes.get(b.name, []):
                 b._nodes[n].cw = cw
-        t_end = time.monotonic() + timeout_s
+        clock = _StepClock(buses, timeout_s)
         while True:
             snaps = _exchange_together(buses)
+            clock.tick()
             waiting = {b.name: [n for n in nodes.get(b.name, [])
                                 if not (s.nodes[n].fresh and s.nodes[n].state is target)]
                        for b, s in zip(buses, snaps, strict=True)}
             if not any(waiting.values()):
                 break
-            if time.monotonic() > t_end:
+            if clock.expired:
                 name, ns = next((k, v) for k, v in waiting.items() if v)
                 fb = next(s for s in snaps if s.bus == name).nodes[ns[0]]
                 raise StartupError(

@@ -81,9 +81,9 @@ def main() -> int:
         for k in range(args.cycles):
             if k == args.hang_at:
                 time.sleep(args.hang_s)
-                snaps = exchange_all([(masters[n], {}) for n in names])
+                snaps = exchange_all([masters[n] for n in names if masters[n].write({}) is not None])
                 time.sleep(0.02)
-                snaps2 = exchange_all([(masters[n], {}) for n in names])
+                snaps2 = exchange_all([masters[n] for n in names if masters[n].write({}) is not None])
                 for n, s1, s2 in zip(names, snaps, snaps2, strict=True):
                     recovery[n] = {
                         "emcy": sorted({(e.node_id, e.emcy.error_code) for e in s1.events + s2.events
@@ -92,14 +92,14 @@ def main() -> int:
                                               if fb.state.value == "fault")}
                 for n in names:
                     masters[n].fault_reset()
-                exchange_all([(masters[n], {}) for n in names])
+                exchange_all([masters[n] for n in names if masters[n].write({}) is not None])
                 for n in names:
                     masters[n].enable()
                     last[n] = masters[n].cycle - 1  # the recovery exchanges are not counted
                 t_next = time.monotonic()
             cmd = {5: NodeCommand(position_rad=0.001 * (k % 100))}
             t_a = time.perf_counter_ns()
-            snaps = exchange_all([(masters[n], cmd) for n in names])
+            snaps = exchange_all([masters[n] for n in names if masters[n].write(cmd) is not None])
             io_us.append((time.perf_counter_ns() - t_a) / 1e3)
             for n, s in zip(names, snaps, strict=True):
                 st = stats[n]
@@ -135,7 +135,7 @@ def main() -> int:
         io_sorted = sorted(io_us)
         result["buses"] = stats
         result["recovery"] = recovery
-        final = exchange_all([(masters[n], {}) for n in names])
+        final = exchange_all([masters[n] for n in names if masters[n].write({}) is not None])
         result["final_all_enabled"] = all(fb.state.value == "operation_enabled"
                                           for s in final for fb in s.nodes.values())
         result["io_us"] = {"median": statistics.median(io_us),

@@ -78,8 +78,20 @@ def test_classify(cob, expected):
     assert codec.classify(cob) == expected
 
 
+def test_time_of_day_golden_bytes_and_roundtrip():
+    """CiA 301 TIME_OF_DAY: ms after midnight (U28, LE) then days since 1984-01-01 (U16)."""
+    assert codec.cob_id(FrameKind.TIME) == 0x100 and codec.classify(0x100) == (FrameKind.TIME, 0)
+    # day 1, 00:00:01.500 -> ms 1500 = 0x5DC, days 1
+    assert codec.encode_time(codec.MS_PER_DAY + 1500) == bytes([0xDC, 0x05, 0, 0, 0x01, 0x00])
+    assert codec.decode_time(bytes([0xDC, 0x05, 0, 0xF0, 0x01, 0x00])) == codec.MS_PER_DAY + 1500  # reserved bits
+    with pytest.raises(codec.FrameError):
+        codec.encode_time(-1)
+    with pytest.raises(codec.FrameError):
+        codec.decode_time(b"\x00" * 5)
+
+
 @given(st.sampled_from([k for k in FrameKind if k not in (FrameKind.UNKNOWN, FrameKind.NMT,
-                                                          FrameKind.SYNC)]),
+                                                          FrameKind.SYNC, FrameKind.TIME)]),
        st.integers(1, 127))
 def test_cob_id_classify_roundtrip(kind, node):
     assert codec.classify(codec.cob_id(kind, node)) == (kind, node)
