@@ -1,10 +1,11 @@
-# The same rover on udp_multicast (hop_limit 0, loopback only): the default config of
+# The same rover on the emulated buses of `rover-hil sim`: python-can interface rover_hil_burst
+# (UDP multicast, hop limit 0, one datagram per burst; see docs/can.md). The default config of
 # `rover-hil sim`, `emulator` and `replay`. Each bus has its own UDP port.
 rover_id: lru
 rate_hz: 250
 buses:
-  wheels: {interface: udp_multicast, channel: 239.74.163.2, port: 43113, bitrate: 1000000, load_budget: 0.7}
-  arm: {interface: udp_multicast, channel: 239.74.163.2, port: 43114, bitrate: 1000000, load_budget: 0.7}
+  wheels: {interface: rover_hil_burst, channel: 239.74.163.2, port: 43113, bitrate: 1000000, load_budget: 0.7}
+  arm: {interface: rover_hil_burst, channel: 239.74.163.2, port: 43114, bitrate: 1000000, load_budget: 0.7}
 urdf: urdf/lru.urdf
 eds:
   cst: eds/cia402_cst.eds

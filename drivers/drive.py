@@ -450,8 +450,30 @@ class DriveServer:
     def _tick(self, t: int) -> None:
         if t >= self._next_tick_ns:
             self._next_tick_ns = t + int(self.TICK_PERIOD_S * 1e9)
+            self.tick(t)
+
+    def tick(self, now_ns: int) -> None:
+        """Heartbeat producer and master-heartbeat watchdog of every node at ``now_ns`` (the
+        caller's clock: wall time, or the simulated time of a SYNC in lock-step)."""
+        for n in self.nodes.values():
+            self._send_all(n.tick(now_ns))
+
+    def handle(self, msg: can.Message, now_ns: int) -> SyncEvent | None:
+        """Route one received frame to its node(s) and send their replies; a SYNC returns its
+        :class:`SyncEvent` (the nodes applied their latched RPDOs), anything else None."""
+        kind, node = codec.classify(msg.arbitration_id)
+        if kind in (FrameKind.NMT, FrameKind.SYNC, FrameKind.HEARTBEAT):
             for n in self.nodes.values():
-                self._send_all(n.tick(t))
+                self._send_all(n.handle(msg, now_ns))
+            return SyncEvent(now_ns) if kind is FrameKind.SYNC else None
+        if kind is FrameKind.TIME:
+            return None  # another drive side's lock-step TIME: nothing for a drive
+        target = self.nodes.get(node)
+        if target is None:
+            self.foreign_frames += 1
+            return None
+        self._send_all(target.handle(msg, now_ns))
+        return None
 
     def poll(self, timeout_s: float, now_ns: Callable[[], int]) -> SyncEvent | None:
         """Receive and handle frames until a SYNC arrives (its event is returned) or
@@ -475,19 +497,10 @@ class DriveServer:
                 if msg is None:
                     continue
             t = now_ns()
-            kind, node = codec.classify(msg.arbitration_id)
-            if kind in (FrameKind.NMT, FrameKind.SYNC, FrameKind.HEARTBEAT):
-                for n in self.nodes.values():
-                    self._send_all(n.handle(msg, t))
-                if kind is FrameKind.SYNC:
-                    self._tick(t)
-                    return SyncEvent(t)
-                continue
-            target = self.nodes.get(node)
-            if target is None:
-                self.foreign_frames += 1
-                continue
-            self._send_all(target.handle(msg, t))
+            ev = self.handle(msg, t)
+            if ev is not None:
+                self._tick(t)
+                return ev
 
     def answer_sync(self, feedback: Mapping[int, DriveFeedback], now_ns: int) -> None:
         """``on_sync`` for every node with its feedback (missing: node stays silent), send."""
@@ -495,3 +508,11 @@ class DriveServer:
             fb = feedback.get(node_id)
             if fb is not None:
                 self._send_all(n.on_sync(fb, now_ns))
+
+    def close_answer(self, sim_time_ns: int) -> None:
+        """Lock-step: end the answer to a SYNC with a TIME frame carrying the simulated time of
+        that SYNC (ms since 1984-01-01), then put the burst on the wire."""
+        self.bus.send(_msg(codec.COB_TIME, codec.encode_time(sim_time_ns // 1_000_000)))
+        flush = getattr(self.bus, "flush", None)
+        if flush is not None:
+            flush()

@@ -42,7 +42,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import can
 import canopen
@@ -72,10 +72,10 @@ _FAULT_RESET_HOLD_CYCLES = 100
 #: wall clock: the window of a start-up / shutdown exchange is at least this long [ns] (returns
 #: as soon as every answer is in, so fast drives never wait for it)
 STARTUP_WINDOW_NS = 100_000_000
+_HUNG_GUARD_NS = 250_000_000  # lock-step window once the peer is presumed gone
 
 
-@dataclass(frozen=True, slots=True)
-class RawFrame:
+class RawFrame(NamedTuple):
     """One frame as seen by the master: ``t_ns`` (unix epoch ns; in lock-step the run's start
     plus the SYNC count times the period), direction, COB-ID, DLC, data bytes."""
 
@@ -86,8 +86,7 @@ class RawFrame:
     data: bytes
 
 
-@dataclass(frozen=True)
-class NodeFeedback:
+class NodeFeedback(NamedTuple):
     """Decoded feedback of one node, OUTPUT side units.
 
     Attributes:
@@ -144,8 +143,7 @@ class BusSnapshot:
     sent: Mapping[int, SentCommand] = field(default_factory=lambda: MappingProxyType({}))
 
 
-@dataclass(frozen=True)
-class NodeCommand:
+class NodeCommand(NamedTuple):
     """Command of one node, OUTPUT side: ``torque_nm`` (CST), ``position_rad`` (CSP; None
     holds the last actual position). The master chooses the controlword itself."""
 
@@ -159,8 +157,7 @@ _ZERO = NodeCommand()
 WITHHELD_REASONS = ("unarmed_exchange", "not_armed", "controlword")
 
 
-@dataclass(frozen=True, slots=True)
-class SentCommand:
+class SentCommand(NamedTuple):
     """What one node's RPDO1 carried, as encoded.
 
     Attributes:
@@ -337,6 +334,7 @@ class DriveBus:
         self._t_sync = 0
         self._open: tuple = ()
         self._out: tuple[list[tuple[int, bytes]], dict[int, SentCommand]] | None = None
+        self.hung = False  # lock-step: a window hit the hang guard (the drive side is gone)
 
     @property
     def lockstep(self) -> bool:
@@ -669,8 +667,8 @@ class DriveBus:
         self._cycle_open = False
         frames, events, dropped, same_sync, sent = self._open
         c = self.cycle
-        if self.lockstep:
-            deadline = self._t_sync + self.hang_guard_ns
+        if self.lockstep:  # after one hang, the peer is presumed gone: wait briefly only
+            deadline = self._t_sync + (min(self.hang_guard_ns, _HUNG_GUARD_NS) if self.hung else self.hang_guard_ns)
         elif not same_sync:
             deadline = 0
         else:
@@ -678,7 +676,8 @@ class DriveBus:
         while same_sync and not self._complete(c):
             remaining = deadline - time.monotonic_ns()
             if remaining <= 0:
-                if self.lockstep:
+                if self.lockstep and not self.hung:
+                    self.hung = True
                     events.append(BusEvent("hang", self.name, time.monotonic_ns(),
                                            detail=f"lock-step: no complete answer to SYNC {c} within "
                                                   f"{self.hang_guard_ns / 1e9:.0f} s of wall-clock time "

@@ -34,5 +34,9 @@ class StartupError(RoverHilError):
     """Bringing the drives up failed (SDO read-back, enable sequence timeout...). Exit code 1."""
 
 
+class ReplayError(RoverHilError):
+    """Misuse of replay: the file is missing, is no rover_hil log, or lacks what replay needs."""
+
+
 class SafetyStop(RoverHilError):
     """The run ended in the latched ``safe`` state. The CLI maps it to exit code 3."""

@@ -34,13 +34,13 @@ taken at ``controller.steering_rad``; A, S and B̄ use the steering angles passe
 from __future__ import annotations
 
 import math
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 from scipy.linalg import lapack
 
+from rover_hil.config.drives import wheel_radius_from_urdf
 from rover_hil.config.rover import N_ARM, N_U, N_WHEELS, WHEEL_KEYS, RoverConfig
 from rover_hil.errors import ModelError
 
@@ -185,7 +185,7 @@ class RoverModel:
         data_full = full.createData()
         pin.forwardKinematics(full, data_full, pin.neutral(full))
         base_id = full.getJointId("root_joint")
-        radius = _wheel_radius_from_urdf(urdf_path)
+        radius = wheel_radius_from_urdf(urdf_path)
         pos = np.zeros((N_WHEELS, 2))
         axle_depth = []
         for i, key in enumerate(WHEEL_KEYS):
@@ -238,21 +238,6 @@ class RoverModel:
         q[3] = math.sin(th)
         q[4:] = q_arm
         return q
-
-
-def _wheel_radius_from_urdf(path: Path) -> float:
-    """Collision-cylinder radius of ``wheel_fl`` (all wheels are equal in the LRU URDF), m."""
-    root = ET.parse(path).getroot()
-    radii = []
-    for key in WHEEL_KEYS:
-        link = root.find(f"./link[@name='wheel_{key}']")
-        cyl = None if link is None else link.find("./collision/geometry/cylinder")
-        if cyl is None:
-            raise ModelError(f"URDF link 'wheel_{key}' needs a collision cylinder (wheel radius)")
-        radii.append(float(cyl.attrib["radius"]))
-    if max(radii) - min(radii) > 1e-9:
-        raise ModelError(f"wheels must have equal radii, got {radii}")
-    return radii[0]
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,24 +1,29 @@
-"""The emulator: all drives of the rover config on its CAN buses, lock-step on SYNC.
+"""The emulator: all drives of the rover config on its CAN buses, stepped on SYNC.
 
 :class:`Emulator` plays the drive side of DESIGN.md §3 for every actuator (one
 :class:`drivers.drive.DriveNode` each, one :class:`drivers.drive.DriveServer` per bus) over the
-pybullet rover :class:`sim_backend.physics.RoverSim`.
+pybullet rover :class:`sim_backend.physics.RoverSim`. It is single-threaded: one loop waits on
+all buses (``select`` where the interfaces have file descriptors), never spins.
 
 One cycle (the physics clock):
 
-1. One thread per bus handles its frames all the time (SDO and NMT during start-up, RPDOs,
-   master heartbeat); the SYNC applies each node's latched RPDO. The daemon sends a SYNC on
-   every bus each cycle: the physics steps when all of them arrived (see :meth:`Emulator.run`).
+1. Frames of every bus are handled in arrival order (SDO and NMT during start-up, RPDOs, master
+   heartbeat); a bus's SYNC applies its nodes' latched RPDOs, and that bus's later frames wait
+   for the next cycle. The physics steps when every bus has its SYNC (a bus whose next SYNC
+   is already queued while another bus had none makes the cycle step with the buses that did).
 2. Read every node's :class:`DriveCommand` and step the physics ONCE by one control period:
    wheel and arm torques (the decoded ‰ torque *is* the command quantisation; the drive's
    saturation ``max_torque_permille`` clamps it), CSP steering targets, brakes, the scenario's
    external wrenches at the cycle's control time.
 3. Answer TPDO1/TPDO2 of every operational node on every bus from the new state, through the
-   fault injector.
+   fault injector; in lock-step close every bus's answer with a TIME frame.
 
-Control time of cycle ``k`` is ``k * period``; the scenario's wrenches and faults are scheduled
-on it, so a run is reproducible at any wall-clock speed. Heartbeats and the master-heartbeat
-watchdog run on the wall clock (``time.monotonic_ns``), as on a real drive.
+Clocks (``clock``): ``"sync"`` (lock-step, the default): every timer of the drives -- heartbeat
+producer, master-heartbeat watchdog -- runs on simulated time, the SYNC count times the period,
+so two runs give the same frames at any wall-clock speed or machine load; ``"wall"``
+(``rover-hil sim --realtime``): the timers run on ``time.monotonic_ns``, as on a real drive.
+Control time of cycle ``k`` is ``k * period`` in both; the scenario's wrenches and faults are
+scheduled on it.
 
 Drive behaviour seen by the physics:
 
@@ -34,12 +39,13 @@ from __future__ import annotations
 import logging
 import math
 import random
+import select
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import can
 import numpy as np
@@ -57,6 +63,9 @@ from sim_backend.physics import ExternalWrench, RoverSim, SimParams
 log = logging.getLogger(__name__)
 
 WATCHDOGS = ("off", "quick_stop", "brake")
+CLOCKS = ("sync", "wall")
+EmulatorClock = Literal["sync", "wall"]
+WALL_TICK_NS = 2_000_000  # wall clock: heartbeat / watchdog evaluation period
 TruthSink = Callable[[int, int, dict[str, Any]], None]
 CAN_ERR_BUSOFF_ID = 0x00000040  # SocketCAN error class: bus-off
 
@@ -148,9 +157,10 @@ class FaultyBus:
         for f in self._frame_faults:
             if not f.t_s[0] <= t < f.t_s[1] or (f.node is not None and node != f.node):
                 continue
-            if kind is FrameKind.HEARTBEAT:
-                continue  # heartbeats run on the wall clock: faulting them would make the
-                # seeded draws depend on timing (use node_silent to stop a node's heartbeat)
+            if kind in (FrameKind.HEARTBEAT, FrameKind.TIME):
+                continue  # heartbeats may run on the wall clock: faulting them would make the
+                # seeded draws depend on timing (use node_silent to stop a node's heartbeat);
+                # TIME is the lock-step clock, not a drive's frame
             rng = self._rng[id(f)]
             if rng.random() >= f.probability:
                 continue
@@ -225,15 +235,20 @@ class Emulator:
     :param truth_sink: called every cycle with ``(cycle, t_ns, truth)`` (DESIGN.md §6 fields).
     :param watchdog: drive reaction on master-heartbeat loss: ``off``, ``quick_stop``, ``brake``.
     :param substeps: physics sub-steps per control period.
-    :param clock_ns: wall clock of heartbeats and the watchdog (default ``time.monotonic_ns``).
+    :param clock: ``"sync"`` (lock-step: the drives' timers on simulated time) or ``"wall"``.
+    :param clock_ns: the wall clock of ``clock="wall"`` (default ``time.monotonic_ns``).
     """
 
     def __init__(self, cfg: RoverConfig, scenario: Scenario, *,
                  buses: Mapping[str, DriveCanBus] | None = None,
                  truth_sink: TruthSink | None = None, watchdog: str = "quick_stop",
-                 substeps: int = 4, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+                 substeps: int = 4, clock: EmulatorClock = "sync",
+                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if watchdog not in WATCHDOGS:
             raise SimError(f"watchdog must be one of {WATCHDOGS}, got {watchdog!r}")
+        if clock not in CLOCKS:
+            raise SimError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        self.clock: EmulatorClock = clock
         scenario.check_against(cfg)
         self.cfg = cfg
         self.scenario = scenario
@@ -276,9 +291,8 @@ class Emulator:
                             params=sim_params_from_config(cfg))
         self.cycle = 0
         self._booted = False
-        self._pool = (ThreadPoolExecutor(max_workers=len(self.servers), thread_name_prefix="emulator-tx")
-                      if len(self.servers) > 1 else None)
         self._closed = False
+        self._backlog: dict[str, deque[can.Message]] = {n: deque() for n in self.servers}
 
     # --- one cycle ------------------------------------------------------------------------
     def _physics_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
@@ -321,11 +335,19 @@ class Emulator:
             out[bus][node] = DriveFeedback(p, v, tq)
         return out
 
+    def now_ns(self) -> int:
+        """The drives' clock [ns]: simulated time of the current cycle (``sync``) or wall time."""
+        if self.clock == "sync":
+            return self.cycle * self.period_ns
+        return self.clock_ns()
+
     def step_cycle(self, buses: list[str] | None = None) -> None:
         """Apply the commands in force, step one period, answer the TPDOs on ``buses`` (default:
         all; the buses whose SYNC of this cycle arrived)."""
         t_s = self.cycle * self.period_ns * 1e-9
-        now = self.clock_ns()
+        now = self.now_ns()
+        for fbus in self._faulty.values():  # fault clock; frames delayed to this cycle go out first
+            fbus.start_cycle(self.cycle)
         while self._drive_faults and self._drive_faults[0][0] <= t_s:
             _, _, f = self._drive_faults.pop(0)
             node = self.nodes[f.bus][f.node]  # type: ignore[union-attr]
@@ -333,22 +355,21 @@ class Emulator:
                 self._faulty[f.bus].send(m)
             self.faults.append(InjectedFault(self.cycle, f.bus, "drive_fault",
                                              0x80 + f.node, f"0x{f.error_code:04x}"))  # type: ignore[union-attr]
+        if self.clock == "sync":  # heartbeats and the watchdog at this SYNC's simulated time
+            for srv in self.servers.values():
+                srv.tick(now)
         wheel, arm, steer, brake = self._physics_inputs()
         self.sim.step(wheel, arm, steer, self._external(t_s), brake=brake)
         k = self.cycle
         self.cycle += 1
         fb = self._feedback()
-        targets = [n for n in self.servers if buses is None or n in buses]
-        if self._pool is not None and len(targets) > 1:
-            # one sender per bus: a udp_multicast send costs ~30-70 us in the kernel (GIL free),
-            # so the buses' TPDOs go out in parallel; each bus keeps its own frame order
-            futs = [self._pool.submit(self.servers[n].answer_sync, fb[n], self.clock_ns())
-                    for n in targets]
-            for f in futs:
-                f.result()
-        else:
-            for n in targets:
-                self.servers[n].answer_sync(fb[n], self.clock_ns())
+        for n in self.servers:
+            if buses is None or n in buses:
+                self.servers[n].answer_sync(fb[n], now)
+                if self.clock == "sync":
+                    self.servers[n].close_answer(now)
+                else:
+                    self._faulty[n].flush()
         if self.truth_sink is not None:
             # truth of cycle k = the state the TPDOs answering SYNC k carry (0-based SYNC count)
             truth = self.sim.truth()
@@ -359,104 +380,118 @@ class Emulator:
     def run(self, *, stop: threading.Event | None = None, max_cycles: int | None = None,
             idle_timeout_s: float = 5.0) -> EmulatorStats:
         """Serve the buses until ``stop`` is set, ``max_cycles`` were stepped, or no SYNC came
-        for ``idle_timeout_s`` (wall clock).
+        for ``idle_timeout_s`` (wall clock: the only wall-clock bound of a lock-step run).
 
-        One thread per bus handles its frames all the time (SDO, NMT, RPDOs, heartbeats) and
-        counts its SYNCs. This (calling) thread steps the physics once per cycle, when the SYNCs
-        of all buses have arrived, and answers the TPDOs of all buses. A bus whose SYNC comes
-        twice while another bus had none (a master that syncs only some buses) makes the cycle
-        step with the buses that did sync, so no bus is ever starved.
+        One thread (the caller's). Frames are handled as they come; a bus's frames after its
+        SYNC wait in a backlog until the cycle stepped. The physics steps once every bus has its
+        SYNC, or when a bus that has one already holds its next SYNC while another bus had none
+        (a master that syncs only some buses): then with the buses that did.
         """
         if self._closed:
             raise SimError("Emulator is closed")
         stats = EmulatorStats(faults=self.faults)
+        names = list(self.servers)
         if not self._booted:  # every drive announces its boot-up at once, as at power-on
             self._booted = True
-            for srv in self.servers.values():
-                srv.boot(self.clock_ns())
-        done = threading.Event()
-        cond = threading.Condition()
-        synced: dict[str, int] = dict.fromkeys(self.servers, 0)  # SYNCs not yet stepped
-        errors: list[BaseException] = []
-
-        def serve(name: str) -> None:
-            srv = self.servers[name]
-            try:
-                while not done.is_set():
-                    ev = srv.poll(0.02, self.clock_ns)
-                    if ev is None:
-                        continue
-                    with cond:
-                        synced[name] += 1
-                        cond.notify_all()
-            except BaseException as exc:  # noqa: BLE001 - reported by run()
-                errors.append(exc)
-                done.set()
-                with cond:
-                    cond.notify_all()
-
+            for n in names:
+                self.servers[n].boot(self.now_ns())
+                self._faulty[n].flush()
         for fb in self._faulty.values():
             fb.start_cycle(self.cycle)
-        threads = [threading.Thread(target=serve, args=(n,), name=f"emulator-{n}", daemon=True)
-                   for n in self.servers]
-        for th in threads:
-            th.start()
+        backlog = self._backlog
+        synced: set[str] = set()
+        ahead: set[str] = set()  # synced buses whose backlog holds the next SYNC
+        fds = self._fds()
+        next_tick = 0
         last_sync = time.monotonic()
-        try:
-            while True:
-                if max_cycles is not None and stats.cycles >= max_cycles:
-                    stats.exit_reason = "max_cycles"
-                    break
-                with cond:
-                    # step when every bus has its SYNC; or when one bus got a second SYNC while
-                    # another one had none (a master that syncs only some buses): then step with
-                    # the buses that did
-                    while not done.is_set():
-                        if all(synced.values()) or max(synced.values()) >= 2:
-                            break
-                        if stop is not None and stop.is_set():
-                            break
-                        if time.monotonic() - last_sync > idle_timeout_s:
-                            break
-                        cond.wait(0.05)
-                    ready = all(synced.values()) or max(synced.values()) >= 2
-                    active = [n for n, c in synced.items() if c > 0]
-                    for n in active:
-                        synced[n] -= 1
-                if ready and len(active) < len(synced):
-                    log.debug("cycle %d: SYNC missing on %s; stepped anyway", self.cycle,
-                              sorted(set(synced) - set(active)))
-                if errors:
-                    raise SimError(f"bus thread failed: {errors[0]!r}") from errors[0]
-                if stop is not None and stop.is_set():
-                    stats.exit_reason = "stop"
-                    break
-                if not ready:
-                    stats.exit_reason = "idle"
-                    break
-                last_sync = time.monotonic()
+        while True:
+            if max_cycles is not None and stats.cycles >= max_cycles:
+                stats.exit_reason = "max_cycles"
+                break
+            if stop is not None and stop.is_set():
+                stats.exit_reason = "stop"
+                break
+            if synced and (len(synced) == len(names) or ahead):
                 t0 = time.perf_counter_ns()
+                active = [n for n in names if n in synced]
+                if len(active) < len(names):
+                    log.debug("cycle %d: SYNC missing on %s; stepped anyway", self.cycle,
+                              sorted(set(names) - synced))
                 self.step_cycle(active)
-                for fb in self._faulty.values():
-                    fb.start_cycle(self.cycle)
                 stats.step_us.append((time.perf_counter_ns() - t0) / 1e3)
                 stats.cycles += 1
-        finally:
-            done.set()
-            with cond:
-                cond.notify_all()
-            for th in threads:
-                th.join(2.0)
+                synced.clear()
+                ahead.clear()
+                last_sync = time.monotonic()
+                continue
+            progressed = False
+            for n in names:
+                if n in synced:
+                    if n not in ahead:  # look ahead (without handling) for its next SYNC
+                        while (m := self.buses[n].recv(0.0)) is not None:
+                            backlog[n].append(m)
+                        if any(m.arbitration_id == codec.COB_SYNC for m in backlog[n]):
+                            ahead.add(n)
+                    continue
+                if self._pump(n, backlog[n]):
+                    synced.add(n)
+                    progressed = True
+            if self.clock == "wall":
+                now = self.clock_ns()
+                if now >= next_tick:
+                    next_tick = now + WALL_TICK_NS
+                    for n in names:
+                        self.servers[n].tick(now)
+                        self._faulty[n].flush()
+            if progressed or (synced and (len(synced) == len(names) or ahead)):
+                continue
+            if time.monotonic() - last_sync > idle_timeout_s:
+                stats.exit_reason = "idle"
+                break
+            waiting = [n for n in names if n not in synced] + [n for n in names if n in synced and n not in ahead]
+            self._wait(waiting, fds, WALL_TICK_NS / 1e9 if self.clock == "wall" else 0.05)
         stats.frames_sent = {n: fb.sent for n, fb in self._faulty.items()}
         return stats
+
+    def _pump(self, name: str, backlog: deque[can.Message]) -> bool:
+        """Handle the frames of bus ``name`` that are there (backlog first); True at its SYNC."""
+        srv = self.servers[name]
+        bus = self.buses[name]
+        got_sync = False
+        while not got_sync:
+            msg = backlog.popleft() if backlog else bus.recv(0.0)
+            if msg is None:
+                break
+            got_sync = srv.handle(msg, self.now_ns()) is not None
+        self._faulty[name].flush()  # SDO answers, boot-up: out now (lock-step TPDOs go in step)
+        return got_sync
+
+    def _fds(self) -> dict[str, int] | None:
+        """File descriptors of the buses, or None if some interface has none (python-can virtual)."""
+        out = {}
+        for n, b in self.buses.items():
+            try:
+                out[n] = b.fileno()
+            except (NotImplementedError, AttributeError, OSError, ValueError):
+                return None
+        return out
+
+    def _wait(self, names: list[str], fds: dict[str, int] | None, timeout_s: float) -> None:
+        """Block until a frame may be there on one of ``names`` (or ``timeout_s``), never spin."""
+        if fds is not None:
+            select.select([fds[n] for n in names], [], [], timeout_s)
+            return
+        # interfaces without a descriptor: block on the first bus, put what comes in its backlog
+        # by handing it straight back through recv's queue (virtual buses keep order per bus)
+        msg = self.buses[names[0]].recv(timeout_s)
+        if msg is not None:
+            self._backlog[names[0]].append(msg)
 
     def close(self) -> None:
         """Stop the physics and close the buses this emulator opened. Idempotent."""
         if self._closed:
             return
         self._closed = True
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
         self.sim.close()
         if self._own_buses:
             for b in self.buses.values():

@@ -8,10 +8,8 @@ channel, so whatever it sends reaches the daemon *and* the emulator like any oth
 
 from __future__ import annotations
 
-import json
 import threading
 import time
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +21,7 @@ from drivers import codec
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario, parse_scenario
 from rover_hil.daemon.loop import Daemon
+from rover_hil.recorder.memory import MemoryRecorder
 from rover_hil.sim.inproc import run_inprocess
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,37 +32,26 @@ CYCLE_TOPIC = "/rover/lru/tlm/cycle"
 ROBUST = {"safety.heartbeat_timeout_ms": 2000, "safety.master_heartbeat_ms": 4000}
 
 
-class MemRecorder:
-    """In-memory stand-in with the Recorder's interface (register / record / close / stats)."""
+class MemRecorder(MemoryRecorder):
+    """The in-memory recorder with the helpers the fault tests read it with."""
 
     def __init__(self, keep_raw: bool = True) -> None:
-        self.messages: dict[str, list[tuple[int, Any]]] = defaultdict(list)
-        self.stats = {"recorded": 0}
+        super().__init__()
         self.keep_raw = keep_raw
 
-    def register(self, topic: str, schema_name: str, schema: dict) -> None:
-        del topic, schema_name, schema
-
-    def record(self, topic: str, log_time_ns: int, message: Any) -> bool:
-        self.stats["recorded"] += 1
-        if not self.keep_raw and "/raw/" in topic:
-            return True
-        if isinstance(message, bytes | bytearray):
-            message = json.loads(message)
-        self.messages[topic].append((log_time_ns, message))
-        return True
-
-    def close(self) -> None:
-        pass
+    def record_many(self, items: Any) -> bool:
+        if not self.keep_raw:
+            items = [it for it in items if "/raw/" not in it[0]]
+        return super().record_many(items)
 
     def cycles(self) -> list[dict]:
-        return [m for _, m in self.messages[CYCLE_TOPIC]]
+        return [m for _, m in self.of(CYCLE_TOPIC)]
 
     def raw(self, bus: str) -> list[dict]:
-        return [m for _, m in self.messages[f"/rover/lru/raw/can/{bus}"]]
+        return [m for _, m in self.of(f"/rover/lru/raw/can/{bus}")]
 
     def events(self, name: str) -> list[str]:
-        return [m["message"] for _, m in self.messages[f"/rover/lru/evt/{name}"]]
+        return [m["message"] for _, m in self.of(f"/rover/lru/evt/{name}")]
 
 
 def scenario(name: str = "tcp-regulation", **changes: Any):

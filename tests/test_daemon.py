@@ -127,7 +127,7 @@ def test_rejected_commands_change_nothing_and_are_counted() -> None:
     # the setpoint stayed the scenario's (no jump to any commanded pose)
     des = np.array([c["tcp_des_pos"] for c in cyc if 50 <= c["cycle"] <= 120])
     assert np.ptp(des[:, 1]) < 1e-9 and np.ptp(des[:, 2]) < 1e-9
-    events = [m["message"] for _, m in rec.messages["/rover/lru/evt/command"]]
+    events = [m["message"] for _, m in rec.of("/rover/lru/evt/command")]
     assert len(events) == 5 and all(e.startswith("rejected") for e in events)
 
 

@@ -22,17 +22,11 @@ from netns import requires_netns, run_in_netns
 
 from rover_hil.cli.app import main
 from rover_hil.config.scenario import list_scenarios
-from rover_hil.replay.run import (
-    MemoryRecorder,
-    ReplayError,
-    ReplayRun,
-    ReplayStatus,
-    compare,
-    load_replay_input,
-    replay_log,
-    rpdo_stream,
-    run_replay,
-)
+from rover_hil.errors import ReplayError
+from rover_hil.recorder.memory import MemoryRecorder, as_dict
+from rover_hil.replay.compare import ReplayRun, ReplayStatus, compare, rpdo_stream
+from rover_hil.replay.input import load_replay_input
+from rover_hil.replay.run import replay_log, run_replay
 
 ROOT = Path(__file__).resolve().parent.parent
 LOGS = ROOT / "logs"
@@ -151,7 +145,7 @@ def _mutated(run: ReplayRun, bus: str, cycle: int, node: int, delta_permille: in
     rec = MemoryRecorder()
     for topic, lt, m in run.recorder.messages:
         if topic.endswith(f"/raw/can/{bus}"):
-            msg = json.loads(m) if isinstance(m, (bytes, bytearray)) else copy.deepcopy(m)
+            msg = copy.deepcopy(as_dict(m))
             if msg["cycle"] == cycle:
                 for fr in msg["frames"]:
                     if fr["dir"] == "tx" and fr["id"] == 0x200 + node:
@@ -188,7 +182,7 @@ def test_compare_reports_mode_and_event_differences(short_replay: tuple[object, 
     inp, run = short_replay
     rec = MemoryRecorder()
     for topic, lt, m in run.recorder.messages:
-        msg = json.loads(m) if isinstance(m, (bytes, bytearray)) else m
+        msg = as_dict(m)
         if topic.endswith("/tlm/cycle") and msg["cycle"] == 321:
             msg = {**msg, "mode": "safe"}
         rec.messages.append((topic, lt, msg))

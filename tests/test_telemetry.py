@@ -129,16 +129,19 @@ def test_subscriber_in_another_process_receives_decimated_cycles_and_events() ->
     events = [ln for ln in lines if ln["key"] == "rover/lru/evt/safety"]
     assert all(e["payload"]["level"] == 2 for e in events)
     assert stats["errors"] == 0
-    assert stats["published"] + stats["decimated"] >= cycle
+    assert stats["published"] + stats["decimated"] + stats["superseded"] >= cycle
     assert stats["decimated"] == cycle - (cycle + 4) // 5
 
 
 def test_publish_without_subscribers_never_fails() -> None:
+    """2000 cycle records as fast as the caller can: every one is either put or superseded by a
+    newer one before the worker came to it (telemetry is the newest state), none fails."""
     with TelemetryPublisher("lru", listen=[free_endpoint()], decimation=1) as pub:
         payload = json.dumps({"cycle": 1, "blob": "x" * 4000}).encode()
         for i in range(2000):
             pub.publish_cycle(i, payload)
-        assert pub.stats["published"] == 2000 and pub.stats["errors"] == 0
+    st = pub.stats
+    assert st["published"] >= 1 and st["published"] + st["superseded"] == 2000 and st["errors"] == 0
 
 
 def test_command_inbox_bounded_and_drained_in_order() -> None:

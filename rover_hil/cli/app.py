@@ -168,14 +168,19 @@ def sim(config: str | None, scenario: str, duration: float | None, realtime: boo
 @click.option("--watchdog", type=click.Choice(["off", "quick_stop", "brake"]), default="quick_stop", show_default=True,
               help="Drive reaction when the master heartbeat stops.")
 @click.option("--idle-timeout", type=float, default=30.0, show_default=True, help="Exit after this long without SYNC.")
-def emulator(config: str | None, scenario: str, truth_log: str | None, watchdog: str, idle_timeout: float) -> None:
-    """The pybullet emulator: all 14 drives on the config's buses, lock-step on SYNC."""
+@click.option("--clock", type=click.Choice(["sync", "wall"]), default="sync", show_default=True,
+              help="Drive timers on simulated time (lock-step: the SYNC count) or on the wall clock "
+                   "(against a daemon in --realtime).")
+@click.option("--cpu", type=int, default=None, help="Pin the emulator to this CPU (best effort).")
+def emulator(config: str | None, scenario: str, truth_log: str | None, watchdog: str, idle_timeout: float,
+             clock: str, cpu: int | None) -> None:
+    """The pybullet emulator: all 14 drives on the config's buses, stepped on SYNC."""
     from rover_hil.sim.emulator_process import run_emulator_process
 
     cfg, cfg_path = _load(config)
     _scenario(scenario, cfg)
     sys.exit(run_emulator_process(str(cfg_path), scenario, truth_log=truth_log, watchdog=watchdog,
-                                  idle_timeout_s=idle_timeout))
+                                  idle_timeout_s=idle_timeout, clock=clock, cpu=cpu))
 
 
 @main.command()
@@ -331,7 +336,6 @@ def log_export(log: str, candump: str | None, csv_path: str | None) -> None:
 
 
 # ---------------------------------------------------------------------------------- replay, golden
-# (owned by the replay/golden-log work: rover_hil/replay.py, rover_hil/golden.py)
 PROGRESS_MIN_CYCLES = 1000  # logs with at least this many cycles get a progress bar
 
 
@@ -342,12 +346,15 @@ PROGRESS_MIN_CYCLES = 1000  # logs with at least this many cycles get a progress
               help="Replace the config stored in the log (the scenario's overrides still apply).")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False), default=None, help="Write the report as JSON here.")
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None, help="Also record the replay as MCAP here.")
-@click.option("--transport", type=click.Choice(["virtual", "udp_multicast"]), default="virtual", show_default=True,
-              help="Buses between player and daemon (udp_multicast only inside a loopback-only namespace).")
+@click.option("--transport", type=click.Choice(["sync", "virtual", "network"]), default="sync", show_default=True,
+              help="How the recorded drives reach the daemon: sync (in the daemon's thread), virtual (a thread "
+                   "per python-can virtual bus), network (the config's own buses; only inside a loopback-only namespace).")
 def replay(log: str, check: bool, config: str | None, report_path: str | None, out_path: str | None,
            transport: str) -> None:
     """Re-run the daemon (lock-step) against the drive answers recorded in LOG."""
-    from rover_hil.replay.run import ReplayError, load_replay_input, summary_lines
+    from rover_hil.errors import ReplayError
+    from rover_hil.replay.compare import summary_lines
+    from rover_hil.replay.input import load_replay_input
 
     try:
         inp = load_replay_input(log, config_path=config)

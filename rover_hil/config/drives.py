@@ -8,17 +8,63 @@ not open) the master side of each bus from them.
 
 from __future__ import annotations
 
+import functools
+import xml.etree.ElementTree as ET
 from collections.abc import Callable
+from pathlib import Path
 
+import can
+
+from drivers.bus import DriveCanBus
 from drivers.master import DriveBus
 from drivers.spec import MULTICAST_INTERFACES, ActuatorSpec, BusSpec
-from rover_hil.config.rover import ActuatorConfig, BusConfig, RoverConfig
+from rover_hil.config.rover import WHEEL_KEYS, ActuatorConfig, BusConfig, RoverConfig
+from rover_hil.errors import ConfigError
 
-__all__ = ["actuator_spec", "bus_spec", "drive_bus_factory"]
+__all__ = ["actuator_spec", "bus_spec", "command_limits_nm", "drive_bus_factory",
+           "wheel_radius_from_urdf"]
 
 
-def actuator_spec(a: ActuatorConfig) -> ActuatorSpec:
-    """The drive spec of one actuator (node id, mode, conversions, limits, TPDO2 rate)."""
+def wheel_radius_from_urdf(path: Path) -> float:
+    """Collision-cylinder radius of the four wheel links (all equal in the LRU URDF) [m].
+
+    Read from the URDF text (no model): both the controller's model and the drives' command
+    bounds (wheel force times radius) use it."""
+    try:
+        root = ET.parse(path).getroot()
+    except (OSError, ET.ParseError) as err:
+        raise ConfigError(f"cannot read the URDF: {err}", source=str(path)) from None
+    radii = []
+    for key in WHEEL_KEYS:
+        link = root.find(f"./link[@name='wheel_{key}']")
+        cyl = None if link is None else link.find("./collision/geometry/cylinder")
+        if cyl is None:
+            raise ConfigError(f"URDF link 'wheel_{key}' needs a collision cylinder (wheel radius)")
+        radii.append(float(cyl.attrib["radius"]))
+    if max(radii) - min(radii) > 1e-9:
+        raise ConfigError(f"wheels must have equal radii, got {radii}")
+    return radii[0]
+
+
+
+@functools.lru_cache(maxsize=16)
+def _wheel_radius_cached(path: str) -> float:
+    return wheel_radius_from_urdf(Path(path))
+
+
+def command_limits_nm(cfg: RoverConfig) -> dict[str, float]:
+    """Output-side torque bound of every torque-commanded actuator [Nm], by actuator name: the
+    controller's bounds (``controller.limits``): wheel force times wheel radius, arm torques."""
+    lim = cfg.controller.limits
+    r = _wheel_radius_cached(str(cfg.urdf_path))
+    out = {a.name: float(lim.wheel_force_n) * r for a in cfg.wheels()}
+    out.update({a.name: float(t) for a, t in zip(cfg.arm(), lim.arm_torque_nm, strict=True)})
+    return out
+
+
+def actuator_spec(a: ActuatorConfig, command_limit_nm: float | None = None) -> ActuatorSpec:
+    """The drive spec of one actuator (node id, mode, conversions, limits, TPDO2 rate);
+    ``command_limit_nm``: the master's bound of its torque command (see :func:`command_limits_nm`)."""
     return ActuatorSpec(
         name=a.name,
         node_id=a.node,
@@ -30,6 +76,7 @@ def actuator_spec(a: ActuatorConfig) -> ActuatorSpec:
         position_limits_rad=None if a.position_limits_rad is None else
         (float(a.position_limits_rad[0]), float(a.position_limits_rad[1])),
         tpdo2_every=int(a.tpdo2_every),
+        command_limit_nm=command_limit_nm,
     )
 
 
@@ -47,23 +94,33 @@ def bus_spec(name: str, b: BusConfig) -> BusSpec:
 
 
 def drive_bus_factory(cfg: RoverConfig, *, heartbeat_timeout_ms: int | None = None,
-                      receive_timeout_s: float | None = None,
-                      feedback: str = "same_sync") -> Callable[[str], DriveBus]:
+                      receive_timeout_s: float | None = None, feedback: str = "same_sync",
+                      lockstep: bool = False,
+                      open_raw: Callable[[str], can.BusABC] | None = None) -> Callable[[str], DriveBus]:
     """``name -> DriveBus`` for the buses of ``cfg`` (the daemon's master side of each bus).
 
     Timeouts default to the config (``safety.heartbeat_timeout_ms``, ``loop.receive_timeout_ms``);
     the drives' master-heartbeat time is ``safety.master_heartbeat_ms``. The EDS directory is the
     one of ``eds.cst`` (it holds ``cia402_cst.eds`` and ``cia402_csp.eds``). ``feedback``: see
-    :data:`drivers.master.FEEDBACK_MODES`.
+    :data:`drivers.master.FEEDBACK_MODES`. ``lockstep``: time is the SYNC count times the period
+    (against an emulator), with ``loop.lockstep_hang_guard_s`` as the only wall-clock bound.
+    Torque commands are bounded by :func:`command_limits_nm`. ``open_raw(name)``: the python-can
+    bus to talk through instead of opening the config's (e.g. the replay's player).
     """
     eds_dir = cfg.eds_path("cst").parent
     hb = cfg.safety.heartbeat_timeout_ms if heartbeat_timeout_ms is None else heartbeat_timeout_ms
     rx = cfg.loop.receive_timeout_ms / 1000.0 if receive_timeout_s is None else receive_timeout_s
 
+    limits = command_limits_nm(cfg)
+
     def factory(name: str) -> DriveBus:
-        acts = [actuator_spec(a) for a in cfg.actuators if a.bus == name]
-        return DriveBus(bus_spec(name, cfg.buses[name]), acts, eds_dir, heartbeat_timeout_ms=hb,
+        acts = [actuator_spec(a, limits.get(a.name)) for a in cfg.actuators if a.bus == name]
+        spec = bus_spec(name, cfg.buses[name])
+        raw = None if open_raw is None else DriveCanBus(spec, open_raw(name))
+        return DriveBus(spec, acts, eds_dir, bus=raw, heartbeat_timeout_ms=hb,
                         master_heartbeat_consumer_ms=cfg.safety.master_heartbeat_ms,
-                        receive_timeout_s=rx, feedback=feedback)
+                        receive_timeout_s=rx, feedback=feedback,
+                        lockstep_period_ns=cfg.period_ns if lockstep else None,
+                        hang_guard_s=cfg.loop.lockstep_hang_guard_s)
 
     return factory

@@ -182,6 +182,10 @@ class LoopConfig(_Frozen):
     sched_fifo: bool = False
     sched_priority: int = Field(default=80, ge=1, le=99)
     timing_window: int = Field(default=1000, ge=10)
+    lockstep_hang_guard_s: float = Field(
+        default=10.0, gt=0.0, le=3600.0, allow_inf_nan=False,
+        description="lock-step: a SYNC left unanswered this long (wall clock) means the drive "
+                    "side is gone; the run ends in safe")
 
 
 class CommandsConfig(_Frozen):

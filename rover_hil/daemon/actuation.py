@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -106,6 +106,23 @@ class Actuation:
         u = np.zeros(N_U)
         u[N_WHEELS:] = np.clip(np.asarray(g_u, dtype=float)[N_WHEELS:], -self._arm_lim, self._arm_lim)
         return self._commands(u, self._steer)
+
+    def sent_as_u(self, sent: Mapping[str, Mapping[int, Any]]) -> tuple[np.ndarray, dict[str, str]]:
+        """What the last write encoded (``bus -> node -> SentCommand``) in the layout and units
+        of ``u`` (10,): wheel torque / r [N], arm torque [Nm]; and actuator -> withheld reason."""
+        u = np.zeros(N_U)
+        withheld: dict[str, str] = {}
+        for a in self.table:
+            s = sent.get(a.bus, {}).get(a.node)
+            if s is None:
+                continue
+            if s.withheld is not None:
+                withheld[a.name] = s.withheld
+            if a.role == "wheel":
+                u[a.index] = s.value / self._r
+            elif a.role == "arm":
+                u[N_WHEELS + a.index] = s.value
+        return u, withheld
 
     def safe(self, g_u: np.ndarray, dq_arm_rad_s: np.ndarray, steer_rad: np.ndarray) -> NodeCommands:
         """``safe``: wheels zero torque (their bus is quick-stopped), arm gravity compensation

@@ -134,6 +134,7 @@ class FeedbackReader:
         not_enabled: list[str] = []
         emcy: list[str] = []
         bus_off: list[str] = []
+        peer_lost: list[str] = []
         notes: list[Note] = []
         drives: dict[str, DriveStatus] = {}
         complete = True
@@ -186,6 +187,9 @@ class FeedbackReader:
                 elif kind == "bus_off":
                     bus_off.append(bus_name)
                     notes.append(Note("error", "bus", f"{bus_name}: bus off {ev.detail}"))
+                elif kind == "hang":
+                    peer_lost.append(f"{bus_name}: {ev.detail}")
+                    notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))
                 elif kind in NOTABLE_BUS_EVENTS:
                     notes.append(Note("warning", "bus", f"{bus_name}: {kind} {ev.detail}".strip()))
         arrays = (q_arm, dq_arm, steer, wheel, tau)
@@ -198,5 +202,6 @@ class FeedbackReader:
                       torque_nm=tau, drives=drives, complete=complete, finite=finite)
         facts = CycleFacts(stale_nodes=tuple(stale), fault_nodes=tuple(faults), emcy=tuple(emcy),
                            bus_off=tuple(bus_off), non_finite_state=not finite,
-                           overspeed=tuple(overspeed), not_enabled=tuple(not_enabled))
+                           overspeed=tuple(overspeed), not_enabled=tuple(not_enabled),
+                           peer_lost=tuple(peer_lost))
         return FeedbackRead(fb, facts, tuple(notes))

@@ -34,7 +34,7 @@ from typing import Any, Literal
 import numpy as np
 import pinocchio as pin
 
-from drivers.master import enable_buses
+from drivers.master import enable_buses, exchange_all
 from rover_hil.config.drives import drive_bus_factory
 from rover_hil.config.rover import RoverConfig
 from rover_hil.control import PlatformSetpoint, QpStatus, make_controller
@@ -52,8 +52,7 @@ from rover_hil.model import RoverModel, update_model
 log = logging.getLogger(__name__)
 
 Clock = Literal["realtime", "fast"]
-FAST_RECEIVE_TIMEOUT_NS = 250_000_000  # lock-step: wait at most this long for a complete snapshot ...
-FAST_TIMEOUT_SHARE = 0.25  # ... and never more than this share of the drives' master-heartbeat time
+PATIENT_WINDOW_NS = 250_000_000  # wall clock: window of start-up / shutdown exchanges
 STARTUP_SNAPSHOT_TRIES = 50  # unarmed exchanges to wait for a first complete snapshot
 STEER_TOLERANCE_RAD = 0.05  # measured steering this far from the static set is counted
 
@@ -67,6 +66,7 @@ class CycleStatus:
     complete: bool
     qp_status: str
     fired: tuple[tuple[Trigger, str], ...] = ()
+    peer_lost: bool = False  # lock-step: the drive side is gone; the run ends
 
 
 @dataclass(slots=True)
@@ -99,23 +99,23 @@ class Daemon:
         cfg: the validated rover config (a scenario's overrides already applied).
         scenario: optional :class:`rover_hil.config.scenario.Scenario` (setpoint trajectory).
         clock: ``"realtime"`` or ``"fast"`` (lock-step).
-        bus_factory: builds a ``DriveBus`` per bus name (tests pass virtual buses); default opens
-            the buses of the config.
+        bus_factory: builds a ``DriveBus`` per bus name; default: the buses of ``bus_config``
+            (lock-step when ``clock`` is ``fast``).
+        bus_config: the config whose ``buses`` to open (default ``cfg``; in-process runs give a
+            copy on run-unique virtual channels, so the log keeps the user's config).
         recorder: optional ``rover_hil.recorder.writer.Recorder``; telemetry: optional publisher.
         period_source: ``k -> period_ns`` of cycle k (replay of a real-time log).
         controller_factory: ``qp_controller -> controller`` applied once the QP controller is built
             (e.g. the plain transposed-Jacobian baseline).
-        fast_receive_timeout_s: lock-step receive window (default: a quarter of the drives'
-            master-heartbeat time, at most 0.25 s).
     """
 
     def __init__(self, cfg: RoverConfig, *, scenario: Any | None = None, clock: Clock = "realtime",
-                 bus_factory: Callable[[str], Any] | None = None, recorder: Any | None = None,
+                 bus_factory: Callable[[str], Any] | None = None, bus_config: RoverConfig | None = None,
+                 recorder: Any | None = None,
                  telemetry: Any | None = None, record_raw: bool = True,
                  command_validator: Any | None = None,
                  period_source: Callable[[int], int] | None = None,
-                 controller_factory: Callable[..., Any] | None = None,
-                 fast_receive_timeout_s: float | None = None) -> None:
+                 controller_factory: Callable[..., Any] | None = None) -> None:
         if clock not in ("realtime", "fast"):
             raise ValueError(f"clock={clock!r}: choose 'realtime' or 'fast'")
         self.cfg = cfg
@@ -138,11 +138,11 @@ class Daemon:
         self.period_source = period_source
         self._controller_factory = controller_factory
         if bus_factory is None:
-            bus_factory = drive_bus_factory(
-                cfg, feedback=cfg.loop.realtime_feedback if clock == "realtime" else "same_sync")
+            bus_factory = drive_bus_factory(bus_config or cfg, feedback=cfg.loop.realtime_feedback,
+                                            lockstep=clock == "fast")
         self._bus_factory = bus_factory
         self.buses: dict[str, Any] = {}
-        self._commands: NodeCommands = {}
+        self.sent: dict[str, Any] = {}  # bus -> node -> SentCommand of the last write
         self.controller: Any = None
         self.estimator: OdometryEstimator | None = None
         self.cycle_no = 0
@@ -153,8 +153,6 @@ class Daemon:
         self._counters: dict[str, int] = {"qp_fallbacks": 0, "steering_off": 0, "safe_entries": 0}
         self._steer_static = np.asarray(cfg.controller.steering_rad, dtype=float)
         self._shoulder_B = _shoulder_in_base(self.model)
-        self._fast_timeout_ns = (int(fast_receive_timeout_s * 1e9) if fast_receive_timeout_s is not None else
-                                 int(min(FAST_RECEIVE_TIMEOUT_NS, FAST_TIMEOUT_SHARE * cfg.safety.master_heartbeat_ms * 1e6)))
 
     @property
     def counters(self) -> dict[str, int]:
@@ -250,6 +248,9 @@ class Daemon:
                 status = self.cycle()
                 if progress is not None:
                     progress(status.cycle)
+                if status.peer_lost:
+                    log.error("lock-step: the drive side stopped answering; run ended in safe")
+                    break
                 if self.clock == "realtime":
                     now = time.monotonic_ns()
                     missed = now > next_deadline + period_ns  # the cycle overran into the next slot
@@ -273,7 +274,8 @@ class Daemon:
         """Unarmed exchanges until one snapshot is complete (never build the controller on a
         partial first state). Returns the snapshots and (their reading, exchanges used)."""
         for tries in range(1, STARTUP_SNAPSHOT_TRIES + 1):
-            snaps = self._exchange(armed=False, patient=True)
+            self._write(None, armed=False)
+            snaps = self._exchange(patient=True)
             read = self.feedback.read(snaps, running=False)
             self._notes(read.notes)
             if read.feedback.complete:
@@ -289,7 +291,7 @@ class Daemon:
         self.controller = make_controller(self.model, self.cfg.controller, q_arm0=q0)
         if self._controller_factory is not None:  # e.g. the plain baseline of `rover-hil experiments`
             self.controller = self._controller_factory(self.controller)
-        self._commands = self.actuation.hold(terms.g_u)
+        self._write(self.actuation.hold(terms.g_u))
 
     def _sleep_until(self, deadline_ns: int) -> None:
         """Sleep to ~200 us before the deadline; the blocking receive does the rest (no spinning)."""
@@ -304,19 +306,20 @@ class Daemon:
                             dq_arm=est.dq_arm_rad_s, steering_rad=est.steer_rad)
 
     # ------------------------------------------------------------------ the cycle
-    def _exchange(self, armed: bool, *, patient: bool = False) -> dict[str, Any]:
-        """Send RPDOs + SYNC + heartbeat on all buses, then collect all snapshots.
-
-        ``patient``: wait as long as in lock-step (start-up and shutdown exchanges, not the loop).
-        """
-        now = time.monotonic_ns()
-        if self.clock == "fast" or patient:
-            deadline = now + self._fast_timeout_ns
-        else:
-            deadline = now + int(self.cfg.loop.receive_timeout_ms * 1e6)
+    def _write(self, commands: NodeCommands | None, *, armed: bool = True) -> None:
+        """The write step: encode every bus's RPDOs for the next exchange (None: torque 0,
+        unarmed) and keep what each frame carries."""
         for name, bus in self.buses.items():
-            bus.begin_exchange(self._commands.get(name, {}), armed=armed)
-        return {name: bus.finish_exchange(deadline_ns=deadline) for name, bus in self.buses.items()}
+            self.sent[name] = bus.write({} if commands is None else commands.get(name, {}), armed=armed)
+
+    def _exchange(self, *, patient: bool = False) -> dict[str, Any]:
+        """Send what the last write encoded + SYNC + heartbeat on all buses, then collect all
+        snapshots. ``patient``: a start-up or shutdown exchange (on the wall clock it waits for
+        this SYNC's answers; in lock-step every exchange does)."""
+        now = time.monotonic_ns()
+        window = PATIENT_WINDOW_NS if patient else int(self.cfg.loop.receive_timeout_ms * 1e6)
+        snaps = exchange_all(list(self.buses.values()), wait=patient, deadline_ns=now + window)
+        return dict(zip(self.buses, snaps, strict=True))
 
     def cycle(self) -> CycleStatus:
         """One read -> update -> write cycle. Never raises for bus trouble."""
@@ -335,7 +338,7 @@ class Daemon:
         self._last_cycle_ns = t_start
         t_ctrl = k * self.cfg.period_s
         # 1. read
-        snaps = self._exchange(armed=True)
+        snaps = self._exchange()
         t1 = time.monotonic_ns()
         tm.add_stage("read", t1 - t_start)
         read = self.feedback.read(snaps, running=self.supervisor.mode is Mode.RUNNING)
@@ -374,9 +377,9 @@ class Daemon:
             self._enter_safe(fired)
         # 3. write (commands for the next SYNC), record
         if self.supervisor.mode is Mode.RUNNING:
-            self._commands = self.actuation.running(result.u)
+            self._write(self.actuation.running(result.u))
         else:
-            self._commands = self.actuation.safe(terms.g_u, est.dq_arm_rad_s, fb.steer_rad)
+            self._write(self.actuation.safe(terms.g_u, est.dq_arm_rad_s, fb.steer_rad))
         t5 = time.monotonic_ns()
         tm.add_stage("write", t5 - t4)
         if isinstance(setpoint, PlatformSetpoint):
@@ -385,15 +388,19 @@ class Daemon:
         else:
             tcp_des_pos, tcp_des_R, base_des = setpoint.pos_W, setpoint.R_WD, None
         self._tcp_err = float(np.linalg.norm(terms.tcp_pos_W - tcp_des_pos))
-        self.out.cycle(cycle_record(k=k, t_s=t_ctrl, mode=self.supervisor.mode.value, est=est, fb=fb,
-                                    terms=terms, result=result, tcp_des_pos=tcp_des_pos,
-                                    tcp_des_R=tcp_des_R, base_des=base_des,
-                                    compute_us=(t4 - t2) / 1000.0, period_us=dt_s * 1e6,
-                                    overruns=tm.overruns), snaps, est)
+        if self.out.active:
+            u_sent, withheld = self.actuation.sent_as_u(self.sent)
+            self.out.cycle(cycle_record(k=k, t_s=t_ctrl, mode=self.supervisor.mode.value, est=est, fb=fb,
+                                        terms=terms, result=result, tcp_des_pos=tcp_des_pos,
+                                        tcp_des_R=tcp_des_R, base_des=base_des,
+                                        compute_us=(t4 - t2) / 1000.0, period_us=dt_s * 1e6,
+                                        overruns=tm.overruns, u_sent=u_sent, withheld=withheld),
+                           snaps, est)
         t6 = time.monotonic_ns()
         tm.add_stage("record", t6 - t5)
         tm.add_stage("cycle", t6 - t_start)
-        return CycleStatus(k, self.supervisor.mode, fb.complete, result.status.value, tuple(fired))
+        return CycleStatus(k, self.supervisor.mode, fb.complete, result.status.value, tuple(fired),
+                           peer_lost=bool(facts.peer_lost))
 
     def _step(self, terms: Any, setpoint: Any, est: RoverEstimate) -> Any:
         if isinstance(setpoint, PlatformSetpoint):
@@ -497,7 +504,8 @@ class Daemon:
                     log.warning("bus %s: %s failed: %s", name, step, err)
             for _ in range(2):
                 try:
-                    self._exchange(armed=False, patient=True)
+                    self._write(None, armed=False)
+                    self._exchange(patient=True)
                 except Exception as err:
                     log.warning("exchange during %s failed: %s", step, err)
                     break

@@ -7,7 +7,6 @@ and schemas themselves are :mod:`rover_hil.telemetry.schemas`). Nothing here dec
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Mapping
 from typing import Any
@@ -16,12 +15,9 @@ import numpy as np
 import pinocchio as pin
 
 from rover_hil.telemetry import schemas
+from rover_hil.telemetry.records import CycleRecord, RawCanRecord
 
 log = logging.getLogger(__name__)
-
-
-def _fl(a: Any) -> list[float]:
-    return [round(float(x), 6) for x in a]
 
 
 class CycleOutput:
@@ -48,6 +44,8 @@ class CycleOutput:
         self._base_h = float(base_height_m)
         self._registered = False
         self.events = 0
+        self._cycle_topic = self._topic("tlm", "cycle")
+        self._raw_topics = {name: self._topic("raw", "can", name) for name in buses}
 
     def _topic(self, kind: str, *parts: str) -> str:
         return schemas.topic(self.rover_id, kind, *parts)
@@ -86,28 +84,32 @@ class CycleOutput:
         if self.recorder is None or not self.record_raw:
             return
         t_ns = cycle * self.period_ns
-        for name, snap in snaps.items():
-            frames = [{"t_ns": f.t_ns, "dir": f.dir, "id": f.id, "dlc": f.dlc, "data": bytes(f.data).hex()}
-                      for f in snap.frames]
-            self.recorder.record(self._topic("raw", "can", name), t_ns, {"cycle": cycle, "frames": frames})
+        self.recorder.record_many((self._topic("raw", "can", name), t_ns, RawCanRecord(cycle, snap.frames))
+                                  for name, snap in snaps.items())
 
-    def cycle(self, rec: dict[str, Any], snaps: Mapping[str, Any], est: Any) -> None:
-        """The cycle record ``rec`` (JSON-able dict), its raw frames and every 10th cycle the
-        transforms and joint states."""
-        if self.recorder is None and self.telemetry is None:
-            return
-        k = int(rec["cycle"])
+    @property
+    def active(self) -> bool:
+        """Something listens (a recorder or telemetry): build the cycle record at all."""
+        return self.recorder is not None or self.telemetry is not None
+
+    def cycle(self, rec: CycleRecord, snaps: Mapping[str, Any], est: Any) -> None:
+        """The cycle record, its raw frames and every 10th cycle the transforms and joint
+        states: one batch to the recorder (encoded by its writer thread), the record to zenoh
+        (decimated and encoded by the telemetry's worker)."""
+        k = int(rec.cycle)
         t_ns = k * self.period_ns
-        data = json.dumps(rec, separators=(",", ":")).encode()  # serialised once for log and network
         if self.recorder is not None:
-            self.recorder.record(self._topic("tlm", "cycle"), t_ns, data)
-            self.raw(k, snaps)
+            batch: list[tuple[str, int, Any]] = [(self._cycle_topic, t_ns, rec)]
+            if self.record_raw:
+                batch += [(self._raw_topics[name], t_ns, RawCanRecord(k, snap.frames))
+                          for name, snap in snaps.items()]
             if k % 10 == 0:
-                self._transforms(t_ns, est)
+                batch += self._transforms(t_ns, est)
+            self.recorder.record_many(batch)
         if self.telemetry is not None:
-            self.telemetry.publish_cycle(k, data)
+            self.telemetry.publish_cycle(k, rec)
 
-    def _transforms(self, t_ns: int, est: Any) -> None:
+    def _transforms(self, t_ns: int, est: Any) -> list[tuple[str, int, Any]]:
         sec, nsec = divmod(t_ns, 1_000_000_000)
         x, y, th = (float(v) for v in est.base_xytheta)
         q = pin.Quaternion(pin.rpy.rpyToMatrix(0.0, 0.0, th))
@@ -115,39 +117,32 @@ class CycleOutput:
             "timestamp": {"sec": sec, "nsec": nsec}, "parent_frame_id": "world", "child_frame_id": "base_link",
             "translation": {"x": x, "y": y, "z": self._base_h},
             "rotation": {"x": q.x, "y": q.y, "z": q.z, "w": q.w}}]}
-        self.recorder.record(self._topic("tlm", "transforms"), t_ns, tf)  # type: ignore[union-attr]
         names = [f"arm_joint_{i + 1}" for i in range(6)]
         js = {"timestamp": {"sec": sec, "nsec": nsec}, "name": names,
-              "position": _fl(est.q_arm_rad), "velocity": _fl(est.dq_arm_rad_s)}
-        self.recorder.record(self._topic("tlm", "joint_states"), t_ns, js)  # type: ignore[union-attr]
+              "position": np.round(est.q_arm_rad, 6).tolist(), "velocity": np.round(est.dq_arm_rad_s, 6).tolist()}
+        return [(self._topic("tlm", "transforms"), t_ns, tf), (self._topic("tlm", "joint_states"), t_ns, js)]
+
+
+def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    q = pin.Quaternion(np.asarray(R))
+    return np.array([q.w, q.x, q.y, q.z])
 
 
 def cycle_record(*, k: int, t_s: float, mode: str, est: Any, fb: Any, terms: Any, result: Any,
-                 tcp_des_pos: np.ndarray, tcp_des_R: np.ndarray | None, base_des: np.ndarray | None,
-                 compute_us: float, period_us: float, overruns: int) -> dict[str, Any]:
-    """The ``/rover/<id>/tlm/cycle`` record of one cycle (DESIGN.md section 6 fields + extras)."""
-    qt = pin.Quaternion(terms.R_WT)
-    if tcp_des_R is not None:
-        qd = pin.Quaternion(np.asarray(tcp_des_R))
-        des_quat = [qd.w, qd.x, qd.y, qd.z]
-    else:
-        des_quat = [1.0, 0.0, 0.0, 0.0]
-    drives = {n: f"{d.state}{'' if d.fresh else '*'}" for n, d in fb.drives.items()}
-    rec = {
-        "cycle": k, "t": round(t_s, 6), "mode": mode,
-        "q_arm": _fl(est.q_arm_rad), "dq_arm": _fl(est.dq_arm_rad_s), "steer": _fl(fb.steer_rad),
-        "wheel_vel": _fl(est.wheel_omega_rad_s), "base_xytheta": _fl(est.base_xytheta),
-        "tcp_pos": _fl(terms.tcp_pos_W), "tcp_quat": _fl([qt.w, qt.x, qt.y, qt.z]),
-        "tcp_des_pos": _fl(tcp_des_pos), "tcp_des_quat": _fl(des_quat),
-        "F_imp": _fl(result.F_imp), "F": _fl(result.F), "tau_N": _fl(result.tau_N),
-        "tau_R": _fl(result.tau_R), "tau_N_des": _fl(result.tau_N_des),
-        "u": _fl(result.u), "u_min": _fl(result.u_min), "u_max": _fl(result.u_max),
-        "J_u": float(result.J_u), "J_R": float(result.J_R), "J_N": float(result.J_N),
-        "qp_status": str(getattr(result.status, "value", result.status)),
-        "qp_iter": int(result.iterations), "qp_us": round(float(result.solve_us), 2),
-        "compute_us": round(compute_us, 2), "period_us": round(period_us, 2),
-        "overruns": overruns, "drives": drives,
-    }
-    if base_des is not None:
-        rec["base_des_xytheta"] = _fl(base_des)
-    return rec
+                 tcp_des_pos: np.ndarray, tcp_des_R: np.ndarray, base_des: np.ndarray | None,
+                 compute_us: float, period_us: float, overruns: int, u_sent: np.ndarray,
+                 withheld: Mapping[str, str]) -> CycleRecord:
+    """The ``/rover/<id>/tlm/cycle`` record of one cycle (plain values; encoded later).
+
+    ``u_sent`` (10,): what the RPDOs carry, in the units of ``u``; ``withheld``: actuator -> reason."""
+    return CycleRecord(
+        cycle=k, t=t_s, mode=mode, q_arm=est.q_arm_rad, dq_arm=est.dq_arm_rad_s, steer=fb.steer_rad,
+        wheel_vel=est.wheel_omega_rad_s, base_xytheta=est.base_xytheta, tcp_pos=terms.tcp_pos_W.copy(),
+        tcp_quat=_quat_wxyz(terms.R_WT), tcp_des_pos=np.array(tcp_des_pos, dtype=float),
+        tcp_des_quat=_quat_wxyz(tcp_des_R), F_imp=result.F_imp, F=result.F, tau_N=result.tau_N,
+        u=result.u, u_min=result.u_min, u_max=result.u_max, J_u=result.J_u, J_R=result.J_R,
+        J_N=result.J_N, qp_status=result.status.value, qp_iter=int(result.iterations),
+        qp_us=result.solve_us, compute_us=compute_us, period_us=period_us, u_sent=u_sent,
+        tau_R=result.tau_R, tau_N_des=result.tau_N_des, overruns=overruns,
+        drives={n: {"state": d.state, "fresh": d.fresh, "age": d.age_cycles} for n, d in fb.drives.items()},
+        withheld=dict(withheld), base_des_xytheta=None if base_des is None else np.array(base_des, dtype=float))

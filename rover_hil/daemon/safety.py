@@ -33,6 +33,7 @@ class Trigger(str, Enum):
     NON_FINITE_STATE = "non_finite_state"
     OVERSPEED = "overspeed"
     DRIVE_NOT_ENABLED = "drive_not_enabled"
+    PEER_LOST = "peer_lost"  # lock-step: the drive side stopped answering SYNCs (hang guard)
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +51,7 @@ class CycleFacts:
     non_finite_state: bool = False
     overspeed: tuple[str, ...] = ()
     not_enabled: tuple[str, ...] = ()
+    peer_lost: tuple[str, ...] = ()
 
 
 @dataclass(slots=True)
@@ -100,6 +102,8 @@ class SafetySupervisor:
             fired.append((Trigger.OVERSPEED, ", ".join(facts.overspeed)))
         if facts.not_enabled:
             fired.append((Trigger.DRIVE_NOT_ENABLED, ", ".join(facts.not_enabled)))
+        if facts.peer_lost:
+            fired.append((Trigger.PEER_LOST, "; ".join(facts.peer_lost)))
         return fired
 
     def trip(self, fired: list[tuple[Trigger, str]]) -> bool:

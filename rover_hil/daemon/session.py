@@ -42,6 +42,8 @@ def log_metadata(cfg: RoverConfig, scenario: Any | None, clock: str, base_config
         "rover_hil": {
             "version": __version__, "rover_id": cfg.rover_id, "config_hash": cfg.config_hash,
             "scenario": scenario.name if scenario is not None else "", "clock": clock,
+            # which TPDOs a cycle used: lock-step, or the real-time rule of loop.realtime_feedback
+            "feedback": "lockstep" if clock == "fast" else cfg.loop.realtime_feedback,
             "rate_hz": str(cfg.rate_hz), "controller_mode": cfg.controller.mode,
         },
         "config": {"yaml": base_config_yaml},
@@ -114,14 +116,18 @@ class StopFlag:
 def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: str, duration_s: float | None,
                log_path: Path | None, base_yaml: str, bus_factory: Callable[[str], Any] | None = None,
                progress: Callable[[int], None] | None = None, startup_wait_s: float = 20.0,
-               telemetry: bool = True) -> RunResult:
-    """Start the daemon, run it, stop it in order. Never leaves a drive enabled on error."""
+               telemetry: bool = True, cpu: int | None = None) -> RunResult:
+    """Start the daemon, run it, stop it in order. Never leaves a drive enabled on error.
+
+    ``cpu``: pin the daemon to this CPU (default ``loop.cpu``)."""
     from rover_hil.daemon.loop import Daemon
     from rover_hil.daemon.realtime import apply_realtime_settings, limit_blas_threads
 
     limit_blas_threads(1)
-
-    for w in apply_realtime_settings(cfg.loop.cpu, cfg.loop.sched_fifo, cfg.loop.sched_priority):
+    # the recorder / telemetry threads must not keep the loop thread waiting for the GIL
+    sys.setswitchinterval(2e-4)
+    for w in apply_realtime_settings(cfg.loop.cpu if cpu is None else cpu, cfg.loop.sched_fifo,
+                                     cfg.loop.sched_priority):
         log.warning(w)
     recorder = open_recorder(cfg, log_path, scenario, clock, base_yaml) if (log_path and cfg.recorder.enabled) else None
     tel = open_telemetry(cfg) if telemetry else None
@@ -168,10 +174,13 @@ def _stats_dict(stats: Any) -> dict[str, Any]:
     return dict(vars(stats))
 
 
-def spawn_emulator(config_path: Path, scenario: str, truth_log: Path | None, *, watchdog: str = "quick_stop") -> subprocess.Popen:
+def spawn_emulator(config_path: Path, scenario: str, truth_log: Path | None, *, watchdog: str = "quick_stop",
+                   clock: str = "sync", cpu: int | None = None) -> subprocess.Popen:
     """Start ``rover-hil emulator`` as a child process (same interpreter, same namespace)."""
     argv = [sys.executable, "-m", "rover_hil.cli", "emulator", "--config", str(config_path),
-            "--scenario", scenario, "--watchdog", watchdog, "--idle-timeout", "10"]
+            "--scenario", scenario, "--watchdog", watchdog, "--idle-timeout", "10", "--clock", clock]
+    if cpu is not None:
+        argv += ["--cpu", str(cpu)]
     if truth_log is not None:
         argv += ["--truth-log", str(truth_log)]
     return subprocess.Popen(argv, stdin=subprocess.DEVNULL)

@@ -211,38 +211,43 @@ class Recorder:
             self._pending.append((topic, schema_name, data))
             self._topic_schema[topic] = schema_name
 
-    def record(self, topic: str, log_time_ns: int, message: dict[str, Any] | bytes) -> bool:
-        """Queue one message; never blocks. Returns ``False`` if it was dropped (counted).
+    def record(self, topic: str, log_time_ns: int, message: Any) -> bool:
+        """Queue one message; never blocks, never encodes. Returns ``False`` if it was dropped.
 
         :param topic: a topic given to :meth:`register` before (else :class:`RecorderError`).
         :param log_time_ns: log time [ns] (unix epoch by convention: ``time.time_ns()``). Use
             one clock for all topics: chunks close when their log times span
             ``max_chunk_duration_ns``, so mixed clocks give tiny chunks.
-        :param message: a dict of plain JSON values (convert numpy arrays with ``.tolist()``;
-            NaN/inf are written as ``NaN``/``Infinity``), or ``bytes`` already encoded as JSON.
+        :param message: a record with ``to_json() -> bytes`` (:mod:`rover_hil.telemetry.records`),
+            encoded later by the writer thread (the caller must not change it afterwards); a
+            dict of plain JSON values, encoded here (NaN/inf are written as ``NaN``/``Infinity``;
+            a value JSON cannot encode raises ``TypeError``); or ``bytes`` already JSON.
         """
-        if topic not in self._topic_schema:
-            raise RecorderError(
-                f"topic {topic!r} is not registered: registered topics are "
-                f"{', '.join(sorted(self._topic_schema)) or '(none)'}"
-            )
+        return self.record_many(((topic, log_time_ns, message),))
+
+    def record_many(self, items: Any) -> bool:
+        """Queue several ``(topic, log_time_ns, message)`` at once (one wake-up of the writer
+        thread, e.g. everything one control cycle produced); ``False`` if they were dropped."""
+        batch = tuple((t, lt, json.dumps(m, separators=_JSON_SEPARATORS).encode() if isinstance(m, dict) else m)
+                      for t, lt, m in items)
+        for topic, _t, _m in batch:
+            if topic not in self._topic_schema:
+                raise RecorderError(
+                    f"topic {topic!r} is not registered: registered topics are "
+                    f"{', '.join(sorted(self._topic_schema)) or '(none)'}"
+                )
         if self._closed:
             raise RecorderError("recorder is closed: record() before close()")
-        data = (
-            message
-            if isinstance(message, bytes)
-            else json.dumps(message, separators=_JSON_SEPARATORS).encode()
-        )
         with self._count_lock:
             if self._failed:
-                self._dropped_caller += 1
+                self._dropped_caller += len(batch)
                 return False
             try:
-                self._queue.put_nowait((topic, int(log_time_ns), data))
+                self._queue.put_nowait(batch)
             except queue.Full:
-                self._dropped_caller += 1
+                self._dropped_caller += len(batch)
                 return False
-            self._recorded += 1
+            self._recorded += len(batch)
         return True
 
     @property
@@ -311,7 +316,7 @@ class Recorder:
                 item = self._queue.get()
                 if item is _STOP:
                     return
-                self._dropped_writer += 1
+                self._dropped_writer += len(item)
 
     def _run_loop(self) -> None:
         q = self._queue
@@ -327,10 +332,11 @@ class Recorder:
                 self._high_water = qlen
             if item is _STOP:
                 return
+            encoded = [] if item is None else [(topic, t, _encode(m)) for topic, t, m in item]
             with self._lock:
                 self._apply_pending()
-                if item is not None:
-                    self._write_one(*item)
+                for one in encoded:
+                    self._write_one(*one)
                 self._maybe_close_chunk()
 
     def _apply_pending(self) -> None:
@@ -405,6 +411,16 @@ class Recorder:
             self._failed = True
             _log.error("recorder: writing %s failed, recording stops: %s", self.path, exc)
             return None
+
+
+def _encode(message: Any) -> bytes:
+    """JSON bytes of a message (writer thread): bytes as they are, records by ``to_json``."""
+    if isinstance(message, (bytes, bytearray)):
+        return bytes(message)
+    to_json = getattr(message, "to_json", None)
+    if to_json is not None:
+        return to_json()
+    return json.dumps(message, separators=_JSON_SEPARATORS).encode()
 
 
 def _media_type(name: str) -> str:

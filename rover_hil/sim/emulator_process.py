@@ -16,6 +16,7 @@ from typing import Any
 
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario
+from rover_hil.daemon.realtime import apply_realtime_settings, limit_blas_threads
 from rover_hil.recorder.writer import Recorder
 from rover_hil.telemetry.schemas import TRUTH_SCHEMA, topic
 from sim_backend.emulator import Emulator, TruthSink
@@ -25,17 +26,22 @@ log = logging.getLogger(__name__)
 
 def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str | None = None,
                          watchdog: str = "quick_stop", idle_timeout_s: float = 30.0,
-                         max_cycles: int | None = None) -> int:
+                         max_cycles: int | None = None, clock: str = "sync",
+                         cpu: int | None = None) -> int:
     """Entry point of ``rover-hil emulator``: run until SIGTERM/SIGINT or idle; 0 on success.
 
     The ground truth goes to ``truth_log`` (MCAP, topic ``/rover/<id>/sim/truth``, log time =
     the cycle's control time ``cycle * period_ns``) through :class:`rover_hil.recorder.Recorder`.
+    ``clock``: ``sync`` (lock-step) or ``wall`` (see :class:`sim_backend.emulator.Emulator`);
+    ``cpu``: pin the process to this CPU where permitted.
     """
     cfg = load_config(config_path)
     sc = load_scenario(scenario_name)
+    limit_blas_threads(1)
+    for w in apply_realtime_settings(cpu, False, 1):
+        log.warning(w)
     stop = threading.Event()
-    # the bus threads wake for every frame (udp_multicast echoes our own frames too): a short
-    # GIL switch interval keeps them from holding up the physics thread for 5 ms at a time
+    # the truth recorder's thread must not hold the GIL for long when a SYNC comes in
     sys.setswitchinterval(2e-4)
 
     def _on_signal(signum: int, _frame: Any) -> None:
@@ -64,7 +70,7 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
             log.error("truth message of cycle %d dropped (recorder queue full)", cycle)
 
     try:
-        emu = Emulator(cfg, sc, truth_sink=sink, watchdog=watchdog)
+        emu = Emulator(cfg, sc, truth_sink=sink, watchdog=watchdog, clock=clock)  # type: ignore[arg-type]
     except Exception:
         if rec is not None:
             rec.close()

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from rover_hil.config.drives import bus_spec, drive_bus_factory
+from rover_hil.config.drives import bus_spec
 from rover_hil.config.rover import RoverConfig
 
 _run_ids = itertools.count()
@@ -72,8 +72,12 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
         if truth_sink is not None:
             truth_sink(k, k * cfg.period_ns, rec)
 
+    daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_config=vcfg, recorder=recorder,
+                                    **daemon_kwargs)
+    holder["daemon"] = daemon
     emu_buses = {name: open_bus(bus_spec(name, b)) for name, b in vcfg.buses.items()}
-    emu = Emulator(vcfg, scenario, buses=emu_buses, truth_sink=sink, watchdog=watchdog)
+    emu = Emulator(vcfg, scenario, buses=emu_buses, truth_sink=sink, watchdog=watchdog,
+                   clock="sync" if daemon.clock == "fast" else "wall")
     stop = threading.Event()
     stats: dict[str, Any] = {}
 
@@ -82,12 +86,6 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
 
     th = threading.Thread(target=serve, name="rover_hil-emulator", daemon=True)
     th.start()
-
-    factory = drive_bus_factory(vcfg)
-
-    daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_factory=factory, recorder=recorder,
-                                    **daemon_kwargs)
-    holder["daemon"] = daemon
     try:
         daemon.start()
         if daemon_hook is not None:

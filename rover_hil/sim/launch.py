@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,9 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
     truth = log_path.with_name(log_path.name + ".truth.part")
     for p in (part, truth):
         p.unlink(missing_ok=True)
-    emu = spawn_emulator(Path(config_path), sc.name, truth, watchdog=watchdog)
+    daemon_cpu, emu_cpu = cpu_split(cfg.loop.cpu)
+    emu = spawn_emulator(Path(config_path), sc.name, truth, watchdog=watchdog,
+                         clock="sync" if clock == "fast" else "wall", cpu=emu_cpu)
     cycles_total = int(round(duration_s * cfg.rate_hz))
     try:
         if show_progress and console is not None:
@@ -43,11 +46,11 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
                           TimeRemainingColumn(), console=console, transient=True) as bar:
                 task = bar.add_task("sim", total=cycles_total)
                 res = run_daemon(cfg, scenario=sc, clock=clock, duration_s=duration_s, log_path=part,
-                                 base_yaml=base.source_yaml, telemetry=telemetry,
+                                 base_yaml=base.source_yaml, telemetry=telemetry, cpu=daemon_cpu,
                                  progress=lambda k: bar.update(task, completed=k) if k % 25 == 0 else None)
         else:
             res = run_daemon(cfg, scenario=sc, clock=clock, duration_s=duration_s, log_path=part,
-                             base_yaml=base.source_yaml, telemetry=telemetry)
+                             base_yaml=base.source_yaml, telemetry=telemetry, cpu=daemon_cpu)
     finally:
         code = stop_child(emu)
         if code not in (0, -15, None):
@@ -67,6 +70,19 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
         res.summary.log_path = str(log_path)
     res.log_path = log_path
     return res
+
+
+def cpu_split(daemon_cpu: int | None) -> tuple[int | None, int | None]:
+    """CPUs for the daemon and the emulator: different ones where this process may use two or
+    more (the daemon on ``loop.cpu`` if set, else the first), else no pinning."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return daemon_cpu, None
+    if len(cpus) < 2:
+        return daemon_cpu, None
+    d = daemon_cpu if daemon_cpu in cpus else cpus[0]
+    return d, next(c for c in cpus if c != d)
 
 
 def truth_relabel(sync_offset: int, period_ns: int):

@@ -193,7 +193,13 @@ class TelemetryPublisher:
         self._published = 0
         self._decimated = 0
         self._errors = 0
+        self._superseded = 0
         self._cycle_pub = self._publisher(self._cycle_key)
+        # the latest cycle record waiting for the worker (encoding off the control loop's thread)
+        self._latest: Any = None
+        self._wake = threading.Event()
+        self._worker = threading.Thread(target=self._serve_cycles, name="rover_hil-telemetry", daemon=True)
+        self._worker.start()
 
     @property
     def session(self) -> zenoh.Session:
@@ -229,18 +235,34 @@ class TelemetryPublisher:
             return
         self._published += 1
 
-    def publish_cycle(self, cycle: int, record: dict[str, Any] | bytes) -> None:
+    def publish_cycle(self, cycle: int, record: Any) -> None:
         """Publish the cycle record on ``rover/<id>/tlm/cycle`` if ``cycle % decimation == 0``.
 
-        ``record`` holds plain JSON values (numpy arrays converted with ``.tolist()``) or is
-        ``bytes`` already encoded as JSON (e.g. the same bytes given to the recorder).
+        ``record``: a record with ``to_json()`` (:class:`rover_hil.telemetry.records.CycleRecord`),
+        a dict of plain JSON values or JSON ``bytes``. It is handed to the publisher's worker
+        thread, which encodes and sends it; the caller never waits. A record the worker had not
+        sent yet when the next one came is replaced by it (telemetry is the newest state) and
+        counted as ``superseded``.
         """
         if self._closed:
             raise TelemetryError("telemetry publisher is closed: publish before close()")
         if cycle % self.decimation:
             self._decimated += 1
             return
-        self._put(self._cycle_pub, record)
+        if self._latest is not None:
+            self._superseded += 1
+        self._latest = record
+        self._wake.set()
+
+    def _serve_cycles(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            rec, self._latest = self._latest, None
+            if rec is not None:
+                self._put(self._cycle_pub, rec.to_json() if hasattr(rec, "to_json") else rec)
+            if self._closed:
+                return
 
     def publish(self, kind_and_name: str, record: dict[str, Any] | bytes) -> None:
         """Publish one record on ``rover/<id>/<kind_and_name>`` (e.g. ``"evt/safety"``,
@@ -272,11 +294,13 @@ class TelemetryPublisher:
 
     @property
     def stats(self) -> dict[str, int]:
-        """Counters: ``published``, ``decimated``, ``errors``, ``commands_received``,
+        """Counters: ``published``, ``decimated``, ``superseded`` (cycle records replaced by a
+        newer one before the worker sent them), ``errors``, ``commands_received``,
         ``commands_dropped`` (inbox overflow)."""
         return {
             "published": self._published,
             "decimated": self._decimated,
+            "superseded": self._superseded,
             "errors": self._errors,
             "commands_received": sum(i.received for i in self._inboxes),
             "commands_dropped": sum(i.dropped for i in self._inboxes),
@@ -287,6 +311,8 @@ class TelemetryPublisher:
         if self._closed:
             return
         self._closed = True
+        self._wake.set()
+        self._worker.join(2.0)
         for inbox in self._inboxes:
             inbox.close()
         for pub in self._publishers.values():

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from rover_hil.errors import RoverHilError
+from rover_hil.telemetry.records import CycleRecord, FieldSpec, TruthRecord, field_specs
 
 __all__ = [
     "TelemetryError",
@@ -52,115 +53,46 @@ class TelemetryError(RoverHilError, ValueError):
 #: Valid second-level kinds of a key/topic (contract: tlm, evt, cmd; raw and sim for logs).
 KINDS: tuple[str, ...] = ("tlm", "evt", "cmd", "raw", "sim")
 
-#: Fields of one control cycle record on ``/rover/<id>/tlm/cycle`` (contract, DESIGN.md §6).
-CYCLE_FIELDS: tuple[tuple[str, str, int], ...] = (
-    ("cycle", "int", 0),
-    ("t", "float", 0),
-    ("mode", "str", 0),
-    ("q_arm", "float[]", 6),
-    ("dq_arm", "float[]", 6),
-    ("steer", "float[]", 4),
-    ("wheel_vel", "float[]", 4),
-    ("base_xytheta", "float[]", 3),
-    ("tcp_pos", "float[]", 3),
-    ("tcp_quat", "float[]", 4),
-    ("tcp_des_pos", "float[]", 3),
-    ("tcp_des_quat", "float[]", 4),
-    ("F_imp", "float[]", 6),
-    ("F", "float[]", 6),
-    ("tau_N", "float[]", 7),
-    ("u", "float[]", 10),
-    ("u_min", "float[]", 10),
-    ("u_max", "float[]", 10),
-    ("J_u", "float", 0),
-    ("J_R", "float", 0),
-    ("J_N", "float", 0),
-    ("qp_status", "str", 0),
-    ("qp_iter", "int", 0),
-    ("qp_us", "float", 0),
-    ("compute_us", "float", 0),
-    ("period_us", "float", 0),
-)
+#: Fields of one control cycle record on ``/rover/<id>/tlm/cycle``: ``(name, kind, length)`` of
+#: the contract fields of :class:`~rover_hil.telemetry.records.CycleRecord` (DESIGN.md §6).
+CYCLE_FIELDS: tuple[tuple[str, str, int], ...] = tuple(
+    (f.name, f.kind, f.length) for f in field_specs(CycleRecord) if f.contract)
 
 #: Fields of the emulator's ground truth on ``/rover/<id>/sim/truth`` (contract, DESIGN.md §6).
-TRUTH_FIELDS: tuple[tuple[str, str, int], ...] = (
-    ("cycle", "int", 0),
-    ("t", "float", 0),
-    ("base_xytheta", "float[]", 3),
-    ("tcp_pos", "float[]", 3),
-    ("wheel_omega", "float[]", 4),
-    ("wheel_torque", "float[]", 4),
-    ("wheel_force", "float[]", 4),
-    ("wheel_slip", "float[]", 4),
-    ("ext_wrench", "float[]", 6),
-)
+TRUTH_FIELDS: tuple[tuple[str, str, int], ...] = tuple(
+    (f.name, f.kind, f.length) for f in field_specs(TruthRecord) if f.contract)
 
-#: Units and frames of every contract field (used as JSON Schema descriptions).
-FIELD_DOCS: dict[str, str] = {
-    "cycle": "control cycle counter since start",
-    "t": "control time since start [s]",
-    "mode": "daemon safety/operating state (init, configured, enabled, running, safe)",
-    "q_arm": "arm joint positions eta [rad]",
-    "dq_arm": "arm joint velocities [rad/s]",
-    "steer": "steering angles phi of wheels 1-4 [rad]",
-    "wheel_vel": "wheel angular velocities [rad/s]",
-    "base_xytheta": "planar base pose (x [m], y [m], theta [rad]) in the world frame W",
-    "tcp_pos": "TCP position in the world frame W [m]",
-    "tcp_quat": "TCP orientation in W, quaternion (w, x, y, z)",
-    "tcp_des_pos": "desired TCP position in W [m]",
-    "tcp_des_quat": "desired TCP orientation in W, quaternion (w, x, y, z)",
-    "F_imp": "impedance wrench at the TCP in W (force [N] x3, torque [Nm] x3)",
-    "F": "wrench achieved by the allocated command in W (force [N] x3, torque [Nm] x3)",
-    "tau_N": "null-space torque in reduced coordinates (1 base [N], 6 arm [Nm])",
-    "u": "total actuator command: 4 wheel forces [N], 6 arm torques [Nm]",
-    "u_min": "lower actuator bound, same layout as u",
-    "u_max": "upper actuator bound, same layout as u",
-    "J_u": "QP cost term of the actuator effort",
-    "J_R": "QP cost term of the task-space wrench error",
-    "J_N": "QP cost term of the null-space error",
-    "qp_status": "solver status (e.g. solved, max_iter, infeasible, non_finite, fallback)",
-    "qp_iter": "solver iterations",
-    "qp_us": "QP solve time [us]",
-    "compute_us": "model + impedance + allocation time of the cycle [us]",
-    "period_us": "measured period since the previous cycle [us]",
-    "wheel_omega": "wheel angular velocities [rad/s]",
-    "wheel_torque": "wheel torque applied by the drive [Nm]",
-    "wheel_force": "longitudinal contact force [N]",
-    "wheel_slip": "rim speed minus ground speed [m/s]",
-    "ext_wrench": "external wrench applied by the scenario in W (force [N] x3, torque [Nm] x3)",
-}
+#: Units and frames of every record field (the JSON Schema descriptions).
+FIELD_DOCS: dict[str, str] = {f.name: f.doc for cls in (TruthRecord, CycleRecord) for f in field_specs(cls)}
 
 #: foxglove.Log severity levels (name -> int).
 LOG_LEVELS: dict[str, int] = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 
-def _field_schema(name: str, kind: str, length: int) -> dict[str, Any]:
-    doc = FIELD_DOCS.get(name, "")
-    if kind == "int":
+def _field_schema(spec: FieldSpec) -> dict[str, Any]:
+    doc = spec.doc
+    if spec.kind == "int":
         return {"type": "integer", "description": doc}
-    if kind == "float":
+    if spec.kind == "float":
         return {"type": "number", "description": doc}
-    if kind == "str":
+    if spec.kind == "str":
         return {"type": "string", "description": doc}
-    return {
-        "type": "array",
-        "items": {"type": "number"},
-        "minItems": length,
-        "maxItems": length,
-        "description": doc,
-    }
+    if spec.kind == "object":
+        return {"type": "object", "description": doc}
+    out: dict[str, Any] = {"type": "array", "items": {"type": "number"}, "description": doc}
+    if spec.length:
+        out["minItems"] = out["maxItems"] = spec.length
+    return out
 
 
-def _object_schema(
-    title: str, description: str, fields: Sequence[tuple[str, str, int]]
-) -> dict[str, Any]:
+def _object_schema(title: str, description: str, specs: Sequence[FieldSpec]) -> dict[str, Any]:
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": title,
         "description": description,
         "type": "object",
-        "properties": {n: _field_schema(n, k, ln) for n, k, ln in fields},
-        "required": [n for n, _, _ in fields],
+        "properties": {f.name: _field_schema(f) for f in specs},
+        "required": [f.name for f in specs if f.contract and not f.optional],
         "additionalProperties": True,
     }
 
@@ -168,13 +100,13 @@ def _object_schema(
 CYCLE_SCHEMA: dict[str, Any] = _object_schema(
     "rover_hil.Cycle",
     "One control cycle of the rover_hil daemon (DESIGN.md section 6). Extra fields allowed.",
-    CYCLE_FIELDS,
+    field_specs(CycleRecord),
 )
 
 TRUTH_SCHEMA: dict[str, Any] = _object_schema(
     "rover_hil.Truth",
     "Emulator ground truth of one control cycle (pybullet, world frame W).",
-    TRUTH_FIELDS,
+    field_specs(TruthRecord),
 )
 
 RAW_CAN_SCHEMA: dict[str, Any] = {

@@ -23,7 +23,7 @@ def test_bus_off_scenario_enters_safe(figures: Any) -> None:
     first = first_safe(rec.cycles())
     err_cycle = min((m["cycle"] for m in rec.raw("arm") if not any(f["dir"] == "rx" for f in m["frames"])
                      and m["cycle"] > 50), default=None)
-    off = [m["cycle"] for _, m in rec.messages["/rover/lru/evt/bus"] if "bus off" in m["message"]]
+    off = [m["cycle"] for _, m in rec.of("/rover/lru/evt/bus") if "bus off" in m["message"]]
     assert off and first == off[0]  # safe in the cycle that reads the bus-off
     assert "bus_error" in reasons(res)
     after = wheel_rpdos(rec, first + 1)

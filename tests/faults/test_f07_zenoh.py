@@ -116,7 +116,7 @@ def test_link_cut_ttl_stops_motion_and_no_stale_command_after_reconnect(tmp_path
     assert "t_back" in st and "k_end" in st
     sent2 = _lines(log2)
     assert sent2 and sent2[0].get("replay") and len(sent2) > 10  # the new link carried commands
-    rej = [m["message"] for _, m in rec.messages["/rover/lru/evt/command"] if m["message"].startswith("rejected")]
+    rej = [m["message"] for _, m in rec.of("/rover/lru/evt/command") if m["message"].startswith("rejected")]
     assert any("expired" in r or "duplicate" in r or "regressing" in r for r in rej)
     replay_pos = np.asarray(d.setpoints.anchor_pos) + np.array([0.0, 0.05, 0.0])
     des = np.array([c["tcp_des_pos"] for c in cyc.values()])

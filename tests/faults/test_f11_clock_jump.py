@@ -78,7 +78,7 @@ def _run_with_jump(monkeypatch: pytest.MonkeyPatch, jump_s: float) -> dict[str, 
     cyc = rec.cycles()
     per = np.array([c["period_us"] for c in cyc]) / 1e6
     before, after = per[JUMP_CYCLE - 250 + 1:JUMP_CYCLE], per[JUMP_CYCLE:JUMP_CYCLE + 250]
-    reject = [m for _, m in rec.messages["/rover/lru/evt/command"] if m["message"].startswith("rejected")]
+    reject = [m for _, m in rec.of("/rover/lru/evt/command") if m["message"].startswith("rejected")]
     return {"res": res, "rec": rec, "cycles": cyc, "before_s": float(before.sum()), "after_s": float(after.sum()),
             "min_after_ms": float(after.min() * 1000), "max_after_ms": float(after.max() * 1000),
             "rejected": reject, "acc": st["acc"], "d": st["d"]}

@@ -1,0 +1,82 @@
+"""The in-memory recorder: the :class:`rover_hil.recorder.writer.Recorder` interface, kept in a list.
+
+Used by replay (the replayed run is compared, not written) and by tests; ``forward`` also hands
+every call to a real recorder (``rover-hil replay --out``).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from rover_hil.recorder.writer import RecorderStats
+
+
+class MemoryRecorder:
+    """Duck type of :class:`rover_hil.recorder.Recorder` that keeps every message in memory.
+
+    ``messages``: ``(topic, log_time_ns, message)`` in record order (the sequence); ``message`` is
+    the dict or the JSON bytes the daemon passed. ``forward``: optional real recorder that gets
+    every call too (``--out``).
+    """
+
+    def __init__(self, forward: Any | None = None) -> None:
+        self.messages: list[tuple[str, int, dict[str, Any] | bytes]] = []
+        self.schemas: dict[str, str] = {}
+        self.forward = forward
+        self._closed = False
+        self._lock = threading.Lock()
+
+    def register(self, topic: str, schema_name: str, schema: Mapping[str, Any]) -> None:
+        self.schemas[topic] = schema_name
+        if self.forward is not None:
+            self.forward.register(topic, schema_name, schema)
+
+    def record(self, topic: str, log_time_ns: int, message: Any) -> bool:
+        """Keep one message as given (a record, a dict or JSON bytes; see ``Recorder.record``)."""
+        return self.record_many(((topic, log_time_ns, message),))
+
+    def record_many(self, items: Any) -> bool:
+        """Keep several ``(topic, log_time_ns, message)`` (see ``Recorder.record_many``)."""
+        if self._closed:
+            return False
+        batch = [(t, int(lt), m) for t, lt, m in items]
+        with self._lock:
+            self.messages.extend(batch)
+        if self.forward is not None:
+            self.forward.record_many(batch)
+        return True
+
+    def close(self) -> None:
+        self._closed = True
+        if self.forward is not None:
+            self.forward.close()
+
+    @property
+    def stats(self) -> RecorderStats:
+        n = len(self.messages)
+        return RecorderStats(recorded=n, written=n)
+
+    def of(self, topic: str) -> list[tuple[int, dict[str, Any]]]:
+        """``(log_time_ns, message as dict)`` of one topic, in record order."""
+        return [(lt, as_dict(m)) for t, lt, m in self.messages if t == topic]
+
+    def decoded(self, topics: Iterable[str] | None = None) -> list[tuple[str, int, dict[str, Any]]]:
+        """The messages of ``topics`` (all if None) decoded to dicts, in record order."""
+        want = None if topics is None else set(topics)
+        out = []
+        for t, lt, m in self.messages:
+            if want is not None and t not in want:
+                continue
+            out.append((t, lt, as_dict(m)))
+        return out
+
+
+def as_dict(message: Any) -> dict[str, Any]:
+    """A recorded message as a dict: JSON bytes decoded, records by ``to_dict``, dicts as they are."""
+    if isinstance(message, (bytes, bytearray)):
+        return json.loads(message)
+    to_dict = getattr(message, "to_dict", None)
+    return to_dict() if to_dict is not None else message

@@ -1,0 +1,178 @@
+"""The record types of the logs and telemetry, each defined once (DESIGN.md section 6).
+
+A record is a plain value the loop fills with numbers (numpy arrays, ints, floats, strings); it
+is encoded to JSON *later*, by whoever writes or sends it (the recorder's writer thread, the
+telemetry worker), with :meth:`to_json` / :meth:`to_dict`. Field names, kinds, lengths, units
+and whether a field is contract are the dataclass fields' metadata: the JSON Schemas of
+:mod:`rover_hil.telemetry.schemas` and every reader (plots, CSV export, replay) are derived from
+them.
+
+Kinds: ``int``, ``float``, ``str``, ``float[]`` (a fixed length, or any length where it is 0),
+``object`` (a JSON object; its layout in the field's doc).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, NamedTuple
+
+import numpy as np
+
+_JSON = (",", ":")
+
+
+def _f(kind: str, length: int = 0, doc: str = "", *, contract: bool = True, digits: int | None = 6,
+       optional: bool = False) -> Any:
+    meta = {"kind": kind, "length": length, "doc": doc, "contract": contract, "digits": digits,
+            "optional": optional}
+    return field(default=None, metadata=meta) if optional else field(metadata=meta)
+
+
+class FieldSpec(NamedTuple):
+    """One record field: ``name``, ``kind``, ``length`` (0: any, for ``float[]``), ``doc`` (units,
+    frame), ``contract`` (DESIGN.md section 6 names it), ``digits`` (JSON rounding, None: none),
+    ``optional`` (may be absent)."""
+
+    name: str
+    kind: str
+    length: int
+    doc: str
+    contract: bool
+    digits: int | None
+    optional: bool
+
+
+def field_specs(cls: type) -> tuple[FieldSpec, ...]:
+    """The :class:`FieldSpec` of every field of a record class, in order."""
+    return tuple(FieldSpec(f.name, f.metadata["kind"], f.metadata["length"], f.metadata["doc"],
+                           f.metadata["contract"], f.metadata["digits"], f.metadata["optional"])
+                 for f in fields(cls))
+
+
+def _floats(a: Any, digits: int | None) -> list[float]:
+    arr = np.asarray(a, dtype=float)
+    return (np.round(arr, digits) if digits is not None else arr).tolist()
+
+
+def _number(x: Any, digits: int | None) -> float:
+    v = float(x)
+    return round(v, digits) if digits is not None and math.isfinite(v) else v
+
+
+class _Record:
+    """JSON encoding shared by the record types (``__slots__`` dataclasses below)."""
+
+    __slots__ = ()
+    _specs: tuple[FieldSpec, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record as plain JSON values (arrays rounded to their field's digits)."""
+        out: dict[str, Any] = {}
+        for s in self._specs:
+            v = getattr(self, s.name)
+            if v is None and s.optional:
+                continue
+            if s.kind == "float[]":
+                out[s.name] = _floats(v, s.digits)
+            elif s.kind == "float":
+                out[s.name] = _number(v, s.digits)
+            elif s.kind == "int":
+                out[s.name] = int(v)
+            else:
+                out[s.name] = v
+        return out
+
+    def to_json(self) -> bytes:
+        """:meth:`to_dict` as compact JSON bytes (what the log and zenoh carry)."""
+        return json.dumps(self.to_dict(), separators=_JSON).encode()
+
+
+@dataclass(slots=True)
+class CycleRecord(_Record):
+    """One control cycle on ``/rover/<id>/tlm/cycle`` (key ``rover/<id>/tlm/cycle``)."""
+
+    cycle: int = _f("int", doc="control cycle counter since start")
+    t: float = _f("float", doc="control time since start [s]")
+    mode: str = _f("str", doc="daemon lifecycle / safety state (running, safe, ...)")
+    q_arm: Any = _f("float[]", 6, "arm joint positions eta [rad]")
+    dq_arm: Any = _f("float[]", 6, "arm joint velocities [rad/s]")
+    steer: Any = _f("float[]", 4, "measured steering angles phi of wheels 1-4 [rad]")
+    wheel_vel: Any = _f("float[]", 4, "wheel angular velocities [rad/s]")
+    base_xytheta: Any = _f("float[]", 3, "estimated planar base pose (x [m], y [m], theta [rad]) in W")
+    tcp_pos: Any = _f("float[]", 3, "TCP position in the world frame W [m]")
+    tcp_quat: Any = _f("float[]", 4, "TCP orientation in W, quaternion (w, x, y, z)")
+    tcp_des_pos: Any = _f("float[]", 3, "desired TCP position in W [m]")
+    tcp_des_quat: Any = _f("float[]", 4, "desired TCP orientation in W, quaternion (w, x, y, z)")
+    F_imp: Any = _f("float[]", 6, "impedance wrench at the TCP in W (force [N] x3, torque [Nm] x3); "
+                                  "platform mode: (Fx, Fy, 0, 0, 0, Mz) in the base frame")
+    F: Any = _f("float[]", 6, "wrench achieved by the allocated command, same frame as F_imp")
+    tau_N: Any = _f("float[]", 0, "null-space torque N B u in reduced coordinates (n: 1 base [N], 6 arm [Nm] "
+                                  "with parallel wheels)")
+    u: Any = _f("float[]", 10, "total actuator command of the controller: 4 wheel forces [N], 6 arm torques [Nm]")
+    u_min: Any = _f("float[]", 10, "lower actuator bound, same layout as u")
+    u_max: Any = _f("float[]", 10, "upper actuator bound, same layout as u")
+    J_u: float = _f("float", doc="QP cost term of the actuator effort (16)", digits=None)
+    J_R: float = _f("float", doc="QP cost term of the task-space wrench error (17)", digits=None)
+    J_N: float = _f("float", doc="QP cost term of the null-space error (18)", digits=None)
+    qp_status: str = _f("str", doc="allocation status: ok, ok_fallback, failed_safe_command")
+    qp_iter: int = _f("int", doc="solver iterations")
+    qp_us: float = _f("float", doc="QP solve time [us]", digits=2)
+    compute_us: float = _f("float", doc="model + impedance + allocation time of the cycle [us]", digits=2)
+    period_us: float = _f("float", doc="period since the previous cycle [us] (lock-step: the nominal one)", digits=2)
+    u_sent: Any = _f("float[]", 10, "what each drive's RPDO carried, in the units of u (wheel torque / r "
+                                    "[N], arm torque [Nm]), after quantisation and clamping; 0 where "
+                                    "the command was withheld (see withheld)")
+    tau_R: Any = _f("float[]", 0, "range-space torque J^T F (reduced coordinates)", contract=False)
+    tau_N_des: Any = _f("float[]", 0, "desired null-space torque (reduced coordinates)", contract=False)
+    overruns: int = _f("int", doc="deadline overruns so far", contract=False)
+    drives: Any = _f("object", doc="actuator -> {state: CiA 402 state, fresh: its TPDO1 answered "
+                                   "this cycle's SYNC, age: cycles since its last TPDO1}", contract=False)
+    withheld: Any = _f("object", doc="actuator -> why its RPDO did not carry the controller's "
+                                     "command (not_armed, controlword, unarmed_exchange); only "
+                                     "actuators that were withheld", contract=False)
+    base_des_xytheta: Any = _f("float[]", 3, "desired base pose (platform mode) in W", contract=False,
+                               optional=True)
+
+
+@dataclass(slots=True)
+class TruthRecord(_Record):
+    """The emulator's ground truth of one cycle on ``/rover/<id>/sim/truth`` (pybullet, W)."""
+
+    cycle: int = _f("int", doc="control cycle counter since start")
+    t: float = _f("float", doc="control time since start [s]", digits=None)
+    base_xytheta: Any = _f("float[]", 3, "true planar base pose (x [m], y [m], theta [rad]) in W", digits=None)
+    tcp_pos: Any = _f("float[]", 3, "true TCP position in W [m]", digits=None)
+    wheel_omega: Any = _f("float[]", 4, "wheel angular velocities [rad/s]", digits=None)
+    wheel_torque: Any = _f("float[]", 4, "wheel torque applied by the drive [Nm]", digits=None)
+    wheel_force: Any = _f("float[]", 4, "longitudinal contact force [N]", digits=None)
+    wheel_slip: Any = _f("float[]", 4, "rim speed minus ground speed [m/s]", digits=None)
+    ext_wrench: Any = _f("float[]", 6, "external wrench applied by the scenario in W (force [N] x3, "
+                                       "torque [Nm] x3)", digits=None)
+    base_z: float = _f("float", doc="base origin height [m]", contract=False, digits=None)
+    tcp_quat: Any = _f("float[]", 4, "true TCP orientation in W, quaternion (w, x, y, z)", contract=False, digits=None)
+    wheel_normal: Any = _f("float[]", 4, "wheel normal forces [N]", contract=False, digits=None)
+    wheel_friction: Any = _f("float[]", 4, "friction coefficient under each wheel", contract=False, digits=None)
+    ext_wrench_tcp: Any = _f("float[]", 6, "external wrench on the TCP", contract=False, digits=None)
+    ext_wrench_base: Any = _f("float[]", 6, "external wrench on the base", contract=False, digits=None)
+
+
+@dataclass(slots=True)
+class RawCanRecord:
+    """All frames of one bus in one cycle, wire order, on ``/rover/<id>/raw/can/<bus>``."""
+
+    cycle: int
+    frames: tuple[Any, ...]  # drivers.master.RawFrame: (t_ns, dir, id, dlc, data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"cycle": int(self.cycle),
+                "frames": [{"t_ns": int(f[0]), "dir": f[1], "id": int(f[2]), "dlc": int(f[3]),
+                            "data": bytes(f[4]).hex()} for f in self.frames]}
+
+    def to_json(self) -> bytes:
+        return json.dumps(self.to_dict(), separators=_JSON).encode()
+
+
+CycleRecord._specs = field_specs(CycleRecord)
+TruthRecord._specs = field_specs(TruthRecord)
