@@ -125,6 +125,7 @@ class DriveCanBus:
         self._events: deque[BusEvent] = deque()
         self._events_lock = threading.Lock()
         self._closed = False
+        self.bus_off = False  # a bus-off error frame was seen: the controller is off the bus
         self._sent = self._send_failed = self._received = 0
         self._echoes = self._gaps = self._error_frames = self._overflow = 0
 
@@ -217,9 +218,13 @@ class DriveCanBus:
                 continue
             if msg.is_error_frame:
                 self._error_frames += 1
-                self.record(BusEvent(classify_error_frame(msg), self.name,  # type: ignore[arg-type]
+                kind = classify_error_frame(msg)
+                self.record(BusEvent(kind, self.name,  # type: ignore[arg-type]
                                      time.monotonic_ns(), arbitration_id=msg.arbitration_id,
                                      detail=bytes(msg.data).hex()))
+                if kind == "bus_off":
+                    self.bus_off = True
+                    return None  # nothing more will come: let the caller see it now
                 continue
             if self._tagged and not self._accept_tagged(msg):
                 continue

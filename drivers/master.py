@@ -39,7 +39,6 @@ import math
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Literal, NamedTuple
@@ -73,6 +72,7 @@ _FAULT_RESET_HOLD_CYCLES = 100
 #: as soon as every answer is in, so fast drives never wait for it)
 STARTUP_WINDOW_NS = 100_000_000
 _HUNG_GUARD_NS = 250_000_000  # lock-step window once the peer is presumed gone
+_SYNC_TRIES = 3  # attempts to send one SYNC before the window is given up (no answer can come)
 
 
 class RawFrame(NamedTuple):
@@ -118,8 +118,7 @@ class NodeFeedback(NamedTuple):
     stale: bool
 
 
-@dataclass(frozen=True)
-class BusSnapshot:
+class BusSnapshot(NamedTuple):
     """Result of one :meth:`DriveBus.exchange`.
 
     Attributes:
@@ -140,7 +139,7 @@ class BusSnapshot:
     events: tuple[BusEvent, ...]
     frames: tuple[RawFrame, ...]
     dropped_frames: int
-    sent: Mapping[int, SentCommand] = field(default_factory=lambda: MappingProxyType({}))
+    sent: Mapping[int, SentCommand] = MappingProxyType({})
 
 
 class NodeCommand(NamedTuple):
@@ -477,8 +476,10 @@ class DriveBus:
 
     # --- the cycle --------------------------------------------------------------------------
     def _send(self, cob: int, data: bytes, frames: list[RawFrame] | None) -> bool:
+        """Send one frame; only a frame that went out is logged as ``tx`` (a failure is a
+        ``send_failed`` event of the bus)."""
         ok = self.bus.send_frame(cob, data)
-        if frames is not None:
+        if ok and frames is not None:
             frames.append(RawFrame(self._stamp_ns(), "tx", cob, len(data), data))
         return ok
 
@@ -558,19 +559,22 @@ class DriveBus:
             msg = self.bus.recv(0.0)
             if msg is None:
                 break
-            frames.append(RawFrame(self._stamp_ns(), "rx", msg.arbitration_id, msg.dlc, bytes(msg.data)))
-            if self._receive(msg, self.cycle - 1, window, events) is None:
+            data = bytes(msg.data)
+            frames.append(RawFrame(self._stamp_ns(), "rx", msg.arbitration_id, len(data), data))
+            if self._receive(msg.arbitration_id, data, self.cycle - 1, window, events) is None:
                 dropped += 1
         # 2. outputs, SYNC, master heartbeat -- one burst on the wire
         for cob, data in out:
             self._send(cob, data, frames)
-        self._send(codec.COB_SYNC, codec.encode_sync(), frames)
+        # a SYNC the transport refused (ENOBUFS) is sent again at once: in lock-step the drive
+        # side steps on it, so one lost SYNC would stall the simulated world
+        synced = any(self._send(codec.COB_SYNC, codec.encode_sync(), frames) for _ in range(_SYNC_TRIES))
         self._t_sync = time.monotonic_ns()
         self._send(codec.COB_HEARTBEAT + codec.MASTER_NODE_ID,
                    codec.encode_heartbeat(codec.HB_OPERATIONAL), frames)
         self.bus.flush()
         same_sync = self.lockstep or self.feedback == "same_sync" or wait
-        self._open = (frames, events, dropped, same_sync, sent)
+        self._open = (frames, events, dropped, same_sync, synced, sent)
 
     def _note_async(self, kind: FrameKind, node: int, data: bytes, t_ns: int,
                     events: list[BusEvent] | None) -> bool:
@@ -597,22 +601,26 @@ class DriveBus:
             return False
         return True
 
-    def _receive(self, msg: can.Message, sync: int, in_window: bool,
+    def _receive(self, cob: int, data: bytes, sync: int, in_window: bool,
                  events: list[BusEvent]) -> FrameKind | None:
-        """Process one received frame as an answer to SYNC ``sync``; ``in_window``: it came in
-        time for it. Returns its kind, None if it was dropped."""
-        kind, node = codec.classify(msg.arbitration_id)
-        data = bytes(msg.data)
-        if kind is FrameKind.TIME:
-            return kind  # lock-step: the drive side's answer to a SYNC is complete
+        """Process one received frame (COB-ID, data) as an answer to SYNC ``sync``;
+        ``in_window``: it came in time for it. Returns its kind, None if it was dropped."""
+        kind, node = codec.classify(cob)
         t_ns = self._now_ns()
+        if kind is FrameKind.TIME:  # lock-step: the drive side's answer to SYNC ``sync`` is complete
+            if self.lockstep_period_ns is not None and len(data) == codec.DLC_TIME and \
+                    codec.decode_time(data) == sync * self.lockstep_period_ns // 1_000_000:
+                return kind
+            events.append(BusEvent("bad_frame", self.name, t_ns, arbitration_id=cob,
+                                   detail="TIME frame that does not close this SYNC's answer"))
+            return None
         st = self._nodes.get(node)
         if st is None or kind not in (FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY,
                                       FrameKind.HEARTBEAT):
             if kind is FrameKind.SDO_TX and st is not None:
                 return kind  # a late SDO answer: harmless
             events.append(BusEvent("bad_frame", self.name, t_ns, node_id=node or None,
-                                   arbitration_id=msg.arbitration_id,
+                                   arbitration_id=cob,
                                    detail=f"foreign or unknown frame ({kind.value})"))
             return None
         if kind in (FrameKind.HEARTBEAT, FrameKind.EMCY):
@@ -625,7 +633,7 @@ class DriveBus:
                 st.last_tpdo1_ns = t_ns
                 if st.tpdo1_sync == sync:  # two in one window: the first answered an older SYNC
                     events.append(BusEvent("late_frame", self.name, t_ns, node_id=node,
-                                           arbitration_id=msg.arbitration_id,
+                                           arbitration_id=cob,
                                            detail="second TPDO1 in one window"))
                 st.tpdo1_sync = sync
                 if in_window:
@@ -639,11 +647,11 @@ class DriveBus:
                     st.fresh2_sync = sync
         except codec.FrameError as exc:
             events.append(BusEvent("bad_frame", self.name, t_ns, node_id=node,
-                                   arbitration_id=msg.arbitration_id, detail=str(exc)))
+                                   arbitration_id=cob, detail=str(exc)))
             return None
         if not in_window:
             events.append(BusEvent("late_frame", self.name, t_ns, node_id=node,
-                                   arbitration_id=msg.arbitration_id,
+                                   arbitration_id=cob,
                                    detail="arrived after the window of its SYNC"))
         return kind
 
@@ -665,7 +673,7 @@ class DriveBus:
         if not self._cycle_open:
             raise SpecError(f"bus {self.name}: finish_exchange() without begin_exchange()")
         self._cycle_open = False
-        frames, events, dropped, same_sync, sent = self._open
+        frames, events, dropped, same_sync, synced, sent = self._open
         c = self.cycle
         if self.lockstep:  # after one hang, the peer is presumed gone: wait briefly only
             deadline = self._t_sync + (min(self.hang_guard_ns, _HUNG_GUARD_NS) if self.hung else self.hang_guard_ns)
@@ -673,7 +681,9 @@ class DriveBus:
             deadline = 0
         else:
             deadline = deadline_ns if deadline_ns is not None else self._t_sync + self.receive_timeout_ns
-        while same_sync and not self._complete(c):
+        want1 = {n for n, st in self._nodes.items() if st.fresh1_sync != c}
+        want2 = {n for n, st in self._nodes.items() if st.fresh2_sync != c and self._tpdo2_due(st, c)}
+        while same_sync and synced and (want1 or want2) and not self.bus.bus_off:
             remaining = deadline - time.monotonic_ns()
             if remaining <= 0:
                 if self.lockstep and not self.hung:
@@ -686,9 +696,15 @@ class DriveBus:
             msg = self.bus.recv(remaining / 1e9)
             if msg is None:
                 continue
-            frames.append(RawFrame(self._stamp_ns(), "rx", msg.arbitration_id, msg.dlc, bytes(msg.data)))
-            kind = self._receive(msg, c, True, events)
-            if kind is None:
+            cob = msg.arbitration_id
+            data = bytes(msg.data)
+            frames.append(RawFrame(self._stamp_ns(), "rx", cob, len(data), data))
+            kind = self._receive(cob, data, c, True, events)
+            if kind is FrameKind.TPDO1:
+                want1.discard(cob & 0x7F)
+            elif kind is FrameKind.TPDO2:
+                want2.discard(cob & 0x7F)
+            elif kind is None:
                 dropped += 1
             elif kind is FrameKind.TIME and self.lockstep:
                 break  # the drive side closed its answer to this SYNC

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from ctrlkit import est
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -43,11 +44,11 @@ def ctrl(cfg=CFG, **kw):
 
 def push(dx=0.05, q_arm=Q0):
     p, quat = forward_tcp(MODEL, Z3, q_arm)
-    return TcpSetpoint(p + np.array([dx, 0.0, 0.0]), quat)
+    return TcpSetpoint.from_quat(p + np.array([dx, 0.0, 0.0]), quat)
 
 
 def step(c, t, sp, q_arm=Q0, dq_arm=Z6, rim=Z4):
-    return c.step(t, sp, q_arm=q_arm, dq_arm=dq_arm, wheel_rim_speed_m_s=rim)
+    return c.step(t, sp, est(q_arm=q_arm, dq_arm=dq_arm, wheel_rim_speed_m_s=rim))
 
 
 @pytest.mark.parametrize("q_n_base", [0.0, 1.0])
@@ -150,11 +151,11 @@ def test_power_optimal_platform_mode():
     t = terms_at()
     sp = PlatformSetpoint(np.array([0.05, 0.0, 0.0]))
     kw = dict(base_xytheta=Z3, twist_base_b=Z3, q_arm=Q0, dq_arm=Z6)
-    still = c.step(t, sp, wheel_rim_speed_m_s=Z4, **kw)
+    still = c.step(t, sp, est(wheel_rim_speed_m_s=Z4, **kw))
     f0 = still.u[:4]
     np.testing.assert_allclose(f0, f0[0], rtol=1e-6)
     assert f0.sum() == pytest.approx(1500 * 0.05, rel=0.01)  # F̃_imp,x = K x̃ = 75 N
-    slip = c.step(t, sp, wheel_rim_speed_m_s=np.array([0.1, 0.1, 2.0, 0.1]), **kw)
+    slip = c.step(t, sp, est(wheel_rim_speed_m_s=np.array([0.1, 0.1, 2.0, 0.1]), **kw))
     f = slip.u[:4]
     assert f[2] < f0[2] and np.all(f[[0, 1, 3]] > f0[[0, 1, 3]] - 1e-9)
     assert f.sum() == pytest.approx(f0.sum(), rel=0.02)
@@ -175,8 +176,7 @@ def test_qr_platform_trades_force_error_for_power():
     for qr in (1000.0, 1.0, 0.1):
         cfg = CFG.with_overrides({"controller.allocation.q_r_platform": [qr, 1000.0, 1000.0]})
         c = PlatformController(MODEL, cfg.controller, q_arm_hold=Q0)
-        r = c.step(terms_at(), PlatformSetpoint(np.array([0.05, 0, 0])), base_xytheta=Z3,
-                   twist_base_b=Z3, q_arm=Q0, dq_arm=Z6, wheel_rim_speed_m_s=np.full(4, 0.5))
+        r = c.step(terms_at(), PlatformSetpoint(np.array([0.05, 0, 0])), est(base_xytheta=Z3, twist_base_b=Z3, q_arm=Q0, dq_arm=Z6, wheel_rim_speed_m_s=np.full(4, 0.5)))
         errs.append(abs(r.F_imp[0] - r.F[0]))
     assert errs[0] < errs[1] < errs[2]
 
@@ -255,12 +255,10 @@ def test_random_states_never_nan_or_out_of_bounds(q, dq, dx, rot, lim, rim, phi,
         rot = np.array([1.0, 0, 0, 0])
     if mode == "whole_body":
         c = WholeBodyController(MODEL, cfg.controller, q_arm_nullspace_target=Q0)
-        r = c.step(t, TcpSetpoint(t.tcp_pos_W + dx, rot), q_arm=q, dq_arm=dq,
-                   wheel_rim_speed_m_s=rim)
+        r = c.step(t, TcpSetpoint.from_quat(t.tcp_pos_W + dx, rot), est(q_arm=q, dq_arm=dq, wheel_rim_speed_m_s=rim))
     else:
         c = PlatformController(MODEL, cfg.controller, q_arm_hold=Q0)
-        r = c.step(t, PlatformSetpoint(dx), base_xytheta=Z3, twist_base_b=t.S[:3, :1] @ t.v[:1],
-                   q_arm=q, dq_arm=dq, wheel_rim_speed_m_s=rim)
+        r = c.step(t, PlatformSetpoint(dx), est(base_xytheta=Z3, twist_base_b=t.S[:3, :1] @ t.v[:1], q_arm=q, dq_arm=dq, wheel_rim_speed_m_s=rim))
     assert isinstance(r.status, QpStatus)
     assert np.isfinite(r.u).all()
     assert np.all(r.u >= r.u_min) and np.all(r.u <= r.u_max)
@@ -275,7 +273,7 @@ def test_joint_range_constraint_keeps_the_predicted_pose_in_range():
     dq[2] = 0.05  # ... and moving towards it
     t = terms_at(q_arm=q, dq_arm=dq)
     p, quat = forward_tcp(MODEL, Z3, q)
-    sp = TcpSetpoint(p + np.array([-0.08, 0.0, -0.08]), quat)  # pulls the elbow further
+    sp = TcpSetpoint.from_quat(p + np.array([-0.08, 0.0, -0.08]), quat)  # pulls the elbow further
 
     def predicted(r, h):
         acc = t.M_inv @ (t.B @ (r.u - t.g_u) - t.Cv)

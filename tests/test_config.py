@@ -46,7 +46,7 @@ def test_config_is_immutable() -> None:
     [
         (("controller", "allocation", "q_u"), "fast", "controller.allocation.q_u: invalid value 'fast'; allowed: 'force' or 'power'"),
         (("controller", "mode"), "arm_only", "allowed: 'whole_body' or 'platform'"),
-        (("buses", "wheels", "interface"), "pcan", "'socketcan', 'udp_multicast' or 'virtual'"),
+        (("buses", "wheels", "interface"), "pcan", "'socketcan', 'rover_hil_burst', 'udp_multicast' or 'virtual'"),
         (("rate_hz",), -5, "rate_hz"),
         (("controller", "allocation", "q_r"), [1, 1], "controller.allocation.q_r"),
         (("controller", "impedance", "stiffnes_trans_n_m"), 3.0, "unknown key"),

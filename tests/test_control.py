@@ -6,6 +6,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import scipy.linalg as sla
+from ctrlkit import est
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -148,14 +149,12 @@ def test_impedance_spring_translation_and_rotation():
     t = terms_at()
     p, quat = forward_tcp(MODEL, Z3, Q0)
     c = _ctrl()
-    r = c.step(t, TcpSetpoint(p + [0.02, -0.01, 0.0], quat), q_arm=Q0, dq_arm=Z6,
-               wheel_rim_speed_m_s=Z4)
+    r = c.step(t, TcpSetpoint.from_quat(p + [0.02, -0.01, 0.0], quat), est(q_arm=Q0, dq_arm=Z6, wheel_rim_speed_m_s=Z4))
     np.testing.assert_allclose(r.F_imp, [9.0, -4.5, 0, 0, 0, 0], atol=1e-9)
     # desired orientation rotated +0.1 rad about world z: restoring moment +1.25 Nm about z
     R_d = pin.exp3(np.array([0, 0, 0.1])) @ t.R_WT
     qd = pin.Quaternion(R_d)
-    r = c.step(t, TcpSetpoint(p, [qd.w, qd.x, qd.y, qd.z]), q_arm=Q0, dq_arm=Z6,
-               wheel_rim_speed_m_s=Z4)
+    r = c.step(t, TcpSetpoint.from_quat(p, [qd.w, qd.x, qd.y, qd.z]), est(q_arm=Q0, dq_arm=Z6, wheel_rim_speed_m_s=Z4))
     np.testing.assert_allclose(r.F_imp, [0, 0, 0, 0, 0, 1.25], atol=1e-9)
 
 
@@ -165,8 +164,7 @@ def test_impedance_damping_opposes_tcp_velocity():
     p = t.tcp_pos_W.copy()
     quat = pin.Quaternion(t.R_WT)
     c = _ctrl()
-    r = c.step(t, TcpSetpoint(p, [quat.w, quat.x, quat.y, quat.z]), q_arm=Q0, dq_arm=dq,
-               wheel_rim_speed_m_s=Z4)
+    r = c.step(t, TcpSetpoint.from_quat(p, [quat.w, quat.x, quat.y, quat.z]), est(q_arm=Q0, dq_arm=dq, wheel_rim_speed_m_s=Z4))
     xd = t.tcp_twist_W
     assert r.F_imp @ xd < 0  # dissipative
     np.testing.assert_allclose(r.F_imp, -c.last_D @ xd, atol=1e-9)
@@ -180,9 +178,8 @@ def test_feedforward_adds_task_inertia_times_acceleration():
     t = terms_at()
     p, quat = forward_tcp(MODEL, Z3, Q0)
     acc = np.array([0.5, 0.0, -0.2, 0.0, 0.1, 0.0])
-    r0 = _ctrl().step(t, TcpSetpoint(p, quat), q_arm=Q0, dq_arm=Z6, wheel_rim_speed_m_s=Z4)
-    r1 = _ctrl(cfg_ff).step(t, TcpSetpoint(p, quat, acc_W=acc), q_arm=Q0, dq_arm=Z6,
-                            wheel_rim_speed_m_s=Z4)
+    r0 = _ctrl().step(t, TcpSetpoint.from_quat(p, quat), est(q_arm=Q0, dq_arm=Z6, wheel_rim_speed_m_s=Z4))
+    r1 = _ctrl(cfg_ff).step(t, TcpSetpoint.from_quat(p, quat, acc_W=acc), est(q_arm=Q0, dq_arm=Z6, wheel_rim_speed_m_s=Z4))
     Lam = task_space_inertia(t.J, t.M_inv)
     np.testing.assert_allclose(r1.F_imp - r0.F_imp, Lam @ acc, rtol=1e-8, atol=1e-9)
 
@@ -196,4 +193,4 @@ def test_make_controller_by_mode_and_misuse():
     with pytest.raises(ControlError, match="valid"):
         _ctrl(formulation="bogus")
     with pytest.raises(ControlError, match="quat_wxyz"):
-        TcpSetpoint(np.zeros(3), np.zeros(4))
+        TcpSetpoint.from_quat(np.zeros(3), np.zeros(4))

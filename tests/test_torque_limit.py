@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 import pytest
+from ctrlkit import est
 
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario
@@ -44,7 +45,7 @@ def _closed_loop(q_r: tuple[float, ...], push_n: float, pull_n: float,
     wb = _controller(q_r)
     st = MODEL.create_state()
     p0, quat0 = forward_tcp(MODEL, np.zeros(3), Q_ARM0)
-    sp = TcpSetpoint(pos_W=p0, quat_wxyz=quat0)
+    sp = TcpSetpoint.from_quat(p0, quat0)
     x, vb, q, dq = 0.0, 0.0, Q_ARM0.copy(), np.zeros(6)
     h, sub = 0.001, 4
     fc = 4 * WHEEL_FRICTION_NM / MODEL.wheel_radius_m  # N on the base
@@ -59,7 +60,7 @@ def _closed_loop(q_r: tuple[float, ...], push_n: float, pull_n: float,
     for k in range(int(duration_s * 250)):
         t = k * h * sub
         tm = terms()
-        r = wb.step(tm, sp, q_arm=q, dq_arm=dq, wheel_rim_speed_m_s=np.full(4, vb))
+        r = wb.step(tm, sp, est(q_arm=q, dq_arm=dq, wheel_rim_speed_m_s=np.full(4, vb)))
         out["t"].append(t)
         out["base_x"].append(x)
         out["tcp_err"].append(float(np.linalg.norm(tm.tcp_pos_W - p0)))

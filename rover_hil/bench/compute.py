@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from rover_hil.config.rover import N_U, RoverConfig
-from rover_hil.control import TcpSetpoint, WholeBodyController
+from rover_hil.control import RoverEstimate, TcpSetpoint, WholeBodyController
 from rover_hil.control.qp import DaqpSolver, PiqpSolver
 from rover_hil.daemon.realtime import limit_blas_threads
 from rover_hil.model import RoverModel, forward_tcp, update_model
@@ -71,7 +71,7 @@ def _trajectory(cfg: RoverConfig, model: RoverModel, cycles: int, seed: int) -> 
         p, quat = forward_tcp(model, np.array([x_ahead[k], 0.0, 0.0]), q_ahead[k])
         if step_on[k]:
             p = p + np.array([0.05, 0.0, 0.0])  # the TCP step
-        setpoints.append(TcpSetpoint(p, quat))
+        setpoints.append(TcpSetpoint.from_quat(p, quat))
     lim2 = (t > 0.33 * t[-1]) & (t < 0.66 * t[-1])
     return {"q": q, "dq": dq, "rim": rim, "base": base, "twist": twist, "setpoints": setpoints,
             "lim2": lim2, "q0": q0}
@@ -118,11 +118,13 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
             ctrl.set_limits(*((u_min5, u_max5) if limited else (u_min0, u_max0)))
         sp = tr["setpoints"][k]
         q, dq = tr["q"][k], tr["dq"][k]
+        est = RoverEstimate.at(q, dq, wheel_rim_speed_m_s=tr["rim"][k], base_xytheta=tr["base"][k],
+                               twist_base_b=tr["twist"][k], steer_rad=steer)
         t0 = time.perf_counter_ns()
         terms = update_model(model, state, base_xytheta=tr["base"][k], twist_base_b=tr["twist"][k],
                              q_arm=q, dq_arm=dq, steering_rad=steer)
         t1 = time.perf_counter_ns()
-        r = ctrl.step(terms, sp, q_arm=q, dq_arm=dq, wheel_rim_speed_m_s=tr["rim"][k])
+        r = ctrl.step(terms, sp, est)
         t_model[k] = (t1 - t0) * 1e-3
         t_imp[k] = r.stage_us["impedance"]
         t_alloc[k] = r.stage_us["allocation"]

@@ -21,6 +21,7 @@ from rover_hil.control.types import (
     ControlResult,
     PlatformSetpoint,
     QpStatus,
+    RoverEstimate,
     TcpSetpoint,
     gravity_hold_command,
     limits_vectors,
@@ -29,7 +30,7 @@ from rover_hil.control.whole_body import WholeBodyController
 from rover_hil.model import RoverModel
 
 __all__ = ["ControlError", "ControlResult", "DaqpSolver", "PiqpSolver", "PlatformController",
-           "PlatformSetpoint", "QpResult", "QpSolver", "QpStatus", "SolverStatus", "TcpSetpoint",
+           "PlatformSetpoint", "QpResult", "QpSolver", "QpStatus", "RoverEstimate", "SolverStatus", "TcpSetpoint",
            "WholeBodyController", "gravity_hold_command", "limits_vectors", "make_controller"]
 
 

@@ -20,7 +20,13 @@ import piqp
 
 from rover_hil.config.rover import N_ARM, N_U, N_WHEELS, ControllerConfig
 from rover_hil.control.allocator import SolverChain, input_weights
-from rover_hil.control.types import ControlResult, PlatformSetpoint, QpStatus, limits_vectors
+from rover_hil.control.types import (
+    ControlResult,
+    PlatformSetpoint,
+    QpStatus,
+    RoverEstimate,
+    limits_vectors,
+)
 from rover_hil.errors import ControlError
 from rover_hil.model import ModelTerms, RoverModel
 
@@ -105,16 +111,14 @@ class PlatformController:
             arm = arm - ns.damping_nms_rad * dq_arm
         return arm
 
-    def step(self, terms: ModelTerms, setpoint: PlatformSetpoint, *, base_xytheta: np.ndarray,
-             twist_base_b: np.ndarray, q_arm: np.ndarray, dq_arm: np.ndarray,
-             wheel_rim_speed_m_s: np.ndarray) -> ControlResult:
+    def step(self, terms: ModelTerms, setpoint: PlatformSetpoint, est: RoverEstimate) -> ControlResult:
         """One cycle of (26)-(28) plus the arm hold. Never NaN, never out of bounds."""
         t0 = time.perf_counter_ns()
-        F_t = planar_impedance_b(base_xytheta, twist_base_b, setpoint, self.k, self.d)
-        arm = self.arm_hold(terms, q_arm, dq_arm)
+        F_t = planar_impedance_b(est.base_xytheta, est.twist_base_b, setpoint, self.k, self.d)
+        arm = self.arm_hold(terms, est.q_arm_rad, est.dq_arm_rad_s)
         t1 = time.perf_counter_ns()
         B_t = terms.B_bar[:3, :N_WHEELS]
-        qu = input_weights(self.alloc, wheel_rim_speed_m_s, out=self._qu)[:N_WHEELS]
+        qu = input_weights(self.alloc, est.wheel_rim_speed_m_s, out=self._qu)[:N_WHEELS]
         P = self._P
         np.matmul(B_t.T * self.q_r, B_t, out=P)
         P.flat[:: N_WHEELS + 1] += qu

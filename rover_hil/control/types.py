@@ -6,16 +6,54 @@ import enum
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 
 from rover_hil.config.rover import N_U, N_WHEELS, LimitsConfig
+from rover_hil.errors import ControlError
 
-__all__ = ["ControlResult", "PlatformSetpoint", "QpStatus", "TcpSetpoint", "gravity_hold_command",
-           "limits_vectors"]
+__all__ = ["ControlResult", "PlatformSetpoint", "QpStatus", "RoverEstimate", "TcpSetpoint",
+           "gravity_hold_command", "limits_vectors"]
+
+
+@dataclass(frozen=True, slots=True)
+class RoverEstimate:
+    """The estimated state of one cycle, the controllers' input beside the model terms.
+
+    Attributes (arrays; the estimator hands out fresh copies):
+        q_arm_rad, dq_arm_rad_s: (6,) arm joint angles [rad] and velocities [rad/s].
+        steer_rad: (4,) steering angles the model uses [rad].
+        wheel_omega_rad_s: (4,) wheel angular velocities [rad/s].
+        wheel_rim_speed_m_s: (4,) wheel rim speeds ω r [m/s].
+        base_xytheta: (3,) base pose in W: x [m], y [m], θ [rad].
+        twist_base_b: (3,) base twist in the base frame: vx, vy [m/s], ω [rad/s].
+    """
+
+    q_arm_rad: np.ndarray
+    dq_arm_rad_s: np.ndarray
+    steer_rad: np.ndarray
+    wheel_omega_rad_s: np.ndarray
+    wheel_rim_speed_m_s: np.ndarray
+    base_xytheta: np.ndarray
+    twist_base_b: np.ndarray
+
+    @classmethod
+    def at(cls, q_arm_rad: object, dq_arm_rad_s: object = None, *, wheel_rim_speed_m_s: object = None,
+           base_xytheta: object = None, twist_base_b: object = None, steer_rad: object = None,
+           wheel_radius_m: float = 1.0) -> RoverEstimate:
+        """An estimate from the arm state (others default to zero / rest): tests and benches."""
+        def arr(x: object, n: int) -> np.ndarray:
+            return np.zeros(n) if x is None else np.array(x, dtype=float).reshape(n)
+        rim = arr(wheel_rim_speed_m_s, 4)
+        return cls(arr(q_arm_rad, 6), arr(dq_arm_rad_s, 6), arr(steer_rad, 4), rim / wheel_radius_m, rim,
+                   arr(base_xytheta, 3), arr(twist_base_b, 3))
+
+
+_EYE3 = np.eye(3)
+_ZERO6 = np.zeros(6)
+_ZERO6.setflags(write=False)
 
 
 def _vec(x: object, n: int, name: str) -> np.ndarray:
-    from rover_hil.errors import ControlError
-
     a = np.array(x, dtype=float).reshape(-1)
     if a.shape != (n,):
         raise ControlError(f"{name} needs {n} entries, got shape {a.shape}")
@@ -27,46 +65,47 @@ def _vec(x: object, n: int, name: str) -> np.ndarray:
 class TcpSetpoint:
     """Desired TCP pose and motion, all in W.
 
-    pos_W (3,) m; quat_wxyz (4,) unit quaternion (w, x, y, z) of R_WD; vel_W (6,) [v m/s; ω rad/s];
-    acc_W (6,) [a m/s²; α rad/s²] (used only with feed-forward).
+    pos_W (3,) m; R_WD (3, 3) the desired TCP orientation (a rotation matrix); vel_W (6,)
+    [v m/s; ω rad/s]; acc_W (6,) [a m/s²; α rad/s²] (used only with feed-forward). From a
+    quaternion: :meth:`from_quat`.
     """
 
     pos_W: np.ndarray
-    quat_wxyz: np.ndarray
-    vel_W: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    acc_W: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    R_WD: np.ndarray
+    vel_W: np.ndarray = field(default_factory=lambda: _ZERO6)
+    acc_W: np.ndarray = field(default_factory=lambda: _ZERO6)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pos_W", _vec(self.pos_W, 3, "pos_W"))
-        q = _vec(self.quat_wxyz, 4, "quat_wxyz")
-        nq = float(np.linalg.norm(q))
-        if not np.isfinite(nq) or nq < 1e-9:
-            from rover_hil.errors import ControlError
-
-            raise ControlError(f"quat_wxyz must be a non-zero finite quaternion, got {q}")
-        q = q / nq
-        q.setflags(write=False)
-        object.__setattr__(self, "quat_wxyz", q)
-        R = self._rotation(q)
+        R = np.array(self.R_WD, dtype=float)
+        if R.shape != (3, 3) or not np.isfinite(R).all() or float(np.abs(R @ R.T - _EYE3).max()) > 1e-6:
+            raise ControlError(f"R_WD must be a finite 3x3 rotation matrix (R Rᵀ = I), got {R!r}")
         R.setflags(write=False)
         object.__setattr__(self, "R_WD", R)
-        object.__setattr__(self, "vel_W", _vec(self.vel_W, 6, "vel_W"))
-        object.__setattr__(self, "acc_W", _vec(self.acc_W, 6, "acc_W"))
+        if self.vel_W is not _ZERO6:
+            object.__setattr__(self, "vel_W", _vec(self.vel_W, 6, "vel_W"))
+        if self.acc_W is not _ZERO6:
+            object.__setattr__(self, "acc_W", _vec(self.acc_W, 6, "acc_W"))
 
-    R_WD: np.ndarray = field(init=False, repr=False, compare=False)
+    @classmethod
+    def from_quat(cls, pos_W: object, quat_wxyz: object, **motion: object) -> TcpSetpoint:
+        """A setpoint from a unit quaternion (w, x, y, z) of R_WD (normalised here)."""
+        q = _vec(quat_wxyz, 4, "quat_wxyz")
+        nq = float(np.linalg.norm(q))
+        if not np.isfinite(nq) or nq < 1e-9:
+            raise ControlError(f"quat_wxyz must be a non-zero finite quaternion, got {q}")
+        R = pin.Quaternion(float(q[0]), float(q[1]), float(q[2]), float(q[3])).normalized().toRotationMatrix()
+        return cls(pos_W, R, **motion)  # type: ignore[arg-type]
 
     def rotation(self) -> np.ndarray:
-        """R_WD (3, 3), the desired TCP orientation (computed once at construction)."""
+        """R_WD (3, 3), the desired TCP orientation."""
         return self.R_WD
 
-    @staticmethod
-    def _rotation(quat_wxyz: np.ndarray) -> np.ndarray:
-        w, x, y, z = quat_wxyz
-        return np.array([
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ])
+    @property
+    def quat_wxyz(self) -> np.ndarray:
+        """R_WD as a unit quaternion (w, x, y, z)."""
+        q = pin.Quaternion(self.R_WD)
+        return np.array([q.w, q.x, q.y, q.z])
 
 
 @dataclass(frozen=True)

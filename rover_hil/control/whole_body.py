@@ -19,6 +19,7 @@ from rover_hil.control.impedance import DampingDesign, spd_inverse
 from rover_hil.control.types import (
     ControlResult,
     QpStatus,
+    RoverEstimate,
     TcpSetpoint,
     gravity_hold_command,
     limits_vectors,
@@ -215,10 +216,13 @@ class WholeBodyController:
         return b.Lam @ sp.acc_W + b.T @ (C @ vq) - b.Lam @ (Jdot @ vq)
 
     # ---------------------------------------------------------------------------------------
-    def step(self, terms: ModelTerms, setpoint: TcpSetpoint, *, q_arm: np.ndarray,
-             dq_arm: np.ndarray, wheel_rim_speed_m_s: np.ndarray) -> ControlResult:
+    def step(self, terms: ModelTerms, setpoint: TcpSetpoint, est: RoverEstimate) -> ControlResult:
         """One cycle: impedance wrench, projector, QP, diagnostics. Never returns NaN or an
-        out-of-bounds command; failures are reported in ``status``."""
+        out-of-bounds command; failures are reported in ``status``.
+
+        ``terms``: eqs. (1)-(11) at ``est`` (:func:`rover_hil.model.update_model`); ``est``: the
+        arm state (null-space impedance) and the wheel rim speeds (power-optimal Q_u)."""
+        q_arm, dq_arm, wheel_rim_speed_m_s = est.q_arm_rad, est.dq_arm_rad_s, est.wheel_rim_speed_m_s
         t0 = time.perf_counter_ns()
         n = terms.n
         b = self._buffers(n)

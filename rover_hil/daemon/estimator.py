@@ -18,24 +18,11 @@ estimate is the least-squares solution over all wheels.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
+from rover_hil.control.types import RoverEstimate
 from rover_hil.model import N_BASE, N_WHEELS, constraint_matrix, input_matrix_bar, null_space_basis
-
-
-@dataclass(frozen=True, slots=True)
-class RoverEstimate:
-    """Estimated state of one cycle. Arrays are fresh copies (safe to keep)."""
-
-    q_arm_rad: np.ndarray  # (6,)
-    dq_arm_rad_s: np.ndarray  # (6,)
-    steer_rad: np.ndarray  # (4,)
-    wheel_omega_rad_s: np.ndarray  # (4,)
-    wheel_rim_speed_m_s: np.ndarray  # (4,)
-    base_xytheta: np.ndarray  # (3,) world: x m, y m, theta rad
-    twist_base_b: np.ndarray  # (3,) base frame: vx m/s, vy m/s, omega rad/s
 
 
 class OdometryEstimator:
@@ -46,7 +33,7 @@ class OdometryEstimator:
         self._p = np.asarray(wheel_positions_m, dtype=float).reshape(4, 2)
         self._r = float(wheel_radius_m)
         self._pose = np.zeros(3) if base_xytheta0 is None else np.array(base_xytheta0, dtype=float)
-        self._rows_cache: tuple[tuple[float, ...], np.ndarray, np.ndarray] | None = None
+        self._rows_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
 
     @property
     def pose(self) -> np.ndarray:
@@ -57,9 +44,9 @@ class OdometryEstimator:
 
     def _basis(self, steering_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(rolling rows (4, 3), S_base (3, n_xi)) for a steering set; cached while it is static."""
-        key = tuple(float(x) for x in steering_rad)
+        key = np.asarray(steering_rad, dtype=float).tobytes()
         if self._rows_cache is None or self._rows_cache[0] != key:
-            phi = np.asarray(key)
+            phi = np.frombuffer(key, dtype=float)
             # rim speed of wheel i = (column i of the base block of B-bar)^T twist
             rows = input_matrix_bar(self._p, phi)[:N_BASE, :N_WHEELS].T
             _, S_base = null_space_basis(constraint_matrix(self._p, phi))

@@ -9,9 +9,10 @@ read step needs: last good values, per-node "not operation enabled" counters and
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -23,8 +24,7 @@ from rover_hil.daemon.safety import CycleFacts
 NOTABLE_BUS_EVENTS = frozenset({"error_passive", "send_failed", "error_frame"})
 
 
-@dataclass(frozen=True, slots=True)
-class DriveStatus:
+class DriveStatus(NamedTuple):
     """CiA 402 state of one drive as last reported: ``state`` (e.g. ``operation_enabled``),
     ``fresh`` (its TPDO1 answered this cycle's SYNC), ``age_cycles`` since its last TPDO1."""
 
@@ -57,8 +57,7 @@ class Feedback:
     finite: bool
 
 
-@dataclass(frozen=True, slots=True)
-class Note:
+class Note(NamedTuple):
     """Something for the event log: ``level`` (info / warning / error), topic ``name``, text."""
 
     level: str
@@ -192,8 +191,7 @@ class FeedbackReader:
                     notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))
                 elif kind in NOTABLE_BUS_EVENTS:
                     notes.append(Note("warning", "bus", f"{bus_name}: {kind} {ev.detail}".strip()))
-        arrays = (q_arm, dq_arm, steer, wheel, tau)
-        finite = all(bool(np.all(np.isfinite(v))) for v in arrays)
+        finite = math.isfinite(float(q_arm.sum() + dq_arm.sum() + steer.sum() + wheel.sum() + tau.sum()))
         if finite:
             self._last = _LastGood(q_arm, dq_arm, steer, wheel, tau)
         if not complete:

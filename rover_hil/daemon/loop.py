@@ -27,7 +27,7 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -359,19 +359,18 @@ class Daemon:
         t3 = time.monotonic_ns()
         tm.add_stage("model", t3 - t2)
         setpoint = self.setpoints.at(t_ctrl)
-        result = self._step(terms, setpoint, est)
+        result = self.controller.step(terms, setpoint, est)
         t4 = time.monotonic_ns()
         imp_ns = int(result.stage_us.get("impedance", 0.0) * 1000)
         tm.add_stage("impedance", imp_ns)
         tm.add_stage("allocation", max(0, (t4 - t3) - imp_ns))
         tm.add_stage("compute", t4 - t2)
         facts = read.facts
-        if result.status is QpStatus.FAILED_SAFE_COMMAND:
-            facts = replace(facts, qp_failed=True)
-        elif result.status is not QpStatus.OK:
+        if result.status is not QpStatus.OK and result.status is not QpStatus.FAILED_SAFE_COMMAND:
             self._counters["qp_fallbacks"] += 1
-        facts = replace(facts, consecutive_deadline_misses=tm.consecutive_misses,
-                        estop=self.operator.estop_latched, setpoint_stale=self._setpoint_expired())
+        facts = facts._replace(qp_failed=result.status is QpStatus.FAILED_SAFE_COMMAND,
+                               consecutive_deadline_misses=tm.consecutive_misses,
+                               estop=self.operator.estop_latched, setpoint_stale=self._setpoint_expired())
         fired = self.supervisor.evaluate(facts)
         if fired:
             self._enter_safe(fired)
@@ -401,14 +400,6 @@ class Daemon:
         tm.add_stage("cycle", t6 - t_start)
         return CycleStatus(k, self.supervisor.mode, fb.complete, result.status.value, tuple(fired),
                            peer_lost=bool(facts.peer_lost))
-
-    def _step(self, terms: Any, setpoint: Any, est: RoverEstimate) -> Any:
-        if isinstance(setpoint, PlatformSetpoint):
-            return self.controller.step(terms, setpoint, base_xytheta=est.base_xytheta,
-                                        twist_base_b=est.twist_base_b, q_arm=est.q_arm_rad,
-                                        dq_arm=est.dq_arm_rad_s, wheel_rim_speed_m_s=est.wheel_rim_speed_m_s)
-        return self.controller.step(terms, setpoint, q_arm=est.q_arm_rad, dq_arm=est.dq_arm_rad_s,
-                                    wheel_rim_speed_m_s=est.wheel_rim_speed_m_s)
 
     # ------------------------------------------------------------------ safety and the operator
     def _enter_safe(self, fired: list[tuple[Trigger, str]]) -> None:

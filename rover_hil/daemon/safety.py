@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import NamedTuple
 
 
 class Mode(str, Enum):
@@ -36,8 +37,7 @@ class Trigger(str, Enum):
     PEER_LOST = "peer_lost"  # lock-step: the drive side stopped answering SYNCs (hang guard)
 
 
-@dataclass(frozen=True, slots=True)
-class CycleFacts:
+class CycleFacts(NamedTuple):
     """What one cycle observed. ``stale_nodes`` etc. name nodes as ``bus:node``."""
 
     stale_nodes: tuple[str, ...] = ()

@@ -84,5 +84,4 @@ class SetpointSource:
         if self.mode == "platform":
             return PlatformSetpoint(xytheta=self.platform(t_s))
         pos, R = self.tcp(t_s)
-        q = pin.Quaternion(R)
-        return TcpSetpoint(pos_W=pos, quat_wxyz=np.array([q.w, q.x, q.y, q.z]))
+        return TcpSetpoint(pos_W=pos, R_WD=R)

@@ -28,6 +28,7 @@ from rover_hil.control import (
     PlatformController,
     PlatformSetpoint,
     QpStatus,
+    RoverEstimate,
     TcpSetpoint,
     WholeBodyController,
 )
@@ -68,8 +69,9 @@ class PlainWholeBodyController(WholeBodyController):
     singular, then the bounded safe command).
     """
 
-    def step(self, terms: ModelTerms, setpoint: TcpSetpoint, *, q_arm: np.ndarray,
-             dq_arm: np.ndarray, wheel_rim_speed_m_s: np.ndarray) -> ControlResult:
+    def step(self, terms: ModelTerms, setpoint: TcpSetpoint, est: RoverEstimate) -> ControlResult:
+        """One cycle of the plain law (same signature as the QP controllers)."""
+        q_arm, dq_arm, wheel_rim_speed_m_s = est.q_arm_rad, est.dq_arm_rad_s, est.wheel_rim_speed_m_s
         t0 = time.perf_counter_ns()
         n = terms.n
         b = self._buffers(n)
@@ -116,12 +118,11 @@ class PlainPlatformController(PlatformController):
     holds its pose the same way.
     """
 
-    def step(self, terms: ModelTerms, setpoint: PlatformSetpoint, *, base_xytheta: np.ndarray,
-             twist_base_b: np.ndarray, q_arm: np.ndarray, dq_arm: np.ndarray,
-             wheel_rim_speed_m_s: np.ndarray) -> ControlResult:
+    def step(self, terms: ModelTerms, setpoint: PlatformSetpoint, est: RoverEstimate) -> ControlResult:
+        """One cycle of the plain platform law (same signature as the QP controllers)."""
         t0 = time.perf_counter_ns()
-        F_t = np.nan_to_num(planar_impedance_b(base_xytheta, twist_base_b, setpoint, self.k, self.d))
-        arm = self.arm_hold(terms, q_arm, dq_arm)
+        F_t = np.nan_to_num(planar_impedance_b(est.base_xytheta, est.twist_base_b, setpoint, self.k, self.d))
+        arm = self.arm_hold(terms, est.q_arm_rad, est.dq_arm_rad_s)
         t1 = time.perf_counter_ns()
         B_t = terms.B_bar[:3, :N_WHEELS]
         u = np.zeros(N_U)
@@ -131,7 +132,7 @@ class PlainPlatformController(PlatformController):
         f = u[:N_WHEELS]
         F3 = B_t @ f
         s = F3 - F_t
-        qu = input_weights(self.alloc, wheel_rim_speed_m_s)[:N_WHEELS]
+        qu = input_weights(self.alloc, est.wheel_rim_speed_m_s)[:N_WHEELS]
         tau = terms.B @ np.concatenate([f, np.zeros(N_ARM)])
         tol = 1e-6 * (1.0 + np.abs(self.u_max - self.u_min))
         pad = np.array([0, 1, 5])

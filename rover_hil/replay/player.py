@@ -29,7 +29,6 @@ from __future__ import annotations
 import collections
 import logging
 import threading
-import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -47,7 +46,9 @@ def _msg(cob: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=cob, data=data, is_extended_id=False, is_fd=False)
 
 
-_TIME = _msg(codec.COB_TIME, codec.encode_time(0))
+def _time(sync: int, period_ns: int) -> can.Message:
+    """The lock-step TIME frame that closes the answer to SYNC number ``sync``."""
+    return _msg(codec.COB_TIME, codec.encode_time(sync * period_ns // 1_000_000))
 
 
 class RecordedDrives:
@@ -156,7 +157,7 @@ class RecordedDrives:
                 vel = n.spec.rad_s_to_counts_s(fb[nid].velocity_rad_s)
                 msgs.append(_msg(cob2 & 0x7FF, codec.encode_tpdo2(vel, n.get(0x603F, 0), n.get(0x6061, 0))))
             out += msgs
-        out.append(_TIME)
+        out.append(_time(self._startup_syncs[bus] - 1, self.period_ns))
         return out
 
     def _play_sync(self, bus: str) -> list[can.Message]:
@@ -173,13 +174,17 @@ class RecordedDrives:
                 if last is not None:
                     n.handle(last, now)
                 out += n.on_sync(fb[nid], now)
-            out.append(_TIME)
+            out.append(_time(self._startup_syncs[bus] + j, self.period_ns))
             return out
+        # the recorded frames; a recorded TIME is re-stamped with this run's SYNC number (the
+        # recording's start-up may have had another length), and one closes the answer if the
+        # recording has none there
+        closing = _time(self._startup_syncs[bus] + j, self.period_ns)
         post = rec.post[j]
-        out = [_msg(cid, data) for cid, data in post]
+        out = [closing if cid == codec.COB_TIME else _msg(cid, data) for cid, data in post]
         if not any(cid == codec.COB_TIME for cid, _ in post):
-            out.append(_TIME)
-        out += [_msg(cid, data) for cid, data in rec.pre.get(j + 1, [])]
+            out.append(closing)
+        out += [closing if cid == codec.COB_TIME else _msg(cid, data) for cid, data in rec.pre.get(j + 1, [])]
         return out
 
 
@@ -202,14 +207,12 @@ class PlayerBus(can.BusABC):
         self.deliver(drives.boot(channel))
 
     def deliver(self, msgs: list[can.Message]) -> None:
-        """Queue frames for this bus's receiver (stamped now)."""
+        """Queue frames for this bus's receiver (the player's own message objects: the master
+        only reads them)."""
         if not msgs:
             return
-        t = time.time()
         with self._cv:
-            for m in msgs:
-                self._rx.append(can.Message(timestamp=t, arbitration_id=m.arbitration_id, data=m.data,
-                                            is_extended_id=False, is_fd=False, channel=self._bus))
+            self._rx.extend(msgs)
             self._cv.notify_all()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:

@@ -41,12 +41,16 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
                   recorder: Any | None = None, truth_sink: Callable[[int, int, dict], None] | None = None,
                   watchdog: str = "quick_stop", daemon_hook: Callable[[Any], None] | None = None,
                   max_cycles: int | None = None, progress: Callable[[int], None] | None = None,
-                  daemon_cls: type | None = None, **daemon_kwargs: Any) -> InprocRun:
+                  daemon_cls: type | None = None, emulator_clock: str | None = None,
+                  **daemon_kwargs: Any) -> InprocRun:
     """Run ``scenario`` (its overrides already applied to ``cfg``) to the end; returns the summary.
 
     ``daemon_hook(daemon)`` is called after start-up, before the loop; ``progress(cycle)`` after every
     cycle (tests use both to inject commands); ``daemon_cls`` replaces :class:`rover_hil.daemon.Daemon`
     (e.g. a subclass); ``daemon_kwargs`` go to the daemon (e.g. ``controller_factory=``).
+    ``emulator_clock``: the drives' timers, ``sync`` or ``wall`` (default: ``sync`` for a lock-step
+    daemon, ``wall`` for a real-time one; a lock-step daemon against wall-clock drives is how a
+    test freezes the master while the drives' watchdogs keep counting).
     """
     from drivers.bus import open_bus
     from rover_hil.daemon.loop import Daemon, emulator_cycle_to_daemon
@@ -77,7 +81,7 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
     holder["daemon"] = daemon
     emu_buses = {name: open_bus(bus_spec(name, b)) for name, b in vcfg.buses.items()}
     emu = Emulator(vcfg, scenario, buses=emu_buses, truth_sink=sink, watchdog=watchdog,
-                   clock="sync" if daemon.clock == "fast" else "wall")
+                   clock=emulator_clock or ("sync" if daemon.clock == "fast" else "wall"))  # type: ignore[arg-type]
     stop = threading.Event()
     stats: dict[str, Any] = {}
 

@@ -197,6 +197,7 @@ class TelemetryPublisher:
         self._cycle_pub = self._publisher(self._cycle_key)
         # the latest cycle record waiting for the worker (encoding off the control loop's thread)
         self._latest: Any = None
+        self._latest_lock = threading.Lock()
         self._wake = threading.Event()
         self._worker = threading.Thread(target=self._serve_cycles, name="rover_hil-telemetry", daemon=True)
         self._worker.start()
@@ -249,19 +250,22 @@ class TelemetryPublisher:
         if cycle % self.decimation:
             self._decimated += 1
             return
-        if self._latest is not None:
-            self._superseded += 1
-        self._latest = record
+        with self._latest_lock:
+            if self._latest is not None:
+                self._superseded += 1
+            self._latest = record
         self._wake.set()
 
     def _serve_cycles(self) -> None:
         while True:
             self._wake.wait()
             self._wake.clear()
-            rec, self._latest = self._latest, None
+            closing = self._closed  # read before taking the record: nothing published later
+            with self._latest_lock:
+                rec, self._latest = self._latest, None
             if rec is not None:
                 self._put(self._cycle_pub, rec.to_json() if hasattr(rec, "to_json") else rec)
-            if self._closed:
+            if closing:
                 return
 
     def publish(self, kind_and_name: str, record: dict[str, Any] | bytes) -> None:

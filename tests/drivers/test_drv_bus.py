@@ -55,6 +55,8 @@ def test_error_frames_become_events(spec, cls, data, kind):
     with open_bus(spec) as a, open_bus(spec) as b:
         a.send(msg)
         a.send_frame(0x181, bytes(8))
+        if kind == "bus_off":  # bus off: recv returns at once so the caller sees it
+            assert b.recv(1.0) is None and b.bus_off
         got = b.recv(1.0)
         assert got.arbitration_id == 0x181  # error frame skipped, data frame delivered
         ev = b.drain_events()

@@ -1,11 +1,15 @@
 """Item 1: the daemon's loop freezes while its process lives; nothing keeps the drives fed.
 
-The loop thread is stopped for 1.5 s between two cycles (the emulator's threads, the recorder and
-everything else of the process keep running). A third participant on both buses hears every frame.
-Pass: no master heartbeat and no SYNC during the freeze (no background sender keeps the drives'
-watchdogs fed); every drive's watchdog trips (EMCY 0x8130) within ``safety.master_heartbeat_ms`` of
-the last master heartbeat plus scheduling slack; the wheels' torque is zero afterwards (quick stop);
-the daemon, resumed, enters ``safe``.
+The loop thread is stopped for 1.5 s between two cycles (the emulator, the recorder and everything
+else of the process keep running). A third participant on both buses hears every frame.
+
+* Drives on the wall clock (the rover's; here a lock-step master against the emulator's drives on
+  the wall clock, so only the freeze matters): no master heartbeat and no SYNC during the freeze (no background sender
+  keeps the drives' watchdogs fed); every drive's watchdog trips (EMCY 0x8130) within
+  ``safety.master_heartbeat_ms`` of the last master heartbeat plus scheduling slack; the wheels'
+  torque is zero afterwards (quick stop); the daemon, resumed, enters ``safe``.
+* Lock-step: time is the SYNC count, so a frozen master freezes the simulated world too: no drive
+  trips, and the run's frames are byte-identical to the same run without the freeze.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import yaml
 from daemonkit import Peer, config, first_safe, run, scenario
 from netns import netns_shell, requires_netns
 
@@ -37,9 +42,9 @@ def test_frozen_loop_starves_the_drive_watchdogs(figures: Any) -> None:
             time.sleep(FREEZE_S)  # the loop thread is frozen; the process lives
             st["t1"] = time.time()
 
-    try:
-        res, rec = run(sc, 0.6, daemon_hook=hook, progress=progress,
-                       overrides={"safety.heartbeat_timeout_ms": 2000})  # master_heartbeat_ms as configured
+    try:  # the drives on the wall clock (master_heartbeat_ms as configured), the master lock-step
+        res, rec = run(sc, 0.6, daemon_hook=hook, progress=progress, emulator_clock="wall",
+                       overrides={"safety.heartbeat_timeout_ms": 2000})
     finally:
         for p in st.get("peers", {}).values():
             p.close()
@@ -72,13 +77,51 @@ def test_frozen_loop_starves_the_drive_watchdogs(figures: Any) -> None:
     })
 
 
+def _pdo_frames(rec: Any) -> dict[tuple[str, int], list[tuple[int, str]]]:
+    return {(bus, m["cycle"]): [(f["id"], f["data"]) for f in m["frames"] if f["id"] < 0x700]
+            for bus in ("wheels", "arm") for m in rec.raw(bus)}
+
+
+def test_frozen_lockstep_loop_freezes_the_simulated_world(figures: Any) -> None:
+    """Lock-step: the loop sleeps 1.5 s after cycle 100; nothing trips, the frames are the same as
+    without the freeze, and the run ends running."""
+    sc = scenario()
+
+    def progress(k: int) -> None:
+        if k == 100:
+            time.sleep(FREEZE_S)
+
+    res_f, rec_f = run(sc, 0.6, progress=progress, overrides=None)  # the shipped supervision
+    res_n, rec_n = run(sc, 0.6, overrides=None)
+    frozen, plain = _pdo_frames(rec_f), _pdo_frames(rec_n)
+    assert frozen.keys() == plain.keys() and len(frozen) > 2 * 150
+    assert [k for k in frozen if frozen[k] != plain[k]] == []
+    emcy = [f for fr in frozen.values() for i, f in fr if 0x81 <= i <= 0x8E]
+    assert emcy == [] and res_f.summary.final_mode == "running"
+    figures("1", {
+        "title": f"Lock-step loop frozen {FREEZE_S} s between cycles 100 and 101",
+        "injected": "the loop thread sleeps (wall clock); simulated time only advances with SYNC",
+        "daemon": f"no drive tripped; PDO/SYNC/EMCY frames of all {len(frozen)} bus-cycles identical to the "
+                  f"run without the freeze; mode running",
+        "lost": "nothing",
+    })
+
+
 @requires_netns
 def test_sigstop_of_the_daemon_process_trips_the_drives(tmp_path: Path, figures: Any) -> None:
     """The real chain (`rover-hil sim`: daemon in the sim process, emulator in its child) in a
-    loopback-only namespace; the sim process alone gets SIGSTOP for 1.5 s, then SIGCONT, then SIGTERM."""
+    loopback-only namespace, in real time; the sim process alone gets SIGSTOP for 1.5 s, then
+    SIGCONT, then SIGTERM. Deadline misses are not a safe trigger here (a shared machine's)."""
     log = tmp_path / "run.mcap"
+    cfg = tmp_path / "sim.yaml"
+    data = yaml.safe_load((Path(__file__).resolve().parents[2] / "configs" / "sim.yaml").read_text())
+    data["safety"]["deadline_miss_limit"] = 100_000
+    data["urdf"] = str(Path(__file__).resolve().parents[2] / "configs" / "urdf" / "lru.urdf")
+    data["eds"] = {m: str(Path(__file__).resolve().parents[2] / "configs" / "eds" / f"cia402_{m}.eds")
+                   for m in ("cst", "csp")}
+    cfg.write_text(yaml.safe_dump(data))
     script = f"""
-        $PYTHON -m rover_hil.cli sim --no-isolate --scenario tcp-regulation --fast --duration 120 --log {log} &
+        $PYTHON -m rover_hil.cli sim --no-isolate --config {cfg} --scenario tcp-regulation --realtime --duration 120 --log {log} &
         PID=$!
         for i in $(seq 1 300); do [ -e {log}.daemon.part ] && break; sleep 0.1; done
         sleep 3

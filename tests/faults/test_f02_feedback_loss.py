@@ -38,15 +38,15 @@ def test_silent_drive_safe_within_stale_cycles(figures: Any) -> None:
 
 
 def test_late_tpdos_safe_within_stale_cycles(figures: Any) -> None:
-    """Every frame of arm drive 2 delayed by 400 ms, beyond the lock-step receive window (250 ms
-    with the relaxed supervision of this suite)."""
+    """Every frame of arm drive 2 delayed by 400 ms (100 cycles of simulated time): the node's
+    feedback is stale for ``stale_cycles`` cycles, then safe."""
     sc = scenario(faults=[{"kind": "delay_frames", "bus": "arm", "node": 2, "t_s": [0.4, 2.0], "delay_ms": 400.0}])
     res, rec = run(sc, 0.45)
     got = _rx_cycles(rec, "arm", 0x182)
     first = first_safe(rec.cycles())
     on_time = [k for k in range(1, 101) if k in got]
     assert first is not None
-    last_fresh = max(c["cycle"] for c in rec.cycles() if c["drives"].get("arm_2") == "operation_enabled")
+    last_fresh = max(c["cycle"] for c in rec.cycles() if c["drives"]["arm_2"]["state"] == "operation_enabled" and c["drives"]["arm_2"]["fresh"])
     assert last_fresh < first <= last_fresh + STALE
     assert "stale_feedback" in reasons(res)
     late = res.summary.counters.get("ev_late_frame", 0)

@@ -153,7 +153,7 @@ def test_illegal_statusword_gets_no_torque(figures: Any) -> None:
     assert len(state["sent"]) > 100
     wheel1 = [(k, cw, t) for k, n, cw, t in cst_rpdos(rec, "wheels", range(1, 5)) if n == 1]
     # from the first cycle whose feedback is the impostor's, drive 1 gets no torque
-    unknown = [c["cycle"] for c in rec.cycles() if c["drives"].get("wheel_fl", "").startswith("unknown")]
+    unknown = [c["cycle"] for c in rec.cycles() if c["drives"].get("wheel_fl", {}).get("state", "").startswith("unknown")]
     assert unknown, "the daemon never saw the illegal state"
     after = [t for k, _, t in wheel1 if k > unknown[0]]
     assert after and all(t == 0 for t in after)
