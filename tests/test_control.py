@@ -130,9 +130,11 @@ def test_nullspace_projector_properties(q, tau, F):
         np.testing.assert_allclose(N @ (t.J.T @ F), 0.0, atol=1e-7 * (1 + np.abs(F).max()))
         Jp = weighted_pinv(t.J, W_inv)
         np.testing.assert_allclose(t.J @ Jp, np.eye(6), atol=1e-6)
-        if dyn:  # dynamically consistent: no TCP acceleration from N tau
+        if dyn:  # dynamically consistent: no TCP acceleration from N tau (to rounding, which grows
+            # with the conditioning of J and M: near-singular arm poses give cond(M) ~ 1e5)
             acc = t.J @ t.M_inv @ (N @ tau)
-            assert np.abs(acc).max() <= 1e-8 * (1 + np.abs(t.J @ t.M_inv @ tau).max())
+            rel = max(1e-8, 1e-14 * np.linalg.cond(t.J) * np.linalg.cond(t.M))
+            assert np.abs(acc).max() <= rel * (1 + np.abs(t.J @ t.M_inv @ tau).max())
 
 
 def test_joint_impedance():
