@@ -212,6 +212,29 @@ def encode_record(msg: Message) -> bytes:
     return _REC_pack(word, n, data)
 
 
+def new_message(arbitration_id: int, data: bytes, timestamp: float = 0.0, channel: str | None = None,
+                is_rx: bool = True) -> Message:
+    """A classic 11/29-bit data frame as a :class:`can.Message`, built fast (by its slots) where
+    python-can's Message has the known layout, else with the constructor."""
+    if _FAST_MESSAGE:
+        m = Message.__new__(Message)
+        m.timestamp = timestamp
+        m.arbitration_id = arbitration_id
+        m.is_extended_id = arbitration_id > _SFF_MAX
+        m.is_error_frame = False
+        m.channel = channel
+        m.is_fd = False
+        m.is_rx = is_rx
+        m.bitrate_switch = False
+        m.error_state_indicator = False
+        m.dlc = len(data)
+        m.is_remote_frame = False
+        m.data = bytearray(data)
+        return m
+    return Message(timestamp=timestamp, arbitration_id=arbitration_id,  # pragma: no cover
+                   is_extended_id=arbitration_id > _SFF_MAX, data=data, channel=channel, is_rx=is_rx)
+
+
 def build_datagram(sender_id: int, seq: int, messages: Iterable[Message]) -> bytes:
     """Build one version-1 datagram (for tools and tests; the bus builds its own).
 
@@ -454,6 +477,30 @@ class BurstMulticastBus(BusABC):
             if not self.burst or len(pending) > self.max_burst_frames or self._rx_waiting:
                 self._flush_locked(timeout)
 
+    def send_frames(self, frames: Sequence[tuple[int, bytes]], timeout: float | None = None) -> None:
+        """Send classic 11-bit data frames ``(arbitration_id, data)`` as one burst: no
+        :class:`can.Message` objects (the hook ``drivers.bus.DriveCanBus.send_frames`` uses).
+
+        With ``burst=True`` they join the current burst (flushed as :meth:`send` describes),
+        else they go out as one datagram now. Raises as :meth:`send` does.
+        """
+        pack = _REC_pack
+        recs = []
+        for aid, data in frames:
+            if not 0 <= aid <= _SFF_MAX or len(data) > 8:
+                raise ValueError(f"send_frames: 11-bit id and 0..8 data bytes, got 0x{aid:X} / {len(data)}")
+            recs.append(pack(aid, len(data), data))
+        with self._lock:
+            if self._closed:
+                raise can.CanOperationError(f"{self.channel_info}: bus is shut down")
+            pending = self._pending
+            for rec in recs:
+                pending.append(rec)
+                if len(pending) > self.max_burst_frames:
+                    self._flush_locked(timeout)
+            if not self.burst or self._rx_waiting:
+                self._flush_locked(timeout)
+
     def flush(self, timeout: float | None = None) -> int:
         """Send the current burst now as one datagram.
 
@@ -540,6 +587,21 @@ class BurstMulticastBus(BusABC):
                 self._clear_signal()
             return msg
         return super().recv(timeout)
+
+    def recv_all(self, timeout: float | None = None) -> list[Message]:
+        """Every frame there is, waiting up to ``timeout`` s for the first (like :meth:`recv`;
+        the hook ``drivers.bus.DriveCanBus`` uses): a whole datagram for one call."""
+        first = self.recv(timeout)
+        if first is None:
+            return []
+        out = [first]
+        if self._filters is None:
+            rxq = self._rxq
+            while rxq:
+                out.append(rxq.popleft())
+            if self._signalled:
+                self._clear_signal()
+        return out
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         if self._closed:

@@ -30,11 +30,13 @@ import threading
 import time
 import uuid
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import can
 
+from drivers.burst import new_message
 from drivers.codec import Emcy
 from drivers.errors import BusOpenError
 from drivers.spec import BusSpec
@@ -126,6 +128,8 @@ class DriveCanBus:
         self._events_lock = threading.Lock()
         self._closed = False
         self.bus_off = False  # a bus-off error frame was seen: the controller is off the bus
+        self._unread: deque[can.Message] = deque()  # taken from the interface, not yet handed out
+        self._recv_all = getattr(raw, "recv_all", None)
         self._sent = self._send_failed = self._received = 0
         self._echoes = self._gaps = self._error_frames = self._overflow = 0
 
@@ -179,30 +183,58 @@ class DriveCanBus:
 
     def send_frame(self, arbitration_id: int, data: bytes) -> bool:
         """Send an 11-bit data frame (see :meth:`send`)."""
-        return self.send(can.Message(arbitration_id=arbitration_id, data=data,
-                                     is_extended_id=False, is_fd=False))
+        return self.send(new_message(arbitration_id, data, is_rx=False))
 
-    def flush(self) -> None:
+    def send_frames(self, frames: Sequence[tuple[int, bytes]]) -> list[bool]:
+        """Send 11-bit data frames ``(arbitration_id, data)`` in order; per frame, whether it
+        went out. An interface with the hook ``send_frames`` (``rover_hil_burst``, the replay
+        player) takes the whole list at once (all or none); others frame by frame."""
+        hook = getattr(self.raw, "send_frames", None) if not self._tagged else None
+        if hook is None or self._closed:
+            return [self.send_frame(aid, data) for aid, data in frames]
+        try:
+            hook(frames, timeout=self._send_timeout_s)
+        except (can.CanError, OSError, ValueError) as exc:
+            self._send_failed += len(frames)
+            self.record(BusEvent("send_failed", self.name, time.monotonic_ns(),
+                                 detail=f"{len(frames)} frame(s): {exc!r}"))
+            return [False] * len(frames)
+        self._sent += len(frames)
+        return [True] * len(frames)
+
+    def flush(self) -> bool:
         """Put frames the interface holds back (a ``rover_hil_burst`` burst) on the wire now.
 
         Call it where a sender stops sending without receiving next; a no-op for interfaces that
-        send every frame at once. Transport failures become a ``send_failed`` event."""
+        send every frame at once. False if the held frames could not be sent (they are lost; a
+        ``send_failed`` event says so)."""
         flush = getattr(self.raw, "flush", None)
         if flush is None or self._closed:
-            return
+            return not self._closed
         try:
             flush()
         except (can.CanError, OSError) as exc:
             self._send_failed += 1
             self.record(BusEvent("send_failed", self.name, time.monotonic_ns(), detail=repr(exc)))
+            return False
+        return True
 
     def recv(self, timeout_s: float | None) -> can.Message | None:
-        """Next data frame from another node, or None after ``timeout_s`` seconds (blocking)."""
+        """Next data frame from another node, or None after ``timeout_s`` seconds (blocking).
+
+        An interface with the hook ``recv_all(timeout)`` (``rover_hil_burst``, the replay
+        player: every frame already there at once) fills a local queue, so a frame costs a pop;
+        frames are still handed out one by one (what a caller leaves stays for its next call)."""
+        unread = self._unread
+        if unread:
+            self._received += 1
+            return unread.popleft()
         deadline = None if timeout_s is None else time.monotonic() + max(timeout_s, 0.0)
+        recv_all = self._recv_all
         while True:
             remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)
             try:
-                msg = self.raw.recv(remaining)
+                msgs = recv_all(remaining) if recv_all is not None else [self.raw.recv(remaining)]
             except (can.CanError, OSError, ValueError) as exc:
                 self.record(BusEvent("recv_failed", self.name, time.monotonic_ns(),
                                      detail=repr(exc)))
@@ -211,25 +243,27 @@ class DriveCanBus:
                 # a broken receive path must not make callers spin: wait out the timeout
                 if remaining is None or remaining > 0:
                     time.sleep(min(remaining if remaining is not None else 0.01, 0.01))
-                msg = None
-            if msg is None:
-                if self._closed or (deadline is not None and time.monotonic() >= deadline):
-                    return None
-                continue
-            if msg.is_error_frame:
-                self._error_frames += 1
-                kind = classify_error_frame(msg)
-                self.record(BusEvent(kind, self.name,  # type: ignore[arg-type]
-                                     time.monotonic_ns(), arbitration_id=msg.arbitration_id,
-                                     detail=bytes(msg.data).hex()))
-                if kind == "bus_off":
-                    self.bus_off = True
-                    return None  # nothing more will come: let the caller see it now
-                continue
-            if self._tagged and not self._accept_tagged(msg):
-                continue
-            self._received += 1
-            return msg
+                msgs = []
+            for msg in msgs:
+                if msg is None:
+                    continue
+                if msg.is_error_frame:
+                    self._error_frames += 1
+                    kind = classify_error_frame(msg)
+                    self.record(BusEvent(kind, self.name,  # type: ignore[arg-type]
+                                         time.monotonic_ns(), arbitration_id=msg.arbitration_id,
+                                         detail=bytes(msg.data).hex()))
+                    if kind == "bus_off":
+                        self.bus_off = True
+                    continue
+                if self._tagged and not self._accept_tagged(msg):
+                    continue
+                unread.append(msg)
+            if unread:
+                self._received += 1
+                return unread.popleft()
+            if self.bus_off or self._closed or (deadline is not None and time.monotonic() >= deadline):
+                return None  # bus off: nothing more will come, let the caller see it now
 
     def _accept_tagged(self, msg: can.Message) -> bool:
         tag = msg.channel if isinstance(msg.channel, str) else ""

@@ -117,21 +117,29 @@ _BASES = (
 _KIND_BASE = {k: b for b, k in _BASES}
 
 
-def classify(arbitration_id: int) -> tuple[FrameKind, int]:
-    """Map an 11-bit COB-ID to ``(kind, node_id)``; node 0 for NMT/SYNC, UNKNOWN otherwise."""
+def _classify(arbitration_id: int) -> tuple[FrameKind, int]:
     if arbitration_id == COB_NMT:
         return FrameKind.NMT, 0
     if arbitration_id == COB_SYNC:
         return FrameKind.SYNC, 0
     if arbitration_id == COB_TIME:
         return FrameKind.TIME, 0
-    if 0 <= arbitration_id <= 0x7FF:
-        base = arbitration_id & 0x780
-        node = arbitration_id & 0x7F
-        if node:
-            for b, kind in _BASES:
-                if b == base:
-                    return kind, node
+    base = arbitration_id & 0x780
+    node = arbitration_id & 0x7F
+    if node:
+        for b, kind in _BASES:
+            if b == base:
+                return kind, node
+    return FrameKind.UNKNOWN, 0
+
+
+_CLASSIFIED = tuple(_classify(i) for i in range(0x800))  # every 11-bit COB-ID, looked up
+
+
+def classify(arbitration_id: int) -> tuple[FrameKind, int]:
+    """Map an 11-bit COB-ID to ``(kind, node_id)``; node 0 for NMT/SYNC/TIME, UNKNOWN otherwise."""
+    if 0 <= arbitration_id < 0x800:
+        return _CLASSIFIED[arbitration_id]
     return FrameKind.UNKNOWN, 0
 
 
@@ -332,8 +340,10 @@ def encode_tpdo1(statusword: int, position_counts: int, torque_permille: int,
 
 
 def decode_tpdo1(data: bytes) -> Tpdo1:
-    _check_len("TPDO1", data, DLC_TPDO1)
-    return Tpdo1(*_TPDO1.unpack(data))
+    try:
+        return Tpdo1._make(_TPDO1.unpack(data))
+    except struct.error:
+        raise FrameError(f"TPDO1 needs {DLC_TPDO1} data bytes, got {len(data)}") from None
 
 
 def encode_tpdo2(velocity_counts_s: int, error_code: int, mode_display: int,
@@ -347,8 +357,10 @@ def encode_tpdo2(velocity_counts_s: int, error_code: int, mode_display: int,
 
 
 def decode_tpdo2(data: bytes) -> Tpdo2:
-    _check_len("TPDO2", data, DLC_TPDO2)
-    return Tpdo2(*_TPDO2.unpack(data))
+    try:
+        return Tpdo2._make(_TPDO2.unpack(data))
+    except struct.error:
+        raise FrameError(f"TPDO2 needs {DLC_TPDO2} data bytes, got {len(data)}") from None
 
 
 # --- EMCY -----------------------------------------------------------------------------------

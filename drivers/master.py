@@ -73,6 +73,8 @@ _FAULT_RESET_HOLD_CYCLES = 100
 STARTUP_WINDOW_NS = 100_000_000
 _HUNG_GUARD_NS = 250_000_000  # lock-step window once the peer is presumed gone
 _SYNC_TRIES = 3  # attempts to send one SYNC before the window is given up (no answer can come)
+_HB_OPERATIONAL = codec.encode_heartbeat(codec.HB_OPERATIONAL)
+_NODE_FRAMES = frozenset({FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY, FrameKind.HEARTBEAT})
 
 
 class RawFrame(NamedTuple):
@@ -555,24 +557,34 @@ class DriveBus:
         dropped = 0
         # 1. frames that arrived since the previous exchange answer the previous SYNC
         window = self.feedback == "previous_sync" and not self.lockstep
+        now = self._now_ns()
+        fixed = self._stamp_ns() if self.lockstep else None  # lock-step: simulated time of this SYNC
         while True:
             msg = self.bus.recv(0.0)
             if msg is None:
                 break
             data = bytes(msg.data)
-            frames.append(RawFrame(self._stamp_ns(), "rx", msg.arbitration_id, len(data), data))
-            if self._receive(msg.arbitration_id, data, self.cycle - 1, window, events) is None:
+            frames.append(RawFrame(fixed or time.time_ns(), "rx", msg.arbitration_id, len(data), data))
+            if self._receive(msg.arbitration_id, data, self.cycle - 1, window, events, now) is None:
                 dropped += 1
         # 2. outputs, SYNC, master heartbeat -- one burst on the wire
-        for cob, data in out:
-            self._send(cob, data, frames)
-        # a SYNC the transport refused (ENOBUFS) is sent again at once: in lock-step the drive
-        # side steps on it, so one lost SYNC would stall the simulated world
-        synced = any(self._send(codec.COB_SYNC, codec.encode_sync(), frames) for _ in range(_SYNC_TRIES))
+        sync_frame = (codec.COB_SYNC, codec.encode_sync())
+        burst = [*out, sync_frame, (codec.COB_HEARTBEAT + codec.MASTER_NODE_ID, _HB_OPERATIONAL)]
+        ok = self.bus.send_frames(burst)
+        if not self.bus.flush():
+            ok = [False] * len(burst)
         self._t_sync = time.monotonic_ns()
-        self._send(codec.COB_HEARTBEAT + codec.MASTER_NODE_ID,
-                   codec.encode_heartbeat(codec.HB_OPERATIONAL), frames)
-        self.bus.flush()
+        stamp = self._stamp_ns()
+        frames.extend(RawFrame(stamp, "tx", cob, len(data), data) for (cob, data), sent_ok in zip(burst, ok, strict=True)
+                      if sent_ok)
+        synced = ok[len(out)]
+        for _ in range(_SYNC_TRIES - 1):
+            # a SYNC the transport refused (ENOBUFS) is sent again at once: in lock-step the drive
+            # side steps on it, so one lost SYNC would stall the simulated world
+            if synced:
+                break
+            synced = self._send(*sync_frame, frames)
+            self.bus.flush()
         same_sync = self.lockstep or self.feedback == "same_sync" or wait
         self._open = (frames, events, dropped, same_sync, synced, sent)
 
@@ -602,11 +614,11 @@ class DriveBus:
         return True
 
     def _receive(self, cob: int, data: bytes, sync: int, in_window: bool,
-                 events: list[BusEvent]) -> FrameKind | None:
+                 events: list[BusEvent], t_ns: int) -> FrameKind | None:
         """Process one received frame (COB-ID, data) as an answer to SYNC ``sync``;
-        ``in_window``: it came in time for it. Returns its kind, None if it was dropped."""
+        ``in_window``: it came in time for it; ``t_ns``: the bus clock now. Returns its kind,
+        None if it was dropped."""
         kind, node = codec.classify(cob)
-        t_ns = self._now_ns()
         if kind is FrameKind.TIME:  # lock-step: the drive side's answer to SYNC ``sync`` is complete
             if self.lockstep_period_ns is not None and len(data) == codec.DLC_TIME and \
                     codec.decode_time(data) == sync * self.lockstep_period_ns // 1_000_000:
@@ -615,8 +627,7 @@ class DriveBus:
                                    detail="TIME frame that does not close this SYNC's answer"))
             return None
         st = self._nodes.get(node)
-        if st is None or kind not in (FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY,
-                                      FrameKind.HEARTBEAT):
+        if st is None or kind not in _NODE_FRAMES:
             if kind is FrameKind.SDO_TX and st is not None:
                 return kind  # a late SDO answer: harmless
             events.append(BusEvent("bad_frame", self.name, t_ns, node_id=node or None,
@@ -681,6 +692,9 @@ class DriveBus:
             deadline = 0
         else:
             deadline = deadline_ns if deadline_ns is not None else self._t_sync + self.receive_timeout_ns
+        now = self._now_ns()
+        fixed = self._stamp_ns() if self.lockstep else None  # lock-step: simulated time of this SYNC
+        recv = self.bus.recv
         want1 = {n for n, st in self._nodes.items() if st.fresh1_sync != c}
         want2 = {n for n, st in self._nodes.items() if st.fresh2_sync != c and self._tpdo2_due(st, c)}
         while same_sync and synced and (want1 or want2) and not self.bus.bus_off:
@@ -693,13 +707,13 @@ class DriveBus:
                                                   f"{self.hang_guard_ns / 1e9:.0f} s of wall-clock time "
                                                   f"(drive side gone or stopped?)"))
                 break
-            msg = self.bus.recv(remaining / 1e9)
+            msg = recv(remaining / 1e9)
             if msg is None:
                 continue
             cob = msg.arbitration_id
             data = bytes(msg.data)
-            frames.append(RawFrame(self._stamp_ns(), "rx", cob, len(data), data))
-            kind = self._receive(cob, data, c, True, events)
+            frames.append(RawFrame(fixed or time.time_ns(), "rx", cob, len(data), data))
+            kind = self._receive(cob, data, c, True, events, now if fixed else self._now_ns())
             if kind is FrameKind.TPDO1:
                 want1.discard(cob & 0x7F)
             elif kind is FrameKind.TPDO2:

@@ -14,6 +14,7 @@ return whether a clamp happened so callers can count it.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -106,12 +107,12 @@ class ActuatorSpec:
                 f"ActuatorSpec.tpdo2_every must be an int in 1..240, got {self.tpdo2_every!r}")
 
     # --- derived constants -------------------------------------------------------------
-    @property
+    @functools.cached_property
     def counts_per_output_rad(self) -> float:
         """Motor encoder counts per output-side radian."""
         return self.gear_ratio * self.counts_per_rev / _TWO_PI
 
-    @property
+    @functools.cached_property
     def joint_nm_per_permille(self) -> float:
         """Output-side Nm per ‰ of rated motor torque."""
         return self.rated_torque_nm * self.gear_ratio / 1000.0
@@ -161,7 +162,7 @@ class ActuatorSpec:
         return v_counts_s / self.counts_per_output_rad
 
     # --- torque -----------------------------------------------------------------------
-    @property
+    @functools.cached_property
     def command_limit_permille(self) -> int:
         """Largest |target torque| ‰ a command may carry: ``max_torque_permille``, and (with
         ``command_limit_nm``) the largest step that stays within that bound (toward zero)."""

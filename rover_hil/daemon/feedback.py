@@ -24,15 +24,6 @@ from rover_hil.daemon.safety import CycleFacts
 NOTABLE_BUS_EVENTS = frozenset({"error_passive", "send_failed", "error_frame"})
 
 
-class DriveStatus(NamedTuple):
-    """CiA 402 state of one drive as last reported: ``state`` (e.g. ``operation_enabled``),
-    ``fresh`` (its TPDO1 answered this cycle's SYNC), ``age_cycles`` since its last TPDO1."""
-
-    state: str
-    fresh: bool
-    age_cycles: int
-
-
 @dataclass(frozen=True, slots=True)
 class Feedback:
     """Drive feedback of one cycle, OUTPUT side (joint / wheel axis).
@@ -42,7 +33,9 @@ class Feedback:
         steer_rad: (4,) measured steering angles [rad].
         wheel_omega_rad_s: (4,) wheel angular velocities [rad/s].
         torque_nm: (10,) drive torques [Nm]: 4 wheels then 6 arm joints.
-        drives: actuator name -> :class:`DriveStatus` (nodes never heard of are absent).
+        drives: actuator name -> its :class:`drivers.master.NodeFeedback` (``state``: the CiA 402
+            state, ``fresh``: its TPDO1 answered this cycle's SYNC, ``age_cycles``); nodes never
+            heard of are absent.
         complete: every TPDO expected for this SYNC arrived in time on every bus.
         finite: every value above is finite (else the arrays hold the last finite ones).
     """
@@ -52,7 +45,7 @@ class Feedback:
     steer_rad: np.ndarray
     wheel_omega_rad_s: np.ndarray
     torque_nm: np.ndarray
-    drives: Mapping[str, DriveStatus]
+    drives: Mapping[str, Any]
     complete: bool
     finite: bool
 
@@ -78,9 +71,12 @@ def _state_name(state: Any) -> str:
     return str(getattr(state, "value", state))
 
 
+_FAULT_STATES = frozenset({"fault", "fault_reaction_active"})
+
+
 def is_fault(state: Any) -> bool:
     """CiA 402 ``fault`` or ``fault_reaction_active``."""
-    return "fault" in _state_name(state).lower()
+    return _state_name(state) in _FAULT_STATES
 
 
 @dataclass
@@ -104,6 +100,7 @@ class FeedbackReader:
 
     def __init__(self, table: ActuatorTable, safety: SafetyConfig) -> None:
         self.table = table
+        self._tags = tuple((a, a.tag) for a in table)
         self._stale_cycles = int(safety.stale_cycles)
         self._max_wheel = float(safety.max_wheel_speed_rad_s)
         self._last = _LastGood()
@@ -135,16 +132,16 @@ class FeedbackReader:
         bus_off: list[str] = []
         peer_lost: list[str] = []
         notes: list[Note] = []
-        drives: dict[str, DriveStatus] = {}
+        drives: dict[str, Any] = {}
         complete = True
-        for a in self.table:
-            nf = snaps[a.bus].nodes.get(a.node)
-            tag = a.tag
+        nodes_of = {name: snap.nodes for name, snap in snaps.items()}
+        for a, tag in self._tags:
+            nf = nodes_of[a.bus].get(a.node)
             if nf is None:
                 stale.append(tag)
                 continue
-            state = _state_name(nf.state)
-            drives[a.name] = DriveStatus(state, bool(nf.fresh), int(nf.age_cycles))
+            state = nf.state  # a str enum: compares and encodes as its value
+            drives[a.name] = nf
             if nf.fresh:
                 if a.role == "arm":
                     q_arm[a.index] = nf.position_rad
@@ -160,13 +157,13 @@ class FeedbackReader:
                 self._count("stale_node_cycles")
             if nf.stale or nf.age_cycles >= self._stale_cycles:
                 stale.append(tag)
-            if is_fault(nf.state):
+            if state in _FAULT_STATES:
                 faults.append(tag)
             elif running and nf.fresh:
                 n_off = 0 if state == "operation_enabled" else self._not_enabled.get(tag, 0) + 1
                 self._not_enabled[tag] = n_off
                 if n_off >= self._stale_cycles:
-                    not_enabled.append(f"{tag} {state}")
+                    not_enabled.append(f"{tag} {state.value}")
             if a.role == "wheel" and abs(nf.velocity_rad_s) > self._max_wheel:
                 overspeed.append(f"{a.name} {nf.velocity_rad_s:.1f} rad/s")
         for bus_name, snap in snaps.items():

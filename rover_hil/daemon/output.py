@@ -144,5 +144,5 @@ def cycle_record(*, k: int, t_s: float, mode: str, est: Any, fb: Any, terms: Any
         J_N=result.J_N, qp_status=result.status.value, qp_iter=int(result.iterations),
         qp_us=result.solve_us, compute_us=compute_us, period_us=period_us, u_sent=u_sent,
         tau_R=result.tau_R, tau_N_des=result.tau_N_des, overruns=overruns,
-        drives={n: {"state": d.state, "fresh": d.fresh, "age": d.age_cycles} for n, d in fb.drives.items()},
+        drives={n: {"state": d.state.value, "fresh": d.fresh, "age": d.age_cycles} for n, d in fb.drives.items()},
         withheld=dict(withheld), base_des_xytheta=None if base_des is None else np.array(base_des, dtype=float))

@@ -35,6 +35,7 @@ from typing import Any
 import can
 
 from drivers import codec
+from drivers.burst import new_message
 from drivers.drive import DriveFeedback, DriveNode
 from rover_hil.config.drives import actuator_spec
 from rover_hil.replay.input import BusRecord
@@ -43,7 +44,7 @@ log = logging.getLogger(__name__)
 
 
 def _msg(cob: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=cob, data=data, is_extended_id=False, is_fd=False)
+    return new_message(cob, data)
 
 
 def _time(sync: int, period_ns: int) -> can.Message:
@@ -70,6 +71,7 @@ class RecordedDrives:
         self._sync_no: dict[str, int] = {}
         self._startup_syncs: dict[str, int] = {}
         self._last_rpdo: dict[str, dict[int, can.Message]] = {name: {} for name in cfg.buses}
+        self._answers: dict[str, dict[int, list[can.Message]]] = {}
         for name in cfg.buses:
             acts = [a for a in cfg.actuators if a.bus == name]
             specs = {a.node: actuator_spec(a) for a in acts}
@@ -111,11 +113,41 @@ class RecordedDrives:
         return [m for n in self._nodes[bus].values() for m in n.boot(0)]
 
     def begin_playback(self) -> dict[str, list[can.Message]]:
-        """Switch to playback (after ``Daemon.start()`` returned, before ``run()``): per bus the
-        rx frames recorded before cycle 0's first tx, to be queued now."""
+        """Switch to playback (after ``Daemon.start()`` returned, before ``run()``): builds the
+        answer to every recorded SYNC now (out of the replayed loop) and returns, per bus, the rx
+        frames recorded before cycle 0's first tx, to be queued now."""
         self.playing = True
+        self._answers = {name: self._answers_of(name) for name in self.records}
         return {name: [_msg(cid, data) for cid, data in self.records[name].pre.get(0, [])]
                 for name in self.records}
+
+    def _answers_of(self, bus: str) -> dict[int, list[can.Message]]:
+        """Per playback SYNC ``j``: the recorded frames after it, a TIME frame closing the
+        answer (a recorded TIME is re-stamped with this run's SYNC number: the recording's
+        start-up may have had another length), then those found queued at the start of j + 1."""
+        rec = self.records[bus]
+        out: dict[int, list[can.Message]] = {}
+        for j, post in rec.post.items():
+            closing = _time(self._startup_syncs[bus] + j, self.period_ns)
+            msgs = [closing if cid == codec.COB_TIME else _msg(cid, data) for cid, data in post]
+            if not any(cid == codec.COB_TIME for cid, _ in post):
+                msgs.append(closing)
+            msgs += [closing if cid == codec.COB_TIME else _msg(cid, data) for cid, data in rec.pre.get(j + 1, [])]
+            out[j] = msgs
+        return out
+
+    def on_frames(self, bus: str, frames: list[tuple[int, bytes]]) -> list[can.Message]:
+        """:meth:`on_frame` for a burst of 11-bit data frames ``(COB-ID, data)``."""
+        if not self.playing:
+            return [m for cob, data in frames for m in self.on_frame(bus, _msg(cob, data))]
+        out: list[can.Message] = []
+        last = self._last_rpdo[bus]
+        for cob, data in frames:
+            if cob == codec.COB_SYNC:
+                out += self._play_sync(bus)
+            elif codec.COB_RPDO1 < cob < codec.COB_RPDO1 + 0x80:
+                last[cob - codec.COB_RPDO1] = _msg(cob, data)  # for the live answers after the log
+        return out
 
     def on_frame(self, bus: str, msg: can.Message) -> list[can.Message]:
         """The drive side's reply to one frame the daemon sent on ``bus`` (maybe none)."""
@@ -176,16 +208,7 @@ class RecordedDrives:
                 out += n.on_sync(fb[nid], now)
             out.append(_time(self._startup_syncs[bus] + j, self.period_ns))
             return out
-        # the recorded frames; a recorded TIME is re-stamped with this run's SYNC number (the
-        # recording's start-up may have had another length), and one closes the answer if the
-        # recording has none there
-        closing = _time(self._startup_syncs[bus] + j, self.period_ns)
-        post = rec.post[j]
-        out = [closing if cid == codec.COB_TIME else _msg(cid, data) for cid, data in post]
-        if not any(cid == codec.COB_TIME for cid, _ in post):
-            out.append(closing)
-        out += [closing if cid == codec.COB_TIME else _msg(cid, data) for cid, data in rec.pre.get(j + 1, [])]
-        return out
+        return self._answers[bus][j]
 
 
 class PlayerBus(can.BusABC):
@@ -217,6 +240,20 @@ class PlayerBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.deliver(self._drives.on_frame(self._bus, msg))
+
+    def send_frames(self, frames: list[tuple[int, bytes]], timeout: float | None = None) -> None:
+        """A burst of 11-bit data frames (the hook of ``drivers.bus.DriveCanBus.send_frames``)."""
+        self.deliver(self._drives.on_frames(self._bus, frames))
+
+    def recv_all(self, timeout: float | None = None) -> list[can.Message]:
+        """Every queued frame, waiting up to ``timeout`` s while none is (the hook of
+        ``drivers.bus.DriveCanBus``)."""
+        with self._cv:
+            if not self._rx and timeout != 0 and not self._closed:
+                self._cv.wait(timeout)
+            out = list(self._rx)
+            self._rx.clear()
+        return out
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         with self._cv:
