@@ -23,6 +23,7 @@ PDO COB-IDs with bit 31 set disable the PDO.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +50,10 @@ ERR_REG_GENERIC = 0x01
 ERR_REG_COMMUNICATION = 0x10
 
 _NS_PER_MS = 1_000_000
+#: a quick-stop ramp has ended when its target is 0 and the joint moves slower than this [rad/s]
+RAMP_STOPPED_RAD_S = 0.02
+#: 0x605A quick-stop option codes that stay in "quick stop active" after the ramp (5..8)
+_QS_STAY = range(5, 9)
 
 
 @dataclass(frozen=True)
@@ -69,8 +74,14 @@ class DriveCommand:
         torque_nm: CST target torque, Nm (0 when not enabled, quick-stopped or CSP).
         position_rad: CSP target angle, rad (None when not enabled or CST).
         quick_stop: the drive is stopping (quick stop active or watchdog quick-stop reaction).
-        fault: the drive is in FAULT.
+        fault: the drive is in FAULT (or its fault reaction).
         reaction: latched watchdog reaction in force: ``"none"``, ``"quick_stop"`` or ``"brake"``.
+        hold: what holds the joint when no torque / position is applied: ``"none"`` (operation
+            enabled), ``"ramp"`` (the quick-stop ramp: the drive's velocity loop brings the
+            joint to rest, up to its torque limit), ``"brake"`` (the holding brake).
+        ramp_velocity_rad_s: target velocity of the ramp now [rad/s] (0 unless ramping).
+        hold_torque_nm: force limit of the hold [Nm]: the drive's torque limit during the ramp,
+            the brake's holding torque (0x2110) afterwards.
     """
 
     enabled: bool
@@ -79,6 +90,9 @@ class DriveCommand:
     quick_stop: bool
     fault: bool
     reaction: str
+    hold: str = "brake"
+    ramp_velocity_rad_s: float = 0.0
+    hold_torque_nm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -131,6 +145,8 @@ class DriveNode:
             self._set(0x6060, 0, self.spec.mode_code)
             self._set(0x6072, 0, self.spec.max_torque_permille)
             self._set(0x6076, 0, max(1, round(self.spec.rated_torque_nm * 1000)))
+            self._set(0x6085, 0, self.spec.quick_stop_decel_counts_s2)
+            self._set(0x2110, 0, self.spec.brake_torque_permille)
 
     def get(self, index: int, subindex: int = 0) -> int:
         """Current value of an object (decoded; ints for all objects of the EDS)."""
@@ -154,6 +170,9 @@ class DriveNode:
         self._reaction = "none"
         self._fault_emcy_pending = False
         self._sync_applied = False
+        self._velocity_rad_s = 0.0  # last measured (on_sync)
+        self._ramp: tuple[float, int] | None = None  # (velocity at its start [rad/s], start [ns])
+        self._ramp_target = 0.0
         self.state = next_state(self.state, 0, 0)  # automatic: -> switch on disabled
         self._command = self._compute_command()
         self._update_status()
@@ -182,10 +201,23 @@ class DriveNode:
         self._set(0x6041, 0, self.statusword)
         self._set(0x6061, 0, self.get(0x6060, 0))
 
+    def _hold_limits(self) -> tuple[float, float]:
+        """(drive torque limit, holding brake torque) at the output [Nm]."""
+        s = self.spec
+        return (s.permille_to_joint_torque_nm(min(self.get(0x6072, 0), 0x7FFF)),
+                s.permille_to_joint_torque_nm(self.get(0x2110, 0)))
+
     def _compute_command(self) -> DriveCommand:
         enabled = self.state is Cia402State.OPERATION_ENABLED
         fault = self.state in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE)
         qs = self.state is Cia402State.QUICK_STOP_ACTIVE or self._reaction == "quick_stop"
+        drive_lim, brake_lim = self._hold_limits()
+        if enabled:
+            hold, hold_torque = "none", 0.0
+        elif self._ramp is not None:
+            hold, hold_torque = "ramp", drive_lim
+        else:
+            hold, hold_torque = "brake", brake_lim
         torque = 0.0
         position = None
         if enabled:
@@ -198,17 +230,47 @@ class DriveNode:
             else:
                 position = self.spec.counts_to_rad(self._target)
         return DriveCommand(enabled=enabled, torque_nm=torque, position_rad=position,
-                            quick_stop=qs, fault=fault, reaction=self._reaction)
+                            quick_stop=qs, fault=fault, reaction=self._reaction, hold=hold,
+                            ramp_velocity_rad_s=self._ramp_target if hold == "ramp" else 0.0,
+                            hold_torque_nm=hold_torque)
 
-    def _apply_latched(self) -> None:
-        """Apply the latched RPDO1 (controlword + target) to the state machine."""
+    def _start_ramp(self, now_ns: int) -> None:
+        """The quick-stop ramp (0x6085) from the velocity the joint has now."""
+        self._ramp = (self._velocity_rad_s, now_ns)
+        self._ramp_target = self._velocity_rad_s
+
+    def _advance_ramp(self, now_ns: int) -> None:
+        """Ramp target at ``now_ns``; at rest the ramp ends: quick stop active -> switch on
+        disabled (0x605A 1..4) or stays (5..8), fault reaction -> fault; the brake holds."""
+        if self._ramp is None:
+            return
+        v0, t0 = self._ramp
+        decel = self.get(0x6085, 0) / self.spec.counts_per_output_rad  # rad/s²
+        left = max(0.0, abs(v0) - decel * (now_ns - t0) * 1e-9)
+        self._ramp_target = math.copysign(left, v0)
+        if left == 0.0 and abs(self._velocity_rad_s) < RAMP_STOPPED_RAD_S:
+            self._ramp = None
+            if self.state is Cia402State.FAULT_REACTION_ACTIVE:
+                self.state = Cia402State.FAULT
+            elif self.state is Cia402State.QUICK_STOP_ACTIVE and self.get(0x605A, 0) not in _QS_STAY:
+                self.state = Cia402State.SWITCH_ON_DISABLED
+            self._update_status()
+
+    def _apply_latched(self, now_ns: int) -> None:
+        """Apply the latched RPDO1 (controlword + target) to the state machine at ``now_ns``."""
         if self._pending is not None:
             self._cw, self._target = self._pending
             self._set(0x6040, 0, self._cw)
             self._set(0x6071 if self.spec.mode == "cst" else 0x607A, 0, self._target)
         was_fault = self.state is Cia402State.FAULT
+        was_qs = self.state is Cia402State.QUICK_STOP_ACTIVE
         self.state = next_state(self.state, self._cw, self._prev_cw, self.get(0x605A, 0))
         self._prev_cw = self._cw
+        if self.state is Cia402State.QUICK_STOP_ACTIVE and not was_qs:
+            self._start_ramp(now_ns)
+        elif self.state is not Cia402State.QUICK_STOP_ACTIVE and self._ramp is not None \
+                and self.state is not Cia402State.FAULT_REACTION_ACTIVE:
+            self._ramp = None  # left quick stop (e.g. disable voltage): the brake takes over
         if was_fault and self.state is not Cia402State.FAULT:
             self._reaction = "none"
             self._set(0x603F, 0, 0)
@@ -228,7 +290,7 @@ class DriveNode:
             return self._on_nmt(data, now_ns)
         if kind is FrameKind.SYNC:
             if self.operational:
-                self._apply_latched()
+                self._apply_latched(now_ns)
                 self._sync_applied = True
                 return self._drain_reset_emcy()
             return []
@@ -354,8 +416,9 @@ class DriveNode:
         if not self.operational:
             return []
         if not self._sync_applied:
-            self._apply_latched()
+            self._apply_latched(now_ns)
         self._sync_applied = False
+        self.observe(feedback, now_ns)
         out = self._drain_reset_emcy()
         s = self.spec
         pos = s.rad_to_counts(feedback.position_rad)
@@ -375,6 +438,14 @@ class DriveNode:
         self._sync_count += 1
         return out
 
+    def observe(self, feedback: DriveFeedback, now_ns: int) -> None:
+        """The drive's own sensors at ``now_ns`` (every period, with or without a SYNC): a
+        quick-stop ramp takes its next target; at rest it ends (then the brake holds)."""
+        self._velocity_rad_s = float(feedback.velocity_rad_s)
+        if self._ramp is not None:
+            self._advance_ramp(now_ns)
+            self._command = self._compute_command()
+
     def tick(self, now_ns: int) -> list[can.Message]:
         """Heartbeat producer (0x1017 ms) and master-heartbeat watchdog (0x1016:1)."""
         out: list[can.Message] = []
@@ -392,12 +463,19 @@ class DriveNode:
             log.warning("node %d: master heartbeat lost for > %d ms, reaction %s",
                         self.node_id, consumer_ms, self.watchdog)
             out += self._enter_fault(EMCY_HEARTBEAT_ERROR, ERR_REG_GENERIC | ERR_REG_COMMUNICATION,
-                                     self.watchdog)
+                                     self.watchdog, now_ns)
         return out
 
-    def _enter_fault(self, error_code: int, error_register: int, reaction: str
+    def _enter_fault(self, error_code: int, error_register: int, reaction: str, now_ns: int
                      ) -> list[can.Message]:
-        self.state = Cia402State.FAULT
+        """FAULT (EMCY out). With ``reaction == "quick_stop"`` from operation enabled, the fault
+        reaction is the quick-stop ramp first (fault reaction active), then FAULT and the brake."""
+        if reaction == "quick_stop" and self.state is Cia402State.OPERATION_ENABLED:
+            self.state = Cia402State.FAULT_REACTION_ACTIVE
+            self._start_ramp(now_ns)
+        else:
+            self.state = Cia402State.FAULT
+            self._ramp = None
         self._reaction = reaction
         self._fault_emcy_pending = False
         self._set(0x603F, 0, error_code)
@@ -411,7 +489,7 @@ class DriveNode:
 
     def inject_fault(self, error_code: int, now_ns: int) -> list[can.Message]:
         """Drive fault (e.g. 0x2310 over-current): FAULT state, 0x603F, EMCY frame."""
-        return self._enter_fault(error_code, ERR_REG_GENERIC, self._reaction)
+        return self._enter_fault(error_code, ERR_REG_GENERIC, self._reaction, now_ns)
 
 
 class DriveServer:

@@ -67,6 +67,8 @@ log = logging.getLogger(__name__)
 HEARTBEAT_PRODUCER_MS = 20
 HEARTBEAT_CONSUMER_MS = 50
 ABORT_CONNECTION_QUICK_STOP = 3
+#: 0x605A: slow down on the quick-stop ramp (0x6085), then switch on disabled: the brake holds
+QUICK_STOP_OPTION = 2
 _FAULT_RESET_HOLD_CYCLES = 100
 #: wall clock: the window of a start-up / shutdown exchange is at least this long [ns] (returns
 #: as soon as every answer is in, so fast drives never wait for it)
@@ -251,6 +253,8 @@ def pdo_configuration(a: ActuatorSpec, *, master_heartbeat_consumer_ms: int = HE
         (0x1017, 0, HEARTBEAT_PRODUCER_MS, True),
         (0x1016, 1, (codec.MASTER_NODE_ID << 16) | int(master_heartbeat_consumer_ms), True),
         (0x6007, 0, ABORT_CONNECTION_QUICK_STOP, True),
+        (0x605A, 0, QUICK_STOP_OPTION, True),
+        (0x6085, 0, a.quick_stop_decel_counts_s2, True),
         (0x6072, 0, a.max_torque_permille, True),
         (0x6076, 0, max(1, round(a.rated_torque_nm * 1000)), True),
     ]
@@ -445,10 +449,14 @@ class DriveBus:
             st.armed = False
             st.oe_streak = 0
 
-    def quick_stop(self) -> None:
-        """Controlword 0x0002 (quick stop) for every node from the next write on."""
-        self._disarm()
-        for st in self._nodes.values():
+    def quick_stop(self, node_ids: Sequence[int] | None = None) -> None:
+        """Controlword 0x0002 (quick stop) for every node (or ``node_ids``) from the next write
+        on: the drive ramps to rest (0x6085), then its brake holds (0x605A = 2)."""
+        targets = self._nodes.keys() if node_ids is None else node_ids
+        for n in targets:
+            st = self._nodes[n]
+            st.armed = False
+            st.oe_streak = 0
             st.cw = CW_QUICK_STOP
 
     def disable(self) -> None:

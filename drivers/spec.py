@@ -59,6 +59,9 @@ class ActuatorSpec:
         command_limit_nm: output-side bound of the torque *command* [Nm] (the controller's
             bound), or None: the master's quantisation rounds toward zero at it, so an encoded
             command never leaves it (:meth:`joint_torque_nm_to_permille_checked`).
+        quick_stop_decel_rad_s2: the drive's quick-stop deceleration at the output [rad/s²]
+            (object 0x6085 in counts/s² at the motor, :meth:`quick_stop_decel_counts_s2`).
+        brake_torque_permille: holding brake torque, ‰ of rated motor torque (object 0x2110).
     """
 
     name: str
@@ -71,6 +74,8 @@ class ActuatorSpec:
     position_limits_rad: tuple[float, float] | None = None
     tpdo2_every: int = 1
     command_limit_nm: float | None = None
+    quick_stop_decel_rad_s2: float = 10.0
+    brake_torque_permille: int = 1500
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -102,6 +107,13 @@ class ActuatorSpec:
                 and self.command_limit_nm > 0):
             raise SpecError("ActuatorSpec.command_limit_nm must be None or finite and > 0, "
                             f"got {self.command_limit_nm!r}")
+        if not (isinstance(self.quick_stop_decel_rad_s2, (int, float)) and math.isfinite(self.quick_stop_decel_rad_s2)
+                and self.quick_stop_decel_rad_s2 > 0):
+            raise SpecError("ActuatorSpec.quick_stop_decel_rad_s2 must be finite and > 0, "
+                            f"got {self.quick_stop_decel_rad_s2!r}")
+        if not isinstance(self.brake_torque_permille, int) or not 0 <= self.brake_torque_permille <= I16_MAX:
+            raise SpecError("ActuatorSpec.brake_torque_permille must be an int in 0..32767, "
+                            f"got {self.brake_torque_permille!r}")
         if not isinstance(self.tpdo2_every, int) or not 1 <= self.tpdo2_every <= 240:
             raise SpecError(
                 f"ActuatorSpec.tpdo2_every must be an int in 1..240, got {self.tpdo2_every!r}")
@@ -116,6 +128,11 @@ class ActuatorSpec:
     def joint_nm_per_permille(self) -> float:
         """Output-side Nm per ‰ of rated motor torque."""
         return self.rated_torque_nm * self.gear_ratio / 1000.0
+
+    @property
+    def quick_stop_decel_counts_s2(self) -> int:
+        """0x6085 quick-stop deceleration in motor counts/s² (U32)."""
+        return min(0xFFFFFFFF, max(1, round(self.quick_stop_decel_rad_s2 * self.counts_per_output_rad)))
 
     @property
     def mode_code(self) -> int:

@@ -25,13 +25,20 @@ so two runs give the same frames at any wall-clock speed or machine load; ``"wal
 Control time of cycle ``k`` is ``k * period`` in both; the scenario's wrenches and faults are
 scheduled on it.
 
-Drive behaviour seen by the physics:
+Drive behaviour seen by the physics (wheels and arm joints; steering is position-held):
 
 * operation enabled: CST torque / CSP target;
-* latched watchdog reaction ``brake``: the joint brake holds (velocity motor, drive torque);
-* quick stop / fault (reaction ``quick_stop`` or a drive fault): wheels zero torque (they roll
-  freely), arm joints and steering held by their brakes (the drive's holding brake);
-* not enabled (before the enable sequence): every joint held by its brake.
+* quick stop (controlword 0x0002, or the watchdog's ``quick_stop`` reaction as the fault
+  reaction): the drive's quick-stop ramp (0x6085) brings the joint to rest with its own velocity
+  loop, up to its torque limit (0x6072); at rest the drive leaves quick stop (0x605A = 2: to
+  switch on disabled; a fault reaction: to fault) and the holding brake engages;
+* every other state (switch on disabled, ready, switched on, fault, the watchdog's ``brake``
+  reaction, not yet enabled): the holding brake holds the joint, up to its holding torque
+  (0x2110, ‰ of rated); beyond that it slips.
+
+On the wall clock the world does not wait for a silent master: after ``FREE_RUN_PERIODS``
+periods without a SYNC the physics steps on its own, one period per period, with what the drives
+have (their truth records say ``free_run``); in lock-step time only advances with SYNC.
 """
 
 from __future__ import annotations
@@ -66,6 +73,7 @@ WATCHDOGS = ("off", "quick_stop", "brake")
 CLOCKS = ("sync", "wall")
 EmulatorClock = Literal["sync", "wall"]
 WALL_TICK_NS = 2_000_000  # wall clock: heartbeat / watchdog evaluation period
+FREE_RUN_PERIODS = 3  # wall clock: periods without a SYNC before the physics runs on by itself
 TruthSink = Callable[[int, int, dict[str, Any]], None]
 CAN_ERR_BUSOFF_ID = 0x00000040  # SocketCAN error class: bus-off
 
@@ -293,32 +301,33 @@ class Emulator:
         self._booted = False
         self._closed = False
         self._backlog: dict[str, deque[can.Message]] = {n: deque() for n in self.servers}
+        self._free_steps = 0  # wall clock: periods stepped since the last SYNC
+        self._last_step_ns = 0
 
     # --- one cycle ------------------------------------------------------------------------
-    def _physics_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
-        wheel = np.zeros(4)
-        arm = np.zeros(6)
-        brake = np.zeros(10, dtype=bool)
-        for i, (bus, node, _) in enumerate(self._wheels):
+    def _physics_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray,
+                                       np.ndarray, np.ndarray]:
+        """(wheel torques, arm torques, steering targets, held, hold velocities, hold torques):
+        an operation-enabled drive applies its torque; any other one holds its joint by its
+        quick-stop ramp or, at rest and whenever it is not enabled, by its holding brake."""
+        tau = np.zeros(10)
+        held = np.zeros(10, dtype=bool)
+        hold_v = np.zeros(10)
+        hold_f = np.zeros(10)
+        for i, (bus, node, _) in enumerate(self._wheels + self._arm):
             c = self.nodes[bus][node].command
-            if c.reaction == "brake":
-                brake[i] = True
-            elif c.enabled and not c.quick_stop:
-                wheel[i] = c.torque_nm
-            elif not (c.enabled or c.quick_stop or c.fault):
-                brake[i] = True  # power stage off: holding brake
-        for i, (bus, node, _) in enumerate(self._arm):
-            c = self.nodes[bus][node].command
-            if c.enabled and not c.quick_stop and c.reaction != "brake":
-                arm[i] = c.torque_nm
+            if c.hold == "none":
+                tau[i] = c.torque_nm
             else:
-                brake[4 + i] = True
+                held[i] = True
+                hold_v[i] = c.ramp_velocity_rad_s
+                hold_f[i] = c.hold_torque_nm
         steer = self.sim.steer_target_rad
         for i, (bus, node, _) in enumerate(self._steers):
             c = self.nodes[bus][node].command
             if c.enabled and c.position_rad is not None and not c.quick_stop:
                 steer[i] = c.position_rad
-        return wheel, arm, steer, brake
+        return tau[:4], tau[4:], steer, held, hold_v, hold_f
 
     def _external(self, t_s: float) -> list[ExternalWrench]:
         out = []
@@ -358,10 +367,12 @@ class Emulator:
         if self.clock == "sync":  # heartbeats and the watchdog at this SYNC's simulated time
             for srv in self.servers.values():
                 srv.tick(now)
-        wheel, arm, steer, brake = self._physics_inputs()
-        self.sim.step(wheel, arm, steer, self._external(t_s), brake=brake)
+        wheel, arm, steer, held, hold_v, hold_f = self._physics_inputs()
+        self.sim.step(wheel, arm, steer, self._external(t_s), brake=held, hold_velocity_rad_s=hold_v,
+                      hold_torque_nm=hold_f)
         k = self.cycle
         self.cycle += 1
+        self._free_steps = 0
         fb = self._feedback()
         for n in self.servers:
             if buses is None or n in buses:
@@ -370,12 +381,34 @@ class Emulator:
                     self.servers[n].close_answer(now)
                 else:
                     self._faulty[n].flush()
+        self._emit_truth(k, free_run=False)
+
+    def _emit_truth(self, k: int, *, free_run: bool) -> None:
         if self.truth_sink is not None:
-            # truth of cycle k = the state the TPDOs answering SYNC k carry (0-based SYNC count)
+            # truth of cycle k = the state the TPDOs answering SYNC k carry (0-based SYNC count);
+            # steps without a SYNC (wall clock, the master silent) carry the last SYNC's number
             truth = self.sim.truth()
             truth["cycle"] = k
-            truth["t"] = k * self.period_ns * 1e-9
-            self.truth_sink(k, k * self.period_ns, truth)
+            truth["t"] = (k + self._free_steps) * self.period_ns * 1e-9
+            truth["free_run"] = free_run
+            self.truth_sink(k, (k + self._free_steps) * self.period_ns, truth)
+
+    def free_step(self) -> None:
+        """Wall clock only: one period of physics without a SYNC (the master is silent; the world
+        does not wait for it). The drives apply what they have latched, their ramps and brakes
+        act, nothing is sent."""
+        t_s = (self.cycle + self._free_steps) * self.period_ns * 1e-9
+        now = self.now_ns()
+        for srv in self.servers.values():
+            srv.tick(now)
+        wheel, arm, steer, held, hold_v, hold_f = self._physics_inputs()
+        self.sim.step(wheel, arm, steer, self._external(t_s), brake=held, hold_velocity_rad_s=hold_v,
+                      hold_torque_nm=hold_f)
+        self._free_steps += 1
+        for bus, per_node in self._feedback().items():
+            for node, fb1 in per_node.items():
+                self.nodes[bus][node].observe(fb1, now)
+        self._emit_truth(self.cycle - 1, free_run=True)
 
     def run(self, *, stop: threading.Event | None = None, max_cycles: int | None = None,
             idle_timeout_s: float = 5.0) -> EmulatorStats:
@@ -418,6 +451,7 @@ class Emulator:
                     log.debug("cycle %d: SYNC missing on %s; stepped anyway", self.cycle,
                               sorted(set(names) - synced))
                 self.step_cycle(active)
+                self._last_step_ns = self.clock_ns()
                 stats.step_us.append((time.perf_counter_ns() - t0) / 1e3)
                 stats.cycles += 1
                 synced.clear()
@@ -443,6 +477,11 @@ class Emulator:
                     for n in names:
                         self.servers[n].tick(now)
                         self._faulty[n].flush()
+                # the world does not wait for a silent master: after FREE_RUN_PERIODS without
+                # a SYNC, one period of physics per period of wall time
+                if self.cycle > 0 and not synced and \
+                        now - self._last_step_ns > FREE_RUN_PERIODS * self.period_ns + self._free_steps * self.period_ns:
+                    self.free_step()
             if progressed or (synced and (len(synced) == len(names) or ahead)):
                 continue
             if time.monotonic() - last_sync > idle_timeout_s:

@@ -10,8 +10,10 @@ Actuation (what the drives do to the joints, per sub-step):
   torque clamped to the drive's saturation ``*_torque_limit_nm``;
 * steering: the drive-side position loop (CSP) as pybullet's implicit position motor with the
   steering torque limit (a PD with torque limit that stays stable at any gain);
-* a *brake* (drive not enabled, or the watchdog's brake reaction): a velocity motor with target 0
-  and the drive's torque limit, which holds the joint against gravity;
+* a *held* joint (the drive's quick-stop ramp, or its holding brake whenever it is not operation
+  enabled): a velocity motor with the hold's target velocity (the ramp's, or 0 for the brake) and
+  force limit (the drive's torque limit during a ramp, the brake's holding torque after it), which
+  holds the joint against gravity up to that limit (a brake slips beyond its holding torque);
 * arm joint friction: Coulomb ``arm_friction_nm`` as an implicit velocity motor (sticks at rest);
 * wheel drive-train friction: Coulomb ``wheel_friction_nm`` the same way (a pushed rover rolls out
   and stops, as a real geared rover does; the controller's model has no such term);
@@ -205,7 +207,9 @@ class RoverSim:
     # --- stepping -----------------------------------------------------------------------
     def step(self, wheel_torque_nm: Sequence[float] | np.ndarray, arm_torque_nm: Sequence[float] | np.ndarray,
              steer_target_rad: Sequence[float] | np.ndarray | None = None,
-             ext: Sequence[ExternalWrench] = (), *, brake: Sequence[bool] | np.ndarray | None = None) -> None:
+             ext: Sequence[ExternalWrench] = (), *, brake: Sequence[bool] | np.ndarray | None = None,
+             hold_velocity_rad_s: Sequence[float] | np.ndarray | None = None,
+             hold_torque_nm: Sequence[float] | np.ndarray | None = None) -> None:
         """Advance one control period.
 
         :param wheel_torque_nm: wheel drive torques, Nm, (4,), paper order; clamped to the limits.
@@ -213,8 +217,11 @@ class RoverSim:
         :param steer_target_rad: CSP targets of the steering drives, rad, (4,), or None to hold
             the previous target.
         :param ext: external wrenches in W, held constant over the period.
-        :param brake: (10,) bools, 4 wheels then 6 arm joints: joint held by its brake instead of
-            torque-controlled (drive disabled / watchdog brake reaction). None: no brakes.
+        :param brake: (10,) bools, 4 wheels then 6 arm joints: joint *held* instead of
+            torque-controlled (quick-stop ramp, or the holding brake). None: none held.
+        :param hold_velocity_rad_s: (10,) target velocity of each held joint [rad/s] (None: 0).
+        :param hold_torque_nm: (10,) force limit of each held joint [Nm] (None: the drive's
+            torque limit).
         """
         if self._closed:
             raise SimError("RoverSim is closed")
@@ -228,6 +235,11 @@ class RoverSim:
         brk = np.zeros(10, dtype=bool) if brake is None else np.asarray(brake, dtype=bool)
         if brk.shape != (10,):
             raise SimError(f"brake needs 10 entries (4 wheels, 6 arm joints), got {brk.shape}")
+        hold_v = np.zeros(10) if hold_velocity_rad_s is None else np.asarray(hold_velocity_rad_s, dtype=float)
+        hold_f = (np.concatenate([self._wheel_lim, self._arm_lim]) if hold_torque_nm is None
+                  else np.asarray(hold_torque_nm, dtype=float))
+        if hold_v.shape != (10,) or hold_f.shape != (10,) or not (np.isfinite(hold_v).all() and np.isfinite(hold_f).all()):
+            raise SimError("hold_velocity_rad_s and hold_torque_nm need 10 finite entries")
         if steer_target_rad is not None:
             st = np.asarray(steer_target_rad, dtype=float)
             if st.shape != (4,) or not np.all(np.isfinite(st)):
@@ -253,15 +265,15 @@ class RoverSim:
         gain = np.linalg.solve(np.eye(6) + self.dt_s * (d[:, None] * a_arm), np.diag(d))
         joints = self._wheels + self._arm
         motor_force = np.concatenate([np.full(4, p.wheel_friction_nm), np.full(6, p.arm_friction_nm)])
-        motor_force = np.where(brk, np.concatenate([self._wheel_lim, self._arm_lim]), motor_force)
+        motor_force = np.where(brk, np.maximum(hold_f, motor_force), motor_force)
         motor_force_l = motor_force.tolist()
-        zeros10 = [0.0] * 10
+        target_v = np.where(brk, hold_v, 0.0).tolist()
         steer_l = self._steer_target.tolist()
         steer_force = [p.steer_torque_limit_nm] * 4
         tcp_f, base_f = ext_sum["tcp"], ext_sum["base"]
         tau_prev_total = self._tau_prev_total
         # motors (brakes, Coulomb friction, CSP loop) persist over the sub-steps
-        pb.setJointMotorControlArray(r, joints, pb.VELOCITY_CONTROL, targetVelocities=zeros10,
+        pb.setJointMotorControlArray(r, joints, pb.VELOCITY_CONTROL, targetVelocities=target_v,
                                      forces=motor_force_l, physicsClientId=c)
         pb.setJointMotorControlArray(r, self._steers, pb.POSITION_CONTROL, targetPositions=steer_l,
                                      forces=steer_force,

@@ -302,6 +302,7 @@ def test_master_syncing_one_bus_only_is_not_starved(cfg: RoverConfig) -> None:
     try:
         for k in range(12):
             master.cycle(k, lambda k, n: 0, silent_ok=True)
+        master._drain("wheels", 12, {-1}, 0.3)  # answers that came after the last short window
     finally:
         th.join(10.0)
         emu.close()

@@ -66,6 +66,8 @@ def eds(mode: str) -> str:
         var(0x6040, "Controlword", U16, "rw", "0", pdo=True),
         var(0x6041, "Statusword", U16, "ro", "0", pdo=True),
         var(0x605A, "Quick stop option code", I16, "rw", "2"),
+        var(0x6085, "Quick stop deceleration", U32, "rw", "100000"),
+        var(0x2110, "Holding brake torque", U16, "rw", "1500"),
         var(0x6060, "Modes of operation", I8, "rw", "10" if cst else "8", pdo=True),
         var(0x6061, "Modes of operation display", I8, "ro", "0", pdo=True),
         var(0x6064, "Position actual value", I32, "ro", "0", pdo=True),
@@ -80,6 +82,7 @@ def eds(mode: str) -> str:
     mandatory = [i for i in indices if i in (0x1000, 0x1001, 0x1018)]
     optional = [i for i in indices if i not in mandatory and i < 0x2000 or i >= 0x6000]
     optional = [i for i in optional if i not in mandatory]
+    manufacturer = [i for i in indices if 0x2000 <= i < 0x6000]
 
     def listing(name: str, idx: list[int]) -> str:
         lines = [f"[{name}]", f"SupportedObjects={len(idx)}"]
@@ -100,7 +103,7 @@ def eds(mode: str) -> str:
         "Dummy0006=0\nDummy0007=0\n\n"
     )
     return (header + listing("MandatoryObjects", mandatory) + "\n"
-            + listing("OptionalObjects", optional) + "\n" + listing("ManufacturerObjects", [])
+            + listing("OptionalObjects", optional) + "\n" + listing("ManufacturerObjects", manufacturer)
             + "\n" + "\n".join(objects))
 
 

@@ -77,6 +77,8 @@ def actuator_spec(a: ActuatorConfig, command_limit_nm: float | None = None) -> A
         (float(a.position_limits_rad[0]), float(a.position_limits_rad[1])),
         tpdo2_every=int(a.tpdo2_every),
         command_limit_nm=command_limit_nm,
+        quick_stop_decel_rad_s2=float(a.quick_stop_decel_rad_s2),
+        brake_torque_permille=int(a.brake_torque_permille),
     )
 
 

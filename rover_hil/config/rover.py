@@ -69,6 +69,12 @@ class ActuatorConfig(_Frozen):
     max_torque_permille: int = Field(default=1000, ge=1, le=32767)
     tpdo2_every: int = Field(default=1, ge=1, le=240, description="TPDO2 on every N-th SYNC")
     position_limits_rad: tuple[float, float] | None = None
+    quick_stop_decel_rad_s2: PosFloat = Field(
+        default=10.0, description="quick-stop deceleration of the drive at the output (0x6085) [rad/s²]")
+    brake_torque_permille: int = Field(
+        default=1500, ge=0, le=32767,
+        description="holding brake torque, ‰ of rated motor torque (drive object 0x2110): what "
+                    "holds the joint whenever the drive is not operation enabled")
 
     @property
     def rated_joint_torque_nm(self) -> float:
@@ -167,8 +173,17 @@ class SafetyConfig(_Frozen):
     setpoint_ttl_max_s: PosFloat = 1.0
     workspace_radius_m: PosFloat = Field(default=1.2, description="TCP setpoints beyond this from the arm base are rejected")
     max_wheel_speed_rad_s: PosFloat = 80.0
-    safe_arm_damping_nms_rad: PosFloat = Field(
-        default=2.0, description="joint damping of the arm's gravity hold in safe [Nms/rad]")
+    safe_arm_stop_time_s: float = Field(
+        default=0.05, gt=0.0, le=5.0, allow_inf_nan=False,
+        description="safe with fresh arm feedback: the arm's joint damping is its inertia over this "
+                    "time (tau = g - M_arm dq / t), so its motion dies out in a few of it [s]")
+    safe_hold_s: float = Field(
+        default=0.2, ge=0.0, le=10.0, allow_inf_nan=False,
+        description="safe with fresh arm feedback: the arm's gravity hold lasts this long before "
+                    "its quick stop (brakes) [s]")
+    withheld_cycles_max: int = Field(
+        default=3, ge=1, description="running: a drive that did not get the controller's command "
+                                     "this many cycles in a row trips command_withheld")
 
 
 class LoopConfig(_Frozen):

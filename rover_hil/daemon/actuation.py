@@ -82,7 +82,7 @@ class Actuation:
         self._r = float(wheel_radius_m)
         self._steer = np.asarray(cfg.controller.steering_rad, dtype=float)
         self._arm_lim = np.asarray(cfg.controller.limits.arm_torque_nm, dtype=float)
-        self._safe_damping = float(cfg.safety.safe_arm_damping_nms_rad)
+        self._safe_rate = 1.0 / float(cfg.safety.safe_arm_stop_time_s)
 
     def _commands(self, u: np.ndarray, steer_rad: np.ndarray) -> NodeCommands:
         cmds: NodeCommands = {name: {} for name in self.table.buses}
@@ -124,10 +124,72 @@ class Actuation:
                 u[N_WHEELS + a.index] = s.value
         return u, withheld
 
-    def safe(self, g_u: np.ndarray, dq_arm_rad_s: np.ndarray, steer_rad: np.ndarray) -> NodeCommands:
-        """``safe``: wheels zero torque (their bus is quick-stopped), arm gravity compensation
-        plus joint damping ``safety.safe_arm_damping_nms_rad``, steering held where it is."""
+    def safe(self, g_u: np.ndarray, M_arm: np.ndarray, dq_arm_rad_s: np.ndarray,
+             steer_rad: np.ndarray) -> NodeCommands:
+        """The command of a ``safe`` cycle: arm gravity compensation plus joint damping designed
+        from the arm's inertia, ``tau = g - M_arm dq / safety.safe_arm_stop_time_s`` (what the
+        arm gets while :class:`SafeStop` holds it: its motion decays with that time constant,
+        whatever the joint; quick-stopped drives ignore their torque), wheels 0, steering held
+        where it is. ``M_arm`` (6, 6): the arm block of M̄ [kg m²]."""
         u = np.zeros(N_U)
-        tau = np.asarray(g_u, dtype=float)[N_WHEELS:] - self._safe_damping * np.asarray(dq_arm_rad_s)
+        tau = np.asarray(g_u, dtype=float)[N_WHEELS:] - self._safe_rate * (M_arm @ np.asarray(dq_arm_rad_s))
         u[N_WHEELS:] = np.clip(tau, -self._arm_lim, self._arm_lim)
         return self._commands(u, steer_rad)
+
+
+class SafeStop:
+    """How ``safe`` brings the rover to rest (DESIGN.md section 7; IEC 60204-1 stop category 1),
+    written once, by case. It only decides *which drives get the quick stop when*; what a
+    quick-stopped drive does (ramp to rest, then its holding brake) is the drive's.
+
+    * On entering ``safe`` the wheel and steering drives are quick-stopped at once.
+    * The arm: with fresh feedback of every arm drive, and every arm drive armed, the arm is held
+      by gravity compensation plus joint damping (:meth:`Actuation.safe`) for
+      ``safety.safe_hold_s``, then quick-stopped (its brakes engage at rest). With stale or
+      missing arm feedback, a faulted arm drive, or an arm command the bus would withhold, the
+      arm is quick-stopped at once: never a zero-torque command to an enabled drive.
+
+    Args:
+        table: where each actuator sits.
+        hold_cycles: cycles of the arm's gravity hold before its quick stop.
+    """
+
+    def __init__(self, table: ActuatorTable, hold_cycles: int) -> None:
+        self.table = table
+        self.hold_cycles = int(hold_cycles)
+        self.started: int | None = None  # cycle of the trip; None: not in safe
+        self.arm_holding = False
+        self.reason = ""
+
+    def _nodes(self, roles: tuple[Role, ...]) -> dict[str, list[int]]:
+        out: dict[str, list[int]] = {}
+        for a in self.table:
+            if a.role in roles:
+                out.setdefault(a.bus, []).append(a.node)
+        return out
+
+    def enter(self, cycle: int, arm_ok: bool) -> dict[str, list[int]]:
+        """The trip: the nodes to quick-stop now (bus -> node ids). ``arm_ok``: every arm drive
+        has fresh feedback, is not faulted and is armed (its command would reach it)."""
+        self.started = cycle
+        self.arm_holding = arm_ok
+        self.reason = "" if arm_ok else "arm feedback stale / a drive faulted or not armed: quick stop at once"
+        return self._nodes(("wheel", "steer") if arm_ok else ("wheel", "steer", "arm"))
+
+    def step(self, cycle: int, arm_ok: bool) -> dict[str, list[int]]:
+        """A later ``safe`` cycle: the arm nodes to quick-stop now (empty while it is held)."""
+        if not self.arm_holding:
+            return {}
+        if not arm_ok:
+            self.reason = "arm feedback lost during the hold: quick stop"
+        elif self.started is not None and cycle - self.started >= self.hold_cycles:
+            self.reason = "gravity hold over: quick stop (brakes)"
+        else:
+            return {}
+        self.arm_holding = False
+        return self._nodes(("arm",))
+
+    def leave(self) -> None:
+        """A fault reset re-enabled the drives."""
+        self.started = None
+        self.arm_holding = False

@@ -38,7 +38,7 @@ from drivers.master import enable_buses, exchange_all
 from rover_hil.config.drives import drive_bus_factory
 from rover_hil.config.rover import RoverConfig
 from rover_hil.control import PlatformSetpoint, QpStatus, make_controller
-from rover_hil.daemon.actuation import Actuation, ActuatorTable, NodeCommands
+from rover_hil.daemon.actuation import Actuation, ActuatorTable, NodeCommands, SafeStop
 from rover_hil.daemon.estimator import OdometryEstimator, RoverEstimate
 from rover_hil.daemon.feedback import FeedbackRead, FeedbackReader, Note
 from rover_hil.daemon.operator import OperatorLink
@@ -47,7 +47,7 @@ from rover_hil.daemon.safety import Mode, SafetySupervisor, Trigger
 from rover_hil.daemon.setpoints import SetpointSource
 from rover_hil.daemon.timing import LoopTiming
 from rover_hil.errors import StartupError
-from rover_hil.model import RoverModel, update_model
+from rover_hil.model import N_BASE, RoverModel, update_model
 
 log = logging.getLogger(__name__)
 
@@ -128,6 +128,8 @@ class Daemon:
         self.feedback = FeedbackReader(self.table, cfg.safety)
         self.actuation = Actuation(self.table, cfg, self.model.wheel_radius_m)
         self.supervisor = SafetySupervisor(deadline_miss_limit=cfg.safety.deadline_miss_limit)
+        self.safe_stop = SafeStop(self.table, hold_cycles=round(cfg.safety.safe_hold_s * cfg.rate_hz))
+        self._withheld_run: dict[str, int] = {}  # running: consecutive cycles per actuator
         self.timing = LoopTiming(cfg.period_ns, cfg.loop.timing_window)
         self.setpoints = SetpointSource(scenario, cfg.controller.mode)
         inbox = telemetry.subscribe_commands() if telemetry is not None and cfg.telemetry.commands.enabled else None
@@ -229,7 +231,7 @@ class Daemon:
         self._note(Note("info", "lifecycle", "running"))
         fired0 = self.supervisor.evaluate(read[0].facts)
         if fired0:
-            self._enter_safe(fired0)
+            self._enter_safe(fired0, read[0])
         gc.collect()
         gc.freeze()
         gc_was_enabled = gc.isenabled()
@@ -370,15 +372,21 @@ class Daemon:
             self._counters["qp_fallbacks"] += 1
         facts = facts._replace(qp_failed=result.status is QpStatus.FAILED_SAFE_COMMAND,
                                consecutive_deadline_misses=tm.consecutive_misses,
-                               estop=self.operator.estop_latched, setpoint_stale=self._setpoint_expired())
+                               estop=self.operator.estop_latched, setpoint_stale=self._setpoint_expired(),
+                               withheld=self._withheld_over_limit())
         fired = self.supervisor.evaluate(facts)
-        if fired:
-            self._enter_safe(fired)
+        if fired and self.supervisor.mode is not Mode.SAFE:
+            self._enter_safe(fired, read)
+        elif self.supervisor.mode is Mode.SAFE:
+            self.supervisor.trip(fired)  # later reasons are kept too
+            self._quick_stop(self.safe_stop.step(k, self._arm_ok(read)), self.safe_stop.reason)
         # 3. write (commands for the next SYNC), record
         if self.supervisor.mode is Mode.RUNNING:
             self._write(self.actuation.running(result.u))
+            self._count_withheld()
         else:
-            self._write(self.actuation.safe(terms.g_u, est.dq_arm_rad_s, fb.steer_rad))
+            self._write(self.actuation.safe(terms.g_u, terms.M_bar[N_BASE:, N_BASE:], est.dq_arm_rad_s,
+                                            fb.steer_rad))
         t5 = time.monotonic_ns()
         tm.add_stage("write", t5 - t4)
         if isinstance(setpoint, PlatformSetpoint):
@@ -402,16 +410,52 @@ class Daemon:
                            peer_lost=bool(facts.peer_lost))
 
     # ------------------------------------------------------------------ safety and the operator
-    def _enter_safe(self, fired: list[tuple[Trigger, str]]) -> None:
-        """Trip the supervisor; on the transition quick-stop the wheels and say why (once)."""
+    def _enter_safe(self, fired: list[tuple[Trigger, str]], read: FeedbackRead) -> None:
+        """Trip the supervisor; on the transition start the safe stop and say why (once)."""
         if self.supervisor.trip(fired):
             self._counters["safe_entries"] += 1
-            for name, bus in self.buses.items():
-                if self.table.bus_has(name, "wheel"):
-                    bus.quick_stop()  # wheels and steering of this bus; the arm bus keeps gravity hold
             for trig, why in fired:
                 self._note(Note("error", "safety", f"safe: {trig.value}: {why}"))
             log.warning("entered safe: %s", "; ".join(f"{t.value}: {w}" for t, w in fired))
+            nodes = self.safe_stop.enter(self.cycle_no, self._arm_ok(read))
+            self._quick_stop(nodes, self.safe_stop.reason or "wheels and steering: quick stop; arm: gravity hold")
+
+    def _quick_stop(self, nodes: dict[str, list[int]], why: str) -> None:
+        if not nodes:
+            return
+        for bus, ids in nodes.items():
+            self.buses[bus].quick_stop(ids)
+        self._note(Note("warning", "safety", f"quick stop {', '.join(f'{b}:{ids}' for b, ids in nodes.items())}: {why}"))
+
+    def _arm_ok(self, read: FeedbackRead) -> bool:
+        """Every arm drive has fresh feedback, is operation enabled, is not stale, and its last
+        command reached it: the arm can be held by torque."""
+        stale = set(read.facts.stale_nodes) | set(read.facts.fault_nodes)
+        for a in self.table:
+            if a.role != "arm":
+                continue
+            d = read.feedback.drives.get(a.name)
+            sent = self.sent.get(a.bus, {}).get(a.node)
+            if d is None or not d.fresh or d.state != "operation_enabled" or a.tag in stale \
+                    or sent is None or sent.withheld is not None:
+                return False
+        return True
+
+    def _count_withheld(self) -> None:
+        """Running: every drive that did not get the controller's command is counted per
+        actuator and reason; ``safety.withheld_cycles_max`` in a row trips the next cycle."""
+        for a in self.table:
+            s = self.sent.get(a.bus, {}).get(a.node)
+            if s is None or s.withheld is None:
+                self._withheld_run.pop(a.name, None)
+                continue
+            key = f"withheld.{a.name}.{s.withheld}"
+            self._counters[key] = self._counters.get(key, 0) + 1
+            self._withheld_run[a.name] = self._withheld_run.get(a.name, 0) + 1
+
+    def _withheld_over_limit(self) -> tuple[str, ...]:
+        lim = self.cfg.safety.withheld_cycles_max
+        return tuple(f"{n} ({c} cycles)" for n, c in self._withheld_run.items() if c >= lim)
 
     def _operator_commands(self) -> None:
         upd = self.operator.poll(self._workspace_center_W)
@@ -448,6 +492,8 @@ class Daemon:
             return False
         self.supervisor.fault_reset()
         self.supervisor.advance(Mode.RUNNING)
+        self.safe_stop.leave()
+        self._withheld_run.clear()
         self.feedback.reset_enable_counters()
         self.setpoints.command = None
         self.operator.clear_setpoint()

@@ -35,6 +35,7 @@ class Trigger(str, Enum):
     OVERSPEED = "overspeed"
     DRIVE_NOT_ENABLED = "drive_not_enabled"
     PEER_LOST = "peer_lost"  # lock-step: the drive side stopped answering SYNCs (hang guard)
+    COMMAND_WITHHELD = "command_withheld"  # a drive did not get the controller's command
 
 
 class CycleFacts(NamedTuple):
@@ -52,6 +53,7 @@ class CycleFacts(NamedTuple):
     overspeed: tuple[str, ...] = ()
     not_enabled: tuple[str, ...] = ()
     peer_lost: tuple[str, ...] = ()
+    withheld: tuple[str, ...] = ()
 
 
 @dataclass(slots=True)
@@ -104,6 +106,8 @@ class SafetySupervisor:
             fired.append((Trigger.DRIVE_NOT_ENABLED, ", ".join(facts.not_enabled)))
         if facts.peer_lost:
             fired.append((Trigger.PEER_LOST, "; ".join(facts.peer_lost)))
+        if facts.withheld:
+            fired.append((Trigger.COMMAND_WITHHELD, ", ".join(facts.withheld)))
         return fired
 
     def trip(self, fired: list[tuple[Trigger, str]]) -> bool:

@@ -7,8 +7,8 @@ and whether a field is contract are the dataclass fields' metadata: the JSON Sch
 :mod:`rover_hil.telemetry.schemas` and every reader (plots, CSV export, replay) are derived from
 them.
 
-Kinds: ``int``, ``float``, ``str``, ``float[]`` (a fixed length, or any length where it is 0),
-``object`` (a JSON object; its layout in the field's doc).
+Kinds: ``int``, ``float``, ``str``, ``bool``, ``float[]`` (a fixed length, or any length where
+it is 0), ``object`` (a JSON object; its layout in the field's doc).
 """
 
 from __future__ import annotations
@@ -156,6 +156,8 @@ class TruthRecord(_Record):
     wheel_friction: Any = _f("float[]", 4, "friction coefficient under each wheel", contract=False, digits=None)
     ext_wrench_tcp: Any = _f("float[]", 6, "external wrench on the TCP", contract=False, digits=None)
     ext_wrench_base: Any = _f("float[]", 6, "external wrench on the base", contract=False, digits=None)
+    free_run: bool = _f("bool", doc="a physics step without a SYNC (wall clock, the master silent): "
+                                    "cycle is the last SYNC's", contract=False, optional=True)
 
 
 @dataclass(slots=True)

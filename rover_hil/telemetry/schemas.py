@@ -79,6 +79,8 @@ def _field_schema(spec: FieldSpec) -> dict[str, Any]:
         return {"type": "string", "description": doc}
     if spec.kind == "object":
         return {"type": "object", "description": doc}
+    if spec.kind == "bool":
+        return {"type": "boolean", "description": doc}
     out: dict[str, Any] = {"type": "array", "items": {"type": "number"}, "description": doc}
     if spec.length:
         out["minItems"] = out["maxItems"] = spec.length

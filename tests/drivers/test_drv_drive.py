@@ -174,16 +174,25 @@ def test_watchdog_trips_latches_and_resets(reaction):
     assert len(out) == 1 and out[0].arbitration_id == 0x083
     e = codec.decode_emcy(bytes(out[0].data))
     assert e.error_code == EMCY_HEARTBEAT_ERROR and e.error_register & 0x10
-    assert n.state is Cia402State.FAULT
+    # quick_stop: the fault reaction is the quick-stop ramp first; brake: the brake at once
+    ramping = reaction == "quick_stop"
+    assert n.state is (Cia402State.FAULT_REACTION_ACTIVE if ramping else Cia402State.FAULT)
     c = n.command
     assert c.fault and not c.enabled and c.torque_nm == 0.0 and c.reaction == reaction
-    assert c.quick_stop == (reaction == "quick_stop")
-    # master back: still latched (fault) until an explicit fault reset
+    assert c.quick_stop == ramping and c.hold == ("ramp" if ramping else "brake")
+    # master back: still latched (fault) until an explicit fault reset; once the ramp (from
+    # 0.5 rad/s at 10 rad/s²: 50 ms) is over and the joint is at rest, the brake holds
+    rest = DriveFeedback(position_rad=1.0, velocity_rad_s=0.0, torque_nm=0.0)
     n.handle(_hb(t + 60 * MS), t + 60 * MS)
-    cycle(n, 0x0F, 250, t + 60 * MS)
+    cycle(n, 0x0F, 250, t + 60 * MS, fb=rest)
+    if ramping:
+        assert n.state is Cia402State.FAULT_REACTION_ACTIVE and n.command.hold == "ramp"
+        assert 0.0 < n.command.ramp_velocity_rad_s < 0.5
+    cycle(n, 0x0F, 250, t + 100 * MS, fb=rest)
+    assert n.state is Cia402State.FAULT and n.command.hold == "brake"
     assert n.command.fault and n.command.reaction == reaction and n.command.torque_nm == 0.0
     assert n.get(0x603F) == EMCY_HEARTBEAT_ERROR
-    out = cycle(n, 0x80, 0, t + 61 * MS)
+    out = cycle(n, 0x80, 0, t + 101 * MS)
     emcy = [codec.decode_emcy(bytes(m.data)) for m in out if m.arbitration_id == 0x083]
     assert emcy and emcy[0].error_code == 0  # error reset EMCY
     assert n.state is Cia402State.SWITCH_ON_DISABLED
