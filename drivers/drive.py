@@ -204,8 +204,9 @@ class DriveNode:
     def _hold_limits(self) -> tuple[float, float]:
         """(drive torque limit, holding brake torque) at the output [Nm]."""
         s = self.spec
+        brake = self._store.get((0x2110, 0), s.brake_torque_permille)  # (an older EDS: the spec's)
         return (s.permille_to_joint_torque_nm(min(self.get(0x6072, 0), 0x7FFF)),
-                s.permille_to_joint_torque_nm(self.get(0x2110, 0)))
+                s.permille_to_joint_torque_nm(brake))
 
     def _compute_command(self) -> DriveCommand:
         enabled = self.state is Cia402State.OPERATION_ENABLED
@@ -245,7 +246,7 @@ class DriveNode:
         if self._ramp is None:
             return
         v0, t0 = self._ramp
-        decel = self.get(0x6085, 0) / self.spec.counts_per_output_rad  # rad/s²
+        decel = self._store.get((0x6085, 0), self.spec.quick_stop_decel_counts_s2) / self.spec.counts_per_output_rad  # rad/s²
         left = max(0.0, abs(v0) - decel * (now_ns - t0) * 1e-9)
         self._ramp_target = math.copysign(left, v0)
         if left == 0.0 and abs(self._velocity_rad_s) < RAMP_STOPPED_RAD_S:

@@ -69,6 +69,8 @@ HEARTBEAT_CONSUMER_MS = 50
 ABORT_CONNECTION_QUICK_STOP = 3
 #: 0x605A: slow down on the quick-stop ramp (0x6085), then switch on disabled: the brake holds
 QUICK_STOP_OPTION = 2
+#: start-up objects an older drive (EDS) may not have: then they are not written
+OPTIONAL_OBJECTS = frozenset({(0x6085, 0)})
 _FAULT_RESET_HOLD_CYCLES = 100
 #: wall clock: the window of a start-up / shutdown exchange is at least this long [ns] (returns
 #: as soon as every answer is in, so fast drives never wait for it)
@@ -409,6 +411,12 @@ class DriveBus:
     def _configure_node(self, a: ActuatorSpec, node: canopen.RemoteNode) -> None:
         od = node.object_dictionary
         writes = pdo_configuration(a, master_heartbeat_consumer_ms=self.master_heartbeat_consumer_ms)
+        missing_optional = [(i, sb) for i, sb, _v, _c in writes
+                            if (i, sb) in OPTIONAL_OBJECTS and od.get_variable(i, sb) is None]
+        if missing_optional:  # an older drive / EDS: it keeps its own quick-stop behaviour
+            log.warning("node %d (%s): EDS has no %s; written only where it has", a.node_id, a.name,
+                        ", ".join(f"0x{i:04X}:{sb}" for i, sb in missing_optional))
+            writes = [w for w in writes if (w[0], w[1]) not in missing_optional]
         for index, sub, value, _ in writes:
             var = od.get_variable(index, sub)
             if var is None:

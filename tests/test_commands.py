@@ -72,7 +72,8 @@ def reason(result) -> RejectReason:
 def test_tcp_setpoint_accepted_with_its_fields():
     v = make_validator()
     r = v.validate(SP, enc(tcp(seq=7, pos_m=(0.6, 0.1, 0.5), quat=(0.0, 1.0, 0.0, 0.0))), NOW)
-    assert r == SetpointCommand(7, NOW, 0.2, "tcp", (0.6, 0.1, 0.5), (0.0, 1.0, 0.0, 0.0), None)
+    assert r == SetpointCommand(7, NOW, 0.2, "tcp", (0.6, 0.1, 0.5), (0.0, 1.0, 0.0, 0.0), None,
+                                NOW + 200_000_000)  # expires issued + ttl (within ttl_max of receipt)
     assert v.counters["accepted"] == 1
     assert v.last_seq(SP) == 7
 
@@ -452,11 +453,13 @@ def test_fuzz_100k_random_payloads_never_raise_and_never_accept_bad_setpoints():
     counters = v.counters
     assert sum(counters.values()) == n
     assert counters["accepted"] == n - n_rejected
-    for seqs in accepted_by_key.values():  # replays never accepted: strictly increasing per key
-        assert all(a < b for a, b in zip(seqs, seqs[1:], strict=False))
-    # the generator reaches every class of rejection the daemon counts (except NOT_ENABLED)
+    for key, seqs in accepted_by_key.items():  # replays never accepted: strictly increasing per key
+        if key != ESTOP:  # (E-stops are idempotent: never refused for their seq)
+            assert all(a < b for a, b in zip(seqs, seqs[1:], strict=False))
+    # the generator reaches every class of rejection the daemon counts (except those it cannot
+    # make: commands off, a setpoint kind the controller does not run, a seq jump of > 1e6)
     for r_ in RejectReason:
-        if r_ is not RejectReason.NOT_ENABLED:
+        if r_ not in (RejectReason.NOT_ENABLED, RejectReason.WRONG_KIND, RejectReason.SEQ_JUMP):
             assert counters[r_.value] > 0, r_
     assert counters["accepted"] > 100
 
@@ -522,12 +525,42 @@ def test_property_accepted_sequence_is_the_running_strict_maximum(seqs):
     v = make_validator()
     best = -1
     for s in seqs:
-        r = v.validate(ESTOP, enc(dict(seq=s, issued_ns=NOW)), NOW)
+        r = v.validate(RESET, enc(dict(seq=s, issued_ns=NOW)), NOW)
         if s > best:
-            assert isinstance(r, EstopCommand)
+            assert isinstance(r, FaultResetCommand)
             best = s
         else:
             assert reason(r) is (RejectReason.DUPLICATE if s == best else RejectReason.REGRESSING)
+
+
+def test_estops_are_never_refused_for_seq_or_clock():
+    """An E-stop with seq 2**63 - 1 does not lock later ones out; any seq, replayed or not,
+    and any issue time is accepted."""
+    v = make_validator()
+    for s, t in ((2**63 - 1, NOW), (0, NOW), (0, NOW), (5, NOW + 10**12), (3, 0)):
+        assert isinstance(v.validate(ESTOP, enc(dict(seq=s, issued_ns=t)), NOW), EstopCommand)
+
+
+def test_seq_jump_and_wrong_setpoint_kind_are_rejected():
+    v = make_validator()
+    assert isinstance(v.validate(RESET, enc(dict(seq=1, issued_ns=NOW)), NOW), FaultResetCommand)
+    r = v.validate(RESET, enc(dict(seq=2 + 1_000_000, issued_ns=NOW)), NOW)
+    assert reason(r) is RejectReason.SEQ_JUMP and "1000000" in r.detail
+    assert isinstance(v.validate(RESET, enc(dict(seq=1_000_001, issued_ns=NOW)), NOW), FaultResetCommand)
+    tcp_only = make_validator(setpoint_kinds=("tcp",))
+    r = tcp_only.validate(SP, enc(dict(seq=1, issued_ns=NOW, ttl_s=0.2, kind="platform",
+                                       xytheta=[0.1, 0.0, 0.0])), NOW)
+    assert reason(r) is RejectReason.WRONG_KIND and "platform" in r.detail
+
+
+def test_setpoint_issued_ahead_lives_at_most_ttl_max_after_receipt():
+    """Issued 0.49 s ahead (within the clock-skew allowance) with ttl 0.5 (= ttl_max): valid
+    0.5 s after receipt, not 0.99 s."""
+    v = make_validator()
+    r = v.validate(SP, enc(dict(seq=1, issued_ns=NOW + 490_000_000, ttl_s=0.5, kind="tcp",
+                                pos_m=[0.6, 0.1, 0.5], quat_wxyz=[1.0, 0.0, 0.0, 0.0])), NOW)
+    assert isinstance(r, SetpointCommand)
+    assert r.expires_ns == NOW + round(v.ttl_max_s * 1e9)
 
 
 def test_schemas_document_every_command():

@@ -167,8 +167,9 @@ def test_command_inbox_bounded_and_drained_in_order() -> None:
         finally:
             sender.close()
         stats = pub.stats
-    assert [json.loads(p)["i"] for _k, p, _a, _t in got] == [2, 3, 4]  # oldest dropped
-    assert all(k == "rover/lru/cmd/setpoint" and a == b"token" for k, _p, a, _t in got)
+    assert [json.loads(p)["i"] for _k, p, _a, _t, _n in got] == [2, 3, 4]  # oldest dropped
+    assert all(k == "rover/lru/cmd/setpoint" and a == b"token" for k, _p, a, _t, _n in got)
+    assert [n for *_, n in got] == sorted(n for *_, n in got)  # arrival numbers in order
     assert inbox.received == before + 5 and stats["commands_dropped"] >= 2
     assert inbox.drain() == []
 
@@ -177,7 +178,7 @@ def test_command_inbox_unit() -> None:
     inbox = CommandInbox(2)
     for i in range(4):
         inbox.put("k", bytes([i]), None, i)
-    assert inbox.dropped == 2 and [p for _, p, _, _ in inbox.drain()] == [b"\x02", b"\x03"]
+    assert inbox.dropped == 2 and [p for _, p, _, _, _ in inbox.drain()] == [b"\x02", b"\x03"]
     with pytest.raises(S.TelemetryError):
         CommandInbox(0)
 

@@ -221,6 +221,17 @@ class TelemetryConfig(_Frozen):
     profile: Literal["development", "production"] = "development"
     commands: CommandsConfig = CommandsConfig()
 
+    @model_validator(mode="after")
+    def _authenticated_commands_need_a_secure_session(self) -> TelemetryConfig:
+        c = self.commands
+        if c.enabled and c.auth != "none" and self.zenoh_config is None:
+            raise ValueError(
+                f"commands.auth: {c.auth!r} needs telemetry.zenoh_config, a zenoh config with TLS and "
+                f"{'user/password authentication' if c.auth == 'password' else 'client certificates'} "
+                f"(see configs/zenoh/); without it any client could send commands. Valid: give "
+                f"zenoh_config, or commands.auth: none on a trusted network")
+        return self
+
 
 class RecorderConfig(_Frozen):
     enabled: bool = True

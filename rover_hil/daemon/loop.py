@@ -132,8 +132,9 @@ class Daemon:
         self._withheld_run: dict[str, int] = {}  # running: consecutive cycles per actuator
         self.timing = LoopTiming(cfg.period_ns, cfg.loop.timing_window)
         self.setpoints = SetpointSource(scenario, cfg.controller.mode)
-        inbox = telemetry.subscribe_commands() if telemetry is not None and cfg.telemetry.commands.enabled else None
-        self.operator = OperatorLink(inbox, command_validator)
+        commands = telemetry is not None and cfg.telemetry.commands.enabled
+        self.operator = OperatorLink(telemetry.subscribe_commands() if commands else None, command_validator,
+                                     estop_latch=telemetry.subscribe_estop() if commands else None)
         self.out = CycleOutput(cfg.rover_id, cfg.period_ns, tuple(cfg.buses), recorder=recorder,
                                telemetry=telemetry, record_raw=record_raw,
                                base_height_m=self.model.base_height_m)
@@ -458,7 +459,7 @@ class Daemon:
         return tuple(f"{n} ({c} cycles)" for n, c in self._withheld_run.items() if c >= lim)
 
     def _operator_commands(self) -> None:
-        upd = self.operator.poll(self._workspace_center_W)
+        upd = self.operator.poll(self.cycle_no, self._workspace_center_W)
         self._notes(upd.notes)
         if upd.setpoint is not None:
             self.setpoints.command = upd.setpoint
@@ -504,7 +505,7 @@ class Daemon:
 
     def estop(self) -> None:
         """Latch the E-stop (the next cycle enters ``safe``)."""
-        self.operator.estop_latched = True
+        self.operator.estop()
 
     def _note(self, n: Note) -> None:
         self.out.event(self.cycle_no, n.level, n.name, n.message)

@@ -88,7 +88,8 @@ def make_validator(cfg: RoverConfig) -> Any | None:
 
     return CommandValidator(rover_id=cfg.rover_id, ttl_max_s=cfg.safety.setpoint_ttl_max_s,
                             workspace_center_m=(0.0, 0.0, 0.6),  # moved with the base every cycle by the daemon
-                            workspace_radius_m=cfg.safety.workspace_radius_m)
+                            workspace_radius_m=cfg.safety.workspace_radius_m,
+                            setpoint_kinds=("tcp",) if cfg.controller.mode == "whole_body" else ("platform",))
 
 
 class StopFlag:

@@ -93,6 +93,8 @@ class RejectReason(str, Enum):
     UNKNOWN_MODE = "unknown_mode"  # mode not in the validator's modes
     UNKNOWN_KEY = "unknown_key"  # key is not rover/<id>/cmd/{setpoint,estop,fault_reset,mode}
     NOT_ENABLED = "not_enabled"  # commands are disabled in the config
+    SEQ_JUMP = "seq_jump"  # seq more than MAX_SEQ_STEP ahead of the last accepted one on this key
+    WRONG_KIND = "wrong_kind"  # a setpoint kind the daemon's controller mode does not execute
 
 
 COMMAND_NAMES: tuple[str, ...] = ("setpoint", "estop", "fault_reset", "mode")
@@ -107,6 +109,9 @@ QUAT_NORM_TOL = 1e-3
 """Accepted deviation of ``|quat_wxyz|`` from 1 (the accepted quaternion is re-normalised)."""
 
 MAX_SEQ = 2**63 - 1
+MAX_SEQ_STEP = 1_000_000
+"""Largest forward step of ``seq`` on one key (setpoint, fault_reset, mode): a sender cannot jump
+to the top of the range and lock every later command out. E-stops are never checked for ``seq``."""
 MAX_REASON_CHARS = 256
 
 SetpointKind = Literal["tcp", "platform"]
@@ -121,7 +126,8 @@ class SetpointCommand:
     ``xytheta`` is None.
     ``kind == "platform"``: ``xytheta`` is the planar base target (x_m, y_m, theta_rad) in W,
     shape (3,); ``pos_m`` is (x_m, y_m, 0.0) for convenience and ``quat_wxyz`` is None.
-    The setpoint is valid from ``issued_ns`` (ns, Unix epoch) for ``ttl_s`` seconds.
+    The setpoint is valid from ``issued_ns`` (ns, Unix epoch) for ``ttl_s`` seconds, and never
+    longer than the validator's ``ttl_max_s`` after its receipt: ``expires_ns``.
     """
 
     seq: int
@@ -131,11 +137,7 @@ class SetpointCommand:
     pos_m: tuple[float, float, float]
     quat_wxyz: tuple[float, float, float, float] | None
     xytheta: tuple[float, float, float] | None
-
-    @property
-    def expires_ns(self) -> int:
-        """First time (ns, Unix epoch) at which the setpoint is expired."""
-        return self.issued_ns + round(self.ttl_s * 1e9)
+    expires_ns: int = 0  # first time (ns, Unix epoch) at which it is expired (set by the validator)
 
 
 @dataclass(frozen=True)
@@ -330,6 +332,8 @@ class CommandValidator:
         max_age_s: age bound of ``fault_reset`` and ``mode`` commands (s, > 0).
         modes: accepted values of ``mode`` (default :data:`MODES`).
         enabled: when False every payload is rejected as ``NOT_ENABLED`` (commands off).
+        setpoint_kinds: the setpoint kinds the daemon executes (``tcp`` for the whole-body
+            controller, ``platform`` for the platform one); others are ``WRONG_KIND``.
     """
 
     def __init__(
@@ -344,6 +348,7 @@ class CommandValidator:
         max_age_s: float = 1.0,
         modes: tuple[str, ...] = MODES,
         enabled: bool = True,
+        setpoint_kinds: tuple[str, ...] = ("tcp", "platform"),
     ) -> None:
         if not isinstance(rover_id, str) or not re.fullmatch(r"[A-Za-z0-9_\-]+", rover_id):
             raise CommandError(f"rover_id must match [A-Za-z0-9_-]+, got {rover_id!r}")
@@ -376,10 +381,12 @@ class CommandValidator:
         self.max_age_s = float(max_age_s)
         self.modes = tuple(modes)
         self.enabled = bool(enabled)
+        self.setpoint_kinds = tuple(setpoint_kinds)
         self._prefix = f"rover/{rover_id}/cmd/"
         self._skew_ns = round(self.max_clock_skew_s * 1e9)
         self._max_age_ns = round(self.max_age_s * 1e9)
         self._last_seq: dict[str, int] = {}
+        self._now = 0
         self._counts: dict[str, int] = {"accepted": 0, **{r.value: 0 for r in RejectReason}}
 
     # -- public ---------------------------------------------------------------------------------
@@ -417,6 +424,7 @@ class CommandValidator:
         if not isinstance(payload, (bytes, bytearray, memoryview)):
             raise CommandError(f"payload must be bytes, got {type(payload).__name__}")
         now = _as_ns(now_ns)
+        self._now = now
         try:
             cmd = self._validate(key, payload, now)
         except _Reject as r:
@@ -485,6 +493,12 @@ class CommandValidator:
             raise _Reject(
                 RejectReason.MALFORMED, f"unknown kind {kind[:40]!r}; valid: tcp, platform"
             )
+        if kind not in self.setpoint_kinds:
+            raise _Reject(
+                RejectReason.WRONG_KIND,
+                f"a {kind} setpoint is not executed by this daemon (controller mode); valid: "
+                + ", ".join(self.setpoint_kinds),
+            )
         _check_fields(obj, {**schema["required"], **schema[kind]}, {})
         _check_seq_range(obj)
         ttl_s = float(obj["ttl_s"])
@@ -511,7 +525,8 @@ class CommandValidator:
                     f"pos_m is {dist:.6g} m from the workspace centre, radius {self.workspace_radius_m} m",
                 )
             quat = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
-            return SetpointCommand(obj["seq"], obj["issued_ns"], ttl_s, "tcp", p, quat, None)  # type: ignore[arg-type]
+            return SetpointCommand(obj["seq"], obj["issued_ns"], ttl_s, "tcp", p, quat, None,  # type: ignore[arg-type]
+                                   self._expiry(obj["issued_ns"], ttl_s))
         x, y, th = (float(v) for v in obj["xytheta"])
         dist = math.hypot(x - cx, y - cy)
         if not dist <= self.workspace_radius_m:
@@ -520,10 +535,18 @@ class CommandValidator:
                 f"xytheta is {dist:.6g} m from the workspace centre, radius {self.workspace_radius_m} m",
             )
         return SetpointCommand(
-            obj["seq"], obj["issued_ns"], ttl_s, "platform", (x, y, 0.0), None, (x, y, th)
+            obj["seq"], obj["issued_ns"], ttl_s, "platform", (x, y, 0.0), None, (x, y, th),
+            self._expiry(obj["issued_ns"], ttl_s),
         )
 
+    def _expiry(self, issued_ns: int, ttl_s: float) -> int:
+        """``issued + ttl``, but never beyond ``ttl_max_s`` after receipt (``_now``): a setpoint
+        issued ahead of the receiver's clock does not live longer than the bound."""
+        return min(issued_ns + round(ttl_s * 1e9), self._now + round(self.ttl_max_s * 1e9))
+
     def _check_seq(self, key: str, seq: int) -> None:
+        if key.endswith("/estop"):
+            return  # E-stops are idempotent: never refused for their sequence number
         last = self._last_seq.get(key)
         if last is None:
             return
@@ -531,8 +554,13 @@ class CommandValidator:
             raise _Reject(RejectReason.DUPLICATE, f"seq {seq} already accepted on this key")
         if seq < last:
             raise _Reject(RejectReason.REGRESSING, f"seq {seq} < last accepted seq {last}")
+        if seq - last > MAX_SEQ_STEP:
+            raise _Reject(RejectReason.SEQ_JUMP,
+                          f"seq {seq} is more than {MAX_SEQ_STEP} ahead of the last accepted {last}")
 
     def _check_time(self, cmd: Command, now: int) -> None:
+        if isinstance(cmd, EstopCommand):
+            return  # an E-stop is honoured whatever its sender's clock says
         if cmd.issued_ns > now + self._skew_ns:
             raise _Reject(
                 RejectReason.FUTURE,

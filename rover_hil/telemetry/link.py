@@ -20,6 +20,7 @@ arguments then override ``mode``, ``listen/endpoints``, ``connect/endpoints`` an
 from __future__ import annotations
 
 import collections
+import itertools
 import json
 import logging
 import threading
@@ -42,7 +43,7 @@ MODES: tuple[str, ...] = ("peer", "client", "router")
 _JSON_SEPARATORS = (",", ":")
 
 #: One received command: (key, payload bytes, attachment bytes or None, receive time [ns, unix]).
-Command = tuple[str, bytes, "bytes | None", int]
+Command = tuple[str, bytes, "bytes | None", int, int]  # key, payload, attachment, recv ns, arrival
 
 
 def open_session(
@@ -87,6 +88,9 @@ def open_session(
             conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         if multicast_scouting is not None:
             conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        # nothing this process receives is larger than a command: zenoh drops bigger messages
+        # before they are reassembled in memory
+        conf.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_COMMAND_BYTES))
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         raise TelemetryError(
@@ -95,35 +99,51 @@ def open_session(
         ) from exc
 
 
+#: Arrival order of everything received on ``rover/<id>/cmd/**`` (commands and E-stops of every
+#: subscriber of the process): orders a fault reset against an E-stop.
+_ARRIVALS = itertools.count(1)
+
+#: Command payloads longer than this are dropped on receipt, before they are copied or queued
+#: (the validator's own limit is smaller; zenoh's link limit is set to the same in open_session).
+MAX_COMMAND_BYTES = 65_536
+
+
 class CommandInbox:
     """Bounded inbox of commands received on ``rover/<id>/cmd/**``.
 
     Zenoh's callback thread appends; the control loop calls :meth:`drain`. When full, the oldest
-    command is discarded and counted in ``dropped`` (the newest, e.g. an E-stop, is kept).
-    The inbox only transports bytes: parsing and authorisation are the daemon's.
+    command is discarded and counted in ``dropped`` (the newest is kept); a payload longer than
+    ``max_payload_bytes`` is not even copied (``oversize``). Every item carries its arrival
+    number. The inbox only transports bytes: parsing and authorisation are the daemon's. E-stops
+    also come through their own :class:`EstopLatch`, which no flood of this inbox can starve.
     """
 
-    def __init__(self, queue_size: int = 64) -> None:
+    def __init__(self, queue_size: int = 64, max_payload_bytes: int = MAX_COMMAND_BYTES) -> None:
         if int(queue_size) < 1:
             raise TelemetryError(f"queue_size={queue_size} is not valid: choose >= 1")
         self._size = int(queue_size)
+        self._max_bytes = int(max_payload_bytes)
         self._items: collections.deque[Command] = collections.deque()
         self._lock = threading.Lock()
         self.received = 0
         self.dropped = 0
+        self.oversize = 0
         self._subscriber: Any = None
 
-    def put(self, key_str: str, payload: bytes, attachment: bytes | None, recv_ns: int) -> None:
+    def put(self, key_str: str, payload: bytes, attachment: bytes | None, recv_ns: int,
+            arrival: int | None = None) -> None:
         """Append one command (called from zenoh's thread; never blocks for long)."""
+        n = next(_ARRIVALS) if arrival is None else arrival
         with self._lock:
             if len(self._items) >= self._size:
                 self._items.popleft()
                 self.dropped += 1
-            self._items.append((key_str, payload, attachment, recv_ns))
+            self._items.append((key_str, payload, attachment, recv_ns, n))
             self.received += 1
 
     def drain(self) -> list[Command]:
-        """All commands received since the last call, oldest first."""
+        """All commands received since the last call, oldest first:
+        ``(key, payload, attachment, recv_ns, arrival)``."""
         with self._lock:
             out = list(self._items)
             self._items.clear()
@@ -133,6 +153,11 @@ class CommandInbox:
         return len(self._items)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        if len(sample.payload) > self._max_bytes:
+            with self._lock:
+                self.oversize += 1
+                self.received += 1
+            return
         att = sample.attachment
         self.put(
             str(sample.key_expr),
@@ -149,6 +174,40 @@ class CommandInbox:
                 sub.undeclare()
             except zenoh.ZError as exc:
                 _log.debug("command subscriber undeclare: %s", exc)
+
+
+class EstopLatch:
+    """The E-stop's own path: a subscriber on ``rover/<id>/cmd/estop`` that latches on receipt.
+
+    No queue, no parsing, no sequence or clock check: whatever arrives on the key is an E-stop,
+    and no flood of other commands, queue limit or sequence number can drop or refuse it
+    (DESIGN.md section 7). The daemon reads :attr:`arrival` (the arrival number of the latest E-stop,
+    0 for none) once per cycle; ``count`` is how many arrived.
+    """
+
+    def __init__(self) -> None:
+        self.arrival = 0
+        self.count = 0
+        self._subscriber: Any = None
+
+    def trigger(self) -> int:
+        """Latch an E-stop now (also what a received sample does); returns its arrival number."""
+        self.arrival = next(_ARRIVALS)
+        self.count += 1
+        return self.arrival
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        del sample
+        self.trigger()
+
+    def close(self) -> None:
+        """Undeclare the zenoh subscriber (idempotent)."""
+        sub, self._subscriber = self._subscriber, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except zenoh.ZError as exc:
+                _log.debug("E-stop subscriber undeclare: %s", exc)
 
 
 class TelemetryPublisher:
@@ -189,6 +248,7 @@ class TelemetryPublisher:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._lock = threading.Lock()  # guards the publisher cache (publish() from any thread)
         self._inboxes: list[CommandInbox] = []
+        self._latches: list[EstopLatch] = []
         self._closed = False
         self._published = 0
         self._decimated = 0
@@ -281,6 +341,16 @@ class TelemetryPublisher:
             )
         self._put(self._publisher(key(self.rover_id, kind, *rest.split("/"))), record)
 
+    def subscribe_estop(self) -> EstopLatch:
+        """Subscribe to ``rover/<id>/cmd/estop`` on its own path (:class:`EstopLatch`)."""
+        if self._closed:
+            raise TelemetryError("telemetry publisher is closed: subscribe before close()")
+        latch = EstopLatch()
+        latch._subscriber = self._session.declare_subscriber(key(self.rover_id, "cmd", "estop"),
+                                                             latch._on_sample)
+        self._latches.append(latch)
+        return latch
+
     def subscribe_commands(self, queue_size: int = 64) -> CommandInbox:
         """Subscribe to ``rover/<id>/cmd/**``; the returned inbox collects what arrives.
 
@@ -308,6 +378,8 @@ class TelemetryPublisher:
             "errors": self._errors,
             "commands_received": sum(i.received for i in self._inboxes),
             "commands_dropped": sum(i.dropped for i in self._inboxes),
+            "commands_oversize": sum(i.oversize for i in self._inboxes),
+            "estops_received": sum(x.count for x in self._latches),
         }
 
     def close(self) -> None:
@@ -319,6 +391,8 @@ class TelemetryPublisher:
         self._worker.join(2.0)
         for inbox in self._inboxes:
             inbox.close()
+        for latch in self._latches:
+            latch.close()
         for pub in self._publishers.values():
             try:
                 pub.undeclare()

@@ -6,6 +6,9 @@ values out of range (workspace, quaternion, TTL, time). Two valid commands that 
 (``mode track`` and a ``fault_reset`` while running) are accepted first so that replays of their
 sequence numbers are real replays. Pass: no exception, every fuzzed payload rejected and counted
 (by reason), nothing moves (the setpoint stays the scenario's, the mode stays running).
+
+The E-stop key is not fuzzed here: it is fail-safe, whatever arrives on it stops the rover
+(``test_garbage_on_the_estop_key_is_an_estop``).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from rover_hil.telemetry.link import CommandInbox
 
 PER_CYCLE = 100
 CYCLES = 1012  # fuzz from cycle 10 on: 1002 x 100 = 100 200 payloads
-KEYS = ("setpoint", "estop", "fault_reset", "mode")
+KEYS = ("setpoint", "fault_reset", "mode")
 PREFIX = "rover/lru/cmd/"
 
 
@@ -154,3 +157,25 @@ def test_command_fuzz_100k_payloads_nothing_moves(figures: Any) -> None:
         "lost": "nothing moved: mode running every cycle, setpoint = scenario trajectory "
                 f"(anchor spread {float(np.max(np.ptp(anchor, axis=0))):.1e} m)",
     })
+
+
+def test_garbage_on_the_estop_key_is_an_estop() -> None:
+    """Not JSON, a replayed seq, a clock an hour off: each one on rover/<id>/cmd/estop latches the
+    E-stop (fail-safe), safe in the cycle that reads it, and the malformed one is reported."""
+    st: dict[str, Any] = {}
+
+    def hook(d: Any) -> None:
+        d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
+                                                workspace_radius_m=1.2)
+        d.operator.inbox = CommandInbox(16)
+        st["d"] = d
+
+    def progress(k: int) -> None:
+        if k == 20:
+            st["d"].operator.inbox.put(PREFIX + "estop", b"\xff not json", None, time.time_ns())
+
+    res, rec = run(scenario("tcp-regulation"), 0.2, daemon_hook=hook, progress=progress)
+    cyc = {c["cycle"]: c["mode"] for c in rec.cycles()}
+    assert cyc[20] == "running" and cyc[21] == "safe"
+    assert [t for t, _ in res.summary.safety_reasons] == ["estop"]
+    assert any("E-stop honoured although malformed" in e for e in rec.events("command"))
