@@ -486,11 +486,14 @@ class DriveBus:
             st.armed = False
             st.oe_streak = 0
 
-    def pre_operational(self) -> None:
-        """NMT pre-operational to every node now (PDOs stop)."""
+    def pre_operational(self) -> list[RawFrame]:
+        """NMT pre-operational to every node now (PDOs stop); returns the frames that went out."""
+        frames: list[RawFrame] = []
         for n in self._nodes:
-            self._send(codec.COB_NMT, codec.encode_nmt(codec.NMT_PRE_OPERATIONAL, n), None)
-        self.bus.flush()
+            self._send(codec.COB_NMT, codec.encode_nmt(codec.NMT_PRE_OPERATIONAL, n), frames)
+        if not self.bus.flush():
+            frames.clear()
+        return frames
 
     # --- the cycle --------------------------------------------------------------------------
     def _send(self, cob: int, data: bytes, frames: list[RawFrame] | None) -> bool:

@@ -59,9 +59,10 @@ def test_golden_log_replays_equal(log: Path) -> None:
     assert report.cycles_replayed == inp.cycles
     assert report.modes_compared == inp.cycles
     n_nodes = len(inp.cfg.actuators)
-    # every node: controlword + one target field, every cycle 0..N
+    # every node: controlword + one target field, every cycle 0..N and the orderly stop's 4
+    # exchanges (quick stop, disable: two SYNCs each)
     assert len(report.channels) == 2 * n_nodes
-    assert all(ch.cycles_compared == inp.cycles + 1 for ch in report.channels.values())
+    assert all(ch.cycles_compared == inp.cycles + 1 + 4 for ch in report.channels.values())
     assert report.events_compared >= 4  # configured, enabled, running, stopped
 
 

@@ -526,32 +526,41 @@ class Daemon:
         return s
 
     def stop(self) -> None:
-        """Orderly stop (idempotent): quick-stop, disable, NMT pre-operational, close buses.
+        """Orderly stop (idempotent): quick stop, disable, NMT pre-operational, close the buses.
 
         Controlword changes travel in RPDOs, so each step is followed by two SYNC exchanges (the
         drives apply RPDOs at SYNC); the master heartbeat keeps flowing until NMT pre-operational.
+        Every frame of it is logged (raw CAN of the cycles after the last control cycle) with a
+        lifecycle event per step, so a log alone shows that the drives ended safe.
         """
         if self._closed:
             return
         self._closed = True
-        for step in ("quick_stop", "disable"):
+        k = self.cycle_no
+        if self.buses:
+            for step in ("quick_stop", "disable"):
+                for name, bus in self.buses.items():
+                    try:
+                        getattr(bus, step)()
+                    except Exception as err:  # shutdown must go on for the other buses
+                        log.warning("bus %s: %s failed: %s", name, step, err)
+                self._note(Note("info", "lifecycle", f"orderly stop: {step.replace('_', ' ')}"))
+                for _ in range(2):
+                    try:
+                        self._write(None, armed=False)
+                        k += 1
+                        self.out.raw(k, self._exchange(patient=True))
+                    except Exception as err:
+                        log.warning("exchange during %s failed: %s", step, err)
+                        break
+            frames = {}
             for name, bus in self.buses.items():
                 try:
-                    getattr(bus, step)()
-                except Exception as err:  # shutdown must go on for the other buses
-                    log.warning("bus %s: %s failed: %s", name, step, err)
-            for _ in range(2):
-                try:
-                    self._write(None, armed=False)
-                    self._exchange(patient=True)
+                    frames[name] = bus.pre_operational()
                 except Exception as err:
-                    log.warning("exchange during %s failed: %s", step, err)
-                    break
-        for name, bus in self.buses.items():
-            try:
-                bus.pre_operational()
-            except Exception as err:
-                log.warning("bus %s: pre_operational failed: %s", name, err)
+                    log.warning("bus %s: pre_operational failed: %s", name, err)
+            self.out.raw_frames(k + 1, frames)
+            self._note(Note("info", "lifecycle", "orderly stop: NMT pre-operational"))
         if self.supervisor.mode is not Mode.SAFE:
             self.supervisor.advance(Mode.STOPPED)
         self._note(Note("info", "lifecycle", "stopped"))

@@ -87,6 +87,14 @@ class CycleOutput:
         self.recorder.record_many((self._topic("raw", "can", name), t_ns, RawCanRecord(cycle, snap.frames))
                                   for name, snap in snaps.items())
 
+    def raw_frames(self, cycle: int, frames: Mapping[str, Any]) -> None:
+        """Frames sent outside an exchange (``bus -> [RawFrame]``, e.g. the NMT of the orderly stop)."""
+        if self.recorder is None or not self.record_raw:
+            return
+        t_ns = cycle * self.period_ns
+        self.recorder.record_many((self._raw_topics[name], t_ns, RawCanRecord(cycle, tuple(f)))
+                                  for name, f in frames.items() if f)
+
     @property
     def active(self) -> bool:
         """Something listens (a recorder or telemetry): build the cycle record at all."""

@@ -179,7 +179,8 @@ def load_replay_input(log_path: str | Path, *, config_path: str | Path | None = 
     if missing:
         raise ReplayError(f"{p}: the config has buses {sorted(cfg.buses)}, the log has raw frames "
                           f"of {sorted(buses)} only (missing: {missing})")
-    cycles = max(max(br.rpdo) for br in buses.values())
+    # control cycles: those with a cycle record (the raw frames go on with the orderly stop)
+    cycles = max(modes) if modes else max(max(br.rpdo) for br in buses.values())
     incomplete = _incomplete_cycles(cfg, buses)
     if incomplete:
         log.warning("%s: %d recorded cycle(s) lack a TPDO1 after their SYNC (first: %d); replay of "
@@ -200,6 +201,8 @@ def _incomplete_cycles(cfg: Any, buses: Mapping[str, BusRecord]) -> list[int]:
     out = set()
     for name, br in buses.items():
         for k, post in br.post.items():
+            if not br.rpdo.get(k):  # not an exchange (e.g. the orderly stop's NMT frames)
+                continue
             got = {cid - codec.COB_TPDO1 for cid, _d in post if codec.COB_TPDO1 < cid < codec.COB_RPDO1}
             if not want.get(name, set()) <= got:
                 out.add(k)
