@@ -142,7 +142,10 @@ class RoverSim:
         pb.setPhysicsEngineParameter(fixedTimeStep=self.dt_s, numSubSteps=0,
                                      numSolverIterations=self.params.solver_iterations,
                                      deterministicOverlappingPairs=1, physicsClientId=c)
-        pb.setGravity(0.0, 0.0, -GRAVITY_M_S2, physicsClientId=c)
+        # a slope downhill towards +x: gravity tilted by it in the ground's frame (W stays the
+        # ground's frame, so x is along the slope and z normal to it)
+        slope = float(self.terrain.slope_rad)
+        pb.setGravity(GRAVITY_M_S2 * math.sin(slope), 0.0, -GRAVITY_M_S2 * math.cos(slope), physicsClientId=c)
         plane_shape = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
         self._plane = pb.createMultiBody(0.0, plane_shape, physicsClientId=c)
         pb.changeDynamics(self._plane, -1, lateralFriction=1.0, restitution=0.0,

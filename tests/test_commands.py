@@ -665,6 +665,22 @@ def test_shipped_router_configs_pass_the_audit():
     assert any("dictionary_file" in f for f in check_zenoh_security(_prod(auth="password"), mtls))
 
 
+def test_shipped_example_passwords_are_refused(tmp_path):
+    """The credentials the examples ship with (change-me-*) are flagged by name, and so is a
+    credentials file that is not there; a real one passes."""
+    pw = load_zenoh_config(ZENOH_DIR / "router-password.json5")
+    creds = tmp_path / "configs" / "zenoh" / "credentials.txt"
+    creds.parent.mkdir(parents=True)
+    missing = check_zenoh_security(_prod(auth="password"), pw, base_dir=tmp_path)
+    assert any("cannot be read" in f for f in missing)
+    creds.write_text((ZENOH_DIR / "credentials.example.txt").read_text())
+    found = check_zenoh_security(_prod(auth="password"), pw, base_dir=tmp_path)
+    assert len(found) == 2 and all("example password" in f for f in found)
+    assert any("'operator'" in f for f in found)
+    creds.write_text("operator:x7-Rq!v2\nviewer:Zp4-0q\n")
+    assert check_zenoh_security(_prod(auth="password"), pw, base_dir=tmp_path) == []
+
+
 def test_development_default_is_clean():
     assert check_zenoh_security(TelemetryConfig(), None) == []
     assert check_zenoh_security({"listen": ["tcp/127.0.0.1:7447"]}, None) == []

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from drivers import codec
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario
 from rover_hil.sim.inproc import run_inprocess
@@ -65,8 +66,16 @@ def test_tcp_regulation_converges_and_records_every_cycle() -> None:
     u = np.array([c["u"] for c in cyc])
     lo, hi = np.array([c["u_min"] for c in cyc]), np.array([c["u_max"] for c in cyc])
     assert np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
-    # the raw CAN input of replay is there for cycle 0 (unarmed) and every cycle
-    assert [m["cycle"] for m in rec.raw("arm")] == list(range(0, 751))
+    # the raw CAN input of replay is there for cycle 0 (unarmed) and every cycle, then the orderly
+    # stop: 4 exchanges (quick stop, disable) and the NMT pre-operational
+    assert [m["cycle"] for m in rec.raw("arm")] == list(range(0, 751 + 5))
+    stop = rec.raw("arm")[-5:]
+    cws = [{codec.decode_rpdo1_cst(bytes.fromhex(f["data"])).controlword for f in m["frames"]
+            if f["dir"] == "tx" and 0x201 <= f["id"] <= 0x206} for m in stop[:4]]
+    assert cws == [{0x0002}, {0x0002}, {0x0006}, {0x0006}]
+    assert [f["data"] for f in stop[4]["frames"]] == [f"80{n:02x}" for n in range(1, 7)]  # NMT pre-op
+    assert [e for e in rec.events("lifecycle") if e.startswith("orderly stop")] == [
+        "orderly stop: quick stop", "orderly stop: disable", "orderly stop: NMT pre-operational"]
     assert res.summary.final_mode == "running"
 
 

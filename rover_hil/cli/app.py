@@ -226,7 +226,7 @@ def check_config(path: str) -> None:
         zc = load_zenoh_config(cfg.resolve(cfg.telemetry.zenoh_config)) if cfg.telemetry.zenoh_config else None
     except ConfigError as err:
         _fail_config(err)
-    findings = check_zenoh_security(cfg.telemetry, zc)
+    findings = check_zenoh_security(cfg.telemetry, zc, base_dir=Path.cwd())
     for f in findings:
         err_console.print(f"[red]security:[/] {f}")
     if not ok:

@@ -139,10 +139,13 @@ class TerrainPatch(_Frozen):
 
 class TerrainSpec(_Frozen):
     """Ground friction: ``default_friction`` everywhere except on the patches (the last listed
-    patch containing a point wins)."""
+    patch containing a point wins); ``slope_rad``: the ground's inclination, downhill towards +x
+    of W [rad] (the emulator tilts gravity by it; the controller's model stays planar)."""
 
     default_friction: NonNegFloat = 1.0
     patches: tuple[TerrainPatch, ...] = ()
+    slope_rad: float = Field(default=0.0, ge=-0.5, le=0.5, allow_inf_nan=False,
+                             description="ground inclination, downhill towards +x of W [rad]")
 
     def friction_at(self, x_m: float, y_m: float) -> float:
         """Effective friction coefficient at the world point (x, y) [m]."""

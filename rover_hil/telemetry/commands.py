@@ -647,7 +647,12 @@ def _endpoints(value: Any) -> list[str]:
     return []
 
 
-def check_zenoh_security(telemetry_cfg: Any, zenoh_config: Mapping[str, Any] | None) -> list[str]:
+EXAMPLE_PASSWORD_PREFIX = "change-me"
+"""The passwords of ``configs/zenoh/credentials.example.txt``: never accepted as real ones."""
+
+
+def check_zenoh_security(telemetry_cfg: Any, zenoh_config: Mapping[str, Any] | None,
+                         base_dir: str | Path | None = None) -> list[str]:
     """Security findings for ``rover-hil check-config``; an empty list means nothing to flag.
 
     Args:
@@ -661,7 +666,10 @@ def check_zenoh_security(telemetry_cfg: Any, zenoh_config: Mapping[str, Any] | N
     ``access_control`` missing, disabled or with ``default_permission`` other than ``deny``. For any
     profile with commands enabled: auth ``none``; auth ``password`` without a
     ``transport.auth.usrpwd.dictionary_file``; auth ``mtls`` without ``transport.link.tls.enable_mtls``;
-    commands on a plain transport; ``access_control`` missing, disabled or not default-deny.
+    commands on a plain transport; ``access_control`` missing, disabled or not default-deny; with
+    ``base_dir`` (where zenoh resolves relative paths: the daemon's working directory), a
+    credentials file (``dictionary_file``) that cannot be read or still has a shipped example
+    password (``change-me-*``).
     Each finding names the field and what is expected.
     """
     findings: list[str] = []
@@ -711,6 +719,9 @@ def check_zenoh_security(telemetry_cfg: Any, zenoh_config: Mapping[str, Any] | N
                 "transport.auth.usrpwd.dictionary_file: not set but telemetry.commands.auth is "
                 "'password'; point it at the user:password file"
             )
+        dict_file = usrpwd.get("dictionary_file")
+        if auth == "password" and isinstance(dict_file, str) and dict_file and base_dir is not None:
+            findings += _example_passwords(Path(base_dir) / dict_file)
         if auth == "mtls" and tls.get("enable_mtls") is not True:
             findings.append(
                 "transport.link.tls.enable_mtls: not true but telemetry.commands.auth is 'mtls'"
@@ -733,6 +744,22 @@ def check_zenoh_security(telemetry_cfg: Any, zenoh_config: Mapping[str, Any] | N
                     f"access_control.default_permission: {dp!r}; must be 'deny' (valid: allow, deny)"
                 )
     return findings
+
+
+def _example_passwords(path: Path) -> list[str]:
+    """Findings for users of ``path`` (one ``user:password`` per line) with an example password."""
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as err:
+        return [f"transport.auth.usrpwd.dictionary_file: {path} cannot be read ({err.strerror}); "
+                f"it must hold one user:password per line"]
+    out = []
+    for line in lines:
+        user, sep, pwd = line.strip().partition(":")
+        if sep and pwd.startswith(EXAMPLE_PASSWORD_PREFIX):
+            out.append(f"transport.auth.usrpwd.dictionary_file: {path}: user {user!r} still has the shipped "
+                       f"example password ({EXAMPLE_PASSWORD_PREFIX}-*); set a real one")
+    return out
 
 
 def parse_json5(text: str) -> Any:

@@ -189,12 +189,17 @@ def render(state: MonitorState, rover_id: str, now_ns: int) -> Group:
     parts: list[Any] = [top]
     drives = state.drives()
     if drives:
+        withheld = rec.get("withheld") if isinstance(rec.get("withheld"), dict) else {}
         dt = Table(title="drives")
         dt.add_column("drive")
         dt.add_column("state")
         dt.add_column("freshness")
+        dt.add_column("command")
         for name, st, fr in drives:
-            dt.add_row(Text(name), Text(st), Text(fr, style="red" if fr == "STALE" else ""))
+            why = withheld.get(name)
+            running = rec.get("mode") == "running"
+            cmd = Text(f"WITHHELD: {why}", style="red" if running else "") if why else Text("sent")
+            dt.add_row(Text(name), Text(st), Text(fr, style="red" if fr == "STALE" else ""), cmd)
         parts.append(dt)
     if state.events:
         et = Table(title="events")

@@ -31,6 +31,7 @@ ITEMS = {
     "10": "Invalid config and scenario fields",
     "11": "Wall-clock jump of +-1 h",
     "12": "Soak",
+    "13": "Safe means still: every way into safe, judged from the emulator's ground truth",
 }
 
 HEADER = """# Reliability report
@@ -108,6 +109,14 @@ def render(rows: list[dict]) -> str:
         if k not in by:
             out.append("_No figures in this run_ (item 12 runs only with `-m long`).\n")
             continue
+        if k == "13":
+            out.append("| way into safe | TCP drop after the trigger [mm] (max 10) | base travel [mm] (max 20) "
+                       "| test |\n|---|---|---|---|")
+            for r in by[k]:
+                test = r["test"].split("::", 1)[-1]
+                out.append(f"| {_md(r.get('trigger', ''))} | {r.get('tcp_drop_mm', '')} | {r.get('base_travel_mm', '')} "
+                           f"| `{_md(test)}` |")
+            out.append("")
         out.append("| case | injected | what the daemon did | what was lost | test |\n|---|---|---|---|---|")
         for r in by[k]:
             test = r["test"].split("::", 1)[-1]
