@@ -55,8 +55,9 @@ safety:
   workspace_radius_m: 1.2
 loop:
   receive_timeout_ms: 3.0
-  # real time against the emulator: it answers in 2-5 ms here, so use the previous SYNC's answers
-  realtime_feedback: previous_sync
+  # real time against the emulator: it answers each SYNC at once (sampled at the SYNC, as a real
+  # drive does), in well under a millisecond here
+  realtime_feedback: same_sync
   sched_fifo: false
 telemetry:
   mode: peer

@@ -22,12 +22,13 @@ PDO COB-IDs with bit 31 set disable the PDO.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import can
 import canopen
@@ -37,7 +38,7 @@ from drivers.bus import DriveCanBus
 from drivers.cia402 import STATUSWORD_OF, Cia402State, next_state
 from drivers.codec import FrameKind
 from drivers.errors import SpecError
-from drivers.spec import ActuatorSpec
+from drivers.spec import I16_MAX, I16_MIN, I32_MAX, I32_MIN, ActuatorSpec, round_clamp_int
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +55,11 @@ _NS_PER_MS = 1_000_000
 RAMP_STOPPED_RAD_S = 0.02
 #: 0x605A quick-stop option codes that stay in "quick stop active" after the ramp (5..8)
 _QS_STAY = range(5, 9)
+#: the state machine is a pure function of few inputs: evaluated once per distinct input
+_next_state = functools.lru_cache(maxsize=1024)(next_state)
 
 
-@dataclass(frozen=True)
-class DriveFeedback:
+class DriveFeedback(NamedTuple):
     """Measured state of the actuator, OUTPUT side: angle rad, velocity rad/s, torque Nm."""
 
     position_rad: float
@@ -173,6 +175,8 @@ class DriveNode:
         self._velocity_rad_s = 0.0  # last measured (on_sync)
         self._ramp: tuple[float, int] | None = None  # (velocity at its start [rad/s], start [ns])
         self._ramp_target = 0.0
+        self._command_key: tuple | None = None
+        self._command_clamped = 0
         self.state = next_state(self.state, 0, 0)  # automatic: -> switch on disabled
         self._command = self._compute_command()
         self._update_status()
@@ -209,6 +213,13 @@ class DriveNode:
                 s.permille_to_joint_torque_nm(brake))
 
     def _compute_command(self) -> DriveCommand:
+        key = (self.state, self._target, self._reaction, self._ramp is not None, self._ramp_target,
+               self._store.get((0x6072, 0)), self._store.get((0x2110, 0)))
+        if key == self._command_key:  # the same inputs: the same command (and its clamp count)
+            self.clamped += self._command_clamped
+            return self._command
+        self._command_key = key
+        self._command_clamped = 0
         enabled = self.state is Cia402State.OPERATION_ENABLED
         fault = self.state in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE)
         qs = self.state is Cia402State.QUICK_STOP_ACTIVE or self._reaction == "quick_stop"
@@ -227,6 +238,7 @@ class DriveNode:
                 permille = max(-limit, min(limit, self._target))
                 if permille != self._target:
                     self.clamped += 1
+                    self._command_clamped = 1
                 torque = self.spec.permille_to_joint_torque_nm(permille)
             else:
                 position = self.spec.counts_to_rad(self._target)
@@ -263,9 +275,10 @@ class DriveNode:
             self._cw, self._target = self._pending
             self._set(0x6040, 0, self._cw)
             self._set(0x6071 if self.spec.mode == "cst" else 0x607A, 0, self._target)
-        was_fault = self.state is Cia402State.FAULT
-        was_qs = self.state is Cia402State.QUICK_STOP_ACTIVE
-        self.state = next_state(self.state, self._cw, self._prev_cw, self.get(0x605A, 0))
+        before = self.state
+        was_fault = before is Cia402State.FAULT
+        was_qs = before is Cia402State.QUICK_STOP_ACTIVE
+        self.state = _next_state(before, self._cw, self._prev_cw, self.get(0x605A, 0))
         self._prev_cw = self._cw
         if self.state is Cia402State.QUICK_STOP_ACTIVE and not was_qs:
             self._start_ramp(now_ns)
@@ -278,7 +291,8 @@ class DriveNode:
             self._set(0x1001, 0, 0)
             self._fault_emcy_pending = True  # error-reset EMCY goes out with the next answer
         self._command = self._compute_command()
-        self._update_status()
+        if self.state is not before or was_fault:
+            self._update_status()
 
     # --- frame handling -----------------------------------------------------------------------
     def handle(self, msg: can.Message, now_ns: int) -> list[can.Message]:
@@ -290,11 +304,7 @@ class DriveNode:
         if kind is FrameKind.NMT:
             return self._on_nmt(data, now_ns)
         if kind is FrameKind.SYNC:
-            if self.operational:
-                self._apply_latched(now_ns)
-                self._sync_applied = True
-                return self._drain_reset_emcy()
-            return []
+            return self.sync(now_ns)
         if kind is FrameKind.HEARTBEAT:
             consumer = self.get(0x1016, 1)
             if node == (consumer >> 16) & 0x7F and len(data) == 1:
@@ -320,6 +330,15 @@ class DriveNode:
                 self.bad_frames += 1
             return []
         return []
+
+    def sync(self, now_ns: int) -> list[can.Message]:
+        """A SYNC arrived: an operational node applies its latched RPDO now; returns frames to
+        send (the error-reset EMCY after a fault reset)."""
+        if self.nmt_state != codec.HB_OPERATIONAL:
+            return []
+        self._apply_latched(now_ns)
+        self._sync_applied = True
+        return self._drain_reset_emcy()
 
     def _drain_reset_emcy(self) -> list[can.Message]:
         if not self._fault_emcy_pending:
@@ -414,27 +433,36 @@ class DriveNode:
     def on_sync(self, feedback: DriveFeedback, now_ns: int) -> list[can.Message]:
         """Apply the latched RPDO (idempotent if ``handle`` already did on this SYNC) and
         return TPDO1 (+ TPDO2 every N-th SYNC) with ``feedback``; nothing unless operational."""
-        if not self.operational:
+        return [_msg(aid, data) for aid, data in self.on_sync_frames(feedback, now_ns)]
+
+    def on_sync_frames(self, feedback: DriveFeedback, now_ns: int) -> list[tuple[int, bytes]]:
+        """:meth:`on_sync` as ``(arbitration_id, data)`` pairs (no :class:`can.Message`)."""
+        if self.nmt_state != codec.HB_OPERATIONAL:
             return []
         if not self._sync_applied:
             self._apply_latched(now_ns)
         self._sync_applied = False
         self.observe(feedback, now_ns)
-        out = self._drain_reset_emcy()
+        out: list[tuple[int, bytes]] = []
+        if self._fault_emcy_pending:
+            out += [(m.arbitration_id, bytes(m.data)) for m in self._drain_reset_emcy()]
         s = self.spec
-        pos = s.rad_to_counts(feedback.position_rad)
-        vel = s.rad_s_to_counts_s(feedback.velocity_rad_s)
-        tq = s.joint_torque_nm_to_actual_permille(feedback.torque_nm)
+        cpr = s.counts_per_output_rad  # (the spec's rad_to_counts / rad_s_to_counts_s /
+        # joint_torque_nm_to_actual_permille, inlined: this runs for every node every cycle)
+        pos = round_clamp_int(feedback.position_rad * cpr, I32_MIN, I32_MAX)[0]
+        vel = round_clamp_int(feedback.velocity_rad_s * cpr, I32_MIN, I32_MAX)[0]
+        tq = round_clamp_int(feedback.torque_nm / s.joint_nm_per_permille, I16_MIN, I16_MAX)[0]
+        store = self._store
         self._set(0x6064, 0, pos)
         self._set(0x606C, 0, vel)
         self._set(0x6077, 0, tq)
-        if not self.get(0x1800, 1) & 0x80000000:
-            out.append(_msg(self.get(0x1800, 1) & 0x7FF,
-                            codec.encode_tpdo1(self.statusword, pos, tq)))
-        every = self.get(0x1801, 2)
-        cob2 = self.get(0x1801, 1)
+        cob1 = store[(0x1800, 1)]
+        if not cob1 & 0x80000000:
+            out.append((cob1 & 0x7FF, codec.encode_tpdo1(STATUSWORD_OF[self.state], pos, tq)))
+        every = store[(0x1801, 2)]
+        cob2 = store[(0x1801, 1)]
         if 1 <= every <= 240 and not cob2 & 0x80000000 and self._sync_count % every == 0:
-            out.append(_msg(cob2 & 0x7FF, codec.encode_tpdo2(
+            out.append((cob2 & 0x7FF, codec.encode_tpdo2(
                 vel, self.get(0x603F, 0), self.get(0x6061, 0))))
         self._sync_count += 1
         return out
@@ -541,6 +569,12 @@ class DriveServer:
         """Route one received frame to its node(s) and send their replies; a SYNC returns its
         :class:`SyncEvent` (the nodes applied their latched RPDOs), anything else None."""
         kind, node = codec.classify(msg.arbitration_id)
+        if kind is FrameKind.SYNC and not (msg.is_error_frame or msg.is_remote_frame):
+            for n in self.nodes.values():
+                out = n.sync(now_ns)
+                if out:
+                    self._send_all(out)
+            return SyncEvent(now_ns)
         if kind in (FrameKind.NMT, FrameKind.SYNC, FrameKind.HEARTBEAT):
             for n in self.nodes.values():
                 self._send_all(n.handle(msg, now_ns))
@@ -582,11 +616,19 @@ class DriveServer:
                 return ev
 
     def answer_sync(self, feedback: Mapping[int, DriveFeedback], now_ns: int) -> None:
-        """``on_sync`` for every node with its feedback (missing: node stays silent), send."""
+        """``on_sync`` for every node with its feedback (missing: node stays silent), send
+        (all frames in one call where the bus takes a list: ``send_frames``)."""
+        frames: list[tuple[int, bytes]] = []
         for node_id, n in self.nodes.items():
             fb = feedback.get(node_id)
             if fb is not None:
-                self._send_all(n.on_sync(fb, now_ns))
+                frames += n.on_sync_frames(fb, now_ns)
+        if frames:
+            send_frames = getattr(self.bus, "send_frames", None)
+            if send_frames is not None:
+                send_frames(frames)
+            else:
+                self._send_all([_msg(aid, data) for aid, data in frames])
 
     def close_answer(self, sim_time_ns: int) -> None:
         """Lock-step: end the answer to a SYNC with a TIME frame carrying the simulated time of

@@ -23,7 +23,7 @@ from pathlib import Path
 from drivers.bus import DriveCanBus, open_bus
 from drivers.demo import arm_actuators, wheels_actuators
 from drivers.drive import DriveFeedback, DriveNode, DriveServer, WatchdogReaction
-from drivers.spec import ActuatorSpec, BusSpec
+from drivers.spec import INTERFACES, MULTICAST_INTERFACES, ActuatorSpec, BusSpec
 
 log = logging.getLogger(__name__)
 
@@ -106,8 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m drivers.fake", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bus", choices=("wheels", "arm"), required=True)
-    p.add_argument("--interface", choices=("udp_multicast", "virtual", "socketcan"),
-                   default="udp_multicast")
+    p.add_argument("--interface", choices=INTERFACES, default="udp_multicast")
     p.add_argument("--channel", default="239.74.163.2")
     p.add_argument("--port", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, help="seconds (default: forever)")
@@ -116,11 +115,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     acts = wheels_actuators() if args.bus == "wheels" else arm_actuators()
+    multicast = args.interface in MULTICAST_INTERFACES
     port = args.port
-    if args.interface == "udp_multicast" and port is None:
+    if multicast and port is None:
         port = 43113 if args.bus == "wheels" else 43114
-    spec = BusSpec(args.bus, args.interface, args.channel,
-                   port=port if args.interface == "udp_multicast" else None)
+    spec = BusSpec(args.bus, args.interface, args.channel, port=port if multicast else None)
     with open_bus(spec) as bus:
         fake = FakeDrives(bus, acts, watchdog=args.watchdog)
         if args.ready_file:

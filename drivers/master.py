@@ -38,7 +38,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import MappingProxyType
 from typing import Literal, NamedTuple
@@ -797,12 +797,18 @@ class DriveBus:
 
 
 def exchange_all(buses: Sequence[DriveBus], *, armed: bool = True, wait: bool = False,
-                 deadline_ns: int | None = None) -> list[BusSnapshot]:
+                 deadline_ns: int | None = None, between: Callable[[], None] | None = None
+                 ) -> list[BusSnapshot]:
     """One SYNC cycle on several buses with overlapping wire time: ``begin_exchange`` on every
     bus (each sends what its last :meth:`DriveBus.write` encoded), then ``finish_exchange`` on
-    each (frames of later buses queue up meanwhile). Snapshots in the order of ``buses``."""
+    each (frames of later buses queue up meanwhile). Snapshots in the order of ``buses``.
+
+    ``between``: called once every SYNC is on the wire, before collecting (work that may overlap
+    the drives' answer, e.g. handing the previous cycle's record to a writer thread)."""
     for bus in buses:
         bus.begin_exchange(None, armed=armed, wait=wait)
+    if between is not None:
+        between()
     return [bus.finish_exchange(deadline_ns=deadline_ns) for bus in buses]
 
 

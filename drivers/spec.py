@@ -30,7 +30,7 @@ INTERFACES = ("socketcan", "rover_hil_burst", "udp_multicast", "virtual")
 MULTICAST_INTERFACES = ("rover_hil_burst", "udp_multicast")  # UDP multicast on the host: need a port
 
 
-def _clamp_int(x: float, lo: int, hi: int) -> tuple[int, bool]:
+def round_clamp_int(x: float, lo: int, hi: int) -> tuple[int, bool]:
     """Round ``x`` to the nearest int and clamp it to [lo, hi]; NaN maps to 0 (clamped)."""
     if math.isnan(x):
         return 0, True
@@ -142,7 +142,7 @@ class ActuatorSpec:
     # --- position ---------------------------------------------------------------------
     def rad_to_counts_checked(self, q_rad: float) -> tuple[int, bool]:
         """Output angle (rad) -> motor counts clamped to I32; returns (counts, clamped)."""
-        return _clamp_int(q_rad * self.counts_per_output_rad, I32_MIN, I32_MAX)
+        return round_clamp_int(q_rad * self.counts_per_output_rad, I32_MIN, I32_MAX)
 
     def rad_to_counts(self, q_rad: float) -> int:
         """Output angle (rad) -> motor counts (I32-clamped, never wrapped)."""
@@ -172,7 +172,7 @@ class ActuatorSpec:
     # --- velocity ---------------------------------------------------------------------
     def rad_s_to_counts_s(self, v_rad_s: float) -> int:
         """Output velocity (rad/s) -> motor counts/s (I32-clamped)."""
-        return _clamp_int(v_rad_s * self.counts_per_output_rad, I32_MIN, I32_MAX)[0]
+        return round_clamp_int(v_rad_s * self.counts_per_output_rad, I32_MIN, I32_MAX)[0]
 
     def counts_s_to_rad_s(self, v_counts_s: int) -> float:
         """Motor counts/s -> output velocity (rad/s)."""
@@ -202,7 +202,7 @@ class ActuatorSpec:
             lim = self.command_limit_nm / self.joint_nm_per_permille
             if -lim - 1e-9 <= x <= lim + 1e-9:  # within the bound: never counted as clamped
                 return min(max(round(x), -m), m), False
-        return _clamp_int(x, -m, m)
+        return round_clamp_int(x, -m, m)
 
     def joint_torque_nm_to_permille(self, tau_nm: float) -> int:
         """Output torque (Nm) -> target torque ‰ (clamped to ±max_torque_permille)."""
@@ -210,7 +210,7 @@ class ActuatorSpec:
 
     def joint_torque_nm_to_actual_permille(self, tau_nm: float) -> int:
         """Output torque (Nm) -> *actual* torque ‰ for 0x6077 (clamped to I16 only)."""
-        return _clamp_int(tau_nm / self.joint_nm_per_permille, I16_MIN, I16_MAX)[0]
+        return round_clamp_int(tau_nm / self.joint_nm_per_permille, I16_MIN, I16_MAX)[0]
 
     def permille_to_joint_torque_nm(self, permille: int) -> float:
         """Torque ‰ of rated motor torque -> output torque (Nm)."""

@@ -9,14 +9,20 @@ One cycle (the physics clock):
 
 1. Frames of every bus are handled in arrival order (SDO and NMT during start-up, RPDOs, master
    heartbeat); a bus's SYNC applies its nodes' latched RPDOs, and that bus's later frames wait
-   for the next cycle. The physics steps when every bus has its SYNC (a bus whose next SYNC
-   is already queued while another bus had none makes the cycle step with the buses that did).
-2. Read every node's :class:`DriveCommand` and step the physics ONCE by one control period:
-   wheel and arm torques (the decoded ‰ torque *is* the command quantisation; the drive's
-   saturation ``max_torque_permille`` clamps it), CSP steering targets, brakes, the scenario's
-   external wrenches at the cycle's control time.
-3. Answer TPDO1/TPDO2 of every operational node on every bus from the new state, through the
-   fault injector; in lock-step close every bus's answer with a TIME frame.
+   for the next cycle.
+2. At its SYNC a bus answers at once, as a real drive samples its sensors at the SYNC: TPDO1 /
+   TPDO2 of every operational node from the state *at* the SYNC, through the fault injector; in
+   lock-step the answer closes with a TIME frame.
+3. When every bus has its SYNC (a bus whose next SYNC is already queued while another bus had
+   none makes the cycle go on with the buses that did): the ground truth of the cycle (that same
+   state at the SYNC), then every node's :class:`DriveCommand` and step the physics ONCE by one control period
+   (while the master computes its next command): wheel and arm torques (the decoded ‰ torque
+   *is* the command quantisation; the drive's saturation ``max_torque_permille`` clamps it), CSP
+   steering targets, brakes, the scenario's external wrenches at the cycle's control time.
+
+So a command computed from the TPDOs of SYNC ``k`` acts from SYNC ``k + 1`` for one period, the
+one-period transport delay of synchronous PDOs on the rover (CiA 301: TPDOs sampled and RPDOs
+actuated at the SYNC), and the master and the emulator work in parallel, not in turn.
 
 Clocks (``clock``): ``"sync"`` (lock-step, the default): every timer of the drives -- heartbeat
 producer, master-heartbeat watchdog -- runs on simulated time, the SYNC count times the period,
@@ -94,8 +100,8 @@ class InjectedFault:
 @dataclass
 class EmulatorStats:
     """Result of :meth:`Emulator.run`: ``cycles`` stepped, ``exit_reason`` (``stop``,
-    ``max_cycles``, ``idle``), per-cycle emulator cost in µs (``step_us``: physics + answers,
-    wall clock), frames sent per bus, injected faults."""
+    ``max_cycles``, ``idle``), per-cycle cost of truth + physics in µs (``step_us``, wall
+    clock; the answers go out before it), frames sent per bus, injected faults."""
 
     cycles: int = 0
     exit_reason: str = ""
@@ -134,7 +140,7 @@ class FaultyBus:
         self._bus_off_sent = False
         self._delayed: list[tuple[int, int, can.Message]] = []  # (release cycle, seq, msg)
         self._seq = 0
-        self._lock = threading.RLock()  # bus thread (SDO, heartbeats) vs physics thread (TPDOs)
+        self._faultless = not (self._frame_faults or self._silent or offs)
         self.cycle = 0
         self.sent = 0
 
@@ -151,10 +157,11 @@ class FaultyBus:
         return ok
 
     def send(self, msg: can.Message) -> bool:
-        with self._lock:
-            return self._send(msg)
-
-    def _send(self, msg: can.Message) -> bool:
+        """Send ``msg`` through the bus's faults in force now; False if it did not go out."""
+        if self._faultless:
+            ok = self.bus.send(msg)
+            self.sent += ok
+            return ok
         t = self.t_s
         if self._bus_off_t is not None and t >= self._bus_off_t:
             return False
@@ -194,13 +201,18 @@ class FaultyBus:
                 return True
         return self._raw_send(msg)
 
+    def send_frames(self, frames: list[tuple[int, bytes]]) -> list[bool]:
+        """Send ``(arbitration_id, data)`` frames in order, each through the faults in force."""
+        if self._faultless:
+            ok = self.bus.send_frames(frames)
+            self.sent += sum(ok)
+            return ok
+        return [self.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False,
+                                      is_fd=False)) for aid, data in frames]
+
     def start_cycle(self, cycle: int) -> None:
         """Advance the fault clock to ``cycle``; release due delayed frames; send the bus-off
         error frame when its time has come."""
-        with self._lock:
-            self._start_cycle(cycle)
-
-    def _start_cycle(self, cycle: int) -> None:
         self.cycle = cycle
         if self._bus_off_t is not None and self.t_s >= self._bus_off_t and not self._bus_off_sent:
             self._bus_off_sent = True
@@ -250,7 +262,7 @@ class Emulator:
     def __init__(self, cfg: RoverConfig, scenario: Scenario, *,
                  buses: Mapping[str, DriveCanBus] | None = None,
                  truth_sink: TruthSink | None = None, watchdog: str = "quick_stop",
-                 substeps: int = 4, clock: EmulatorClock = "sync",
+                 substeps: int = 2, clock: EmulatorClock = "sync",
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if watchdog not in WATCHDOGS:
             raise SimError(f"watchdog must be one of {WATCHDOGS}, got {watchdog!r}")
@@ -291,18 +303,23 @@ class Emulator:
         self._steers = [(a.bus, a.node, a.joint) for a in cfg.steers()]
         self._arm = [(a.bus, a.node, a.joint) for a in cfg.arm()]
         self._joint_of = {(a.bus, a.node): a.joint for a in cfg.actuators}
-        self._drive_faults = sorted(
-            ((f.t_s, i, f) for i, f in enumerate(scenario.faults) if f.kind == "drive_fault"),
-            key=lambda x: (x[0], x[1]))
+        self._drive_faults: dict[str, list[tuple[float, int, Any]]] = {
+            n: sorted(((f.t_s, i, f) for i, f in enumerate(scenario.faults)
+                       if f.kind == "drive_fault" and f.bus == n), key=lambda x: (x[0], x[1]))
+            for n in cfg.buses}
         self.sim = RoverSim(cfg.urdf_path, period_s=cfg.period_s, substeps=substeps,
                             terrain=scenario.terrain, initial=scenario.initial,
                             params=sim_params_from_config(cfg))
+        names = self.sim.joint_names()
+        self._feedback_index = [(bus, node, names.index(joint))
+                                for (bus, node), joint in self._joint_of.items()]
         self.cycle = 0
         self._booted = False
         self._closed = False
         self._backlog: dict[str, deque[can.Message]] = {n: deque() for n in self.servers}
         self._free_steps = 0  # wall clock: periods stepped since the last SYNC
         self._last_step_ns = 0
+        self._fb: dict[str, dict[int, DriveFeedback]] | None = None  # sensors at the next SYNC
 
     # --- one cycle ------------------------------------------------------------------------
     def _physics_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray,
@@ -337,11 +354,11 @@ class Emulator:
         return out
 
     def _feedback(self) -> dict[str, dict[int, DriveFeedback]]:
-        fb = self.sim.joint_feedback()
+        """What every drive's sensors measure now, by bus and node."""
+        fb = self.sim.joint_feedback_list()
         out: dict[str, dict[int, DriveFeedback]] = {n: {} for n in self.nodes}
-        for (bus, node), joint in self._joint_of.items():
-            p, v, tq = fb[joint]
-            out[bus][node] = DriveFeedback(p, v, tq)
+        for bus, node, i in self._feedback_index:
+            out[bus][node] = DriveFeedback(*fb[i])
         return out
 
     def now_ns(self) -> int:
@@ -351,64 +368,84 @@ class Emulator:
         return self.clock_ns()
 
     def step_cycle(self, buses: list[str] | None = None) -> None:
-        """Apply the commands in force, step one period, answer the TPDOs on ``buses`` (default:
-        all; the buses whose SYNC of this cycle arrived)."""
-        t_s = self.cycle * self.period_ns * 1e-9
-        now = self.now_ns()
-        for fbus in self._faulty.values():  # fault clock; frames delayed to this cycle go out first
-            fbus.start_cycle(self.cycle)
-        while self._drive_faults and self._drive_faults[0][0] <= t_s:
-            _, _, f = self._drive_faults.pop(0)
-            node = self.nodes[f.bus][f.node]  # type: ignore[union-attr]
-            for m in node.inject_fault(f.error_code, now):  # type: ignore[union-attr]
-                self._faulty[f.bus].send(m)
-            self.faults.append(InjectedFault(self.cycle, f.bus, "drive_fault",
-                                             0x80 + f.node, f"0x{f.error_code:04x}"))  # type: ignore[union-attr]
-        if self.clock == "sync":  # heartbeats and the watchdog at this SYNC's simulated time
-            for srv in self.servers.values():
-                srv.tick(now)
-        wheel, arm, steer, held, hold_v, hold_f = self._physics_inputs()
-        self.sim.step(wheel, arm, steer, self._external(t_s), brake=held, hold_velocity_rad_s=hold_v,
-                      hold_torque_nm=hold_f)
-        k = self.cycle
-        self.cycle += 1
-        self._free_steps = 0
-        fb = self._feedback()
+        """One whole cycle at once: answer the SYNC on ``buses`` (default: all; the buses whose
+        SYNC of this cycle arrived), then step the physics (what :meth:`run` does bus by bus)."""
         for n in self.servers:
             if buses is None or n in buses:
-                self.servers[n].answer_sync(fb[n], now)
-                if self.clock == "sync":
-                    self.servers[n].close_answer(now)
-                else:
-                    self._faulty[n].flush()
-        self._emit_truth(k, free_run=False)
+                self._answer(n)
+        self._step_physics()
 
-    def _emit_truth(self, k: int, *, free_run: bool) -> None:
+    def _begin_bus_cycle(self, name: str) -> None:
+        """Bus ``name`` at its SYNC of this cycle: its fault clock, its due drive faults, its
+        drives' timers (each bus only at its own SYNC, so what a bus sends never depends on
+        when another bus's frames came)."""
+        t_s = self.cycle * self.period_ns * 1e-9
+        now = self.now_ns()
+        fbus = self._faulty[name]
+        fbus.start_cycle(self.cycle)  # fault clock; frames delayed to this cycle go out first
+        due = self._drive_faults[name]
+        while due and due[0][0] <= t_s:
+            _, _, f = due.pop(0)
+            for m in self.nodes[name][f.node].inject_fault(f.error_code, now):  # type: ignore[index]
+                fbus.send(m)
+            self.faults.append(InjectedFault(self.cycle, name, "drive_fault",
+                                             0x80 + f.node, f"0x{f.error_code:04x}"))  # type: ignore[union-attr]
+        if self.clock == "sync":  # heartbeats and the watchdog at this SYNC's simulated time
+            self.servers[name].tick(now)
+
+    def _answer(self, name: str) -> None:
+        """Bus ``name`` has its SYNC: its drives answer at once with what their sensors read at
+        the SYNC (the state the physics reached at the end of the previous period)."""
+        self._begin_bus_cycle(name)
+        if self._fb is None:
+            self._fb = self._feedback()
+        now = self.now_ns()
+        self.servers[name].answer_sync(self._fb[name], now)
+        if self.clock == "sync":
+            self.servers[name].close_answer(now)
+        else:
+            self._faulty[name].flush()
+
+    def _step_physics(self) -> None:
+        """Every bus that will has its SYNC: the cycle's truth (the state at the SYNC), then one
+        period of physics with the drives' commands, while the master computes its next one."""
+        k = self.cycle
+        self._emit_truth(k, k * self.period_ns, free_run=False)
+        wheel, arm, steer, held, hold_v, hold_f = self._physics_inputs()
+        self.sim.step(wheel, arm, steer, self._external(k * self.period_ns * 1e-9), brake=held,
+                      hold_velocity_rad_s=hold_v, hold_torque_nm=hold_f)
+        self.cycle += 1
+        self._free_steps = 0
+        self._fb = self._feedback()  # what the sensors read at the next SYNC (off its path)
+
+    def _emit_truth(self, k: int, t_ns: int, *, free_run: bool) -> None:
+        """Ground truth of the state now, at control time ``t_ns``: of SYNC ``k`` (the state its
+        TPDOs carry), or, stepping without a SYNC (wall clock, the master silent), of a later
+        period labelled with the last SYNC's number ``k``."""
         if self.truth_sink is not None:
-            # truth of cycle k = the state the TPDOs answering SYNC k carry (0-based SYNC count);
-            # steps without a SYNC (wall clock, the master silent) carry the last SYNC's number
             truth = self.sim.truth()
             truth["cycle"] = k
-            truth["t"] = (k + self._free_steps) * self.period_ns * 1e-9
+            truth["t"] = t_ns * 1e-9
             truth["free_run"] = free_run
-            self.truth_sink(k, (k + self._free_steps) * self.period_ns, truth)
+            self.truth_sink(k, t_ns, truth)
 
     def free_step(self) -> None:
         """Wall clock only: one period of physics without a SYNC (the master is silent; the world
-        does not wait for it). The drives apply what they have latched, their ramps and brakes
-        act, nothing is sent."""
-        t_s = (self.cycle + self._free_steps) * self.period_ns * 1e-9
+        does not wait for it). The drives sample their sensors (their ramps advance) and apply
+        what they have latched, their ramps and brakes act; nothing is sent."""
+        t_ns = (self.cycle + self._free_steps) * self.period_ns
         now = self.now_ns()
         for srv in self.servers.values():
             srv.tick(now)
-        wheel, arm, steer, held, hold_v, hold_f = self._physics_inputs()
-        self.sim.step(wheel, arm, steer, self._external(t_s), brake=held, hold_velocity_rad_s=hold_v,
-                      hold_torque_nm=hold_f)
-        self._free_steps += 1
         for bus, per_node in self._feedback().items():
             for node, fb1 in per_node.items():
                 self.nodes[bus][node].observe(fb1, now)
-        self._emit_truth(self.cycle - 1, free_run=True)
+        self._emit_truth(self.cycle - 1, t_ns, free_run=True)
+        wheel, arm, steer, held, hold_v, hold_f = self._physics_inputs()
+        self.sim.step(wheel, arm, steer, self._external(t_ns * 1e-9), brake=held,
+                      hold_velocity_rad_s=hold_v, hold_torque_nm=hold_f)
+        self._free_steps += 1
+        self._fb = None
 
     def run(self, *, stop: threading.Event | None = None, max_cycles: int | None = None,
             idle_timeout_s: float = 5.0) -> EmulatorStats:
@@ -446,11 +483,10 @@ class Emulator:
                 break
             if synced and (len(synced) == len(names) or ahead):
                 t0 = time.perf_counter_ns()
-                active = [n for n in names if n in synced]
-                if len(active) < len(names):
+                if len(synced) < len(names):
                     log.debug("cycle %d: SYNC missing on %s; stepped anyway", self.cycle,
                               sorted(set(names) - synced))
-                self.step_cycle(active)
+                self._step_physics()
                 self._last_step_ns = self.clock_ns()
                 stats.step_us.append((time.perf_counter_ns() - t0) / 1e3)
                 stats.cycles += 1
@@ -470,6 +506,7 @@ class Emulator:
                 if self._pump(n, backlog[n]):
                     synced.add(n)
                     progressed = True
+                    self._answer(n)
             if self.clock == "wall":
                 now = self.clock_ns()
                 if now >= next_tick:

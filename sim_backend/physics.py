@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 import pybullet as pb
+from scipy.linalg import lapack
 
 from rover_hil.config.scenario import Initial, TerrainSpec
 from sim_backend.errors import SimError
@@ -100,6 +101,46 @@ class SimParams:
     arm_joints: tuple[str, ...] = DEFAULT_ARM_JOINTS
     tcp_link: str = "tcp"
     extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a^-1 b`` for a symmetric positive definite ``a`` (Cholesky, LAPACK dposv)."""
+    _c, x, info = lapack.dposv(a, b)
+    return x if info == 0 else np.linalg.solve(a, b)
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a^-1 b`` (LU, LAPACK dgesv: numpy's solve without its per-call overhead)."""
+    _lu, _piv, x, info = lapack.dgesv(a, b)
+    return x if info == 0 else np.linalg.solve(a, b)
+
+
+def _finite(name: str, values: Sequence[float] | np.ndarray, n: int) -> list[float]:
+    """``values`` as a list of ``n`` finite floats, or SimError naming ``name``."""
+    out = [float(v) for v in values]
+    if len(out) != n or not all(math.isfinite(v) for v in out):
+        raise SimError(f"{name} needs {n} finite entries, got {list(values)!r}")
+    return out
+
+
+def _clamped(name: str, values: Sequence[float] | np.ndarray, limit: Sequence[float]) -> list[float]:
+    """Drive torques as floats within ``±limit`` (NaN: 0, as a drive ignores a broken value)."""
+    out = [float(v) for v in values]
+    if len(out) != len(limit):
+        raise SimError(f"{name} needs {len(limit)} entries, got {len(out)}")
+    for i, (v, lim) in enumerate(zip(out, limit, strict=True)):
+        out[i] = 0.0 if v != v else (lim if v > lim else (-lim if v < -lim else v))
+    return out
+
+
+def _rolling_direction(wheel_quat: Sequence[float]) -> tuple[float, float]:
+    """Unit rolling direction of a wheel on the ground (x, y in W): its axle (body y) crossed
+    with z_W, projected on the ground; (1, 0) if the axle points straight up."""
+    x, y, z, w = wheel_quat
+    ax, ay = 2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z)  # rotation matrix column 1
+    fx, fy = ay, -ax
+    n = math.hypot(fx, fy)
+    return (fx / n, fy / n) if n > 1e-9 else (1.0, 0.0)
 
 
 def _yaw_of_quat(q: Sequence[float]) -> float:
@@ -192,6 +233,14 @@ class RoverSim:
         self._arm_lim = np.asarray(p.arm_torque_limit_nm, dtype=float)
         if self._wheel_lim.shape != (4,) or self._arm_lim.shape != (6,):
             raise SimError("wheel_torque_limit_nm needs 4 entries and arm_torque_limit_nm 6")
+        self._wheel_lim_l = self._wheel_lim.tolist()
+        self._arm_lim_l = self._arm_lim.tolist()
+        self._lim_l = self._wheel_lim_l + self._arm_lim_l
+        self._friction_l = [p.wheel_friction_nm] * 4 + [p.arm_friction_nm] * 6
+        n_cols = 6 + len(self._movable)
+        self._arm_unit = np.zeros((n_cols, 6))
+        self._arm_unit[self._arm_cols, range(6)] = 1.0
+        self._eye6 = np.eye(6)
         self._steer_target = np.asarray(self.initial.steering_rad, dtype=float)
         self._wheel_tau = np.zeros(4)
         self._arm_tau = np.zeros(6)
@@ -229,28 +278,25 @@ class RoverSim:
         if self._closed:
             raise SimError("RoverSim is closed")
         c, r, p = self._cid, self._robot, self.params
-        wt = np.clip(np.nan_to_num(np.asarray(wheel_torque_nm, dtype=float), nan=0.0),
-                     -self._wheel_lim, self._wheel_lim)
-        at = np.clip(np.nan_to_num(np.asarray(arm_torque_nm, dtype=float), nan=0.0),
-                     -self._arm_lim, self._arm_lim)
-        if wt.shape != (4,) or at.shape != (6,):
-            raise SimError(f"step needs 4 wheel and 6 arm torques, got {wt.shape} and {at.shape}")
-        brk = np.zeros(10, dtype=bool) if brake is None else np.asarray(brake, dtype=bool)
-        if brk.shape != (10,):
-            raise SimError(f"brake needs 10 entries (4 wheels, 6 arm joints), got {brk.shape}")
-        hold_v = np.zeros(10) if hold_velocity_rad_s is None else np.asarray(hold_velocity_rad_s, dtype=float)
-        hold_f = (np.concatenate([self._wheel_lim, self._arm_lim]) if hold_torque_nm is None
-                  else np.asarray(hold_torque_nm, dtype=float))
-        if hold_v.shape != (10,) or hold_f.shape != (10,) or not (np.isfinite(hold_v).all() and np.isfinite(hold_f).all()):
-            raise SimError("hold_velocity_rad_s and hold_torque_nm need 10 finite entries")
+        wt = _clamped("wheel_torque_nm", wheel_torque_nm, self._wheel_lim_l)
+        at = _clamped("arm_torque_nm", arm_torque_nm, self._arm_lim_l)
+        if brake is None:
+            brk = [False] * 10
+        else:
+            brk = [bool(b) for b in brake]
+            if len(brk) != 10:
+                raise SimError(f"brake needs 10 entries (4 wheels, 6 arm joints), got {len(brk)}")
+        hold_v = [0.0] * 10 if hold_velocity_rad_s is None else _finite("hold_velocity_rad_s", hold_velocity_rad_s, 10)
+        hold_f = self._lim_l if hold_torque_nm is None else _finite("hold_torque_nm", hold_torque_nm, 10)
         if steer_target_rad is not None:
-            st = np.asarray(steer_target_rad, dtype=float)
-            if st.shape != (4,) or not np.all(np.isfinite(st)):
-                raise SimError(f"steer_target_rad needs 4 finite angles, got {steer_target_rad!r}")
-            self._steer_target = st.copy()
-        wt = np.where(brk[:4], 0.0, wt)
-        at = np.where(brk[4:], 0.0, at)
-        self._wheel_tau, self._arm_tau, self._brake = wt, at, brk
+            self._steer_target = np.asarray(_finite("steer_target_rad", steer_target_rad, 4))
+        for i in range(4):
+            if brk[i]:
+                wt[i] = 0.0
+        for i in range(6):
+            if brk[4 + i]:
+                at[i] = 0.0
+        self._wheel_tau, self._arm_tau, self._brake = np.asarray(wt), np.asarray(at), np.asarray(brk)
         ext_sum = {"tcp": np.zeros(6), "base": np.zeros(6)}
         for w in ext:
             if w.body not in ext_sum:
@@ -259,48 +305,48 @@ class RoverSim:
             ext_sum[w.body][3:] += w.torque_nm
         self._ext = ext_sum
         self._update_wheel_friction()
-        # implicit arm damping gain for this period
+        # implicit arm damping gain for this period: A = arm block of M^-1 (solve, no inverse)
         q_all = [s[0] for s in pb.getJointStates(r, self._movable, physicsClientId=c)]
         mass = np.asarray(pb.calculateMassMatrix(r, q_all, physicsClientId=c))
-        a_arm = np.linalg.inv(mass)[np.ix_(self._arm_cols, self._arm_cols)]
-        d = np.full(6, p.arm_damping_nms_rad)
-        d[brk[4:]] = 0.0
-        gain = np.linalg.solve(np.eye(6) + self.dt_s * (d[:, None] * a_arm), np.diag(d))
+        a_arm = _solve_spd(mass, self._arm_unit)[self._arm_cols]
+        d = np.array([0.0 if brk[4 + i] else p.arm_damping_nms_rad for i in range(6)])
+        gain = _solve(self._eye6 + self.dt_s * (d[:, None] * a_arm), np.diag(d))
         joints = self._wheels + self._arm
-        motor_force = np.concatenate([np.full(4, p.wheel_friction_nm), np.full(6, p.arm_friction_nm)])
-        motor_force = np.where(brk, np.maximum(hold_f, motor_force), motor_force)
-        motor_force_l = motor_force.tolist()
-        target_v = np.where(brk, hold_v, 0.0).tolist()
-        steer_l = self._steer_target.tolist()
-        steer_force = [p.steer_torque_limit_nm] * 4
+        fric = self._friction_l
+        motor_force_l = [max(hold_f[i], fric[i]) if brk[i] else fric[i] for i in range(10)]
+        target_v = [hold_v[i] if brk[i] else 0.0 for i in range(10)]
         tcp_f, base_f = ext_sum["tcp"], ext_sum["base"]
+        tcp_force = tcp_f[:3].tolist() if tcp_f[:3].any() else None
+        tcp_torque = tcp_f[3:].tolist() if tcp_f[3:].any() else None
+        base_force = base_f[:3].tolist() if base_f[:3].any() else None
+        base_torque = base_f[3:].tolist() if base_f[3:].any() else None
+        at_v = np.asarray(at)
         tau_prev_total = self._tau_prev_total
+        dt = self.dt_s
         # motors (brakes, Coulomb friction, CSP loop) persist over the sub-steps
         pb.setJointMotorControlArray(r, joints, pb.VELOCITY_CONTROL, targetVelocities=target_v,
                                      forces=motor_force_l, physicsClientId=c)
-        pb.setJointMotorControlArray(r, self._steers, pb.POSITION_CONTROL, targetPositions=steer_l,
-                                     forces=steer_force,
+        pb.setJointMotorControlArray(r, self._steers, pb.POSITION_CONTROL,
+                                     targetPositions=self._steer_target.tolist(),
+                                     forces=[p.steer_torque_limit_nm] * 4,
                                      positionGains=[p.steer_position_gain] * 4,
                                      velocityGains=[p.steer_velocity_gain] * 4, physicsClientId=c)
         for _ in range(self.substeps):
             qd_arm = np.array([s[1] for s in pb.getJointStates(r, self._arm, physicsClientId=c)])
-            acc_prev = (qd_arm - self._qd_arm_prev) / self.dt_s
-            a0 = acc_prev + a_arm @ (at - tau_prev_total)
-            tau_d = -gain @ (qd_arm + self.dt_s * a0)
-            tau_total_arm = at + tau_d
+            a0 = (qd_arm - self._qd_arm_prev) / dt + a_arm @ (at_v - tau_prev_total)
+            tau_total_arm = at_v - gain @ (qd_arm + dt * a0)
             pb.setJointMotorControlArray(r, joints, pb.TORQUE_CONTROL,
-                                         forces=np.concatenate([wt, tau_total_arm]).tolist(),
-                                         physicsClientId=c)
-            if np.any(tcp_f):
+                                         forces=wt + tau_total_arm.tolist(), physicsClientId=c)
+            if tcp_force is not None:
                 pos = pb.getLinkState(r, self._tcp, computeForwardKinematics=True, physicsClientId=c)[4]
-                pb.applyExternalForce(r, self._tcp, tcp_f[:3].tolist(), pos, pb.WORLD_FRAME, physicsClientId=c)
-                if np.any(tcp_f[3:]):
-                    pb.applyExternalTorque(r, self._tcp, tcp_f[3:].tolist(), pb.WORLD_FRAME, physicsClientId=c)
-            if np.any(base_f):
+                pb.applyExternalForce(r, self._tcp, tcp_force, pos, pb.WORLD_FRAME, physicsClientId=c)
+            if tcp_torque is not None:
+                pb.applyExternalTorque(r, self._tcp, tcp_torque, pb.WORLD_FRAME, physicsClientId=c)
+            if base_force is not None:
                 pos = pb.getBasePositionAndOrientation(r, physicsClientId=c)[0]
-                pb.applyExternalForce(r, -1, base_f[:3].tolist(), pos, pb.WORLD_FRAME, physicsClientId=c)
-                if np.any(base_f[3:]):
-                    pb.applyExternalTorque(r, -1, base_f[3:].tolist(), pb.WORLD_FRAME, physicsClientId=c)
+                pb.applyExternalForce(r, -1, base_force, pos, pb.WORLD_FRAME, physicsClientId=c)
+            if base_torque is not None:
+                pb.applyExternalTorque(r, -1, base_torque, pb.WORLD_FRAME, physicsClientId=c)
             pb.stepSimulation(physicsClientId=c)
             self._qd_arm_prev = qd_arm
             tau_prev_total = tau_total_arm
@@ -337,17 +383,16 @@ class RoverSim:
         The applied torque of a torque-controlled joint is the (clamped) drive torque; of a
         braked or position-controlled joint it is the motor's torque from the physics.
         """
-        c, r = self._cid, self._robot
-        out: dict[str, tuple[float, float, float]] = {}
-        idx = self._wheels + self._steers + self._arm
-        states = pb.getJointStates(r, idx, physicsClientId=c)
-        names = self.joint_names()
-        cmd = np.concatenate([self._wheel_tau, np.zeros(4), self._arm_tau])
-        brk = np.concatenate([self._brake[:4], np.ones(4, dtype=bool), self._brake[4:]])
-        for k, (name, s) in enumerate(zip(names, states, strict=True)):
-            tau = float(s[3]) if brk[k] else float(cmd[k])
-            out[name] = (float(s[0]), float(s[1]), tau)
-        return out
+        return dict(zip(self.joint_names(), self.joint_feedback_list(), strict=True))
+
+    def joint_feedback_list(self) -> list[tuple[float, float, float]]:
+        """:meth:`joint_feedback` as a list in :meth:`joint_names` order."""
+        states = pb.getJointStates(self._robot, self._wheels + self._steers + self._arm,
+                                   physicsClientId=self._cid)
+        wt, at, brk = self._wheel_tau.tolist(), self._arm_tau.tolist(), self._brake.tolist()
+        cmd = wt + [0.0] * 4 + at
+        held = brk[:4] + [True] * 4 + brk[4:]
+        return [(s[0], s[1], s[3] if h else tau) for s, tau, h in zip(states, cmd, held, strict=True)]
 
     def truth(self) -> dict[str, Any]:
         """Ground truth (DESIGN.md §6 ``sim/truth`` fields except ``cycle``/``t``), world frame W.
@@ -366,44 +411,37 @@ class RoverSim:
                               physicsClientId=c)
         ws = pb.getJointStates(r, self._wheels, physicsClientId=c)
         omega, force, slip, normal = [], [], [], []
+        radius = self.wheel_radius_m
         for j, ls, js in zip(self._wheels, wl, ws, strict=True):
-            fwd = self._rolling_direction(ls[5])
-            v_ground = float(np.dot(ls[6][:2], fwd))
-            om = float(js[1])
+            fx, fy = _rolling_direction(ls[5])
+            v_ground = ls[6][0] * fx + ls[6][1] * fy
+            om = js[1]
             omega.append(om)
-            slip.append(om * self.wheel_radius_m - v_ground)
+            slip.append(om * radius - v_ground)
             f_long, f_n = 0.0, 0.0
             for cp in pb.getContactPoints(r, self._plane, linkIndexA=j, physicsClientId=c):
-                f = cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
-                f_long += float(np.dot(f[:2], fwd))
-                f_n += float(cp[9])
+                f1, d1, f2, d2 = cp[10], cp[11], cp[12], cp[13]
+                f_long += (f1 * d1[0] + f2 * d2[0]) * fx + (f1 * d1[1] + f2 * d2[1]) * fy
+                f_n += cp[9]
             force.append(f_long)
             normal.append(f_n)
-        ext_t, ext_b = self._ext["tcp"], self._ext["base"]
+        ext_t, ext_b = self._ext["tcp"].tolist(), self._ext["base"].tolist()
         tq = tcp[5]
         return {
-            "base_xytheta": [float(pos[0]), float(pos[1]), _yaw_of_quat(orn)],
-            "base_z": float(pos[2]),
-            "tcp_pos": [float(v) for v in tcp[4]],
-            "tcp_quat": [float(tq[3]), float(tq[0]), float(tq[1]), float(tq[2])],
+            "base_xytheta": [pos[0], pos[1], _yaw_of_quat(orn)],
+            "base_z": pos[2],
+            "tcp_pos": list(tcp[4]),
+            "tcp_quat": [tq[3], tq[0], tq[1], tq[2]],
             "wheel_omega": omega,
-            "wheel_torque": [float(v) for v in self._wheel_tau],
+            "wheel_torque": self._wheel_tau.tolist(),
             "wheel_force": force,
             "wheel_slip": slip,
             "wheel_normal": normal,
             "wheel_friction": list(self._wheel_mu),
-            "ext_wrench": [float(v) for v in ext_t + ext_b],
-            "ext_wrench_tcp": [float(v) for v in ext_t],
-            "ext_wrench_base": [float(v) for v in ext_b],
+            "ext_wrench": [a + b for a, b in zip(ext_t, ext_b, strict=True)],
+            "ext_wrench_tcp": ext_t,
+            "ext_wrench_base": ext_b,
         }
-
-    @staticmethod
-    def _rolling_direction(wheel_quat: Sequence[float]) -> np.ndarray:
-        rot = np.asarray(pb.getMatrixFromQuaternion(wheel_quat)).reshape(3, 3)
-        axle = rot[:, 1]
-        fwd = np.array([axle[1], -axle[0]])  # axle x z_W, projected on the ground
-        n = float(np.hypot(*fwd))
-        return fwd / n if n > 1e-9 else np.array([1.0, 0.0])
 
     # --- comparison helpers (tests, docs) -------------------------------------------------
     def mass_matrix(self) -> np.ndarray:

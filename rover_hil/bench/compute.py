@@ -78,7 +78,7 @@ def _trajectory(cfg: RoverConfig, model: RoverModel, cycles: int, seed: int) -> 
 
 
 def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
-              baselines: bool = True, blas_threads: int | None = 1) -> dict[str, Any]:
+              baselines: bool = True, blas_threads: int | None = 1, pause_s: float = 0.0) -> dict[str, Any]:
     """Time model / impedance / allocation over ``cycles`` cycles; compare QP backends.
 
     Returns the DESIGN.md §5 dict: ``rate_hz``, ``cycles``, ``stages`` ({model, impedance,
@@ -89,7 +89,8 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
     and the speed-ups ``speedup_solve_vs_fastest_qpsolvers``,
     ``speedup_allocation_vs_fastest_qpsolvers_with_assembly``.
     ``blas_threads``: OpenBLAS threads for the run (None leaves them; see
-    :func:`limit_blas_threads`).
+    :func:`limit_blas_threads`). ``pause_s``: sleep this long before each cycle (a loop that
+    sleeps between cycles finds its caches cold; 0: back to back).
     """
     blas = limit_blas_threads(blas_threads) if blas_threads is not None else []
     model = RoverModel.from_config(cfg)
@@ -120,6 +121,8 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
         q, dq = tr["q"][k], tr["dq"][k]
         est = RoverEstimate.at(q, dq, wheel_rim_speed_m_s=tr["rim"][k], base_xytheta=tr["base"][k],
                                twist_base_b=tr["twist"][k], steer_rad=steer)
+        if pause_s > 0:
+            time.sleep(pause_s)
         t0 = time.perf_counter_ns()
         terms = update_model(model, state, base_xytheta=tr["base"][k], twist_base_b=tr["twist"][k],
                              q_arm=q, dq_arm=dq, steering_rad=steer)

@@ -25,6 +25,7 @@ path) and the allowed values.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -313,8 +314,17 @@ class Scenario(_Frozen):
 
 
 def _interp(ts: Sequence[float], values: Sequence[Sequence[float]], t_s: float) -> np.ndarray:
-    v = np.asarray(values, dtype=float)
-    return np.array([np.interp(t_s, ts, v[:, k]) for k in range(v.shape[1])])
+    """Piecewise-linear interpolation of ``values`` (n, m) over the knots ``ts`` (n,) at ``t_s``,
+    held constant outside; per component exactly what ``np.interp`` computes (its arithmetic, in
+    plain floats: this runs every control cycle)."""
+    j = bisect.bisect_right(ts, t_s) - 1  # the last knot at or before t_s
+    if j < 0:
+        return np.array(values[0], dtype=float)
+    if j >= len(ts) - 1 or ts[j] == t_s:
+        return np.array(values[j], dtype=float)
+    t0, dt = ts[j], ts[j + 1] - ts[j]
+    return np.array([(b - a) / dt * (t_s - t0) + a
+                     for a, b in zip(values[j], values[j + 1], strict=True)], dtype=float)
 
 
 # --- loading ------------------------------------------------------------------------------

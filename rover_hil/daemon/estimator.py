@@ -43,45 +43,49 @@ class OdometryEstimator:
         self._pose = np.array(base_xytheta, dtype=float)
 
     def _basis(self, steering_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(rolling rows (4, 3), S_base (3, n_xi)) for a steering set; cached while it is static."""
+        """(G = rolling rows @ S_base (4, n_xi), S_base (3, n_xi)) for a steering set; cached
+        while it is static (the paper's assumption: it changes only between tasks)."""
         key = np.asarray(steering_rad, dtype=float).tobytes()
         if self._rows_cache is None or self._rows_cache[0] != key:
             phi = np.frombuffer(key, dtype=float)
             # rim speed of wheel i = (column i of the base block of B-bar)^T twist
             rows = input_matrix_bar(self._p, phi)[:N_BASE, :N_WHEELS].T
             _, S_base = null_space_basis(constraint_matrix(self._p, phi))
-            self._rows_cache = (key, rows, S_base)
+            self._rows_cache = (key, rows @ S_base, S_base)
         return self._rows_cache[1], self._rows_cache[2]
 
     def update(self, *, q_arm_rad: np.ndarray, dq_arm_rad_s: np.ndarray, steer_rad: np.ndarray,
                wheel_omega_rad_s: np.ndarray, dt_s: float) -> RoverEstimate:
         """One estimation step. ``dt_s`` is the measured period (s)."""
-        rim = np.asarray(wheel_omega_rad_s, dtype=float) * self._r
-        rows, S_base = self._basis(np.asarray(steer_rad, dtype=float))
-        G = rows @ S_base  # (4, n_xi)
-        finite = np.isfinite(rim)  # a non-finite reading is ignored, never integrated
-        if S_base.shape[1] == 0 or not np.any(finite):
-            v = np.zeros(S_base.shape[1])
-        elif S_base.shape[1] == 1:
-            g = G[:, 0]
-            usable = (np.abs(g) > 0.1) & finite
-            if not np.any(usable):
-                v = np.zeros(1)
-            else:
-                per_wheel = rim[usable] / g[usable]
-                v = np.array([per_wheel[int(np.argmin(np.abs(per_wheel)))]])
+        omega = np.array(wheel_omega_rad_s, dtype=float)
+        rim = omega * self._r
+        G, S_base = self._basis(steer_rad)
+        n_xi = S_base.shape[1]
+        if n_xi == 1:  # one feasible direction (parallel wheels): plain floats, same arithmetic
+            rim_l = rim.tolist()
+            per_wheel = [v / g for v, g in zip(rim_l, G[:, 0].tolist(), strict=True)
+                         if abs(g) > 0.1 and math.isfinite(v)]  # a non-finite reading is ignored
+            v1 = min(per_wheel, key=abs) if per_wheel else 0.0
+            tw = [0.0 + sb * v1 for sb in S_base[:, 0].tolist()]  # (0.0 +: the sign of zero as BLAS)
+            if not all(math.isfinite(x) for x in tw):
+                tw = [0.0, 0.0, 0.0]
+            twist = np.array(tw)
         else:
-            v = np.linalg.lstsq(G[finite], rim[finite], rcond=None)[0]
-        twist = S_base @ v if S_base.shape[1] else np.zeros(3)
-        if not np.all(np.isfinite(twist)):
-            twist = np.zeros(3)
-        th = self._pose[2]
-        mid = th + 0.5 * twist[2] * dt_s  # midpoint rule for the heading
-        self._pose = self._pose + dt_s * np.array(
-            [math.cos(mid) * twist[0] - math.sin(mid) * twist[1],
-             math.sin(mid) * twist[0] + math.cos(mid) * twist[1],
-             twist[2]])
+            finite = np.isfinite(rim)  # a non-finite reading is ignored, never integrated
+            if n_xi == 0 or not np.any(finite):
+                v = np.zeros(n_xi)
+            else:
+                v = np.linalg.lstsq(G[finite], rim[finite], rcond=None)[0]
+            twist = S_base @ v if n_xi else np.zeros(3)
+            if not np.all(np.isfinite(twist)):
+                twist = np.zeros(3)
+            tw = twist.tolist()
+        x, y, th = self._pose.tolist()
+        mid = th + 0.5 * tw[2] * dt_s  # midpoint rule for the heading
+        c, s = math.cos(mid), math.sin(mid)
+        self._pose = np.array([x + dt_s * (c * tw[0] - s * tw[1]), y + dt_s * (s * tw[0] + c * tw[1]),
+                               th + dt_s * tw[2]])
         return RoverEstimate(
             q_arm_rad=np.array(q_arm_rad, dtype=float), dq_arm_rad_s=np.array(dq_arm_rad_s, dtype=float),
-            steer_rad=np.array(steer_rad, dtype=float), wheel_omega_rad_s=np.array(wheel_omega_rad_s, dtype=float),
+            steer_rad=np.array(steer_rad, dtype=float), wheel_omega_rad_s=omega,
             wheel_rim_speed_m_s=rim, base_xytheta=self._pose.copy(), twist_base_b=twist)

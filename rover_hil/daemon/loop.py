@@ -151,6 +151,8 @@ class Daemon:
         self.cycle_no = 0
         self.sync_offset: int | None = None
         self._last_cycle_ns = 0
+        self._pending_out: dict[str, Any] | None = None  # what the last cycle's record is built from
+        self._hand_over_ns = 0
         self._closed = False
         self._tcp_err = float("nan")
         self._counters: dict[str, int] = {"qp_fallbacks": 0, "steering_off": 0, "safe_entries": 0}
@@ -268,6 +270,7 @@ class Daemon:
                     if self.cycle_no % 1000 == 0:
                         gc.collect(0)
         finally:
+            self._hand_over()  # the last cycle's record
             if gc_was_enabled:
                 gc.enable()
             gc.unfreeze()
@@ -318,11 +321,27 @@ class Daemon:
     def _exchange(self, *, patient: bool = False) -> dict[str, Any]:
         """Send what the last write encoded + SYNC + heartbeat on all buses, then collect all
         snapshots. ``patient``: a start-up or shutdown exchange (on the wall clock it waits for
-        this SYNC's answers; in lock-step every exchange does)."""
+        this SYNC's answers; in lock-step every exchange does). While the drives answer, the
+        previous cycle's record goes to the recorder and telemetry (:meth:`_hand_over`)."""
         now = time.monotonic_ns()
         window = PATIENT_WINDOW_NS if patient else int(self.cfg.loop.receive_timeout_ms * 1e6)
-        snaps = exchange_all(list(self.buses.values()), wait=patient, deadline_ns=now + window)
+        snaps = exchange_all(list(self.buses.values()), wait=patient, deadline_ns=now + window,
+                             between=self._hand_over)
         return dict(zip(self.buses, snaps, strict=True))
+
+    def _hand_over(self) -> None:
+        """The last cycle's record to the recorder and telemetry, built from what that cycle kept
+        (its model terms are views, valid until the next model update): done once the next SYNC
+        is on the wire, so building and encoding overlap the drives' answer."""
+        p, self._pending_out = self._pending_out, None
+        if p is None:
+            return
+        t0 = time.monotonic_ns()
+        u_sent, withheld = self.actuation.sent_as_u(p.pop("sent"))
+        snaps, est = p.pop("snaps"), p["est"]
+        self.out.cycle(cycle_record(**p, u_sent=u_sent, withheld=withheld), snaps, est)
+        self._hand_over_ns = time.monotonic_ns() - t0
+        self.timing.add_stage("record", self._hand_over_ns)
 
     def cycle(self) -> CycleStatus:
         """One read -> update -> write cycle. Never raises for bus trouble."""
@@ -341,9 +360,10 @@ class Daemon:
         self._last_cycle_ns = t_start
         t_ctrl = k * self.cfg.period_s
         # 1. read
+        self._hand_over_ns = 0
         snaps = self._exchange()
         t1 = time.monotonic_ns()
-        tm.add_stage("read", t1 - t_start)
+        tm.add_stage("read", t1 - t_start - self._hand_over_ns)
         read = self.feedback.read(snaps, running=self.supervisor.mode is Mode.RUNNING)
         self._notes(read.notes)
         fb = read.feedback
@@ -396,16 +416,13 @@ class Daemon:
         else:
             tcp_des_pos, tcp_des_R, base_des = setpoint.pos_W, setpoint.R_WD, None
         self._tcp_err = float(np.linalg.norm(terms.tcp_pos_W - tcp_des_pos))
-        if self.out.active:
-            u_sent, withheld = self.actuation.sent_as_u(self.sent)
-            self.out.cycle(cycle_record(k=k, t_s=t_ctrl, mode=self.supervisor.mode.value, est=est, fb=fb,
-                                        terms=terms, result=result, tcp_des_pos=tcp_des_pos,
-                                        tcp_des_R=tcp_des_R, base_des=base_des,
-                                        compute_us=(t4 - t2) / 1000.0, period_us=dt_s * 1e6,
-                                        overruns=tm.overruns, u_sent=u_sent, withheld=withheld),
-                           snaps, est)
+        if self.out.active:  # built and handed over once the next SYNC is out (_hand_over)
+            self._pending_out = dict(k=k, t_s=t_ctrl, mode=self.supervisor.mode.value, est=est, fb=fb,
+                                     terms=terms, result=result, tcp_des_pos=np.array(tcp_des_pos),
+                                     tcp_des_R=np.array(tcp_des_R), base_des=base_des,
+                                     compute_us=(t4 - t2) / 1000.0, period_us=dt_s * 1e6,
+                                     overruns=tm.overruns, sent=dict(self.sent), snaps=snaps)
         t6 = time.monotonic_ns()
-        tm.add_stage("record", t6 - t5)
         tm.add_stage("cycle", t6 - t_start)
         return CycleStatus(k, self.supervisor.mode, fb.complete, result.status.value, tuple(fired),
                            peer_lost=bool(facts.peer_lost))
@@ -537,6 +554,7 @@ class Daemon:
             return
         self._closed = True
         k = self.cycle_no
+        self._hand_over()  # the last cycle's record
         if self.buses:
             for step in ("quick_stop", "disable"):
                 for name, bus in self.buses.items():

@@ -178,7 +178,9 @@ def _stats_dict(stats: Any) -> dict[str, Any]:
 def spawn_emulator(config_path: Path, scenario: str, truth_log: Path | None, *, watchdog: str = "quick_stop",
                    clock: str = "sync", cpu: int | None = None) -> subprocess.Popen:
     """Start ``rover-hil emulator`` as a child process (same interpreter, same namespace)."""
-    argv = [sys.executable, "-m", "rover_hil.cli", "emulator", "--config", str(config_path),
+    level = logging.getLogger().getEffectiveLevel()  # the child logs as verbosely as we do
+    verbose = ["-vv"] if level <= logging.DEBUG else ["-v"] if level <= logging.INFO else []
+    argv = [sys.executable, "-m", "rover_hil.cli", *verbose, "emulator", "--config", str(config_path),
             "--scenario", scenario, "--watchdog", watchdog, "--idle-timeout", "10", "--clock", clock]
     if cpu is not None:
         argv += ["--cpu", str(cpu)]

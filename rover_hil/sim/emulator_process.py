@@ -11,17 +11,20 @@ import logging
 import signal
 import sys
 import threading
-import time
 from typing import Any
 
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario
 from rover_hil.daemon.realtime import apply_realtime_settings, limit_blas_threads
 from rover_hil.recorder.writer import Recorder
+from rover_hil.telemetry.records import TruthRecord
 from rover_hil.telemetry.schemas import TRUTH_SCHEMA, topic
 from sim_backend.emulator import Emulator, TruthSink
 
 log = logging.getLogger(__name__)
+
+#: truth records handed to the recorder's thread at once (0.1 s of control time at 250 Hz)
+TRUTH_BATCH = 25
 
 
 def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str | None = None,
@@ -52,6 +55,7 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
             signal.signal(s, _on_signal)
     rec = None
     sink: TruthSink | None = None
+    batch: list[tuple[str, int, TruthRecord]] = []
     if truth_log is not None:
         rec = Recorder(truth_log, metadata={"rover_hil": {"rover_id": cfg.rover_id, "source": "emulator",
                                                           "scenario": sc.name}},
@@ -62,12 +66,17 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
         rec.register(tp, "rover_hil.Truth", TRUTH_SCHEMA)
 
         def sink(cycle: int, t_ns: int, truth: dict[str, Any]) -> None:
-            # the recorder queue may be full for a moment: retry so no truth message is dropped
-            for _ in range(200):
-                if rec.record(tp, t_ns, truth):  # type: ignore[union-attr]
-                    return
-                time.sleep(0.001)
-            log.error("truth message of cycle %d dropped (recorder queue full)", cycle)
+            # handed to the writer thread in batches (one wake-up per TRUTH_BATCH cycles) and
+            # encoded there: the drive side never waits for the log
+            batch.append((tp, t_ns, TruthRecord(**truth)))
+            if len(batch) >= TRUTH_BATCH:
+                hand_over()
+
+        def hand_over() -> None:
+            if batch and not rec.record_many(batch):  # type: ignore[union-attr]
+                log.error("truth of cycles %d..%d dropped (recorder queue full)",
+                          batch[0][2].cycle, batch[-1][2].cycle)
+            batch.clear()
 
     try:
         emu = Emulator(cfg, sc, truth_sink=sink, watchdog=watchdog, clock=clock)  # type: ignore[arg-type]
@@ -83,5 +92,6 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
     finally:
         emu.close()
         if rec is not None:
+            hand_over()
             rec.close()
     return 0

@@ -69,13 +69,29 @@ class _Record:
 
     def to_dict(self) -> dict[str, Any]:
         """The record as plain JSON values (arrays rounded to their field's digits)."""
+        specs = self._specs
+        values = [getattr(self, s.name) for s in specs]
+        # every float array rounded at once (one numpy call per digits value, not per field)
+        arrays: dict[int, list[float]] = {}
+        for digits in {s.digits for s in specs if s.kind == "float[]"}:
+            idx = [i for i, s in enumerate(specs) if s.kind == "float[]" and s.digits == digits
+                   and values[i] is not None]
+            if not idx:
+                continue
+            parts = [np.asarray(values[i], dtype=float).ravel() for i in idx]
+            flat = np.concatenate(parts)
+            flat_l = (np.round(flat, digits) if digits is not None else flat).tolist()
+            at = 0
+            for i, part in zip(idx, parts, strict=True):
+                arrays[i] = flat_l[at:at + part.size]
+                at += part.size
         out: dict[str, Any] = {}
-        for s in self._specs:
-            v = getattr(self, s.name)
+        for i, s in enumerate(specs):
+            v = values[i]
             if v is None and s.optional:
                 continue
             if s.kind == "float[]":
-                out[s.name] = _floats(v, s.digits)
+                out[s.name] = arrays[i]
             elif s.kind == "float":
                 out[s.name] = _number(v, s.digits)
             elif s.kind == "int":
@@ -160,6 +176,10 @@ class TruthRecord(_Record):
                                     "cycle is the last SYNC's", contract=False, optional=True)
 
 
+_RAW_FRAME_JSON = '{"t_ns":%d,"dir":"%s","id":%d,"dlc":%d,"data":"%s"}'
+_DIRS = {"rx": "rx", "tx": "tx"}  # (a direction that is neither fails loudly, not as bad JSON)
+
+
 @dataclass(slots=True)
 class RawCanRecord:
     """All frames of one bus in one cycle, wire order, on ``/rover/<id>/raw/can/<bus>``."""
@@ -168,12 +188,17 @@ class RawCanRecord:
     frames: tuple[Any, ...]  # drivers.master.RawFrame: (t_ns, dir, id, dlc, data)
 
     def to_dict(self) -> dict[str, Any]:
+        """The record as plain JSON values (``data`` as hex)."""
         return {"cycle": int(self.cycle),
                 "frames": [{"t_ns": int(f[0]), "dir": f[1], "id": int(f[2]), "dlc": int(f[3]),
                             "data": bytes(f[4]).hex()} for f in self.frames]}
 
     def to_json(self) -> bytes:
-        return json.dumps(self.to_dict(), separators=_JSON).encode()
+        """:meth:`to_dict` as compact JSON, formatted directly (the same bytes as ``json.dumps``
+        of it: every value is an int, a hex string or ``rx``/``tx``)."""
+        frames = ",".join(_RAW_FRAME_JSON % (f[0], _DIRS[f[1]], f[2], f[3], bytes(f[4]).hex())
+                          for f in self.frames)
+        return b'{"cycle":%d,"frames":[%s]}' % (int(self.cycle), frames.encode())
 
 
 CycleRecord._specs = field_specs(CycleRecord)
