@@ -2,7 +2,7 @@
 
 :class:`DriveNode` is one node (no I/O, clock passed in as ``now_ns`` =
 ``time.monotonic_ns()`` style integer nanoseconds): SDO server (expedited) over the object
-dictionary of an EDS (``configs/eds/``, loaded with ``canopen.import_od``), NMT slave,
+dictionary of an EDS (``configs/eds/``, parsed by :mod:`drivers.eds`), NMT slave,
 CiA 402 power state machine driven by the controlword, heartbeat producer (0x1017),
 EMCY producer, heartbeat consumer watchdog on the master (0x1016:1) with a latched
 reaction, TPDO1/TPDO2 on SYNC. :class:`DriveServer` routes the frames of one bus to its
@@ -37,6 +37,7 @@ from drivers import codec
 from drivers.bus import DriveCanBus
 from drivers.cia402 import STATUSWORD_OF, Cia402State, next_state
 from drivers.codec import FrameKind
+from drivers.eds import object_dictionary
 from drivers.errors import SpecError
 from drivers.spec import I16_MAX, I16_MIN, I32_MAX, I32_MIN, ActuatorSpec, round_clamp_int
 
@@ -119,7 +120,7 @@ class DriveNode:
         self.spec = spec
         self.node_id = spec.node_id
         self.watchdog = watchdog
-        self.od = canopen.import_od(str(eds_path), node_id=spec.node_id)
+        self.od = object_dictionary(eds_path, spec.node_id)
         self._store: dict[tuple[int, int], int] = {}  # decoded values of every object
         self.bad_frames = 0
         self.clamped = 0

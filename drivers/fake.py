@@ -1,7 +1,8 @@
 """A stand-alone fake drive set: the drive side of a bus with trivial "physics".
 
 CST nodes report the torque they were commanded (and integrate it into a velocity and an
-angle with a unit inertia); CSP nodes report their target as the actual position. Used by the
+angle with a unit inertia, or, with ``hold``, stay where they are: the lightest responder, for
+benchmarks of the master); CSP nodes report their target as the actual position. Used by the
 tests and benchmarks, and runnable as a process::
 
     python -m drivers.fake --bus wheels --interface udp_multicast --channel 239.74.163.2 \
@@ -40,7 +41,8 @@ class FakeDrives:
 
     def __init__(self, bus: DriveCanBus, actuators: Sequence[ActuatorSpec], *,
                  eds_dir: Path = EDS_DIR, watchdog: WatchdogReaction = "quick_stop",
-                 period_s: float = 0.004) -> None:
+                 period_s: float = 0.004, hold: bool = False) -> None:
+        self.hold = hold
         self.nodes = [DriveNode(a, eds_for(a, eds_dir), watchdog=watchdog) for a in actuators]
         self.server = DriveServer(bus, self.nodes)
         self.period_s = period_s
@@ -65,6 +67,8 @@ class FakeDrives:
                 if c.position_rad is not None:
                     self._q[i] = c.position_rad
                 fb[i] = DriveFeedback(self._q[i], 0.0, 0.0)
+            elif self.hold:
+                fb[i] = DriveFeedback(self._q[i], 0.0, c.torque_nm)
             else:
                 self._v[i] += c.torque_nm * self.period_s
                 self._q[i] += self._v[i] * self.period_s
@@ -112,6 +116,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=None, help="seconds (default: forever)")
     p.add_argument("--watchdog", choices=("off", "quick_stop", "brake"), default="quick_stop")
     p.add_argument("--ready-file", default=None, help="touch this file once the bus is open")
+    p.add_argument("--hold", action="store_true",
+                   help="CST joints stay where they are (report the commanded torque only)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     acts = wheels_actuators() if args.bus == "wheels" else arm_actuators()
@@ -121,7 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         port = 43113 if args.bus == "wheels" else 43114
     spec = BusSpec(args.bus, args.interface, args.channel, port=port if multicast else None)
     with open_bus(spec) as bus:
-        fake = FakeDrives(bus, acts, watchdog=args.watchdog)
+        fake = FakeDrives(bus, acts, watchdog=args.watchdog, hold=args.hold)
         if args.ready_file:
             Path(args.ready_file).touch()
         try:

@@ -59,6 +59,7 @@ from drivers.cia402 import (
     state_from_statusword,
 )
 from drivers.codec import ClampCounter, FrameKind
+from drivers.eds import object_dictionary
 from drivers.errors import SpecError, StartupError
 from drivers.spec import ActuatorSpec, BusSpec
 
@@ -377,7 +378,7 @@ class DriveBus:
                                 name=f"drivers-configure-{self.name}")
         remote: dict[int, canopen.RemoteNode] = {}
         for a in self.actuators:
-            node = canopen.RemoteNode(a.node_id, str(self._eds[a.node_id]))
+            node = canopen.RemoteNode(a.node_id, object_dictionary(self._eds[a.node_id], a.node_id))
             node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
             network.add_node(node)
             remote[a.node_id] = node

@@ -239,7 +239,7 @@ def _responders(cfg: RoverConfig) -> list[subprocess.Popen]:
     procs = []
     for name, b in cfg.buses.items():
         argv = [sys.executable, "-m", "drivers.fake", "--bus", name, "--interface", b.interface,
-                "--channel", b.channel, "--watchdog", "off"]
+                "--channel", b.channel, "--watchdog", "off", "--hold"]
         if b.port is not None:
             argv += ["--port", str(b.port)]
         procs.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))

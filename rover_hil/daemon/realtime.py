@@ -7,6 +7,8 @@ returned as a warning, never an error.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 _BLAS_SETTERS = ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_",
                  "openblas_set_num_threads", "openblas_set_num_threads64_")
@@ -56,3 +58,32 @@ def apply_realtime_settings(cpu: int | None, sched_fifo: bool, priority: int) ->
         except (OSError, AttributeError) as err:
             warnings.append(f"SCHED_FIFO skipped: {err}")
     return warnings
+
+
+@contextmanager
+def realtime_settings(cpu: int | None, sched_fifo: bool, priority: int) -> Iterator[list[str]]:
+    """:func:`apply_realtime_settings` for the calling thread (and the threads it starts) for the
+    duration of the ``with`` block, then the thread's CPU set and scheduling policy as they were
+    (an in-process caller -- a test, ``rover-hil bench`` -- runs several loops in one thread).
+    Yields the warnings."""
+    try:
+        cpus = os.sched_getaffinity(0)
+    except (OSError, AttributeError):
+        cpus = None
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    except (OSError, AttributeError):
+        policy = param = None
+    try:
+        yield apply_realtime_settings(cpu, sched_fifo, priority)
+    finally:
+        if cpus is not None:
+            try:
+                os.sched_setaffinity(0, cpus)
+            except OSError:
+                pass
+        if policy is not None and sched_fifo:
+            try:
+                os.sched_setscheduler(0, policy, param)
+            except OSError:
+                pass

@@ -121,15 +121,25 @@ def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: str, duration_s
     """Start the daemon, run it, stop it in order. Never leaves a drive enabled on error.
 
     ``cpu``: pin the daemon to this CPU (default ``loop.cpu``)."""
-    from rover_hil.daemon.loop import Daemon
-    from rover_hil.daemon.realtime import apply_realtime_settings, limit_blas_threads
+    from rover_hil.daemon.realtime import limit_blas_threads, realtime_settings
 
     limit_blas_threads(1)
     # the recorder / telemetry threads must not keep the loop thread waiting for the GIL
     sys.setswitchinterval(2e-4)
-    for w in apply_realtime_settings(cfg.loop.cpu if cpu is None else cpu, cfg.loop.sched_fifo,
-                                     cfg.loop.sched_priority):
-        log.warning(w)
+    with realtime_settings(cfg.loop.cpu if cpu is None else cpu, cfg.loop.sched_fifo,
+                           cfg.loop.sched_priority) as warnings:
+        for w in warnings:
+            log.warning(w)
+        return _run_daemon(cfg, scenario=scenario, clock=clock, duration_s=duration_s, log_path=log_path,
+                           base_yaml=base_yaml, bus_factory=bus_factory, progress=progress,
+                           startup_wait_s=startup_wait_s, telemetry=telemetry)
+
+
+def _run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: str, duration_s: float | None,
+                log_path: Path | None, base_yaml: str, bus_factory: Callable[[str], Any] | None,
+                progress: Callable[[int], None] | None, startup_wait_s: float, telemetry: bool) -> RunResult:
+    from rover_hil.daemon.loop import Daemon
+
     recorder = open_recorder(cfg, log_path, scenario, clock, base_yaml) if (log_path and cfg.recorder.enabled) else None
     tel = open_telemetry(cfg) if telemetry else None
     stop = StopFlag()

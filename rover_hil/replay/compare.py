@@ -17,7 +17,10 @@ from typing import Any
 
 from drivers import codec
 from rover_hil.recorder.logtools import RAW_CAN_TOPIC_RE
+from rover_hil.recorder.memory import as_dict
 from rover_hil.replay.input import COMPARED_EVENTS, ReplayInput
+from rover_hil.telemetry.records import CycleRecord, RawCanRecord
+from rover_hil.telemetry.schemas import topic
 
 TORQUE_TOLERANCE_PERMILLE = 1  # one quantisation step of the CST target torque [‰ of rated]
 POSITION_TOLERANCE_COUNTS = 1  # one quantisation step of the CSP target position [counts]
@@ -124,19 +127,25 @@ class ReplayReport:
 
 
 
+def _raw_frames(m: Any) -> tuple[int, list[tuple[str, int, bytes]]]:
+    """(cycle, [(dir, id, data)]) of a raw-CAN message: a RawCanRecord as it was recorded (no
+    JSON round trip), or its decoded dict."""
+    if isinstance(m, RawCanRecord):
+        return int(m.cycle), [(f[1], int(f[2]), bytes(f[4])) for f in m.frames]
+    d = as_dict(m)
+    return int(d["cycle"]), [(f["dir"], int(f["id"]), bytes.fromhex(f["data"])) for f in d["frames"]]
+
+
 def _replayed_rpdos(run: ReplayRun, rover_id: str) -> dict[str, dict[int, dict[int, bytes]]]:
     out: dict[str, dict[int, dict[int, bytes]]] = {}
-    for topic, _lt, m in run.recorder.decoded():
-        mt = RAW_CAN_TOPIC_RE.match(topic)
+    for tp, _lt, m in run.recorder.messages:
+        mt = RAW_CAN_TOPIC_RE.match(tp)
         if mt is None or mt.group(1) != rover_id:
             continue
         per = out.setdefault(mt.group(2), {})
-        rp: dict[int, bytes] = {}
-        for fr in m["frames"]:
-            cid = int(fr["id"])
-            if fr["dir"] == "tx" and codec.COB_RPDO1 < cid < codec.COB_RPDO1 + 0x80:
-                rp[cid - codec.COB_RPDO1] = bytes.fromhex(fr["data"])
-        per[int(m["cycle"])] = rp
+        k, frames = _raw_frames(m)
+        per[k] = {cid - codec.COB_RPDO1: data for d, cid, data in frames
+                  if d == "tx" and codec.COB_RPDO1 < cid < codec.COB_RPDO1 + 0x80}
     return out
 
 
@@ -208,13 +217,18 @@ def compare(inp: ReplayInput, run: ReplayRun) -> ReplayReport:
     # safety state of every cycle record
     rep_modes: dict[int, str] = {}
     rep_events: list[tuple[str, int, str]] = []
-    cyc_topic = f"/rover/{rid}/tlm/cycle"
-    evt = {f"/rover/{rid}/evt/{n}": n for n in COMPARED_EVENTS}
-    for topic, _lt, m in run.recorder.decoded():
-        if topic == cyc_topic:
-            rep_modes[int(m["cycle"])] = str(m.get("mode", ""))
-        elif topic in evt:
-            rep_events.append((evt[topic], int(m.get("cycle", -1)), str(m.get("message", ""))))
+    cyc_topic = topic(rid, "tlm", "cycle")
+    evt = {topic(rid, "evt", n): n for n in COMPARED_EVENTS}
+    for tp, _lt, m in run.recorder.messages:
+        if tp == cyc_topic:
+            if isinstance(m, CycleRecord):
+                rep_modes[int(m.cycle)] = str(m.mode)
+            else:
+                d = as_dict(m)
+                rep_modes[int(d["cycle"])] = str(d.get("mode", ""))
+        elif tp in evt:
+            d = as_dict(m)
+            rep_events.append((evt[tp], int(d.get("cycle", -1)), str(d.get("message", ""))))
     rep_events = [e for _i, e in sorted(enumerate(rep_events), key=lambda ie: (ie[1][1], ie[0]))]
     for k in sorted(inp.modes):
         if rep_modes.get(k) != inp.modes[k]:

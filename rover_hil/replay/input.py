@@ -19,6 +19,7 @@ from typing import Any
 
 from drivers import codec
 from rover_hil.errors import ReplayError
+from rover_hil.telemetry.schemas import topic
 
 log = logging.getLogger(__name__)
 
@@ -140,14 +141,15 @@ def load_replay_input(log_path: str | Path, *, config_path: str | Path | None = 
     scenario = parse_scenario(sc_yaml, source="log metadata 'scenario'") if sc_yaml.strip() else None
     cfg = scenario.apply(base) if scenario is not None else base
     rid = meta.get("rover_id", cfg.rover_id)
-    cycle_topic = f"/rover/{rid}/tlm/cycle"
-    evt_topics = {f"/rover/{rid}/evt/{n}": n for n in COMPARED_EVENTS}
+    cycle_topic = topic(rid, "tlm", "cycle")
+    evt_topics = {topic(rid, "evt", n): n for n in COMPARED_EVENTS}
+    wanted = [cycle_topic, *evt_topics, *(topic(rid, "raw", "can", b) for b in cfg.buses)]
     buses: dict[str, BusRecord] = {}
     modes: dict[int, str] = {}
     period_ns: dict[int, int] = {}
     events: list[tuple[str, int, str]] = []
-    for topic, _lt, m in read_messages(p):
-        mt = RAW_CAN_TOPIC_RE.match(topic)
+    for tp, _lt, m in read_messages(p, topics=wanted):  # (truth, transforms: not read)
+        mt = RAW_CAN_TOPIC_RE.match(tp)
         if mt is not None and mt.group(1) == rid:
             br = buses.setdefault(mt.group(2), BusRecord())
             k = int(m["cycle"])
@@ -165,13 +167,13 @@ def load_replay_input(log_path: str | Path, *, config_path: str | Path | None = 
                 else:
                     (post if seen_tx else pre).append((int(fr["id"]), data))
             br.pre[k], br.post[k], br.rpdo[k] = pre, post, rp
-        elif topic == cycle_topic:
+        elif tp == cycle_topic:
             k = int(m["cycle"])
             modes[k] = str(m.get("mode", ""))
             if "period_us" in m:
                 period_ns[k] = int(round(float(m["period_us"]) * 1000.0))
-        elif topic in evt_topics:
-            events.append((evt_topics[topic], int(m.get("cycle", -1)), str(m.get("message", ""))))
+        elif tp in evt_topics:
+            events.append((evt_topics[tp], int(m.get("cycle", -1)), str(m.get("message", ""))))
     if not buses:
         raise ReplayError(f"{p}: no raw CAN topics /rover/{rid}/raw/can/<bus>; was it recorded "
                           f"with record_raw off?")
