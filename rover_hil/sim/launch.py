@@ -9,8 +9,8 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario
@@ -23,9 +23,10 @@ log = logging.getLogger(__name__)
 
 
 def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: str, log_path: Path,
-            show_progress: bool = False, console: Any | None = None, watchdog: str = "quick_stop",
+            progress: Callable[[int], None] | None = None, watchdog: str = "quick_stop",
             telemetry: bool = True) -> RunResult:
-    """Run one scenario end to end. Returns the daemon's result (exit code as in DESIGN.md section 5)."""
+    """Run one scenario end to end. Returns the daemon's result (exit code as in DESIGN.md
+    section 5). ``progress(k)`` is called after every control cycle ``k``."""
     base = load_config(config_path)
     sc = load_scenario(scenario_name)
     cfg = sc.apply(base)
@@ -37,20 +38,9 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
     daemon_cpu, emu_cpu = cpu_split(cfg.loop.cpu)
     emu = spawn_emulator(Path(config_path), sc.name, truth, watchdog=watchdog,
                          clock="sync" if clock == "fast" else "wall", cpu=emu_cpu)
-    cycles_total = int(round(duration_s * cfg.rate_hz))
     try:
-        if show_progress and console is not None:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-            with Progress(TextColumn(f"[bold]{sc.name}"), BarColumn(), TextColumn("{task.completed}/{task.total} cycles"),
-                          TimeRemainingColumn(), console=console, transient=True) as bar:
-                task = bar.add_task("sim", total=cycles_total)
-                res = run_daemon(cfg, scenario=sc, clock=clock, duration_s=duration_s, log_path=part,
-                                 base_yaml=base.source_yaml, telemetry=telemetry, cpu=daemon_cpu,
-                                 progress=lambda k: bar.update(task, completed=k) if k % 25 == 0 else None)
-        else:
-            res = run_daemon(cfg, scenario=sc, clock=clock, duration_s=duration_s, log_path=part,
-                             base_yaml=base.source_yaml, telemetry=telemetry, cpu=daemon_cpu)
+        res = run_daemon(cfg, scenario=sc, clock=clock, duration_s=duration_s, log_path=part,
+                         base_yaml=base.source_yaml, telemetry=telemetry, cpu=daemon_cpu, progress=progress)
     finally:
         code = stop_child(emu)
         if code not in (0, -15, None):

@@ -20,6 +20,7 @@ from click.testing import CliRunner
 from daemonkit import CONFIGS
 
 from rover_hil.cli import app as cli
+from rover_hil.cli import common
 from rover_hil.config.rover import load_config
 
 BAD_SCALAR = "#not-valid#"
@@ -110,7 +111,7 @@ def test_bases_are_valid(tmp_path: Path) -> None:
     load_config(p)
     s = tmp_path / "platform-push.yaml"  # a scenario's name is its file's stem
     s.write_text(yaml.safe_dump(_base_scenario()))
-    cli._scenario(str(s), load_config(p))  # no exit
+    common.scenario_option(str(s), load_config(p))  # no exit
 
 
 _results: dict[str, list[str]] = {"config": [], "scenario": []}
@@ -135,7 +136,7 @@ def test_invalid_scenario_field_exit_2_naming_it(tmp_path: Path, case: tuple,
     p.write_text(yaml.safe_dump(doc))
     cfg = load_config(CONFIGS / "sim.yaml")
     with pytest.raises(SystemExit) as exc:
-        cli._scenario(str(p), cfg)
+        common.scenario_option(str(p), cfg)
     assert exc.value.code == 2, cid
     out = capsys.readouterr()
     assert field in out.out + out.err, (cid, out)

@@ -1,0 +1,111 @@
+"""What every subcommand shares: the consoles, exit codes, config/scenario options, summaries.
+
+The CLI is the only part of rover_hil that prints. Exit codes (DESIGN.md section 5): 0 ok,
+1 runtime failure, 2 bad usage or bad config (the message names the field and the allowed
+values), 3 safety stop. Subcommand modules import heavy parts of rover_hil inside the command
+(``rover-hil --help`` and the emulator child start without loading the control stack).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, NoReturn
+
+from rich.console import Console
+
+from rover_hil.errors import ConfigError
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFE = 0, 1, 2, 3
+console = Console(stderr=False, highlight=False)
+err_console = Console(stderr=True, highlight=False)
+#: runs with at least this many cycles get a progress bar (on a terminal)
+PROGRESS_MIN_CYCLES = 1000
+
+
+def fail_config(err: Exception) -> NoReturn:
+    """One line naming the file, field and valid values; exit 2."""
+    err_console.print(f"[bold red]config error:[/] {err}")
+    sys.exit(EXIT_USAGE)
+
+
+def load_config_option(config: str | None) -> tuple[Any, Path]:
+    """The ``--config`` of a command (default: the shipped ``configs/sim.yaml``), or exit 2."""
+    from rover_hil.config.rover import default_config_path, load_config
+
+    path = Path(config) if config else default_config_path("sim.yaml")
+    try:
+        return load_config(path), path
+    except ConfigError as err:
+        fail_config(err)
+
+
+def scenario_option(name: str | None, cfg: Any) -> tuple[Any | None, Any]:
+    """The ``--scenario`` of a command checked against ``cfg``: (scenario, cfg with its
+    overrides), ``(None, cfg)`` without one; exit 2 on a bad one."""
+    if name is None:
+        return None, cfg
+    from rover_hil.config.scenario import load_scenario
+
+    try:
+        sc = load_scenario(name)
+        sc.check_against(cfg)
+        return sc, sc.apply(cfg)
+    except ConfigError as err:
+        fail_config(err)
+
+
+def setup_logging(verbose: int) -> None:
+    """WARNING by default, INFO with -v, DEBUG with -vv."""
+    level = logging.WARNING if verbose == 0 else (logging.INFO if verbose == 1 else logging.DEBUG)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if verbose < 2:
+        # canopen logs every SDO timeout at ERROR; start-up retries them and reports its own error
+        logging.getLogger("canopen").setLevel(logging.CRITICAL)
+
+
+@contextmanager
+def cycle_progress(label: str, total: int) -> Iterator[Callable[[int], None] | None]:
+    """A progress bar over ``total`` cycles while the block runs, as a ``progress(k)`` callback
+    (None when the output is not a terminal or the run is short)."""
+    if total < PROGRESS_MIN_CYCLES or not console.is_terminal:
+        yield None
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(TextColumn(f"[bold]{label}"), BarColumn(), TextColumn("{task.completed}/{task.total} cycles"),
+                  TimeRemainingColumn(), console=console, transient=True) as bar:
+        task = bar.add_task(label, total=total)
+        yield lambda k: bar.update(task, completed=k) if k % 25 == 0 else None
+
+
+def print_summary(res: Any, title: str) -> None:
+    """The run summary table of ``run`` / ``sim`` (or the failure in one line)."""
+    from rich.table import Table
+
+    s = res.summary
+    if s is None:
+        err_console.print(f"[bold red]{title} failed:[/] {res.message}")
+        return
+    t = Table(title=title, show_header=False)
+    t.add_row("cycles", f"{s.cycles} ({s.duration_s:.2f} s control time, {s.wall_s:.2f} s wall)")
+    if s.wall_s > 0:
+        t.add_row("speed", f"{s.duration_s / s.wall_s:.2f}x real time")
+    t.add_row("final mode", s.final_mode)
+    if s.safety_reasons:
+        t.add_row("safety", "; ".join(f"{a}: {b}" for a, b in s.safety_reasons[:4]))
+    t.add_row("TCP error (final)", f"{s.tcp_error_m * 1000:.1f} mm")
+    c = s.timing.get("stages", {}).get("compute", {})
+    t.add_row("compute", f"median {c.get('median_us', 0):.0f} us, p99 {c.get('p99_us', 0):.0f} us")
+    t.add_row("overruns", str(s.timing.get("overruns", 0)))
+    if s.recorder:
+        t.add_row("recorded", f"{s.recorder.get('written', s.recorder.get('recorded', '?'))} msgs, "
+                               f"{s.recorder.get('dropped', 0)} dropped")
+    if s.counters:
+        t.add_row("counters", ", ".join(f"{k}={v}" for k, v in s.counters.items() if v))
+    if s.log_path:
+        t.add_row("log", s.log_path)
+    console.print(t)

@@ -1,0 +1,32 @@
+"""`rover-hil run`: the daemon on real CAN (the rover)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from rover_hil.cli.common import load_config_option, print_summary, scenario_option
+
+
+@click.command()
+@click.option("--config", "config", required=True, type=click.Path(dir_okay=False), help="Rover config YAML.")
+@click.option("--scenario", default=None, help="Scenario whose setpoint trajectory to follow (default: hold).")
+@click.option("--duration", type=float, default=None, help="Stop after this many seconds (default: until SIGTERM).")
+@click.option("--log", "log_path", type=click.Path(dir_okay=False), default=None, help="MCAP log path.")
+@click.option("--fast/--realtime", default=False, help="Lock-step clock (only against an emulator).")
+def run(config: str, scenario: str | None, duration: float | None, log_path: str | None, fast: bool) -> None:
+    """The daemon on real CAN (the rover): `rover-hil run --config configs/lru.yaml`."""
+    from rover_hil.daemon.session import run_daemon
+
+    cfg, _ = load_config_option(config)
+    base_yaml = cfg.source_yaml
+    sc, cfg = scenario_option(scenario, cfg)
+    from rover_hil.daemon.loop import default_log_path
+
+    lp = Path(log_path) if log_path else default_log_path(scenario)
+    res = run_daemon(cfg, scenario=sc, clock="fast" if fast else "realtime", duration_s=duration,
+                     log_path=lp, base_yaml=base_yaml)
+    print_summary(res, "rover-hil run")
+    sys.exit(res.exit_code)
