@@ -193,3 +193,50 @@ class SafeStop:
         """A fault reset re-enabled the drives."""
         self.started = None
         self.arm_holding = False
+
+
+def arm_holdable(table: ActuatorTable, drives: Mapping[str, Any], unusable: set[str],
+                 sent: Mapping[str, Mapping[int, Any]]) -> bool:
+    """Can the arm be held by torque? Every arm drive answered this SYNC (``drives``: actuator
+    -> NodeFeedback), is operation enabled, is not stale or faulted (``unusable``: ``bus:node``
+    tags) and got its last command (``sent``: bus -> node -> SentCommand, none withheld)."""
+    for a in table:
+        if a.role != "arm":
+            continue
+        d = drives.get(a.name)
+        s = sent.get(a.bus, {}).get(a.node)
+        if d is None or not d.fresh or d.state != "operation_enabled" or a.tag in unusable \
+                or s is None or s.withheld is not None:
+            return False
+    return True
+
+
+class WithheldCounter:
+    """Running: every drive that did not get the controller's command, counted per actuator and
+    reason (``counters``: ``withheld.<actuator>.<reason>``) and in a row (``over_limit``: the
+    actuators withheld ``limit`` cycles in a row, the safety trigger ``command_withheld``)."""
+
+    def __init__(self, table: ActuatorTable, limit: int) -> None:
+        self.table = table
+        self.limit = int(limit)
+        self.counters: dict[str, int] = {}
+        self._run: dict[str, int] = {}
+
+    def count(self, sent: Mapping[str, Mapping[int, Any]]) -> None:
+        """One running cycle's write (bus -> node -> SentCommand)."""
+        for a in self.table:
+            s = sent.get(a.bus, {}).get(a.node)
+            if s is None or s.withheld is None:
+                self._run.pop(a.name, None)
+                continue
+            key = f"withheld.{a.name}.{s.withheld}"
+            self.counters[key] = self.counters.get(key, 0) + 1
+            self._run[a.name] = self._run.get(a.name, 0) + 1
+
+    def over_limit(self) -> tuple[str, ...]:
+        """``"<actuator> (<n> cycles)"`` for every actuator withheld ``limit`` cycles in a row."""
+        return tuple(f"{n} ({c} cycles)" for n, c in self._run.items() if c >= self.limit)
+
+    def clear_runs(self) -> None:
+        """After a fault reset: the runs start again (the counts stay)."""
+        self._run.clear()

@@ -18,10 +18,14 @@ Rules (DESIGN.md section 7):
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
+import pinocchio as pin
 
 from rover_hil.daemon.feedback import Note
 
@@ -156,6 +160,23 @@ class OperatorLink:
             return True
         return False
 
+    def apply(self, upd: OperatorUpdate, setpoints: Any, t_s: float) -> bool:
+        """Put an update's setpoint and hold into ``setpoints``
+        (:class:`~rover_hil.daemon.setpoints.SetpointSource`) at control time ``t_s``; True if it
+        asks for a fault reset (the daemon's to do)."""
+        if upd.setpoint is not None:
+            setpoints.command = upd.setpoint
+        if upd.hold is not None:
+            setpoints.set_hold(t_s, upd.hold)
+        return bool(upd.fault_reset)
+
+    def expire_setpoint(self, setpoints: Any) -> bool:
+        """True (and the operator's setpoint dropped) when it outlived its TTL."""
+        if setpoints.command is None or not self.setpoint_expired():
+            return False
+        setpoints.command = None
+        return True
+
     def clear_setpoint(self) -> None:
         """Forget the operator's setpoint (after a fault reset)."""
         self._have_setpoint = False
@@ -164,3 +185,36 @@ class OperatorLink:
         """Release the E-stop latch (a fault reset that is allowed to)."""
         self.estop_latched = False
         self._estop_cycle = None
+
+
+class WorkspaceCentre:
+    """Where setpoints are checked against ``safety.workspace_radius_m``: the arm's shoulder
+    (joint 2) in W at the current base estimate.
+
+    Args:
+        shoulder_B: the shoulder in the base frame B [m] (3,), see :func:`shoulder_in_base`.
+        pose: ``() -> (x m, y m, θ rad)``, the base estimate in W.
+    """
+
+    def __init__(self, shoulder_B: np.ndarray, pose: Callable[[], np.ndarray]) -> None:
+        self.shoulder_B = np.asarray(shoulder_B, dtype=float)
+        self._pose = pose
+
+    def __call__(self) -> tuple[float, float, float]:
+        x, y, th = (float(v) for v in self._pose())
+        p = self.shoulder_B
+        c, s = math.cos(th), math.sin(th)
+        return (x + c * p[0] - s * p[1], y + s * p[0] + c * p[1], float(p[2]))
+
+
+def shoulder_in_base(model: Any) -> np.ndarray:
+    """Position of arm joint 2 (the shoulder) in the base frame B at the neutral arm pose [m];
+    the base origin's height above the ground if the model has no such joint."""
+    pm = model.pin_model
+    d = pm.createData()
+    q = model.configuration(np.zeros(3), np.zeros(6))
+    pin.forwardKinematics(pm, d, q)
+    jid = pm.getJointId("arm_joint_2")
+    if jid >= pm.njoints:
+        return np.array([0.0, 0.0, float(model.base_height_m)])
+    return np.asarray(d.oMi[jid].translation, dtype=float).copy()

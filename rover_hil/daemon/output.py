@@ -8,7 +8,8 @@ and schemas themselves are :mod:`rover_hil.telemetry.schemas`). Nothing here dec
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -45,6 +46,7 @@ class CycleOutput:
         self._registered = False
         self.events = 0
         self._cycle_topic = self._topic("tlm", "cycle")
+        self._kept: tuple[dict[str, Any], Mapping[str, Any]] | None = None
         self._raw_topics = {name: self._topic("raw", "can", name) for name in buses}
 
     def _topic(self, kind: str, *parts: str) -> str:
@@ -99,6 +101,26 @@ class CycleOutput:
     def active(self) -> bool:
         """Something listens (a recorder or telemetry): build the cycle record at all."""
         return self.recorder is not None or self.telemetry is not None
+
+    def keep(self, parts: dict[str, Any], snaps: Mapping[str, Any]) -> None:
+        """Keep what a cycle's record is built from (:func:`cycle_record`'s arguments, with
+        ``sent`` -- bus -> node -> SentCommand -- for ``u_sent``) and its snapshots, until
+        :meth:`hand_over` (nothing is kept when nobody listens)."""
+        if self.active:
+            self._kept = (parts, snaps)
+
+    def hand_over(self, sent_as_u: Callable[[Any], tuple[np.ndarray, Mapping[str, str]]]) -> int:
+        """Build the kept cycle's record and write it (:meth:`cycle`); returns the time it took
+        [ns] (0: nothing kept). The daemon calls it once the next SYNC is on the wire, so the
+        building and the encoding threads overlap the drives' answer; what the record refers
+        to (model terms are views) is unchanged until the next model update."""
+        if self._kept is None:
+            return 0
+        t0 = time.monotonic_ns()
+        (p, snaps), self._kept = self._kept, None
+        u_sent, withheld = sent_as_u(p.pop("sent"))
+        self.cycle(cycle_record(**p, u_sent=u_sent, withheld=withheld), snaps, p["est"])
+        return time.monotonic_ns() - t0
 
     def cycle(self, rec: CycleRecord, snaps: Mapping[str, Any], est: Any) -> None:
         """The cycle record, its raw frames and every 10th cycle the transforms and joint

@@ -6,6 +6,7 @@ ring buffers (no allocation per cycle); figures are median / p99 / max over the 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,3 +89,32 @@ class LoopTiming:
 
 def vars_(f: StageFigures) -> dict[str, float]:
     return {"median_us": round(f.median_us, 2), "p99_us": round(f.p99_us, 2), "max_us": round(f.max_us, 2)}
+
+
+class Pacer:
+    """Absolute deadlines of a real-time loop on ``time.monotonic_ns`` (no drift, no spinning).
+
+    :meth:`wait` sleeps until ``early_ns`` before the next deadline (the cycle's blocking
+    receive covers the rest); :meth:`end` judges the cycle that just ran: missed when it
+    overran into the next slot. A hopelessly late loop is re-anchored instead of bursting.
+    """
+
+    def __init__(self, period_ns: int, *, early_ns: int = 200_000, reanchor_periods: int = 10) -> None:
+        self.period_ns = int(period_ns)
+        self.early_ns = int(early_ns)
+        self.reanchor_periods = int(reanchor_periods)
+        self.next_deadline_ns = time.monotonic_ns() + self.period_ns
+
+    def wait(self) -> None:
+        remaining = self.next_deadline_ns - time.monotonic_ns() - self.early_ns
+        if remaining > 0:
+            time.sleep(remaining / 1e9)
+
+    def end(self, now_ns: int | None = None) -> bool:
+        """After a cycle: True if it missed its deadline; moves to the next deadline."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        missed = now > self.next_deadline_ns + self.period_ns
+        self.next_deadline_ns += self.period_ns
+        if now > self.next_deadline_ns + self.reanchor_periods * self.period_ns:
+            self.next_deadline_ns = now + self.period_ns
+        return missed

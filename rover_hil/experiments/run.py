@@ -1,7 +1,7 @@
 """The paper's experiments (Sec. III) end to end: ``rover-hil experiments [--out DIR]``.
 
 Each shipped scenario runs through the real chain (daemon ↔ python-can ``virtual`` buses ↔
-pybullet emulator, lock-step, :func:`rover_hil.inproc.run_inprocess`) into one MCAP log that also
+pybullet emulator, lock-step, :func:`rover_hil.sim.inproc.run_inprocess`) into one MCAP log that also
 holds the emulator's ground truth (``/rover/<id>/sim/truth``). The numbers are then measured from
 the logs only (:func:`rover_hil.plots.load_run`), compared with the relation the paper reports,
 and written to ``DIR/results.md`` with the figures in ``DIR/figures``.

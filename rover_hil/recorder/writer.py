@@ -8,7 +8,7 @@
   size reaches ``chunk_size_bytes`` or when it holds more than ``max_chunk_duration_ns`` of data
   (by message log time or by wall time, whichever first; also when the loop is idle), and flushes
   the file after every chunk. A killed process therefore loses at most ``max_chunk_duration_ns``
-  (0.5 s by default, DESIGN.md: <= 1 s) plus the queue; ``rover_hil.logtools.recover`` turns such a
+  (0.5 s by default, DESIGN.md: <= 1 s) plus the queue; ``rover_hil.recorder.logtools.recover`` turns such a
   file into a complete indexed one.
 * Disk errors (``OSError``, e.g. disk full) in the writer thread are counted in
   ``stats.write_errors``; the recorder then stops writing (later messages count as dropped), the
@@ -197,7 +197,7 @@ class Recorder:
             raise RecorderError("recorder is closed: register() before close()")
         if not isinstance(topic, str) or not topic.startswith("/"):
             raise RecorderError(f"topic {topic!r} is not valid: use an MCAP topic such as "
-                                "'/rover/lru/tlm/cycle' (see rover_hil.schemas.topic)")
+                                "'/rover/lru/tlm/cycle' (see rover_hil.telemetry.schemas.topic)")
         with self._count_lock:
             known = self._topic_schema.get(topic)
             if known is not None:

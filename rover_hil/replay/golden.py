@@ -1,6 +1,6 @@
 """Golden logs: one short lock-step run of every shipped scenario, committed in ``logs/``.
 
-:func:`regenerate` runs each scenario with :func:`rover_hil.inproc.run_inprocess` (daemon and
+:func:`regenerate` runs each scenario with :func:`rover_hil.sim.inproc.run_inprocess` (daemon and
 pybullet emulator in one process over python-can ``virtual`` buses, ``fast`` clock: deterministic
 and independent of wall-clock speed), records it with the normal recorder (zstd chunks, config /
 URDF / EDS stored in the file) to ``<out>/<scenario>.mcap`` and writes a readable sidecar

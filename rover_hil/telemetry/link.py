@@ -330,7 +330,7 @@ class TelemetryPublisher:
 
     def publish(self, kind_and_name: str, record: dict[str, Any] | bytes) -> None:
         """Publish one record on ``rover/<id>/<kind_and_name>`` (e.g. ``"evt/safety"``,
-        ``"tlm/status"``); ``kind`` is one of :data:`rover_hil.schemas.KINDS`. Not decimated."""
+        ``"tlm/status"``); ``kind`` is one of :data:`rover_hil.telemetry.schemas.KINDS`. Not decimated."""
         if self._closed:
             raise TelemetryError("telemetry publisher is closed: publish before close()")
         kind, _, rest = kind_and_name.partition("/")

@@ -43,7 +43,7 @@ module docstring. Regenerate with `pytest tests/faults && python tests/faults/re
 (the soak, item 12, only with `-m long`).
 
 How faults are injected: real parts throughout. Most tests run the daemon and the pybullet emulator
-in one process over python-can `virtual` buses, lock-step (`rover_hil.inproc.run_inprocess`); a
+in one process over python-can `virtual` buses, lock-step (`rover_hil.sim.inproc.run_inprocess`); a
 third participant (a real `VirtualBus` on the same channel, `tests/daemonkit.py`) injects
 frames and hears everything on the wire. Drive-side states the emulator cannot produce (a drive
 that starts in fault, a heartbeat that stops while TPDOs go on) use `drivers.fake`. Log tests run

@@ -1,0 +1,199 @@
+"""The daemon's parts, each on its own: the drive set over real DriveBus objects and python-can
+virtual buses with real drive nodes, the real-time pacer, withheld counting, the arm-hold rule,
+the workspace centre, the operator's updates and the deferred cycle record."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from drivers.master import SentCommand
+from rover_hil.config.drives import drive_bus_factory
+from rover_hil.config.rover import load_config
+from rover_hil.daemon.actuation import ActuatorTable, WithheldCounter, arm_holdable
+from rover_hil.daemon.drives import DriveSet
+from rover_hil.daemon.feedback import FeedbackReader
+from rover_hil.daemon.operator import (
+    OperatorLink,
+    OperatorUpdate,
+    WorkspaceCentre,
+    shoulder_in_base,
+)
+from rover_hil.daemon.output import CycleOutput
+from rover_hil.daemon.setpoints import SetpointSource
+from rover_hil.daemon.timing import Pacer
+from rover_hil.model import RoverModel
+from rover_hil.recorder.memory import MemoryRecorder
+from rover_hil.sim.inproc import virtual_config
+from sim_backend.emulator import Emulator
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+@pytest.fixture(scope="module")
+def cfg() -> Any:
+    return load_config(CONFIGS / "sim.yaml")
+
+
+# --------------------------------------------------------------------------- DriveSet
+def test_drive_set_brings_up_exchanges_and_stops_against_the_emulator(cfg: Any) -> None:
+    """Open + configure + enable, a first complete snapshot, an armed write, the orderly stop
+    (every step named, two exchanges each, NMT frames at the end)."""
+    from drivers.bus import open_bus
+    from rover_hil.config.drives import bus_spec
+    from rover_hil.config.scenario import load_scenario
+
+    vcfg = virtual_config(cfg)
+    emu_buses = {n: open_bus(bus_spec(n, b)) for n, b in vcfg.buses.items()}
+    emu = Emulator(cfg, load_scenario("tcp-regulation"), buses=emu_buses)
+    import threading
+
+    stop = threading.Event()
+    t = threading.Thread(target=emu.run, kwargs={"stop": stop, "idle_timeout_s": 20.0}, daemon=True)
+    t.start()
+    drives = DriveSet(tuple(cfg.buses), drive_bus_factory(vcfg, lockstep=True), int(2e6))
+    try:
+        drives.open_and_configure()
+        drives.enable()
+        table = ActuatorTable(cfg)
+        reader = FeedbackReader(table, cfg.safety)
+        notes: list[Any] = []
+        snaps, read, tries = drives.first_complete(reader, notes.extend, 10)
+        assert read.feedback.complete and 1 <= tries <= 10 and set(snaps) == set(cfg.buses)
+        assert all(s.complete for s in snaps.values())
+        drives.write(None, armed=False)
+        assert set(drives.sent) == set(cfg.buses)
+        assert all(sc.value == 0.0 for per in drives.sent.values() for sc in per.values())
+        steps: list[str] = []
+        exchanged: list[Any] = []
+        frames: list[Any] = []
+        drives.stop_steps(steps.append, exchanged.append, frames.append)
+        assert steps == ["quick_stop", "disable", "pre_operational"]
+        assert len(exchanged) == 4 and all(set(e) == set(cfg.buses) for e in exchanged)
+        assert frames and all(f for f in frames[0].values())  # NMT pre-operational on every bus
+    finally:
+        drives.close()
+        drives.close()  # idempotent
+        stop.set()
+        t.join(10)
+        emu.close()
+        for b in emu_buses.values():
+            b.shutdown()
+
+
+# --------------------------------------------------------------------------- Pacer
+def test_pacer_keeps_absolute_deadlines_and_flags_an_overrun() -> None:
+    period = 20_000_000  # 20 ms: wide enough for a shared machine
+    p = Pacer(period, early_ns=0)
+    d0 = p.next_deadline_ns
+    p.wait()
+    assert time.monotonic_ns() >= d0 - 1_000_000  # slept to (about) the deadline, not before
+    assert p.end(now_ns=d0 + period // 2) is False  # within its slot
+    assert p.next_deadline_ns == d0 + period  # absolute: no drift from when end() ran
+    assert p.end(now_ns=d0 + 3 * period) is True  # overran into the next slot
+    late = p.next_deadline_ns + 20 * period
+    assert p.end(now_ns=late) is True
+    assert p.next_deadline_ns == late + period  # hopelessly late: re-anchored, no burst of cycles
+
+
+# --------------------------------------------------------------------------- withheld, arm hold
+def _sent(table: ActuatorTable, withheld: dict[str, str]) -> dict[str, dict[int, SentCommand]]:
+    out: dict[str, dict[int, SentCommand]] = {}
+    for a in table:
+        out.setdefault(a.bus, {})[a.node] = SentCommand(0x000F, 0, 0.0, withheld.get(a.name))
+    return out
+
+
+def test_withheld_counter_counts_runs_and_trips_at_the_limit(cfg: Any) -> None:
+    table = ActuatorTable(cfg)
+    w = WithheldCounter(table, limit=3)
+    for _ in range(2):
+        w.count(_sent(table, {"arm_2": "not_armed"}))
+    assert w.over_limit() == ()
+    w.count(_sent(table, {"arm_2": "not_armed", "wheel_fl": "controlword"}))
+    assert w.over_limit() == ("arm_2 (3 cycles)",)
+    assert w.counters == {"withheld.arm_2.not_armed": 3, "withheld.wheel_fl.controlword": 1}
+    w.count(_sent(table, {}))  # a good cycle ends every run
+    assert w.over_limit() == () and w.counters["withheld.arm_2.not_armed"] == 3
+    w.count(_sent(table, {"arm_2": "x"}))
+    w.clear_runs()
+    assert w.over_limit() == ()
+
+
+def test_arm_is_holdable_only_when_every_arm_drive_is_fresh_enabled_and_fed(cfg: Any) -> None:
+    table = ActuatorTable(cfg)
+    ok = SimpleNamespace(fresh=True, state="operation_enabled")
+    drives = {a.name: ok for a in table}
+    assert arm_holdable(table, drives, set(), _sent(table, {}))
+    assert not arm_holdable(table, {**drives, "arm_3": SimpleNamespace(fresh=False, state="operation_enabled")},
+                            set(), _sent(table, {}))
+    assert not arm_holdable(table, {**drives, "arm_3": SimpleNamespace(fresh=True, state="fault")}, set(),
+                            _sent(table, {}))
+    assert not arm_holdable(table, {k: v for k, v in drives.items() if k != "arm_1"}, set(), _sent(table, {}))
+    assert not arm_holdable(table, drives, {"arm:4"}, _sent(table, {}))
+    assert not arm_holdable(table, drives, set(), _sent(table, {"arm_6": "not_armed"}))
+    # the wheels do not matter for the arm
+    assert arm_holdable(table, {**drives, "wheel_fl": SimpleNamespace(fresh=False, state="fault")},
+                        {"wheels:1"}, _sent(table, {"wheel_fl": "not_armed"}))
+
+
+# --------------------------------------------------------------------------- workspace, operator
+def test_workspace_centre_is_the_shoulder_in_w_at_the_base_pose(cfg: Any) -> None:
+    model = RoverModel.from_config(cfg)
+    p_B = shoulder_in_base(model)
+    assert p_B.shape == (3,) and p_B[2] > model.base_height_m * 0.5
+    pose = np.array([1.0, -2.0, math.pi / 2])
+    c = WorkspaceCentre(p_B, lambda: pose)()
+    # rotated a quarter turn: B's x is W's y
+    assert c == pytest.approx((1.0 - p_B[1], -2.0 + p_B[0], p_B[2]), abs=1e-12)
+
+
+def test_operator_update_sets_setpoint_and_hold_and_asks_for_a_fault_reset() -> None:
+    link = OperatorLink(None, None)
+    sp = SetpointSource(None, "whole_body")
+    sp.anchor(np.array([0.5, 0.0, 0.6]), np.eye(3), np.zeros(3))
+    cmd = SimpleNamespace(kind="tcp", pos_m=(0.6, 0.0, 0.6), quat_wxyz=(1.0, 0.0, 0.0, 0.0))
+    assert link.apply(OperatorUpdate(setpoint=cmd), sp, 0.0) is False
+    assert sp.command is cmd
+    assert link.apply(OperatorUpdate(hold=True), sp, 1.0) is False
+    assert sp.hold is not None and np.allclose(sp.hold[0], [0.6, 0.0, 0.6])
+    assert link.apply(OperatorUpdate(fault_reset=True), sp, 2.0) is True
+    assert link.expire_setpoint(sp) is False  # no TTL from this link: never expires
+
+
+# --------------------------------------------------------------------------- deferred record
+def test_cycle_output_keeps_then_hands_over_one_record(cfg: Any) -> None:
+    rec = MemoryRecorder()
+    out = CycleOutput(cfg.rover_id, cfg.period_ns, tuple(cfg.buses), recorder=rec, telemetry=None,
+                      record_raw=False, base_height_m=0.35)
+    assert out.hand_over(lambda sent: (np.zeros(10), {})) == 0  # nothing kept
+    calls: list[Any] = []
+
+    def sent_as_u(sent: Any) -> tuple[np.ndarray, dict[str, str]]:
+        calls.append(sent)
+        return np.arange(10.0), {"arm_1": "not_armed"}
+
+    est = SimpleNamespace(q_arm_rad=np.zeros(6), dq_arm_rad_s=np.zeros(6), wheel_omega_rad_s=np.zeros(4),
+                          base_xytheta=np.zeros(3))
+    fb = SimpleNamespace(steer_rad=np.zeros(4), drives={})
+    terms = SimpleNamespace(tcp_pos_W=np.array([0.5, 0.0, 0.6]), R_WT=np.eye(3))
+    result = SimpleNamespace(F_imp=np.zeros(6), F=np.zeros(6), tau_N=np.zeros(7), u=np.zeros(10),
+                             u_min=-np.ones(10), u_max=np.ones(10), J_u=0.0, J_R=0.0, J_N=0.0,
+                             status=SimpleNamespace(value="ok"), iterations=3, solve_us=5.0,
+                             tau_R=np.zeros(7), tau_N_des=np.zeros(7))
+    out.keep(dict(k=7, t_s=0.028, mode="running", est=est, fb=fb, terms=terms, result=result,
+                  tcp_des_pos=np.array([0.5, 0.0, 0.6]), tcp_des_R=np.eye(3), base_des=None,
+                  compute_us=100.0, period_us=4000.0, overruns=0, sent={"arm": {}}), {})
+    assert rec.messages == []  # kept, not yet written
+    assert out.hand_over(sent_as_u) > 0 and calls == [{"arm": {}}]
+    (topic, t_ns, m), = rec.messages
+    assert topic.endswith("/tlm/cycle") and t_ns == 7 * cfg.period_ns
+    d = m.to_dict()
+    assert d["cycle"] == 7 and d["u_sent"] == list(np.arange(10.0)) and d["withheld"] == {"arm_1": "not_armed"}
+    assert out.hand_over(sent_as_u) == 0  # handed over once
