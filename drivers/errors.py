@@ -24,5 +24,5 @@ class BusOpenError(DriversError):
     """A CAN bus could not be opened (the message names interface and channel)."""
 
 
-class StartupError(DriversError):
+class DriveStartupError(DriversError):
     """Configuration or enable sequence failed; the message names node and object/step."""

@@ -60,7 +60,7 @@ from drivers.cia402 import (
 )
 from drivers.codec import ClampCounter, FrameKind
 from drivers.eds import object_dictionary
-from drivers.errors import SpecError, StartupError
+from drivers.errors import DriveStartupError, SpecError
 from drivers.spec import ActuatorSpec, BusSpec
 
 log = logging.getLogger(__name__)
@@ -371,7 +371,7 @@ class DriveBus:
     # --- start-up -------------------------------------------------------------------------
     def configure(self) -> None:
         """SDO-write and read back the start-up objects of every node (canopen SDO client),
-        then NMT start. Raises :class:`StartupError` naming node and object on failure."""
+        then NMT start. Raises :class:`DriveStartupError` naming node and object on failure."""
         network = canopen.Network(bus=_CanopenAdapter(self.bus))  # type: ignore[arg-type]
         stop = threading.Event()
         pump = threading.Thread(target=self._pump, args=(network, stop), daemon=True,
@@ -421,13 +421,13 @@ class DriveBus:
         for index, sub, value, _ in writes:
             var = od.get_variable(index, sub)
             if var is None:
-                raise StartupError(f"node {a.node_id} ({a.name}): object 0x{index:04X}:{sub} "
+                raise DriveStartupError(f"node {a.node_id} ({a.name}): object 0x{index:04X}:{sub} "
                                    f"is not in the EDS")
             try:
                 node.sdo.download(index, sub, var.encode_raw(value))
             except (canopen.SdoAbortedError, canopen.SdoCommunicationError,
                     can.CanError) as exc:
-                raise StartupError(f"node {a.node_id} ({a.name}): SDO write 0x{index:04X}:{sub}"
+                raise DriveStartupError(f"node {a.node_id} ({a.name}): SDO write 0x{index:04X}:{sub}"
                                    f" = 0x{value:X} failed: {exc}") from exc
         for index, sub, value, check in writes:
             if not check:
@@ -437,18 +437,18 @@ class DriveBus:
                 got = var.decode_raw(node.sdo.upload(index, sub))
             except (canopen.SdoAbortedError, canopen.SdoCommunicationError,
                     can.CanError) as exc:
-                raise StartupError(f"node {a.node_id} ({a.name}): SDO read-back 0x{index:04X}:"
+                raise DriveStartupError(f"node {a.node_id} ({a.name}): SDO read-back 0x{index:04X}:"
                                    f"{sub} failed: {exc}") from exc
             if index in (0x1400, 0x1800, 0x1801) and sub == 1:
                 got &= 0xBFFFFFFF  # bit 30 (RTR not allowed) is the drive's to choose
             if got != value:
-                raise StartupError(f"node {a.node_id} ({a.name}): read-back of 0x{index:04X}:"
+                raise DriveStartupError(f"node {a.node_id} ({a.name}): read-back of 0x{index:04X}:"
                                    f"{sub} gave 0x{got:X}, wrote 0x{value:X}")
 
     def enable(self) -> None:
         """Fault reset (if needed), then controlword 0x06 -> 0x07 -> 0x0F, each step waiting
         (by exchanging SYNC cycles, torque 0) for statusword & 0x6F = 0x21 / 0x23 / 0x27 at
-        most ``enable_step_timeout_s``. Raises :class:`StartupError` naming node and step.
+        most ``enable_step_timeout_s``. Raises :class:`DriveStartupError` naming node and step.
         Several buses: :func:`enable_buses` (the same sequence, in lock-step on all of them)."""
         enable_buses([self])
 
@@ -870,7 +870,7 @@ def enable_buses(buses: Sequence[DriveBus]) -> None:
             break
         if clock.expired:
             name, ns = next((k, v) for k, v in unseen.items() if v)
-            raise StartupError(f"bus {name}: node(s) {ns} sent no TPDO1 within {timeout_s} s of SYNCs "
+            raise DriveStartupError(f"bus {name}: node(s) {ns} sent no TPDO1 within {timeout_s} s of SYNCs "
                                f"(not operational? check NMT state and PDO mapping)")
     faulted = {name: [n for n, st in states.items() if st is Cia402State.FAULT]
                for name, states in last.items()}
@@ -899,7 +899,7 @@ def enable_buses(buses: Sequence[DriveBus]) -> None:
             if clock.expired:
                 name, ns = next((k, v) for k, v in waiting.items() if v)
                 fb = next(s for s in snaps if s.bus == name).nodes[ns[0]]
-                raise StartupError(
+                raise DriveStartupError(
                     f"bus {name}: node(s) {ns} did not reach {target.value} after {label} within "
                     f"{timeout_s} s (node {ns[0]}: statusword 0x{fb.statusword:04X}, state "
                     f"{fb.state.value}, fresh {fb.fresh})")

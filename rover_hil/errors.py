@@ -34,6 +34,10 @@ class StartupError(RoverHilError):
     """Bringing the drives up failed (SDO read-back, enable sequence timeout...). Exit code 1."""
 
 
+class LifecycleError(RoverHilError, RuntimeError):
+    """Misuse of the daemon's lifecycle (a transition the state machine does not allow)."""
+
+
 class ReplayError(RoverHilError):
     """Misuse of replay: the file is missing, is no rover_hil log, or lacks what replay needs."""
 

@@ -50,6 +50,7 @@ __all__ = [
     "RoverModel",
     "constraint_matrix",
     "feasible_base_twist",
+    "rolling_basis",
     "forward_tcp",
     "input_matrix_bar",
     "null_space_basis",
@@ -421,6 +422,24 @@ def forward_tcp(model: RoverModel, base_xytheta: np.ndarray,
     return X.translation.copy(), np.array([quat.w, quat.x, quat.y, quat.z])
 
 
+def rolling_basis(wheel_positions_m: np.ndarray, steering_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The odometry's linear map: rim speeds from the feasible base twist.
+
+    Args:
+        wheel_positions_m: (4, 2) wheel contact points (a_i, b_i) in the base frame, m.
+        steering_rad: (4,) steering angles, rad.
+
+    Returns:
+        ``(G, S_base)``: S_base (3, n_xi) the feasible base twists (eq. 4, base block), and
+        G (4, n_xi) with rim speed of wheel i = G[i] α for the twist S_base α (row i is e_iᵀ of the
+        wheel's contact velocity: column i of the base block of B̄, eq. 3). n_xi = 0 if the
+        steering set admits no motion.
+    """
+    _, s_base = null_space_basis(constraint_matrix(wheel_positions_m, steering_rad))
+    b_base = input_matrix_bar(wheel_positions_m, steering_rad)[:N_BASE, :N_WHEELS]
+    return b_base.T @ s_base, s_base
+
+
 def feasible_base_twist(model: RoverModel, steering_rad: np.ndarray,
                         v_wheel_rim_m_s: np.ndarray) -> np.ndarray:
     """Least-squares odometry: the feasible base twist [vx_b, vy_b, ω] best explaining rim speeds.
@@ -433,13 +452,9 @@ def feasible_base_twist(model: RoverModel, steering_rad: np.ndarray,
         (3,) twist in the base frame (m/s, m/s, rad/s), restricted to null(A) (zero if the
         steering set admits no motion).
     """
-    steering_rad = np.asarray(steering_rad, dtype=float)
-    _, s_base = null_space_basis(constraint_matrix(model.wheel_positions_m, steering_rad))
+    G, s_base = rolling_basis(model.wheel_positions_m, np.asarray(steering_rad, dtype=float))
     if s_base.shape[1] == 0:
         return np.zeros(3)
-    b_base = input_matrix_bar(model.wheel_positions_m, steering_rad)[:N_BASE, :N_WHEELS]
-    # rim speed of wheel i = e_iᵀ v_contact,i = (column i of B̄_base)ᵀ twist
-    G = b_base.T @ s_base  # (4, n_xi)
     alpha, *_ = np.linalg.lstsq(G, np.asarray(v_wheel_rim_m_s, dtype=float), rcond=None)
     return s_base @ alpha
 

@@ -96,6 +96,22 @@ def test_overrides_validate_and_hash() -> None:
     with pytest.raises(ConfigError, match="no such key"):
         cfg.with_overrides({"controller.allocation.qq": 1})
     assert len(cfg.config_hash) == 16
+    # the hash names the resolved config: an override changes it, the same override gives the same
+    assert cfg2.config_hash != cfg.config_hash
+    assert cfg.with_overrides({"controller.limits.arm_torque_nm": [18, 5, 18, 6.8, 6.8, 6.8]}).config_hash \
+        == cfg2.config_hash
+    assert load_config(CONFIGS / "sim.yaml").config_hash == cfg.config_hash
+
+
+def test_config_hash_names_model_files_by_content(tmp_path: Path) -> None:
+    """The same URDF bytes elsewhere (a replay's extracted attachment) keep the hash; one
+    changed byte changes it."""
+    cfg = load_config(CONFIGS / "sim.yaml")
+    data = cfg.urdf_path.read_bytes()
+    (tmp_path / "same.urdf").write_bytes(data)
+    (tmp_path / "other.urdf").write_bytes(data + b"\n")
+    assert cfg.with_overrides({"urdf": str(tmp_path / "same.urdf")}).config_hash == cfg.config_hash
+    assert cfg.with_overrides({"urdf": str(tmp_path / "other.urdf")}).config_hash != cfg.config_hash
 
 
 @settings(max_examples=60, deadline=None)

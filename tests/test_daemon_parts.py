@@ -4,7 +4,9 @@ the workspace centre, the operator's updates and the deferred cycle record."""
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -14,6 +16,7 @@ import numpy as np
 import pytest
 
 from drivers.master import SentCommand
+from rover_hil import __version__
 from rover_hil.config.drives import drive_bus_factory
 from rover_hil.config.rover import load_config
 from rover_hil.daemon.actuation import ActuatorTable, WithheldCounter, arm_holdable
@@ -26,6 +29,7 @@ from rover_hil.daemon.operator import (
     shoulder_in_base,
 )
 from rover_hil.daemon.output import CycleOutput
+from rover_hil.daemon.session import log_metadata
 from rover_hil.daemon.setpoints import SetpointSource
 from rover_hil.daemon.timing import Pacer
 from rover_hil.model import RoverModel
@@ -197,3 +201,20 @@ def test_cycle_output_keeps_then_hands_over_one_record(cfg: Any) -> None:
     d = m.to_dict()
     assert d["cycle"] == 7 and d["u_sent"] == list(np.arange(10.0)) and d["withheld"] == {"arm_1": "not_armed"}
     assert out.hand_over(sent_as_u) == 0  # handed over once
+
+
+def test_log_metadata_names_code_and_resolved_config(cfg: Any) -> None:
+    """A log's metadata names the code (version, git revision of this checkout) and the config
+    that ran: the resolved config (an override included) and its hash, beside the source text."""
+    over = cfg.with_overrides({"controller.nullspace.stiffness_nm_rad": 7.0})
+    meta = log_metadata(over, None, "fast", cfg.source_yaml)
+    info = meta["rover_hil"]
+    assert info["version"] == __version__
+    head = subprocess.run(["git", "-C", str(CONFIGS.parent), "rev-parse", "HEAD"], capture_output=True,
+                          text=True, check=False).stdout.strip()
+    if head:
+        assert info["git_revision"].split("+")[0] == head
+    assert info["config_hash"] == over.config_hash != cfg.config_hash
+    resolved = json.loads(meta["config"]["resolved_json"])
+    assert resolved["controller"]["nullspace"]["stiffness_nm_rad"] == 7.0
+    assert meta["config"]["yaml"] == cfg.source_yaml

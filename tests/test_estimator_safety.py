@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from rover_hil.daemon.estimator import OdometryEstimator
 from rover_hil.daemon.safety import CycleFacts, Mode, SafetySupervisor, Trigger
 from rover_hil.daemon.timing import LoopTiming
+from rover_hil.errors import LifecycleError
 
 WHEELS = np.array([[0.35, 0.30], [0.35, -0.30], [-0.35, 0.30], [-0.35, -0.30]])
 R = 0.1
@@ -58,7 +59,7 @@ def test_odometry_never_goes_non_finite(omega: list[float]) -> None:
 
 def test_supervisor_lifecycle_and_latching() -> None:
     sup = SafetySupervisor(deadline_miss_limit=3)
-    with pytest.raises(RuntimeError, match="allowed from init"):
+    with pytest.raises(LifecycleError, match="allowed from init"):
         sup.advance(Mode.RUNNING)
     sup.advance(Mode.CONFIGURED)
     sup.advance(Mode.ENABLED)
@@ -72,7 +73,7 @@ def test_supervisor_lifecycle_and_latching() -> None:
     # latched: a quiet cycle does not leave safe, and trip again is no new transition
     assert sup.trip(sup.evaluate(CycleFacts())) is False
     assert sup.mode is Mode.SAFE
-    with pytest.raises(RuntimeError):
+    with pytest.raises(LifecycleError):
         sup.advance(Mode.RUNNING)
     assert sup.fault_reset() is True
     assert sup.mode is Mode.ENABLED

@@ -48,6 +48,7 @@ from rover_hil.bench.compute import run_bench, stats_us
 from rover_hil.config.rover import RoverConfig, load_config
 from rover_hil.config.scenario import load_scenario
 from rover_hil.errors import RoverHilError
+from rover_hil.fileio import write_text_atomic
 from rover_hil.recorder.logtools import read_messages
 
 __all__ = ["LoopBenchError", "run_loop_bench", "render_markdown", "machine"]
@@ -100,7 +101,7 @@ def _config_variant(cfg_path: Path, out: Path, mutate: Callable[[dict[str, Any]]
     data["urdf"] = str((base / data["urdf"]).resolve())
     data["eds"] = {k: str((base / v).resolve()) for k, v in data["eds"].items()}
     mutate(data)
-    out.write_text(yaml.safe_dump(data, sort_keys=False))
+    write_text_atomic(out, yaml.safe_dump(data, sort_keys=False))
     return out
 
 

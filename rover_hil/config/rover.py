@@ -14,6 +14,7 @@ Units are in the key names (``_hz``, ``_n``, ``_nm``, ``_ms``, ``_s``, ``_m``, `
 from __future__ import annotations
 
 import hashlib
+import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -324,8 +325,27 @@ class RoverConfig(_Frozen):
 
     @property
     def config_hash(self) -> str:
-        """sha256 of the source text (first 16 hex digits): names the exact config of a log."""
-        return hashlib.sha256(self.source_yaml.encode()).hexdigest()[:16]
+        """sha256 (first 16 hex digits) of the *resolved* config -- every field after defaults and
+        overrides -- with each model file (URDF, EDS) named by the sha256 of its bytes, not by its
+        path: two runs with the same hash ran the same config on the same model files, a
+        scenario's override changes it, and a replay (files extracted from the log elsewhere)
+        gets the hash of the run it replays."""
+        data = self.model_dump(mode="json")
+        data["urdf"] = self._file_digest(self.urdf)
+        data["eds"] = {k: self._file_digest(v) for k, v in data["eds"].items()}
+        text = json.dumps(data, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def _file_digest(self, rel: str) -> str:
+        p = self.resolve(rel)
+        try:
+            return "sha256:" + hashlib.sha256(p.read_bytes()).hexdigest()
+        except OSError:
+            return rel  # (a missing file: the config names it; loading the model says what is wrong)
+
+    def resolved_json(self) -> str:
+        """The resolved config (every field, defaults and overrides applied) as canonical JSON."""
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> RoverConfig:
         """A new validated config with dotted-path overrides, e.g. ``{"controller.mode": "platform"}``."""

@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from rover_hil.control.types import RoverEstimate
-from rover_hil.model import N_BASE, N_WHEELS, constraint_matrix, input_matrix_bar, null_space_basis
+from rover_hil.model import rolling_basis
 
 
 class OdometryEstimator:
@@ -47,11 +47,8 @@ class OdometryEstimator:
         while it is static (the paper's assumption: it changes only between tasks)."""
         key = np.asarray(steering_rad, dtype=float).tobytes()
         if self._rows_cache is None or self._rows_cache[0] != key:
-            phi = np.frombuffer(key, dtype=float)
-            # rim speed of wheel i = (column i of the base block of B-bar)^T twist
-            rows = input_matrix_bar(self._p, phi)[:N_BASE, :N_WHEELS].T
-            _, S_base = null_space_basis(constraint_matrix(self._p, phi))
-            self._rows_cache = (key, rows @ S_base, S_base)
+            G, S_base = rolling_basis(self._p, np.frombuffer(key, dtype=float))
+            self._rows_cache = (key, G, S_base)
         return self._rows_cache[1], self._rows_cache[2]
 
     def update(self, *, q_arm_rad: np.ndarray, dq_arm_rad_s: np.ndarray, steer_rad: np.ndarray,

@@ -437,15 +437,6 @@ class Daemon:
 _STEP_NAMES = {"quick_stop": "quick stop", "disable": "disable", "pre_operational": "NMT pre-operational"}
 
 
-def emulator_cycle_to_daemon(emu_cycle: int, sync_offset: int) -> int:
-    """Daemon cycle of the emulator's truth record ``emu_cycle`` (negative: before cycle 0).
-
-    The emulator steps once per SYNC set and labels the state after SYNC ``j`` (0-based) as
-    cycle ``j + 1``; the daemon reads that state in its exchange ``j = sync_offset + k``.
-    """
-    return emu_cycle - 1 - sync_offset
-
-
 def default_log_path(scenario: str | None) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return Path(f"rover-hil-{scenario or 'run'}-{stamp}.mcap")

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import NamedTuple
 
+from rover_hil.errors import LifecycleError
+
 
 class Mode(str, Enum):
     INIT = "init"
@@ -76,7 +78,7 @@ class SafetySupervisor:
         if to is Mode.SAFE or to is Mode.STOPPED or to in legal.get(self.mode, set()):
             self.mode = to
             return
-        raise RuntimeError(f"illegal lifecycle transition {self.mode.value} -> {to.value}; "
+        raise LifecycleError(f"illegal lifecycle transition {self.mode.value} -> {to.value}; "
                            f"allowed from {self.mode.value}: {sorted(m.value for m in legal.get(self.mode, ()))}")
 
     def evaluate(self, facts: CycleFacts) -> list[tuple[Trigger, str]]:

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rover_hil import __version__
 from rover_hil.config.rover import RoverConfig
 from rover_hil.daemon.safety import Mode
 from rover_hil.errors import StartupError
+from rover_hil.provenance import provenance
 
 log = logging.getLogger(__name__)
 
@@ -40,13 +40,14 @@ def log_metadata(cfg: RoverConfig, scenario: Any | None, clock: str, base_config
     """MCAP metadata of a run: what ran, with which config (the exact text) and scenario."""
     return {
         "rover_hil": {
-            "version": __version__, "rover_id": cfg.rover_id, "config_hash": cfg.config_hash,
+            **provenance(), "rover_id": cfg.rover_id, "config_hash": cfg.config_hash,
             "scenario": scenario.name if scenario is not None else "", "clock": clock,
             # which TPDOs a cycle used: lock-step, or the real-time rule of loop.realtime_feedback
             "feedback": "lockstep" if clock == "fast" else cfg.loop.realtime_feedback,
             "rate_hz": str(cfg.rate_hz), "controller_mode": cfg.controller.mode,
         },
-        "config": {"yaml": base_config_yaml},
+        # the exact text the user gave, and what ran (defaults and the scenario's overrides applied)
+        "config": {"yaml": base_config_yaml, "resolved_json": cfg.resolved_json()},
         "scenario": {"yaml": getattr(scenario, "source_yaml", "") if scenario is not None else ""},
     }
 

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from rover_hil.errors import RoverHilError
+from rover_hil.telemetry.schemas import topic
 
 __all__ = ["PlotError", "RunData", "load_run", "plot_log", "plot_run", "truth_offset"]
 
@@ -122,11 +123,11 @@ def load_run(path: str | Path, rover_id: str | None = None) -> RunData:
     except Exception as err:  # noqa: BLE001 - unreadable summary: topics from the scan below
         log.debug("no summary in %s: %s", p, err)
     rid = rover_id or meta.get("rover_id") or "lru"
-    t_cycle, t_truth = f"/rover/{rid}/tlm/cycle", f"/rover/{rid}/sim/truth"
+    t_cycle, t_truth = topic(rid, "tlm", "cycle"), topic(rid, "sim", "truth")
     cyc: list[dict[str, Any]] = []
     tru: list[dict[str, Any]] = []
-    for topic, _t, msg in read_messages(p, [t_cycle, t_truth]):
-        (cyc if topic == t_cycle else tru).append(msg)
+    for name, _t, msg in read_messages(p, [t_cycle, t_truth]):
+        (cyc if name == t_cycle else tru).append(msg)
     if not cyc:
         raise PlotError(f"log {p} has no messages on {t_cycle}; topics in the log: "
                         f"{topics or 'none found'}")

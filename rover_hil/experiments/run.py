@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from rover_hil.experiments.plots import PlotError, RunData, load_run, plot_run
+from rover_hil.fileio import write_text_atomic
 
 __all__ = [
     "CONTROLLERS", "EXPERIMENTS", "ExperimentResult", "Relation", "energy_j", "evaluate_platform_push",
@@ -690,5 +691,5 @@ def run_all(out_dir: str | Path, *, duration_scale: float = 1.0, baseline: bool 
                                     "the MCAP logs; slip, energy and true poses from the emulator's "
                                     "ground truth. Method and differences from the LRU: "
                                     "[experiments.md](experiments.md)."))
-    (out / "results.md").write_text(md)
+    write_text_atomic(out / "results.md", md)
     return results

@@ -18,6 +18,7 @@ file, no such topic) raises :class:`LogError`.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -27,7 +28,7 @@ import struct
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import IO, Any, BinaryIO
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -44,6 +45,7 @@ from mcap.records import (
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from rover_hil.fileio import atomic_open
 from rover_hil.recorder.writer import STATS_METADATA_NAME
 from rover_hil.telemetry.schemas import CYCLE_FIELDS, TelemetryError, flatten_record
 
@@ -71,6 +73,7 @@ _RECORD_HEADER = struct.Struct("<BQ")
 RAW_CAN_TOPIC_RE = re.compile(r"^/rover/([^/]+)/raw/can/([^/]+)$")
 #: MCAP topic of the cycle record; group 1 is the rover id.
 CYCLE_TOPIC_RE = re.compile(r"^/rover/([^/]+)/tlm/cycle$")
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")  # a name that may become part of a file name
 
 
 class LogError(TelemetryError):
@@ -369,7 +372,7 @@ def recover(src: str | Path, dst: str | Path) -> RecoverReport:
     last_time: int | None = None
     schema_map: dict[int, int] = {}
     channel_map: dict[int, int] = {}
-    with open(s, "rb") as fin, open(d, "wb") as fout:
+    with open(s, "rb") as fin, atomic_open(d, "wb") as fout:
         writer = Writer(fout, chunk_size=1 << 62, compression=CompressionType.ZSTD)
         started = False
 
@@ -556,17 +559,21 @@ def export_candump(
         )
     out = Path(out_dir_or_file)
     per_bus = out.is_dir() or not (out.suffix.lower() == ".log" or out.is_file())
-    files: dict[str, io.TextIOWrapper] = {}
+    for bus in set(buses.values()):  # a name from the log becomes part of a file name: only a plain one
+        if not _PLAIN_NAME.fullmatch(mapping.get(bus, bus)):
+            raise LogError(f"export: bus name {mapping.get(bus, bus)[:40]!r} in {p.name} is not a plain "
+                           "name (letters, digits, '_', '-'); pass bus_to_iface to rename it")
+    files: dict[str, IO[str]] = {}
     written: list[Path] = []
-    try:
+    with contextlib.ExitStack() as stack:  # every file written atomically: all of them or none
         if per_bus:
             out.mkdir(parents=True, exist_ok=True)
             for bus in sorted(set(buses.values())):
                 fp = out / f"{p.stem}_{mapping.get(bus, bus)}.log"
-                files[bus] = open(fp, "w", encoding="ascii")  # noqa: SIM115 - closed below
+                files[bus] = stack.enter_context(atomic_open(fp, "w", encoding="ascii"))
                 written.append(fp)
         else:
-            single = open(out, "w", encoding="ascii")  # noqa: SIM115 - closed below
+            single = stack.enter_context(atomic_open(out, "w", encoding="ascii"))
             written.append(out)
             for bus in set(buses.values()):
                 files[bus] = single
@@ -587,9 +594,6 @@ def export_candump(
             lines.sort(key=lambda r: (r[0], r[1]))
             for *_rest, line in lines:
                 files[next(iter(files))].write(line + "\n")
-    finally:
-        for fh in set(files.values()):
-            fh.close()
     return written
 
 
@@ -624,7 +628,7 @@ def export_csv(path: str | Path, out_csv: str | Path, *, topic: str | None = Non
     for c in seen:
         columns.setdefault(c, None)
     out = Path(out_csv)
-    with open(out, "w", newline="", encoding="utf-8") as fh:
+    with atomic_open(out, "w", newline="", encoding="utf-8") as fh:
         w = csv.DictWriter(fh, fieldnames=list(columns), restval="", extrasaction="ignore")
         w.writeheader()
         for _t, lt, msg in read_messages(p, topics=[topic]):

@@ -14,6 +14,8 @@ from pathlib import Path
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
+from rover_hil.fileio import atomic_open
+
 
 def _iter(path: Path, idx: int) -> Iterator[tuple[int, int, int, object, object, object]]:
     with open(path, "rb") as f:
@@ -35,7 +37,7 @@ def merge_logs(dst: str | Path, srcs: Sequence[str | Path], *,
     rewrite = rewrite or {}
     paths = [Path(s) for s in srcs]
     n = 0
-    with open(dst, "wb") as out:
+    with atomic_open(dst, "wb") as out:
         w = Writer(out, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
         w.start("", "rover_hil")
         seen_meta: set[str] = set()

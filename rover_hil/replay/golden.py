@@ -24,6 +24,9 @@ from typing import Any
 import numpy as np
 
 from rover_hil import __version__
+from rover_hil.fileio import write_text_atomic
+from rover_hil.provenance import source_revision
+from rover_hil.telemetry.schemas import topic
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +63,7 @@ def _measure(log_path: Path, rover_id: str) -> dict[str, Any]:
     """A few numbers from the cycle topic of a finished log (what the run shows)."""
     from rover_hil.recorder.logtools import read_messages
 
-    recs = [m for _t, _lt, m in read_messages(log_path, [f"/rover/{rover_id}/tlm/cycle"])]
+    recs = [m for _t, _lt, m in read_messages(log_path, [topic(rover_id, "tlm", "cycle")])]
     recs.sort(key=lambda r: int(r["cycle"]))
     if not recs:
         return {"cycles": 0}
@@ -138,6 +141,7 @@ def regenerate_one(scenario: str, out_dir: str | Path, *, duration_s: float | No
         "cycles": measured.get("cycles", 0),
         "size_bytes": size,
         "rover_hil_version": __version__,
+        "git_revision": source_revision(),
         "shows": " ".join(sc.description.split()),
         "measured": measured,
         "daemon_final_mode": run.summary.final_mode,
@@ -147,7 +151,7 @@ def regenerate_one(scenario: str, out_dir: str | Path, *, duration_s: float | No
         "check": f"rover-hil replay {log_path.as_posix()} --check",
     }
     sc_path = out / f"{sc.name}.json"
-    sc_path.write_text(json.dumps(sidecar, indent=2) + "\n")
+    write_text_atomic(sc_path, json.dumps(sidecar, indent=2) + "\n")
     log.info("golden %s: %d cycles, %d bytes, final mode %s", sc.name, sidecar["cycles"], size,
              run.summary.final_mode)
     return GoldenResult(sc.name, log_path, sc_path, size, sidecar)

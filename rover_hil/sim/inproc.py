@@ -53,8 +53,9 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
     test freezes the master while the drives' watchdogs keep counting).
     """
     from drivers.bus import open_bus
-    from rover_hil.daemon.loop import Daemon, emulator_cycle_to_daemon
+    from rover_hil.daemon.loop import Daemon
     from rover_hil.daemon.realtime import limit_blas_threads
+    from rover_hil.sim.truth import relabel_truth
     from sim_backend.emulator import Emulator
 
     limit_blas_threads(1)
@@ -68,13 +69,12 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
         d = holder.get("daemon")
         if d is None or d.sync_offset is None:
             return
-        k = emulator_cycle_to_daemon(cycle, d.sync_offset)
-        if k < 0:
+        rec = relabel_truth({**rec, "cycle": cycle}, d.sync_offset, cfg.period_s)
+        if rec is None:
             return
-        rec = {**rec, "cycle": k, "t": k * cfg.period_s}
         truth.append(rec)
         if truth_sink is not None:
-            truth_sink(k, k * cfg.period_ns, rec)
+            truth_sink(rec["cycle"], rec["cycle"] * cfg.period_ns, rec)
 
     daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_config=vcfg, recorder=recorder,
                                     **daemon_kwargs)

@@ -14,9 +14,9 @@ from pathlib import Path
 
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario
-from rover_hil.daemon.loop import emulator_cycle_to_daemon
 from rover_hil.daemon.session import EXIT_FAILURE, RunResult, run_daemon, spawn_emulator, stop_child
 from rover_hil.recorder.merge import merge_logs
+from rover_hil.sim.truth import relabel_truth
 from rover_hil.telemetry.schemas import topic
 
 log = logging.getLogger(__name__)
@@ -50,7 +50,7 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
     srcs = [part] + ([truth] if truth.exists() and truth.stat().st_size > 0 else [])
     offset = res.summary.sync_offset if res.summary is not None else 0
     try:
-        merge_logs(log_path, srcs, rewrite={topic(cfg.rover_id, "sim", "truth"): truth_relabel(offset, cfg.period_ns)})
+        merge_logs(log_path, srcs, rewrite={topic(cfg.rover_id, "sim", "truth"): truth_relabel(offset, cfg.period_ns, cfg.period_s)})
     except Exception as err:  # keep the parts: nothing recorded is lost
         log.error("merging %s failed (%s); the parts are kept", srcs, err)
         return RunResult(res.exit_code, res.summary, part, f"merge failed: {err}")
@@ -75,17 +75,14 @@ def cpu_split(daemon_cpu: int | None) -> tuple[int | None, int | None]:
     return d, next(c for c in cpus if c != d)
 
 
-def truth_relabel(sync_offset: int, period_ns: int):
+def truth_relabel(sync_offset: int, period_ns: int, period_s: float):
     """Merge rewrite: the emulator's truth record on the daemon's cycle numbers (start-up dropped)."""
 
     def fn(log_time_ns: int, data: bytes) -> tuple[int, bytes] | None:
         del log_time_ns
-        rec = json.loads(data)
-        k = emulator_cycle_to_daemon(int(rec["cycle"]), sync_offset)
-        if k < 0:
+        rec = relabel_truth(json.loads(data), sync_offset, period_s)
+        if rec is None:
             return None
-        rec["cycle"] = k
-        rec["t"] = k * period_ns / 1e9
-        return k * period_ns, json.dumps(rec, separators=(",", ":")).encode()
+        return rec["cycle"] * period_ns, json.dumps(rec, separators=(",", ":")).encode()
 
     return fn

@@ -13,7 +13,7 @@ from drivers.bus import open_bus
 from drivers.cia402 import Cia402State
 from drivers.demo import arm_actuators, wheels_actuators
 from drivers.drive import EMCY_HEARTBEAT_ERROR
-from drivers.errors import StartupError
+from drivers.errors import DriveStartupError
 from drivers.fake import EDS_DIR, FakeDrives
 from drivers.master import DriveBus, NodeCommand
 from drivers.spec import BusSpec
@@ -191,7 +191,7 @@ def test_master_silence_trips_drive_watchdog(rig):
 
 def test_configure_absent_node_raises_naming_node_and_object(vspec):
     with DriveBus(vspec, arm_actuators()[:1], EDS_DIR, sdo_timeout_s=0.05) as m:
-        with pytest.raises(StartupError, match=r"node 1 \(arm_j1\).*0x6060"):
+        with pytest.raises(DriveStartupError, match=r"node 1 \(arm_j1\).*0x6060"):
             m.configure()
 
 
@@ -203,7 +203,7 @@ def test_enable_timeout_names_node(vspec):
                       receive_timeout_s=0.005) as m:
             m.configure()
             fake.silent = {2}
-            with pytest.raises(StartupError, match=r"node\(s\) \[2\] sent no TPDO1"):
+            with pytest.raises(DriveStartupError, match=r"node\(s\) \[2\] sent no TPDO1"):
                 m.enable()
     finally:
         fake.stop()
