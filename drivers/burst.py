@@ -779,8 +779,8 @@ class BurstMulticastBus(BusABC):
 
     @staticmethod
     def _detect_available_configs() -> Sequence[can.typechecking.AutoDetectedConfig]:
-        return [{"interface": INTERFACE_NAME, "channel": DEFAULT_GROUP,  # type: ignore[list-item]
-                 "port": DEFAULT_PORT}]
+        return [{"interface": INTERFACE_NAME, "channel": DEFAULT_GROUP,  # type: ignore[typeddict-unknown-key]
+                 "port": DEFAULT_PORT}]  # (python-can's TypedDict has no port; its udp_multicast adds one too)
 
 
 def _poll_ms(timeout: float | None) -> int:

@@ -314,15 +314,16 @@ def open_raw_bus(spec: BusSpec) -> can.BusABC:
                               receive_own_messages=spec.receive_own_messages,
                               rx_queue_size=0, preserve_timestamps=False,
                               protocol=can.CanProtocol.CAN_20)
+        port = spec.port if spec.port is not None else 0  # (BusSpec requires one for multicast)
         if spec.interface == "rover_hil_burst":
             from drivers.burst import BurstMulticastBus
 
-            return BurstMulticastBus(channel=spec.channel, port=spec.port, burst=True,
+            return BurstMulticastBus(channel=spec.channel, port=port, burst=True,
                                      receive_own_messages=spec.receive_own_messages, fd=False)
         if spec.interface == "udp_multicast":
             from can.interfaces.udp_multicast import UdpMulticastBus
 
-            return UdpMulticastBus(channel=spec.channel, port=spec.port, hop_limit=0,
+            return UdpMulticastBus(channel=spec.channel, port=port, hop_limit=0,
                                    receive_own_messages=False, fd=False)
         from can.interfaces.socketcan import SocketcanBus
 

@@ -243,7 +243,7 @@ class Sdo(NamedTuple):
     """An expedited SDO frame: raw command specifier byte, index, subindex, 4 data bytes."""
 
     command: int
-    index: int
+    index: int  # type: ignore[assignment]  # (the CiA 301 name; shadows tuple.index, unused here)
     subindex: int
     data: bytes
 

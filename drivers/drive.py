@@ -25,7 +25,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -129,7 +129,7 @@ class DriveNode:
         self.nmt_state = codec.HB_PRE_OPERATIONAL
 
     # --- object dictionary -------------------------------------------------------------------
-    def _variables(self, comm_only: bool):
+    def _variables(self, comm_only: bool) -> Iterator[canopen.objectdictionary.ODVariable]:
         for obj in self.od.values():
             if comm_only and not 0x1000 <= obj.index <= 0x1FFF:
                 continue
@@ -141,7 +141,9 @@ class DriveNode:
     def _load_defaults(self, comm_only: bool) -> None:
         for var in self._variables(comm_only):
             default = var.default if var.default is not None else 0
-            self._store[(var.index, var.subindex)] = var.decode_raw(var.encode_raw(default))
+            value = var.decode_raw(var.encode_raw(default))
+            # the drive keeps integer objects only (every object of our EDS is one); others read 0
+            self._store[(var.index, var.subindex)] = value if isinstance(value, int) else 0
         # the drive is built for its actuator: its own defaults follow the spec
         self._set(0x1801, 2, self.spec.tpdo2_every)
         if not comm_only:
@@ -421,6 +423,9 @@ class DriveNode:
             return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
                                                           codec.SDO_ABORT_LENGTH))
         value = var.decode_raw(payload)
+        if not isinstance(value, int):  # the drive's objects are integer ones
+            return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
+                                                          codec.SDO_ABORT_VALUE_RANGE))
         if req.index == 0x6060 and value != self.spec.mode_code:
             return self._sdo_reply(codec.encode_sdo_abort(req.index, req.subindex,
                                                           codec.SDO_ABORT_VALUE_RANGE))

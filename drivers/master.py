@@ -407,7 +407,7 @@ class DriveBus:
             kind, node = codec.classify(msg.arbitration_id)
             if kind is FrameKind.HEARTBEAT or kind is FrameKind.EMCY:
                 self._note_async(kind, node, bytes(msg.data), self._now_ns(), None)
-            network.notify(msg.arbitration_id, bytes(msg.data), msg.timestamp)
+            network.notify(msg.arbitration_id, bytearray(msg.data), msg.timestamp)
 
     def _configure_node(self, a: ActuatorSpec, node: canopen.RemoteNode) -> None:
         od = node.object_dictionary
@@ -422,28 +422,34 @@ class DriveBus:
             var = od.get_variable(index, sub)
             if var is None:
                 raise DriveStartupError(f"node {a.node_id} ({a.name}): object 0x{index:04X}:{sub} "
-                                   f"is not in the EDS")
+                                        f"is not in the EDS")
             try:
                 node.sdo.download(index, sub, var.encode_raw(value))
             except (canopen.SdoAbortedError, canopen.SdoCommunicationError,
                     can.CanError) as exc:
                 raise DriveStartupError(f"node {a.node_id} ({a.name}): SDO write 0x{index:04X}:{sub}"
-                                   f" = 0x{value:X} failed: {exc}") from exc
+                                        f" = 0x{value:X} failed: {exc}") from exc
         for index, sub, value, check in writes:
             if not check:
                 continue
             var = od.get_variable(index, sub)
+            if var is None:  # (checked in the write pass above)
+                continue
             try:
-                got = var.decode_raw(node.sdo.upload(index, sub))
+                raw = var.decode_raw(node.sdo.upload(index, sub))
             except (canopen.SdoAbortedError, canopen.SdoCommunicationError,
                     can.CanError) as exc:
                 raise DriveStartupError(f"node {a.node_id} ({a.name}): SDO read-back 0x{index:04X}:"
-                                   f"{sub} failed: {exc}") from exc
+                                        f"{sub} failed: {exc}") from exc
+            if not isinstance(raw, int):  # every object we write is an integer one
+                raise DriveStartupError(f"node {a.node_id} ({a.name}): read-back of 0x{index:04X}:"
+                                        f"{sub} gave {raw!r}, not an integer")
+            got = raw
             if index in (0x1400, 0x1800, 0x1801) and sub == 1:
                 got &= 0xBFFFFFFF  # bit 30 (RTR not allowed) is the drive's to choose
             if got != value:
                 raise DriveStartupError(f"node {a.node_id} ({a.name}): read-back of 0x{index:04X}:"
-                                   f"{sub} gave 0x{got:X}, wrote 0x{value:X}")
+                                        f"{sub} gave 0x{got:X}, wrote 0x{value:X}")
 
     def enable(self) -> None:
         """Fault reset (if needed), then controlword 0x06 -> 0x07 -> 0x0F, each step waiting
@@ -871,7 +877,7 @@ def enable_buses(buses: Sequence[DriveBus]) -> None:
         if clock.expired:
             name, ns = next((k, v) for k, v in unseen.items() if v)
             raise DriveStartupError(f"bus {name}: node(s) {ns} sent no TPDO1 within {timeout_s} s of SYNCs "
-                               f"(not operational? check NMT state and PDO mapping)")
+                                    f"(not operational? check NMT state and PDO mapping)")
     faulted = {name: [n for n, st in states.items() if st is Cia402State.FAULT]
                for name, states in last.items()}
     steps: list[tuple[str, int, Cia402State, dict[str, list[int]]]] = []

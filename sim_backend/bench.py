@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
 import numpy as np
 
@@ -48,7 +49,7 @@ def measure(cycles: int = 2500, substeps: int = 4, scenario: str = "wheel-distri
         return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99)),
                 "max_us": float(x.max())}
 
-    out = {"rate_hz": cfg.rate_hz, "substeps": substeps, "cycles": cycles,
+    out: dict[str, Any] = {"rate_hz": cfg.rate_hz, "substeps": substeps, "cycles": cycles,
            "physics": stats(phys), "physics_feedback_truth": stats(full)}
     out["realtime_factor_median"] = 1e6 / cfg.rate_hz / out["physics_feedback_truth"]["median_us"]
     return out

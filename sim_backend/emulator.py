@@ -350,7 +350,7 @@ class Emulator:
         out = []
         for body, w in self.scenario.wrenches_at(t_s).items():
             if np.any(w):
-                out.append(ExternalWrench(body, tuple(w[:3]), tuple(w[3:])))  # type: ignore[arg-type]
+                out.append(ExternalWrench(body, tuple(w[:3]), tuple(w[3:])))
         return out
 
     def _feedback(self) -> dict[str, dict[int, DriveFeedback]]:
@@ -386,10 +386,10 @@ class Emulator:
         due = self._drive_faults[name]
         while due and due[0][0] <= t_s:
             _, _, f = due.pop(0)
-            for m in self.nodes[name][f.node].inject_fault(f.error_code, now):  # type: ignore[index]
+            for m in self.nodes[name][f.node].inject_fault(f.error_code, now):
                 fbus.send(m)
             self.faults.append(InjectedFault(self.cycle, name, "drive_fault",
-                                             0x80 + f.node, f"0x{f.error_code:04x}"))  # type: ignore[union-attr]
+                                             0x80 + f.node, f"0x{f.error_code:04x}"))
         if self.clock == "sync":  # heartbeats and the watchdog at this SYNC's simulated time
             self.servers[name].tick(now)
 

@@ -106,8 +106,8 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
     t_imp = np.empty(cycles)
     t_alloc = np.empty(cycles)
     t_qp = np.empty(cycles)
-    qps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    raw: list[tuple[np.ndarray, ...]] = []  # J, M⁻¹, Λ, B, τ_des, F_imp, diag Q_u, diag Q_N
+    qps: list[BoxQp] = []
+    raw: list[RawQp] = []  # J, M⁻¹, Λ, B, τ_des, F_imp, diag Q_u, diag Q_N
     ours = np.empty((cycles, N_U))
     statuses: dict[str, int] = {}
     active = 0
@@ -174,6 +174,12 @@ def run_bench(cfg: RoverConfig, *, cycles: int = 3000, seed: int = 0,
     return out
 
 
+#: one QP of the sequence: P, q, lb, ub
+BoxQp = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+#: its inputs: J, M⁻¹, Λ, B, τ_N,des, F_imp, diag Q_u, diag Q_N
+RawQp = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
 def _assemble_typical(J: np.ndarray, M_inv: np.ndarray, Lam: np.ndarray, B: np.ndarray,
                       tau_des: np.ndarray, F_imp: np.ndarray, qu: np.ndarray, qn: np.ndarray,
                       qr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -188,8 +194,8 @@ def _assemble_typical(J: np.ndarray, M_inv: np.ndarray, Lam: np.ndarray, B: np.n
     return P, q
 
 
-def _baselines(qps: list[tuple[np.ndarray, ...]], ours: np.ndarray,
-               raw: list[tuple[np.ndarray, ...]], q_r: np.ndarray) -> dict[str, dict[str, Any]]:
+def _baselines(qps: list[BoxQp], ours: np.ndarray,
+               raw: list[RawQp], q_r: np.ndarray) -> dict[str, dict[str, Any]]:
     res: dict[str, dict[str, Any]] = {}
     for name, solver in (("ours_daqp", DaqpSolver()), ("ours_piqp", PiqpSolver())):
         times, dev = [], 0.0
@@ -210,8 +216,8 @@ def _baselines(qps: list[tuple[np.ndarray, ...]], ours: np.ndarray,
     return res
 
 
-def _qpsolvers_runs(qpsolvers: Any, available: set[str], qps: list[tuple[np.ndarray, ...]],
-                    ours: np.ndarray, raw: list[tuple[np.ndarray, ...]], q_r: np.ndarray,
+def _qpsolvers_runs(qpsolvers: Any, available: set[str], qps: list[BoxQp],
+                    ours: np.ndarray, raw: list[RawQp], q_r: np.ndarray,
                     res: dict[str, dict[str, Any]]) -> None:
     for backend in QPSOLVERS_BACKENDS:
         key = f"qpsolvers_{backend}"

@@ -47,6 +47,7 @@ import yaml
 from rover_hil.bench.compute import run_bench, stats_us
 from rover_hil.config.rover import RoverConfig, load_config
 from rover_hil.config.scenario import load_scenario
+from rover_hil.daemon.timing import Clock
 from rover_hil.errors import RoverHilError
 from rover_hil.fileio import write_text_atomic
 from rover_hil.recorder.logtools import read_messages
@@ -140,7 +141,7 @@ def _cpu_hog() -> Iterator[None]:
             p.wait()
 
 
-def _sim(cfg_path: Path, scenario: str, duration_s: float, clock: str, log: Path) -> Any:
+def _sim(cfg_path: Path, scenario: str, duration_s: float, clock: Clock, log: Path) -> Any:
     from rover_hil.sim.launch import run_sim
 
     res = run_sim(cfg_path, scenario, duration_s=duration_s, clock=clock, log_path=log, telemetry=True)

@@ -13,11 +13,14 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn, overload
 
 from rich.console import Console
 
 from rover_hil.errors import ConfigError
+
+if TYPE_CHECKING:  # (the CLI imports heavy parts inside the commands)
+    from rover_hil.config.scenario import Scenario
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFE = 0, 1, 2, 3
 console = Console(stderr=False, highlight=False)
@@ -43,7 +46,11 @@ def load_config_option(config: str | None) -> tuple[Any, Path]:
         fail_config(err)
 
 
-def scenario_option(name: str | None, cfg: Any) -> tuple[Any | None, Any]:
+@overload
+def scenario_option(name: str, cfg: Any) -> tuple[Scenario, Any]: ...
+@overload
+def scenario_option(name: None, cfg: Any) -> tuple[None, Any]: ...
+def scenario_option(name: str | None, cfg: Any) -> tuple[Scenario | None, Any]:
     """The ``--scenario`` of a command checked against ``cfg``: (scenario, cfg with its
     overrides), ``(None, cfg)`` without one; exit 2 on a bad one."""
     if name is None:

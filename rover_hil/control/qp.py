@@ -64,7 +64,7 @@ def _finite(P: np.ndarray, q: np.ndarray, lb: np.ndarray, ub: np.ndarray,
     tot = float(P.sum()) + float(q.sum())
     if A is not None:
         tot += float(A.sum())
-        if not bool((bl <= bu).all()):
+        if bl is None or bu is None or not bool((bl <= bu).all()):
             return False
     return math.isfinite(tot) and bool((lb <= ub).all())
 
@@ -183,7 +183,7 @@ class PiqpSolver:
         return QpResult(x, SolverStatus.FAILED, it, us)
 
 
-SOLVERS = {"daqp": DaqpSolver, "piqp": PiqpSolver}
+SOLVERS: dict[str, type[DaqpSolver] | type[PiqpSolver]] = {"daqp": DaqpSolver, "piqp": PiqpSolver}
 
 
 def make_solver(name: str, **kwargs: object) -> QpSolver:
@@ -192,4 +192,4 @@ def make_solver(name: str, **kwargs: object) -> QpSolver:
         cls = SOLVERS[name]
     except KeyError:
         raise ControlError(f"unknown QP solver '{name}'; valid: {sorted(SOLVERS)}") from None
-    return cls(**kwargs)  # type: ignore[arg-type]
+    return cls(**kwargs)  # type: ignore[arg-type]  # (each solver validates its own keywords)

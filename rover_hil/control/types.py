@@ -182,7 +182,7 @@ def gravity_hold_command(model: object, terms: object,
     """
     del model
     u_min, u_max = limits_vectors(limits)
-    u = np.nan_to_num(np.asarray(terms.g_u, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)  # type: ignore[attr-defined]
+    u = np.nan_to_num(np.asarray(terms.g_u, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)  # type: ignore[attr-defined]
     u = u.copy()
     u[:N_WHEELS] = 0.0
     return np.clip(u, u_min, u_max)

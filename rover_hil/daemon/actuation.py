@@ -9,7 +9,7 @@ drives (CSP) always get the static steering set [rad].
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -60,7 +60,7 @@ class ActuatorTable:
         self.by_bus: Mapping[str, tuple[Actuator, ...]] = {
             b: tuple(a for a in acts if a.bus == b) for b in self.buses}
 
-    def __iter__(self):  # noqa: ANN204 - iterator of Actuator
+    def __iter__(self) -> Iterator[Actuator]:
         return iter(self.all)
 
     def bus_has(self, bus: str, role: Role) -> bool:

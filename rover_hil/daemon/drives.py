@@ -15,9 +15,16 @@ import logging
 import time
 from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
-from drivers.master import BusSnapshot, NodeCommand, SentCommand, enable_buses, exchange_all
+from drivers.master import (
+    BusSnapshot,
+    DriveBus,
+    NodeCommand,
+    SentCommand,
+    enable_buses,
+    exchange_all,
+)
 from rover_hil.errors import StartupError
 
 log = logging.getLogger(__name__)
@@ -82,9 +89,13 @@ class DriveSet:
         """The enable sequence on all buses in lock-step (the same SYNC count on every bus);
         faulted drives are fault-reset first."""
         try:
-            enable_buses(list(self.buses.values()))
+            enable_buses(self._drive_buses())
         except Exception as err:
             raise StartupError(f"enable failed: {err}") from err
+
+    def _drive_buses(self) -> list[DriveBus]:
+        # (the drivers' functions are typed on DriveBus; DriveBusLike is the part of it used here)
+        return cast("list[DriveBus]", list(self.buses.values()))
 
     def close(self) -> None:
         """Close every bus (idempotent; a failing one is logged, the others still close)."""
@@ -108,7 +119,7 @@ class DriveSet:
         SYNC's answers; in lock-step every exchange does); ``between``: called once every SYNC
         is on the wire, while the drives answer."""
         window = PATIENT_WINDOW_NS if patient else self._receive_timeout_ns
-        snaps = exchange_all(list(self.buses.values()), wait=patient,
+        snaps = exchange_all(self._drive_buses(), wait=patient,
                              deadline_ns=time.monotonic_ns() + window, between=between)
         return dict(zip(self.buses, snaps, strict=True))
 

@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -48,13 +48,12 @@ from rover_hil.daemon.operator import OperatorLink, WorkspaceCentre, shoulder_in
 from rover_hil.daemon.output import CycleOutput
 from rover_hil.daemon.safety import Mode, SafetySupervisor, Trigger
 from rover_hil.daemon.setpoints import SetpointSource
-from rover_hil.daemon.timing import LoopTiming, Pacer
+from rover_hil.daemon.timing import Clock, LoopTiming, Pacer
 from rover_hil.errors import StartupError
 from rover_hil.model import N_BASE, RoverModel, update_model
 
 log = logging.getLogger(__name__)
 
-Clock = Literal["realtime", "fast"]
 STARTUP_SNAPSHOT_TRIES = 50  # unarmed exchanges to wait for a first complete snapshot
 STEER_TOLERANCE_RAD = 0.05  # measured steering this far from the static set is counted
 
@@ -91,7 +90,7 @@ class RunSummary:
     sync_offset: int = 0
 
     def as_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in self.__slots__}  # type: ignore[attr-defined]
+        return {k: getattr(self, k) for k in self.__slots__}
 
 
 class Daemon:
@@ -129,9 +128,10 @@ class Daemon:
         self.withheld = WithheldCounter(self.table, cfg.safety.withheld_cycles_max)
         self.timing = LoopTiming(cfg.period_ns, cfg.loop.timing_window)
         self.setpoints = SetpointSource(scenario, cfg.controller.mode)
-        commands = telemetry is not None and cfg.telemetry.commands.enabled
-        self.operator = OperatorLink(telemetry.subscribe_commands() if commands else None, command_validator,
-                                     estop_latch=telemetry.subscribe_estop() if commands else None)
+        inbox = latch = None
+        if telemetry is not None and cfg.telemetry.commands.enabled:
+            inbox, latch = telemetry.subscribe_commands(), telemetry.subscribe_estop()
+        self.operator = OperatorLink(inbox, command_validator, estop_latch=latch)
         self.out = CycleOutput(cfg.rover_id, cfg.period_ns, tuple(cfg.buses), recorder=recorder,
                                telemetry=telemetry, record_raw=record_raw,
                                base_height_m=self.model.base_height_m)

@@ -70,10 +70,11 @@ def realtime_settings(cpu: int | None, sched_fifo: bool, priority: int) -> Itera
         cpus = os.sched_getaffinity(0)
     except (OSError, AttributeError):
         cpus = None
+    saved: tuple[int, os.sched_param] | None
     try:
-        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+        saved = os.sched_getscheduler(0), os.sched_getparam(0)
     except (OSError, AttributeError):
-        policy = param = None
+        saved = None
     try:
         yield apply_realtime_settings(cpu, sched_fifo, priority)
     finally:
@@ -82,8 +83,8 @@ def realtime_settings(cpu: int | None, sched_fifo: bool, priority: int) -> Itera
                 os.sched_setaffinity(0, cpus)
             except OSError:
                 pass
-        if policy is not None and sched_fifo:
+        if saved is not None and sched_fifo:
             try:
-                os.sched_setscheduler(0, policy, param)
+                os.sched_setscheduler(0, *saved)
             except OSError:
                 pass

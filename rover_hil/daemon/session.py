@@ -20,6 +20,7 @@ from typing import Any
 
 from rover_hil.config.rover import RoverConfig
 from rover_hil.daemon.safety import Mode
+from rover_hil.daemon.timing import Clock
 from rover_hil.errors import StartupError
 from rover_hil.provenance import provenance
 
@@ -115,7 +116,7 @@ class StopFlag:
         return self.event.is_set()
 
 
-def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: str, duration_s: float | None,
+def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration_s: float | None,
                log_path: Path | None, base_yaml: str, bus_factory: Callable[[str], Any] | None = None,
                progress: Callable[[int], None] | None = None, startup_wait_s: float = 20.0,
                telemetry: bool = True, cpu: int | None = None) -> RunResult:
@@ -136,7 +137,7 @@ def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: str, duration_s
                            startup_wait_s=startup_wait_s, telemetry=telemetry)
 
 
-def _run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: str, duration_s: float | None,
+def _run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration_s: float | None,
                 log_path: Path | None, base_yaml: str, bus_factory: Callable[[str], Any] | None,
                 progress: Callable[[int], None] | None, startup_wait_s: float, telemetry: bool) -> RunResult:
     from rover_hil.daemon.loop import Daemon

@@ -8,8 +8,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+
+#: the loop's clock: ``realtime`` (absolute deadlines on the wall clock) or ``fast`` (lock-step)
+Clock = Literal["realtime", "fast"]
 
 STAGES = ("read", "estimate", "model", "impedance", "allocation", "write", "record", "compute", "cycle")
 

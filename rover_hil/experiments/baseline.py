@@ -81,6 +81,7 @@ class PlainWholeBodyController(WholeBodyController):
         if not ok_imp or not np.isfinite(F_imp).all():
             return self._safe(terms, b, t0, t1, "singular task-space inertia or non-finite wrench")
         J = terms.J
+        T: np.ndarray
         if self._dynamic:
             T = b.Lam @ b.JMinv  # (J^{M+})ᵀ = Λ J M⁻¹, (6, n)
         else:

@@ -541,8 +541,10 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
         rec = open_recorder(cfg, p, sc, "fast", base.source_yaml)
         rec.register(truth_topic, "rover_hil.Truth", schemas.TRUTH_SCHEMA)
         try:
-            run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec,
-                                truth_sink=lambda _c, t_ns, d, r=rec: r.record(truth_topic, t_ns, d),
+            def record_truth(_cycle: int, t_ns: int, d: dict, r: Any = rec) -> None:
+                r.record(truth_topic, t_ns, d)
+
+            run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec, truth_sink=record_truth,
                                 controller_factory=_plain if controller == "plain" else None,
                                 watchdog="off")
             break

@@ -12,12 +12,13 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
 from mcap.writer import CompressionType, Writer
 
 from rover_hil.fileio import atomic_open
 
 
-def _iter(path: Path, idx: int) -> Iterator[tuple[int, int, int, object, object, object]]:
+def _iter(path: Path, idx: int) -> Iterator[tuple[int, int, int, Schema | None, Channel, Message]]:
     with open(path, "rb") as f:
         reader = make_reader(f)
         for schema, channel, msg in reader.iter_messages(log_time_order=True):
@@ -37,8 +38,8 @@ def merge_logs(dst: str | Path, srcs: Sequence[str | Path], *,
     rewrite = rewrite or {}
     paths = [Path(s) for s in srcs]
     n = 0
-    with atomic_open(dst, "wb") as out:
-        w = Writer(out, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
+    with atomic_open(dst, "wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
         w.start("", "rover_hil")
         seen_meta: set[str] = set()
         seen_att: set[str] = set()
@@ -66,10 +67,10 @@ def merge_logs(dst: str | Path, srcs: Sequence[str | Path], *,
             log_time, data = msg.log_time, msg.data
             fn = rewrite.get(channel.topic)
             if fn is not None:
-                out = fn(log_time, data)
-                if out is None:
+                relabelled = fn(log_time, data)
+                if relabelled is None:
                     continue
-                log_time, data = out
+                log_time, data = relabelled
             w.add_message(channel_ids[channel.topic], log_time, data, log_time, sequence=msg.sequence)
             n += 1
         w.finish()

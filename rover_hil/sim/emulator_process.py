@@ -73,7 +73,7 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
                 hand_over()
 
         def hand_over() -> None:
-            if batch and not rec.record_many(batch):  # type: ignore[union-attr]
+            if batch and not rec.record_many(batch):
                 log.error("truth of cycles %d..%d dropped (recorder queue full)",
                           batch[0][2].cycle, batch[-1][2].cycle)
             batch.clear()
@@ -86,9 +86,9 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
         raise
     try:
         stats = emu.run(stop=stop, max_cycles=max_cycles, idle_timeout_s=idle_timeout_s)
-        s = stats.summary()
+        cost = stats.summary()
         log.info("emulator: %d cycles (%s), cost median %.0f us p99 %.0f us, faults %d",
-                 stats.cycles, stats.exit_reason, s["median_us"], s["p99_us"], len(stats.faults))
+                 stats.cycles, stats.exit_reason, cost["median_us"], cost["p99_us"], len(stats.faults))
     finally:
         emu.close()
         if rec is not None:

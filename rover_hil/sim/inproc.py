@@ -69,12 +69,12 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
         d = holder.get("daemon")
         if d is None or d.sync_offset is None:
             return
-        rec = relabel_truth({**rec, "cycle": cycle}, d.sync_offset, cfg.period_s)
-        if rec is None:
+        ours = relabel_truth({**rec, "cycle": cycle}, d.sync_offset, cfg.period_s)
+        if ours is None:
             return
-        truth.append(rec)
+        truth.append(ours)
         if truth_sink is not None:
-            truth_sink(rec["cycle"], rec["cycle"] * cfg.period_ns, rec)
+            truth_sink(ours["cycle"], ours["cycle"] * cfg.period_ns, ours)
 
     daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_config=vcfg, recorder=recorder,
                                     **daemon_kwargs)

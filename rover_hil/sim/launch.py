@@ -15,6 +15,7 @@ from pathlib import Path
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario
 from rover_hil.daemon.session import EXIT_FAILURE, RunResult, run_daemon, spawn_emulator, stop_child
+from rover_hil.daemon.timing import Clock
 from rover_hil.recorder.merge import merge_logs
 from rover_hil.sim.truth import relabel_truth
 from rover_hil.telemetry.schemas import topic
@@ -22,7 +23,7 @@ from rover_hil.telemetry.schemas import topic
 log = logging.getLogger(__name__)
 
 
-def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: str, log_path: Path,
+def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: Clock, log_path: Path,
             progress: Callable[[int], None] | None = None, watchdog: str = "quick_stop",
             telemetry: bool = True) -> RunResult:
     """Run one scenario end to end. Returns the daemon's result (exit code as in DESIGN.md
@@ -75,7 +76,7 @@ def cpu_split(daemon_cpu: int | None) -> tuple[int | None, int | None]:
     return d, next(c for c in cpus if c != d)
 
 
-def truth_relabel(sync_offset: int, period_ns: int, period_s: float):
+def truth_relabel(sync_offset: int, period_ns: int, period_s: float) -> Callable[[int, bytes], tuple[int, bytes] | None]:
     """Merge rewrite: the emulator's truth record on the daemon's cycle numbers (start-up dropped)."""
 
     def fn(log_time_ns: int, data: bytes) -> tuple[int, bytes] | None:

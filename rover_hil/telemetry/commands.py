@@ -243,7 +243,7 @@ def _check_type(name: str, tag: str, v: object) -> None:
         n = int(tag[3:])
         ok = isinstance(v, list) and len(v) == n and all(_is_number(x) for x in v)
         if ok:
-            for x in v:  # type: ignore[union-attr]
+            for x in v:  # type: ignore[attr-defined]  # (a list: checked just above)
                 _finite(name, x)
             return
     if not ok:

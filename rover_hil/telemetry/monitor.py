@@ -189,7 +189,8 @@ def render(state: MonitorState, rover_id: str, now_ns: int) -> Group:
     parts: list[Any] = [top]
     drives = state.drives()
     if drives:
-        withheld = rec.get("withheld") if isinstance(rec.get("withheld"), dict) else {}
+        got = rec.get("withheld")
+        withheld: dict[str, Any] = got if isinstance(got, dict) else {}
         dt = Table(title="drives")
         dt.add_column("drive")
         dt.add_column("state")
@@ -210,7 +211,7 @@ def render(state: MonitorState, rover_id: str, now_ns: int) -> Group:
         for _t, name, ev in state.events:
             lvl = ev.get("level")
             et.add_row(Text(f"evt/{name}"), Text(str(ev.get("name", ""))),
-                       Text(_LEVEL_NAMES.get(lvl, str(lvl))), Text(str(ev.get("message", ""))))
+                       Text(_LEVEL_NAMES.get(lvl, str(lvl)) if isinstance(lvl, int) else str(lvl)), Text(str(ev.get("message", ""))))
         parts.append(et)
     return Group(*parts)
 
