@@ -158,6 +158,7 @@ class DriveCanBus:
 
     @property
     def stats(self) -> BusStats:
+        """The bus's cumulative counters so far, a snapshot."""
         return BusStats(self._sent, self._send_failed, self._received, self._echoes, self._gaps,
                         self._error_frames, self._overflow)
 
@@ -285,6 +286,7 @@ class DriveCanBus:
         return True
 
     def fileno(self) -> int:
+        """File descriptor of the underlying interface (for ``select``), as python-can gives it."""
         return self.raw.fileno()
 
     def shutdown(self) -> None:

@@ -198,10 +198,12 @@ class DriveNode:
 
     @property
     def statusword(self) -> int:
+        """The CiA 402 statusword (0x6041) of the current power state."""
         return STATUSWORD_OF[self.state]
 
     @property
     def operational(self) -> bool:
+        """Whether the node is NMT operational (PDOs are exchanged)."""
         return self.nmt_state == codec.HB_OPERATIONAL
 
     def _update_status(self) -> None:
@@ -548,6 +550,7 @@ class DriveServer:
 
     @property
     def bad_frames(self) -> int:
+        """Malformed frames addressed to the nodes of this server, summed over the nodes."""
         return sum(n.bad_frames for n in self.nodes.values())
 
     def _send_all(self, msgs: list[can.Message]) -> None:

@@ -101,12 +101,14 @@ class FakeDrives:
         return self
 
     def stop(self) -> None:
+        """Ask :meth:`run` to return and join the thread of :meth:`start`, if any (at most 5 s)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: serve one bus (``--bus wheels|arm``) with fake drives; returns 0."""
     p = argparse.ArgumentParser(prog="python -m drivers.fake", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bus", choices=("wheels", "arm"), required=True)

@@ -231,7 +231,8 @@ class RoverModel:
 
     def configuration(self, base_xytheta: np.ndarray, q_arm: np.ndarray,
                       out: np.ndarray | None = None) -> np.ndarray:
-        """pinocchio configuration (10,) = [x, y, cos θ, sin θ, q_arm] from (x, y, θ) and q_arm."""
+        """The pinocchio configuration (10,) = [x, y, cos θ, sin θ, q_arm] from (x, y, θ) and
+        q_arm."""
         q = np.empty(N_BAR + 1) if out is None else out
         th = float(base_xytheta[2])
         q[:2] = base_xytheta[:2]
@@ -294,14 +295,17 @@ class ModelTerms:
     # contract aliases
     @property
     def pos(self) -> np.ndarray:
+        """The TCP position (3,) in W [m] (alias of ``tcp_pos_W``)."""
         return self.tcp_pos_W
 
     @property
     def R(self) -> np.ndarray:  # noqa: N802 - contract name
+        """The TCP orientation R_WT (3, 3) (alias of ``R_WT``)."""
         return self.R_WT
 
     @property
     def tcp_twist(self) -> np.ndarray:
+        """The TCP twist (6,) [v [m/s]; ω [rad/s]] in W axes (alias of ``tcp_twist_W``)."""
         return self.tcp_twist_W
 
 
@@ -316,6 +320,7 @@ class ModelState:
         self._last: ModelTerms | None = None
 
     def terms_for(self, n: int) -> ModelTerms:
+        """The :class:`ModelTerms` buffers of reduced dimension ``n`` (allocated on first use)."""
         t = self._terms.get(n)
         if t is None:
             t = ModelTerms(n)
@@ -345,9 +350,12 @@ def update_model(model: RoverModel, state: ModelState, *, base_xytheta: np.ndarr
     """Evaluate eqs. (1)-(11) at the given state.
 
     Args:
+        model: the rover model (reduced pinocchio model, wheel geometry, TCP frame).
+        state: the loop's :class:`ModelState` (pinocchio data and the buffers of the result).
         base_xytheta: (3,) base pose (x m, y m, θ rad) in W.
         twist_base_b: (3,) base twist [vx_b, vy_b (m/s), ω (rad/s)] in the base frame.
-        q_arm, dq_arm: (6,) arm joint angles (rad) and velocities (rad/s).
+        q_arm: (6,) arm joint angles (rad).
+        dq_arm: (6,) arm joint velocities (rad/s).
         steering_rad: (4,) steering angles (fl, fr, rl, rr), rad. A, S, B̄ and B are rebuilt only
             when they moved by more than ``STEERING_TOL_RAD`` (Euclidean norm) since the last
             rebuild; ``ModelTerms.steering_rad`` holds the angles they were built from.
@@ -445,6 +453,7 @@ def feasible_base_twist(model: RoverModel, steering_rad: np.ndarray,
     """Least-squares odometry: the feasible base twist [vx_b, vy_b, ω] best explaining rim speeds.
 
     Args:
+        model: the rover model (its wheel contact points).
         steering_rad: (4,) steering angles, rad.
         v_wheel_rim_m_s: (4,) wheel rim speeds ω_i r (m/s), positive = rolling along e_i.
 

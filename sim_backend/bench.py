@@ -56,6 +56,8 @@ def measure(cycles: int = 2500, substeps: int = 4, scenario: str = "wheel-distri
 
 
 def main() -> None:  # pragma: no cover - CLI
+    """Command line: :func:`measure` with ``--cycles`` and ``--substeps``; prints its figures
+    as JSON."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--cycles", type=int, default=2500)
     ap.add_argument("--substeps", type=int, default=4)

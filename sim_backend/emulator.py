@@ -146,6 +146,7 @@ class FaultyBus:
 
     @property
     def t_s(self) -> float:
+        """The fault clock [s]: the current cycle (:meth:`start_cycle`) times the period."""
         return self.cycle * self._period_ns * 1e-9
 
     def __getattr__(self, item: str) -> Any:  # recv, fileno, stats, drain_events, ...

@@ -445,9 +445,9 @@ class RoverSim:
 
     # --- comparison helpers (tests, docs) -------------------------------------------------
     def mass_matrix(self) -> np.ndarray:
-        """pybullet's joint-space mass matrix at the current state, (6 + n, 6 + n) for the floating
-        base (base linear and angular velocity first, in pybullet's convention), then the movable
-        joints in URDF order."""
+        """The pybullet joint-space mass matrix at the current state, (6 + n, 6 + n) for the
+        floating base (base linear and angular velocity first, in pybullet's convention), then the
+        movable joints in URDF order."""
         c, r = self._cid, self._robot
         q_all = [s[0] for s in pb.getJointStates(r, self._movable, physicsClientId=c)]
         return np.asarray(pb.calculateMassMatrix(r, q_all, physicsClientId=c))
@@ -458,7 +458,7 @@ class RoverSim:
         return [inv[j] for j in self._movable]
 
     def tcp_jacobian(self) -> tuple[np.ndarray, np.ndarray]:
-        """pybullet's TCP Jacobian at the current state, ``(J_lin, J_ang)`` each (3, 6 + n), in W,
+        """The pybullet TCP Jacobian at the current state, ``(J_lin, J_ang)`` each (3, 6 + n), in W,
         reference point the TCP origin, columns as :meth:`mass_matrix`."""
         c, r = self._cid, self._robot
         q_all = [s[0] for s in pb.getJointStates(r, self._movable, physicsClientId=c)]

@@ -105,3 +105,29 @@ def test_timing_counts_misses() -> None:
     assert s["overruns"] == 4 and s["max_consecutive_misses"] == 3
     assert s["stages"]["compute"]["max_us"] == pytest.approx(50.04)
     assert s["period_error"]["median_us"] == pytest.approx(100.0)
+    assert s["late_periods"] == 0 and s["late_fraction"] == 0.0  # +2.5 % is on time
+
+
+def test_timing_late_periods_and_their_distribution() -> None:
+    """Late = more than +10 % of nominal, binned by the excess over the whole run (not the window)."""
+    t = LoopTiming(4_000_000, window=16)
+    excess = [0.0, 0.10, 0.11, 0.25, 0.26, 0.5, 0.51, 1.0, 1.01, 3.0] + [0.0] * 90
+    for e in excess:
+        t.add_period(round(4_000_000 * (1 + e)))
+    s = t.summary()
+    assert s["late_periods"] == 8 and s["late_fraction"] == pytest.approx(0.08)
+    assert s["late_histogram"] == {"+10..25%": 2, "+25..50%": 2, "+50..100%": 2, ">+100%": 2}
+    assert s["nominal_period_us"] == 4000.0
+
+
+def test_a_realtime_run_that_did_not_hold_its_rate_says_so() -> None:
+    from types import SimpleNamespace
+
+    from rover_hil.cli.common import holding_the_rate
+
+    ok = SimpleNamespace(timing={"late_fraction": 0.003, "overruns": 0, "nominal_period_us": 4000.0})
+    assert holding_the_rate(ok) == ""
+    bad = SimpleNamespace(timing={"late_fraction": 0.2, "overruns": 7, "max_consecutive_misses": 3,
+                                  "nominal_period_us": 4000.0})
+    msg = holding_the_rate(bad)
+    assert "4.0 ms" in msg and "20.0 %" in msg and "7 deadline misses (longest run 3)" in msg

@@ -85,6 +85,8 @@ def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
     ) as r:
         register_all(r)
         register_all(r)  # idempotent
+        r.add_metadata("rover_hil.run", {"final_mode": "safe"})
+        r.add_metadata("rover_hil.run", {"final_mode": "running", "late_periods": 3})  # the last wins
         for i in range(n):
             t = t0 + i * 4_000_000
             assert r.record(CYCLE_TOPIC, t, cycle_record(i))
@@ -146,6 +148,7 @@ def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
         assert meta["config"]["yaml"] == "rate_hz: 250\n"
         assert meta["rover_hil.recorder"]["dropped"] == "0"
         assert int(meta["rover_hil.recorder"]["written"]) == n * 5 + 3
+        assert meta["rover_hil.run"] == {"final_mode": "running", "late_periods": "3"}
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])

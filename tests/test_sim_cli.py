@@ -8,6 +8,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 from netns import netns_shell, requires_netns
 
 from rover_hil.recorder.logtools import info, read_messages, recover
@@ -54,6 +55,11 @@ def test_sim_fast_end_to_end_with_independent_subscriber(tmp_path: Path) -> None
     assert max(err) < 0.01 and all(m["mode"] == "running" for m in last)
     truth = [m["cycle"] for _, _, m in read_messages(log, topics=["/rover/lru/sim/truth"])]
     assert set(range(1, 1251)) <= set(truth)  # ground truth of every cycle, on the daemon's numbers
+    with log.open("rb") as f:  # the run's outcome and its timing are in the log itself
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    run = meta["rover_hil.run"]
+    assert run["cycles"] == "1250" and run["final_mode"] == "running" and run["late_periods"] == "0"
+    assert meta["rover_hil"]["git_revision"] and meta["rover_hil"]["config_hash"]
     seen = json.loads(got.read_text())
     assert len(seen) >= 20 and all(c % 10 == 0 for c in seen)  # decimated telemetry arrived
 

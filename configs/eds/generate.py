@@ -15,12 +15,14 @@ U8, U16, U32, I8, I16, I32, VSTR = 0x5, 0x6, 0x7, 0x2, 0x3, 0x4, 0x9
 
 def var(index: int, name: str, dtype: int, access: str, default: str, pdo: bool = False,
         sub: int | None = None) -> str:
+    """One EDS variable section (``[iiii]`` or ``[iiiisubN]``) with its data type and default."""
     head = f"[{index:04X}]" if sub is None else f"[{index:04X}sub{sub:X}]"
     return (f"{head}\nParameterName={name}\nObjectType=0x7\nDataType=0x{dtype:04X}\n"
             f"AccessType={access}\nDefaultValue={default}\nPDOMapping={int(pdo)}\n")
 
 
 def record(index: int, name: str, subs: list[tuple[str, int, str, str]]) -> str:
+    """A RECORD object: sub-index 0 (highest sub-index) plus one variable per ``subs`` entry."""
     out = [f"[{index:04X}]\nParameterName={name}\nObjectType=0x9\nSubNumber={len(subs) + 1}\n"]
     out.append(var(index, "Highest sub-index supported", U8, "ro", str(len(subs)), sub=0))
     for i, (n, dt, acc, dflt) in enumerate(subs, start=1):
@@ -29,6 +31,7 @@ def record(index: int, name: str, subs: list[tuple[str, int, str, str]]) -> str:
 
 
 def mapping(index: int, name: str, entries: list[int]) -> str:
+    """A PDO mapping record (4 entries; ``entries`` are the mapped objects, the rest 0)."""
     out = [f"[{index:04X}]\nParameterName={name}\nObjectType=0x9\nSubNumber=5\n"]
     out.append(var(index, "Number of mapped objects", U8, "rw", str(len(entries)), sub=0))
     for i in range(1, 5):
@@ -38,11 +41,13 @@ def mapping(index: int, name: str, entries: list[int]) -> str:
 
 
 def pdo_comm(index: int, name: str, cob: str, ttype: int) -> str:
+    """A PDO communication record: COB-ID and transmission type."""
     return record(index, name, [("COB-ID", U32, "rw", cob), ("Transmission type", U8, "rw",
                                                                  str(ttype))])
 
 
 def eds(mode: str) -> str:
+    """The whole EDS text of a CiA 402 drive in ``mode`` (``cst`` or ``csp``)."""
     cst = mode == "cst"
     rpdo_map = [0x60400010, 0x60710010] if cst else [0x60400010, 0x607A0020]
     objects = [

@@ -47,14 +47,13 @@ import yaml
 from rover_hil.bench.compute import run_bench, stats_us
 from rover_hil.config.rover import RoverConfig, load_config
 from rover_hil.config.scenario import load_scenario
-from rover_hil.daemon.timing import Clock
+from rover_hil.daemon.timing import LATE_FRACTION, Clock
 from rover_hil.errors import RoverHilError
 from rover_hil.fileio import write_text_atomic
 from rover_hil.recorder.logtools import read_messages
 
 __all__ = ["LoopBenchError", "run_loop_bench", "render_markdown", "machine"]
 
-LATE_FRACTION = 0.10  # a real-time period is late when it is this much longer than nominal
 
 
 class LoopBenchError(RoverHilError):

@@ -108,6 +108,12 @@ def print_summary(res: Any, title: str) -> None:
     c = s.timing.get("stages", {}).get("compute", {})
     t.add_row("compute", f"median {c.get('median_us', 0):.0f} us, p99 {c.get('p99_us', 0):.0f} us")
     t.add_row("overruns", str(s.timing.get("overruns", 0)))
+    late = s.timing.get("late_periods", 0)
+    if late:
+        hist = ", ".join(f"{k}: {v}" for k, v in s.timing.get("late_histogram", {}).items() if v)
+        p99 = s.timing.get("period", {}).get("p99_us", 0.0) / 1000
+        t.add_row("late periods", f"{late} of {s.cycles} ({100 * s.timing.get('late_fraction', 0.0):.2f} %; "
+                                  f"{hist}); period p99 {p99:.2f} ms")
     if s.recorder:
         t.add_row("recorded", f"{s.recorder.get('written', s.recorder.get('recorded', '?'))} msgs, "
                                f"{s.recorder.get('dropped', 0)} dropped")
@@ -116,3 +122,22 @@ def print_summary(res: Any, title: str) -> None:
     if s.log_path:
         t.add_row("log", s.log_path)
     console.print(t)
+    held = holding_the_rate(s)
+    if held:
+        err_console.print(f"[bold yellow]{held}[/]")
+
+
+def holding_the_rate(s: Any) -> str:
+    """One line when a real-time run did not hold its rate (more than 1 % of periods late, or
+    deadline misses), naming the figures; "" when it did (or for lock-step, which has no clock)."""
+    tm = s.timing
+    frac, misses = tm.get("late_fraction", 0.0), tm.get("overruns", 0)
+    if frac <= 0.01 and misses == 0:
+        return ""
+    nominal_ms = tm.get("nominal_period_us", 0.0) / 1000
+    why = [f"{100 * frac:.1f} % of periods more than +10 % late"] if frac > 0.01 else []
+    if misses:
+        why.append(f"{misses} deadline misses (longest run {tm.get('max_consecutive_misses', 0)})")
+    return (f"this machine did not hold the {nominal_ms:.1f} ms period: {'; '.join(why)}. "
+            "Pin the daemon (loop.cpu), raise its priority (loop.sched_fifo) or lower rate_hz; "
+            "lock-step (--fast) is exact at any load.")

@@ -1,0 +1,1 @@
+"""Configuration: the rover config, scenario files and their conversion to the drivers' specs."""

@@ -1,7 +1,7 @@
 """The one conversion from the rover config to the drivers' specs (shared by daemon and emulator).
 
-:func:`actuator_spec` and :func:`bus_spec` turn :class:`rover_hil.config.ActuatorConfig` /
-:class:`rover_hil.config.BusConfig` into the frozen :class:`drivers.spec.ActuatorSpec` /
+:func:`actuator_spec` and :func:`bus_spec` turn :class:`rover_hil.config.rover.ActuatorConfig` /
+:class:`rover_hil.config.rover.BusConfig` into the frozen :class:`drivers.spec.ActuatorSpec` /
 :class:`drivers.spec.BusSpec`. Pure functions, no I/O; :func:`drive_bus_factory` builds (but does
 not open) the master side of each bus from them.
 """

@@ -153,6 +153,8 @@ class LimitsConfig(_Frozen):
 
 
 class ControllerConfig(_Frozen):
+    """The controller: mode, TCP frame, fixed steering angles [rad] (fl, fr, rl, rr), its parts."""
+
     mode: Literal["whole_body", "platform"] = "whole_body"
     tcp_frame: str = "tcp"
     steering_rad: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
@@ -188,6 +190,8 @@ class SafetyConfig(_Frozen):
 
 
 class LoopConfig(_Frozen):
+    """The control loop: feedback wait, CPU pinning / SCHED_FIFO, timing window, hang guard."""
+
     receive_timeout_ms: PosFloat = Field(default=2.0, description="wait for TPDOs after SYNC")
     realtime_feedback: Literal["same_sync", "previous_sync"] = Field(
         default="same_sync",
@@ -205,6 +209,8 @@ class LoopConfig(_Frozen):
 
 
 class CommandsConfig(_Frozen):
+    """Operator commands over zenoh: whether they are accepted, and how clients authenticate."""
+
     enabled: bool = False
     auth: Literal["none", "password", "mtls"] = "none"
 
@@ -235,6 +241,8 @@ class TelemetryConfig(_Frozen):
 
 
 class RecorderConfig(_Frozen):
+    """The MCAP recorder: on/off, chunking and the size of its bounded queue."""
+
     enabled: bool = True
     chunk_size_bytes: int = Field(default=65536, ge=4096)
     max_chunk_duration_s: float = Field(default=0.5, gt=0.0, le=1.0)
@@ -283,15 +291,22 @@ class RoverConfig(_Frozen):
             got = [a for a in self.actuators if a.name.startswith(role)]
             if len(got) != count:
                 raise ValueError(f"actuators: need {count} actuators named '{role}*', got {len(got)}")
+            if role != "arm_":  # their order is the paper's wheel numbering: the names say it
+                names = sorted(a.name for a in got)
+                want = sorted(role + k for k in WHEEL_KEYS)
+                if names != want:
+                    raise ValueError(f"actuators: the '{role}*' actuators must be named {want}, got {names}")
         return self
 
     # --- derived views -------------------------------------------------------------------
     @property
     def period_s(self) -> float:
+        """The control period [s] (1 / ``rate_hz``)."""
         return 1.0 / self.rate_hz
 
     @property
     def period_ns(self) -> int:
+        """The control period [ns], rounded to an integer."""
         return round(1e9 / self.rate_hz)
 
     def resolve(self, rel: str) -> Path:
@@ -301,9 +316,11 @@ class RoverConfig(_Frozen):
 
     @property
     def urdf_path(self) -> Path:
+        """The URDF file, resolved against the config file's folder."""
         return self.resolve(self.urdf)
 
     def eds_path(self, mode: str) -> Path:
+        """The EDS file of drive mode ``mode`` (``"cst"`` or ``"csp"``), resolved."""
         return self.resolve(getattr(self.eds, mode))
 
     def wheels(self) -> tuple[ActuatorConfig, ...]:
@@ -311,9 +328,11 @@ class RoverConfig(_Frozen):
         return tuple(self._by_prefix("wheel_"))
 
     def steers(self) -> tuple[ActuatorConfig, ...]:
+        """Steering drives in paper order (1 fl, 2 fr, 3 rl, 4 rr)."""
         return tuple(self._by_prefix("steer_"))
 
     def arm(self) -> tuple[ActuatorConfig, ...]:
+        """Arm drives in joint order (sorted by name: arm_1 .. arm_6)."""
         return tuple(self._by_prefix("arm_"))
 
     def _by_prefix(self, prefix: str) -> list[ActuatorConfig]:

@@ -59,7 +59,8 @@ class SolverChain:
     @staticmethod
     def _checked(x: np.ndarray, status: SolverStatus, lb: np.ndarray,
                  ub: np.ndarray) -> np.ndarray | None:
-        """x clipped to [lb, ub] if solved, finite and within _BOUND_TOL (N / Nm) of the box."""
+        """The solution x clipped to [lb, ub] if solved, finite and within _BOUND_TOL (N / Nm)
+        of the box; else None."""
         if status is not SolverStatus.SOLVED:
             return None
         xc = np.minimum(x, ub)

@@ -50,11 +50,15 @@ class QpResult(NamedTuple):
 
 
 class QpSolver(Protocol):
+    """A QP solver that keeps its workspace across calls; ``name`` names it in reports."""
+
     name: str
 
     def solve(self, P: np.ndarray, q: np.ndarray, lb: np.ndarray, ub: np.ndarray,
               A: np.ndarray | None = None, bl: np.ndarray | None = None,
-              bu: np.ndarray | None = None) -> QpResult: ...
+              bu: np.ndarray | None = None) -> QpResult:
+        """Solve the problem of the module docstring (P (n, n), A (m, n)); failures are a status."""
+        ...
 
 
 def _finite(P: np.ndarray, q: np.ndarray, lb: np.ndarray, ub: np.ndarray,
@@ -90,6 +94,7 @@ class DaqpSolver:
     def solve(self, P: np.ndarray, q: np.ndarray, lb: np.ndarray, ub: np.ndarray,
               A: np.ndarray | None = None, bl: np.ndarray | None = None,
               bu: np.ndarray | None = None) -> QpResult:
+        """Solve with daqp, hot-started from the last active set (same shape); inputs not scanned."""
         n = q.shape[0]
         m = 0 if A is None else A.shape[0]
         t0 = time.perf_counter_ns()
@@ -149,6 +154,7 @@ class PiqpSolver:
     def solve(self, P: np.ndarray, q: np.ndarray, lb: np.ndarray, ub: np.ndarray,
               A: np.ndarray | None = None, bl: np.ndarray | None = None,
               bu: np.ndarray | None = None) -> QpResult:
+        """Solve with piqp, warm-started (same shape); non-finite inputs give NON_FINITE."""
         n = q.shape[0]
         m = 0 if A is None else A.shape[0]
         t0 = time.perf_counter_ns()

@@ -1,0 +1,1 @@
+"""The control daemon: lifecycle, read -> update -> write cycle, safety, and its parts."""

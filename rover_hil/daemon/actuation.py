@@ -35,6 +35,7 @@ class Actuator:
 
     @property
     def u_index(self) -> int | None:
+        """The actuator's entry in ``u`` (wheel: 0..3, arm: 4..9), None for a steering drive."""
         if self.role == "wheel":
             return self.index
         if self.role == "arm":

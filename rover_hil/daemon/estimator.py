@@ -37,9 +37,11 @@ class OdometryEstimator:
 
     @property
     def pose(self) -> np.ndarray:
+        """The base pose (x [m], y [m], θ [rad]) in W, a copy."""
         return self._pose.copy()
 
     def reset(self, base_xytheta: np.ndarray) -> None:
+        """Set the base pose (x [m], y [m], θ [rad]) in W; odometry integrates on from it."""
         self._pose = np.array(base_xytheta, dtype=float)
 
     def _basis(self, steering_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

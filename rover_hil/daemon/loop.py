@@ -90,6 +90,7 @@ class RunSummary:
     sync_offset: int = 0
 
     def as_dict(self) -> dict[str, Any]:
+        """Every field by name (the values themselves, not copies)."""
         return {k: getattr(self, k) for k in self.__slots__}
 
 
@@ -105,6 +106,10 @@ class Daemon:
         bus_config: the config whose ``buses`` to open (default ``cfg``; in-process runs give a
             copy on run-unique virtual channels, so the log keeps the user's config).
         recorder: optional ``rover_hil.recorder.writer.Recorder``; telemetry: optional publisher.
+        record_raw: record the raw CAN frames of every cycle (``/rover/<id>/raw/can/<bus>``, the
+            input of replay); off only where a caller records them itself.
+        command_validator: a :class:`rover_hil.telemetry.commands.CommandValidator` for the
+            operator's zenoh commands (None: commands are not accepted).
         period_source: ``k -> period_ns`` of cycle k (replay of a real-time log).
         controller_factory: ``qp_controller -> controller`` applied once the QP controller is built
             (e.g. the plain transposed-Jacobian baseline).
@@ -167,7 +172,7 @@ class Daemon:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        """init -> configured -> enabled: open buses, SDO configuration, enable sequence.
+        """Lifecycle init -> configured -> enabled: open buses, SDO configuration, enable sequence.
 
         Raises :class:`StartupError` naming the bus/node when a step fails (no drive stays enabled).
         """
@@ -187,7 +192,8 @@ class Daemon:
     def run(self, *, duration_s: float | None = None, max_cycles: int | None = None,
             should_stop: Callable[[], bool] | None = None,
             progress: Callable[[int], None] | None = None) -> RunSummary:
-        """enabled -> running: the loop, until duration/max_cycles/should_stop. Returns the summary."""
+        """Lifecycle enabled -> running: the loop, until duration/max_cycles/should_stop. Returns
+        the summary."""
         if max_cycles is None and duration_s is not None:
             max_cycles = int(round(duration_s * self.cfg.rate_hz))
         self.out.register()
@@ -438,5 +444,6 @@ _STEP_NAMES = {"quick_stop": "quick stop", "disable": "disable", "pre_operationa
 
 
 def default_log_path(scenario: str | None) -> Path:
+    """``rover-hil-<scenario or run>-<local time YYYYmmdd-HHMMSS>.mcap``, relative to the cwd."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return Path(f"rover-hil-{scenario or 'run'}-{stamp}.mcap")

@@ -201,6 +201,7 @@ class WorkspaceCentre:
         self._pose = pose
 
     def __call__(self) -> tuple[float, float, float]:
+        """The shoulder (x, y, z) [m] in W at the current base estimate."""
         x, y, th = (float(v) for v in self._pose())
         p = self.shoulder_B
         c, s = math.cos(th), math.sin(th)

@@ -16,6 +16,8 @@ from rover_hil.errors import LifecycleError
 
 
 class Mode(str, Enum):
+    """The daemon's lifecycle mode (``safe`` is latched; ``stopped`` is final)."""
+
     INIT = "init"
     CONFIGURED = "configured"
     ENABLED = "enabled"
@@ -25,6 +27,8 @@ class Mode(str, Enum):
 
 
 class Trigger(str, Enum):
+    """Why the daemon entered ``safe``: one value per safety trigger of DESIGN.md section 7."""
+
     STALE_FEEDBACK = "stale_feedback"
     DRIVE_FAULT = "drive_fault"
     EMCY = "emcy"
@@ -60,7 +64,8 @@ class CycleFacts(NamedTuple):
 
 @dataclass(slots=True)
 class SafetySupervisor:
-    """Evaluates the triggers of DESIGN.md section 7; latches the first reason."""
+    """Evaluates the triggers of DESIGN.md section 7; latches ``safe`` and keeps every reason
+    that fired (once each, in order: the first is what tripped it)."""
 
     deadline_miss_limit: int
     mode: Mode = Mode.INIT

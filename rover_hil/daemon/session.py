@@ -7,6 +7,7 @@ orderly stop on SIGTERM/SIGINT, and returns the summary with the exit code of DE
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import subprocess
@@ -31,10 +32,33 @@ EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFE = 0, 1, 2, 3
 
 @dataclass
 class RunResult:
+    """A daemon run's outcome: exit code (``EXIT_*``), the run summary, the log path, a message."""
+
     exit_code: int
     summary: Any | None
     log_path: Path | None
     message: str = ""
+
+
+#: Name of the metadata record with the run's outcome (written when the run ends).
+RUN_METADATA_NAME = "rover_hil.run"
+
+
+def run_metadata(summary: Any) -> dict[str, str]:
+    """How the run went, as MCAP metadata (string values): cycles, final mode, every safety
+    reason, and the loop's timing -- overruns, late periods and their distribution (JSON)."""
+    tm = summary.timing
+    return {
+        "cycles": str(summary.cycles), "final_mode": summary.final_mode,
+        "safety_reasons": json.dumps(summary.safety_reasons),
+        "overruns": str(tm.get("overruns", 0)),
+        "max_consecutive_misses": str(tm.get("max_consecutive_misses", 0)),
+        "late_periods": str(tm.get("late_periods", 0)),
+        "late_fraction": f"{tm.get('late_fraction', 0.0):.6f}",
+        "late_histogram": json.dumps(tm.get("late_histogram", {})),
+        "period_us": json.dumps(tm.get("period", {})),
+        "counters": json.dumps(summary.counters),
+    }
 
 
 def log_metadata(cfg: RoverConfig, scenario: Any | None, clock: str, base_config_yaml: str) -> dict[str, dict[str, str]]:
@@ -64,6 +88,7 @@ def log_attachments(cfg: RoverConfig) -> dict[str, bytes]:
 
 
 def open_recorder(cfg: RoverConfig, path: Path, scenario: Any | None, clock: str, base_yaml: str) -> Any:
+    """A started MCAP recorder at ``path`` with the run's metadata and attachments."""
     from rover_hil.recorder.writer import Recorder
 
     return Recorder(path, metadata=log_metadata(cfg, scenario, clock, base_yaml),
@@ -73,6 +98,7 @@ def open_recorder(cfg: RoverConfig, path: Path, scenario: Any | None, clock: str
 
 
 def open_telemetry(cfg: RoverConfig) -> Any | None:
+    """The zenoh telemetry publisher of ``cfg.telemetry``, or None when telemetry is disabled."""
     if not cfg.telemetry.enabled:
         return None
     from rover_hil.telemetry.link import TelemetryPublisher
@@ -84,6 +110,7 @@ def open_telemetry(cfg: RoverConfig) -> Any | None:
 
 
 def make_validator(cfg: RoverConfig) -> Any | None:
+    """The operator command validator of the config, or None when commands are disabled."""
     if not cfg.telemetry.commands.enabled:
         return None
     from rover_hil.telemetry.commands import CommandValidator
@@ -102,17 +129,20 @@ class StopFlag:
         self._old: dict[int, Any] = {}
 
     def install(self) -> None:
+        """Handle SIGTERM/SIGINT by setting the flag (main thread only; elsewhere a no-op)."""
         if threading.current_thread() is not threading.main_thread():
             return
         for sig in (signal.SIGTERM, signal.SIGINT):
             self._old[sig] = signal.signal(sig, lambda *_: self.event.set())
 
     def restore(self) -> None:
+        """Put back the signal handlers :meth:`install` replaced."""
         for sig, h in self._old.items():
             signal.signal(sig, h)
         self._old.clear()
 
     def __call__(self) -> bool:
+        """Whether a stop was requested (a signal arrived or ``event`` was set)."""
         return self.event.is_set()
 
 
@@ -164,6 +194,7 @@ def _run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duratio
         summary = daemon.run(duration_s=duration_s, should_stop=stop, progress=progress)
         daemon.stop()
         if recorder is not None:
+            recorder.add_metadata(RUN_METADATA_NAME, run_metadata(summary))
             recorder.close()
             summary.recorder = _stats_dict(recorder.stats)
         summary.log_path = str(log_path) if log_path else None

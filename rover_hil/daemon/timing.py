@@ -1,7 +1,8 @@
 """Loop timing statistics, like ros2_control's: per-stage execution time and the period.
 
 Pure bookkeeping, no clock of its own: the loop passes durations in ns. Windows are fixed-size
-ring buffers (no allocation per cycle); figures are median / p99 / max over the window.
+ring buffers (no allocation per cycle); figures are median / p99 over the window and the max
+since the start of the run.
 """
 
 from __future__ import annotations
@@ -15,11 +16,20 @@ import numpy as np
 #: the loop's clock: ``realtime`` (absolute deadlines on the wall clock) or ``fast`` (lock-step)
 Clock = Literal["realtime", "fast"]
 
+#: A period this much longer than nominal is *late* (the figure of issue 11 and `bench --loop`).
+LATE_FRACTION = 0.10
+#: Upper edges of the late-period histogram, as the excess over the nominal period (the last bin
+#: is open): +10..25 %, +25..50 %, +50..100 %, > +100 % (a whole period lost or more).
+LATE_BIN_EDGES = (0.25, 0.50, 1.00)
+LATE_BIN_NAMES = ("+10..25%", "+25..50%", "+50..100%", ">+100%")
+
 STAGES = ("read", "estimate", "model", "impedance", "allocation", "write", "record", "compute", "cycle")
 
 
 @dataclass(frozen=True, slots=True)
 class StageFigures:
+    """Median and p99 over the window, and the maximum since the start, of durations [µs]."""
+
     median_us: float
     p99_us: float
     max_us: float
@@ -35,6 +45,7 @@ class RingStat:
         self.max_us = 0.0
 
     def add(self, us: float) -> None:
+        """Add one duration [µs]; once the window is full it replaces the oldest."""
         self._buf[self._i] = us
         self._i = (self._i + 1) % self._buf.size
         self._n = min(self._n + 1, self._buf.size)
@@ -42,6 +53,7 @@ class RingStat:
             self.max_us = us
 
     def figures(self) -> StageFigures:
+        """Median and p99 over the window, the maximum since the start [µs]; zeros if empty."""
         if self._n == 0:
             return StageFigures(0.0, 0.0, 0.0)
         w = self._buf[: self._n] if self._n < self._buf.size else self._buf
@@ -61,15 +73,33 @@ class LoopTiming:
         self.consecutive_misses = 0
         self.max_consecutive_misses = 0
         self.cycles = 0
+        self.periods = 0  # periods measured over the whole run
+        self.late_bins = [0] * len(LATE_BIN_NAMES)  # late periods by excess, the whole run
+        self._late_ns = self.period_ns + self.period_ns * LATE_FRACTION
 
     def add_stage(self, name: str, ns: int) -> None:
+        """Add one execution time [ns] of stage ``name`` (one of :data:`STAGES`)."""
         self.stages[name].add(ns / 1000.0)
 
     def add_period(self, period_ns: int) -> None:
+        """Add one measured period [ns] and its absolute error from the nominal period."""
         self.period.add(period_ns / 1000.0)
         self.period_error.add(abs(period_ns - self.period_ns) / 1000.0)
+        self.periods += 1
+        if period_ns > self._late_ns:
+            excess = (period_ns - self.period_ns) / self.period_ns
+            i = 0
+            while i < len(LATE_BIN_EDGES) and excess > LATE_BIN_EDGES[i]:
+                i += 1
+            self.late_bins[i] += 1
+
+    @property
+    def late_periods(self) -> int:
+        """Periods longer than nominal by more than :data:`LATE_FRACTION`, the whole run."""
+        return sum(self.late_bins)
 
     def end_cycle(self, *, missed_deadline: bool) -> None:
+        """Count a cycle; a missed deadline counts as an overrun and extends the run of misses."""
         self.cycles += 1
         if missed_deadline:
             self.overruns += 1
@@ -85,6 +115,10 @@ class LoopTiming:
             "cycles": self.cycles,
             "overruns": self.overruns,
             "max_consecutive_misses": self.max_consecutive_misses,
+            "nominal_period_us": self.period_ns / 1000.0,
+            "late_periods": self.late_periods,
+            "late_fraction": self.late_periods / self.periods if self.periods else 0.0,
+            "late_histogram": dict(zip(LATE_BIN_NAMES, self.late_bins, strict=True)),
             "period": vars_(self.period.figures()),
             "period_error": vars_(self.period_error.figures()),
             "stages": out,
@@ -92,6 +126,7 @@ class LoopTiming:
 
 
 def vars_(f: StageFigures) -> dict[str, float]:
+    """Figures as a plain dict (``median_us``, ``p99_us``, ``max_us``), rounded to 0.01 µs."""
     return {"median_us": round(f.median_us, 2), "p99_us": round(f.p99_us, 2), "max_us": round(f.max_us, 2)}
 
 
@@ -110,6 +145,7 @@ class Pacer:
         self.next_deadline_ns = time.monotonic_ns() + self.period_ns
 
     def wait(self) -> None:
+        """Sleep until ``early_ns`` before the next deadline (no sleep if that has passed)."""
         remaining = self.next_deadline_ns - time.monotonic_ns() - self.early_ns
         if remaining > 0:
             time.sleep(remaining / 1e9)

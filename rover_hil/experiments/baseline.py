@@ -51,7 +51,8 @@ def clipped_allocation(B: np.ndarray, tau: np.ndarray, g_u: np.ndarray, u_min: n
         B: (n, m) input matrix (generalised force per actuator unit: N or Nm per N or Nm).
         tau: (n,) desired task generalised force (N / Nm), gravity not included.
         g_u: (m,) gravity compensation in actuator space (N / Nm).
-        u_min, u_max: (m,) bounds on the total command.
+        u_min: (m,) lower bounds on the total command (N / Nm).
+        u_max: (m,) upper bounds on the total command (N / Nm).
 
     Returns:
         (u, x): u (m,) the total, clipped command; x = u - g_u (m,) its task part.

@@ -78,6 +78,7 @@ class RunData:
 
     @property
     def has_truth(self) -> bool:
+        """Whether the run has the emulator's ground truth (``truth`` not empty)."""
         return bool(self.truth)
 
 

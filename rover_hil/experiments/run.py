@@ -3,7 +3,7 @@
 Each shipped scenario runs through the real chain (daemon ↔ python-can ``virtual`` buses ↔
 pybullet emulator, lock-step, :func:`rover_hil.sim.inproc.run_inprocess`) into one MCAP log that also
 holds the emulator's ground truth (``/rover/<id>/sim/truth``). The numbers are then measured from
-the logs only (:func:`rover_hil.plots.load_run`), compared with the relation the paper reports,
+the logs only (:func:`rover_hil.experiments.plots.load_run`), compared with the relation the paper reports,
 and written to ``DIR/results.md`` with the figures in ``DIR/figures``.
 
 Layers: :func:`run_scenario` does I/O (runs, writes a log); the metric functions
@@ -12,7 +12,7 @@ Layers: :func:`run_scenario` does I/O (runs, writes a log); the metric functions
 :func:`results_markdown` formats; :func:`run_all` wires it together.
 
 The comparison "what the QP buys" runs the same scenarios with the plain baseline
-(:mod:`rover_hil.baseline`: Jᵀ F_imp + N τ_N,des mapped by B⁺ and clipped), swapped into the daemon
+(:mod:`rover_hil.experiments.baseline`: Jᵀ F_imp + N τ_N,des mapped by B⁺ and clipped), swapped into the daemon
 after it built its own controller.
 """
 
@@ -101,6 +101,7 @@ class ExperimentResult:
 
     @property
     def passed(self) -> bool:
+        """Whether every checked relation holds (True when there are none)."""
         return all(r.passed for r in self.relations)
 
 
@@ -508,8 +509,8 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
                  config_path: str | Path | None = None) -> Any:
     """Run one scenario in-process (lock-step) into ``log_path`` (MCAP with the ground truth).
 
-    ``controller``: 'qp' (the daemon's own) or 'plain' (:mod:`rover_hil.baseline`);
-    ``scenario``: a :class:`rover_hil.scenario.Scenario` to use instead of loading ``name``
+    ``controller``: 'qp' (the daemon's own) or 'plain' (:mod:`rover_hil.experiments.baseline`);
+    ``scenario``: a :class:`rover_hil.config.scenario.Scenario` to use instead of loading ``name``
     (e.g. a shortened copy). Returns the daemon's run summary. The emulated drives' master-
     heartbeat watchdog is off: the run is lock-step (physics only advances on SYNC), so a wall-clock
     stall of a loaded machine must not end an experiment in a quick stop. For the same reason

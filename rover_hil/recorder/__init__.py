@@ -1,0 +1,1 @@
+"""Recording: the MCAP recorder, the in-memory recorder, log merging and the log tools."""

@@ -15,7 +15,7 @@ from rover_hil.recorder.writer import RecorderStats
 
 
 class MemoryRecorder:
-    """Duck type of :class:`rover_hil.recorder.Recorder` that keeps every message in memory.
+    """Duck type of :class:`rover_hil.recorder.writer.Recorder` that keeps every message in memory.
 
     ``messages``: ``(topic, log_time_ns, message)`` in record order (the sequence); ``message`` is
     the dict or the JSON bytes the daemon passed. ``forward``: optional real recorder that gets
@@ -26,10 +26,12 @@ class MemoryRecorder:
         self.messages: list[tuple[str, int, dict[str, Any] | bytes]] = []
         self.schemas: dict[str, str] = {}
         self.forward = forward
+        self.metadata: dict[str, dict[str, str]] = {}
         self._closed = False
         self._lock = threading.Lock()
 
     def register(self, topic: str, schema_name: str, schema: Mapping[str, Any]) -> None:
+        """Note ``topic``'s schema name (see ``Recorder.register``); forwarded if ``forward``."""
         self.schemas[topic] = schema_name
         if self.forward is not None:
             self.forward.register(topic, schema_name, schema)
@@ -49,13 +51,22 @@ class MemoryRecorder:
             self.forward.record_many(batch)
         return True
 
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Keep a metadata record (see ``Recorder.add_metadata``); forwarded if ``forward``."""
+        self.metadata[str(name)] = {str(k): str(v) for k, v in data.items()}
+        if self.forward is not None:
+            self.forward.add_metadata(name, data)
+
     def close(self) -> None:
+        """Stop keeping messages (later ones return False) and close the ``forward`` recorder."""
         self._closed = True
         if self.forward is not None:
             self.forward.close()
 
     @property
     def stats(self) -> RecorderStats:
+        """The counters of a recorder that drops nothing: every kept message is recorded and
+        written."""
         n = len(self.messages)
         return RecorderStats(recorded=n, written=n)
 

@@ -146,6 +146,7 @@ class Recorder:
         self._schemas: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
         self._closed = False
+        self._late_metadata: dict[str, dict[str, str]] = {}
         self._failed = False
         # counters (ints updated by one thread each; read as a snapshot by `stats`)
         self._recorded = 0
@@ -268,6 +269,13 @@ class Recorder:
         """Registered topics."""
         return tuple(self._topic_schema)
 
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """A metadata record written on :meth:`close` (e.g. the run's outcome, known only at the
+        end); a later one of the same name replaces it."""
+        if self._closed:
+            raise RecorderError(f"add_metadata({name!r}): the recorder is closed")
+        self._late_metadata[str(name)] = {str(k): str(v) for k, v in data.items()}
+
     def close(self) -> None:
         """Drain the queue, write the statistics metadata, summary and index; idempotent."""
         if self._closed:
@@ -284,6 +292,8 @@ class Recorder:
             self._apply_pending()
             self._guarded_locked(self._writer.flush)
             self._chunks_from_flush()
+            for name, data in self._late_metadata.items():
+                self._guarded_locked(self._writer.add_metadata, name, data)
             self._guarded_locked(
                 self._writer.add_metadata, STATS_METADATA_NAME, self.stats.as_metadata()
             )

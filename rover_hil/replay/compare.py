@@ -66,6 +66,7 @@ class Divergence:
     actuator: str = ""
 
     def describe(self) -> str:
+        """One line for people: cycle, where (bus:node actuator), field, recorded and replayed."""
         where = f"{self.bus}:{self.node} {self.actuator} " if self.bus else ""
         return (f"cycle {self.cycle}: {where}{self.field}: recorded {self.recorded!r}, "
                 f"replayed {self.replayed!r}")
@@ -101,6 +102,7 @@ class ReplayReport:
 
     @property
     def ok(self) -> bool:
+        """Whether the replay reproduced the recording (status ``equal``)."""
         return self.status is ReplayStatus.EQUAL
 
     @property
@@ -109,6 +111,7 @@ class ReplayReport:
         return 0 if self.ok else 1
 
     def as_dict(self) -> dict[str, Any]:
+        """The report as a JSON-able dict (first divergence with its text, channels sorted)."""
         fd = self.first_divergence
         return {
             "status": self.status.value, "log": self.log,
@@ -150,8 +153,8 @@ def _replayed_rpdos(run: ReplayRun, rover_id: str) -> dict[str, dict[int, dict[i
 
 
 def rpdo_stream(run: ReplayRun, rover_id: str = "lru") -> bytes:
-    """The replay's RPDO1 frames as one byte string, ordered by (cycle, bus, node): for each
-    frame ``<cycle u32><bus name>\\0<cob-id u16><dlc u8><data>``. Equal runs give equal bytes."""
+    r"""The replay's RPDO1 frames as one byte string, ordered by (cycle, bus, node): for each
+    frame ``<cycle u32><bus name>\0<cob-id u16><dlc u8><data>``. Equal runs give equal bytes."""
     rp = _replayed_rpdos(run, rover_id)
     out = bytearray()
     cycles = sorted({k for per in rp.values() for k in per})

@@ -100,7 +100,7 @@ def regenerate_one(scenario: str, out_dir: str | Path, *, duration_s: float | No
     """Run ``scenario`` in process (lock-step) and write ``<out_dir>/<scenario>.mcap`` + ``.json``.
 
     Args:
-        scenario: a shipped scenario name (``rover_hil.scenario.list_scenarios()``).
+        scenario: a shipped scenario name (``rover_hil.config.scenario.list_scenarios()``).
         out_dir: folder of the golden logs (created if missing).
         duration_s: control time [s]; default :func:`golden_duration_s`.
         config_path: base config; default the shipped ``configs/sim.yaml``.

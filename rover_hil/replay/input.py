@@ -42,7 +42,7 @@ class ReplayInput:
     """Everything replay needs from a log (pure data once loaded).
 
     ``cfg``: the rover config (scenario overrides applied; model files in ``workdir``);
-    ``scenario``: the :class:`rover_hil.scenario.Scenario` or None; ``clock``: the recorded clock;
+    ``scenario``: the :class:`rover_hil.config.scenario.Scenario` or None; ``clock``: the recorded clock;
     ``feedback``: which TPDOs a recorded cycle used (``lockstep``, ``same_sync``, ``previous_sync``);
     ``cycles``: the last recorded cycle number N (cycles 0..N); ``buses``: recorded frames per bus;
     ``modes``: cycle -> ``mode`` of the cycle record; ``events``: ``(topic name, cycle, message)``

@@ -239,6 +239,7 @@ class PlayerBus(can.BusABC):
             self._cv.notify_all()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Hand one frame to the drives and queue their replies (``timeout`` is not used)."""
         self.deliver(self._drives.on_frame(self._bus, msg))
 
     def send_frames(self, frames: list[tuple[int, bytes]], timeout: float | None = None) -> None:
@@ -262,6 +263,7 @@ class PlayerBus(can.BusABC):
             return (self._rx.popleft() if self._rx else None), False
 
     def shutdown(self) -> None:
+        """Close the bus: a waiting receiver returns at once, later ones do not wait."""
         with self._cv:
             self._closed = True
             self._cv.notify_all()
@@ -280,6 +282,7 @@ class ThreadedPlayer:
         self.errors: list[str] = []
 
     def start(self) -> None:
+        """Send every bus's boot-up frames, then serve each bus from its own daemon thread."""
         for name, bus in self._buses.items():
             for m in self.drives.boot(name):
                 bus.send(m)
@@ -288,6 +291,7 @@ class ThreadedPlayer:
             self._threads.append(th)
 
     def begin_playback(self) -> None:
+        """Switch the drives to playback and send the rx frames recorded before cycle 0."""
         for name, msgs in self.drives.begin_playback().items():
             for m in msgs:
                 self._buses[name].send(m)
@@ -305,6 +309,7 @@ class ThreadedPlayer:
             self.errors.append(f"bus {name}: {err}")
 
     def stop(self) -> None:
+        """Stop the serving threads (joined, at most 5 s each) and shut every bus down."""
         self._stop.set()
         for th in self._threads:
             th.join(5.0)

@@ -1,0 +1,1 @@
+"""Simulation runs: emulator process, in-process runs, ``rover-hil sim``, netns, ground truth."""

@@ -34,7 +34,7 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
     """Entry point of ``rover-hil emulator``: run until SIGTERM/SIGINT or idle; 0 on success.
 
     The ground truth goes to ``truth_log`` (MCAP, topic ``/rover/<id>/sim/truth``, log time =
-    the cycle's control time ``cycle * period_ns``) through :class:`rover_hil.recorder.Recorder`.
+    the cycle's control time ``cycle * period_ns``) through :class:`rover_hil.recorder.writer.Recorder`.
     ``clock``: ``sync`` (lock-step) or ``wall`` (see :class:`sim_backend.emulator.Emulator`);
     ``cpu``: pin the process to this CPU where permitted.
     """

@@ -23,6 +23,9 @@ _run_ids = itertools.count()
 
 @dataclass
 class InprocRun:
+    """What :func:`run_inprocess` returns: the daemon's run summary, the emulator's statistics
+    (None if it did not finish) and its ground truth on the daemon's cycle numbers."""
+
     summary: Any
     emulator_stats: Any
     truth: list[dict[str, Any]]
@@ -46,7 +49,7 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
     """Run ``scenario`` (its overrides already applied to ``cfg``) to the end; returns the summary.
 
     ``daemon_hook(daemon)`` is called after start-up, before the loop; ``progress(cycle)`` after every
-    cycle (tests use both to inject commands); ``daemon_cls`` replaces :class:`rover_hil.daemon.Daemon`
+    cycle (tests use both to inject commands); ``daemon_cls`` replaces :class:`rover_hil.daemon.loop.Daemon`
     (e.g. a subclass); ``daemon_kwargs`` go to the daemon (e.g. ``controller_factory=``).
     ``emulator_clock``: the drives' timers, ``sync`` or ``wall`` (default: ``sync`` for a lock-step
     daemon, ``wall`` for a real-time one; a lock-step daemon against wall-clock drives is how a
@@ -79,9 +82,17 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
     daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_config=vcfg, recorder=recorder,
                                     **daemon_kwargs)
     holder["daemon"] = daemon
-    emu_buses = {name: open_bus(bus_spec(name, b)) for name, b in vcfg.buses.items()}
-    emu = Emulator(vcfg, scenario, buses=emu_buses, truth_sink=sink, watchdog=watchdog,
-                   clock=emulator_clock or ("sync" if daemon.clock == "fast" else "wall"))  # type: ignore[arg-type]
+    emu_buses: dict[str, Any] = {}
+    try:
+        for name, b in vcfg.buses.items():
+            emu_buses[name] = open_bus(bus_spec(name, b))
+        emu = Emulator(vcfg, scenario, buses=emu_buses, truth_sink=sink, watchdog=watchdog,
+                       clock=emulator_clock or ("sync" if daemon.clock == "fast" else "wall"))  # type: ignore[arg-type]
+    except BaseException:  # nothing opened here outlives a failed construction
+        for bus in emu_buses.values():
+            bus.shutdown()
+        daemon.stop()
+        raise
     stop = threading.Event()
     stats: dict[str, Any] = {}
 

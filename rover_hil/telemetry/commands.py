@@ -656,10 +656,12 @@ def check_zenoh_security(telemetry_cfg: Any, zenoh_config: Mapping[str, Any] | N
     """Security findings for ``rover-hil check-config``; an empty list means nothing to flag.
 
     Args:
-        telemetry_cfg: a :class:`rover_hil.config.TelemetryConfig` or the ``telemetry`` mapping of a
+        telemetry_cfg: a :class:`rover_hil.config.rover.TelemetryConfig` or the ``telemetry`` mapping of a
             config file (fields ``profile``, ``listen``, ``connect``, ``multicast_scouting``,
             ``commands.enabled``, ``commands.auth``).
         zenoh_config: the parsed zenoh config (:func:`load_zenoh_config`) or None if there is none.
+        base_dir: where zenoh resolves relative paths (the daemon's working directory); None:
+            the credentials file is not checked.
 
     Flags, for the ``production`` profile: any listen/connect endpoint on a plain transport (tcp,
     udp, ws ... anything but tls/quic/unixsock-stream), multicast scouting on, no zenoh config,
