@@ -4,10 +4,13 @@ the workspace centre, the operator's updates and the deferred cycle record."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import subprocess
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -15,13 +18,21 @@ from typing import Any
 import numpy as np
 import pytest
 
+from drivers.bus import open_bus
 from drivers.master import SentCommand
 from rover_hil import __version__
-from rover_hil.config.drives import drive_bus_factory
+from rover_hil.config.drives import bus_spec, drive_bus_factory
 from rover_hil.config.rover import load_config
-from rover_hil.daemon.actuation import ActuatorTable, WithheldCounter, arm_holdable
+from rover_hil.config.scenario import load_scenario
+from rover_hil.daemon.actuation import (
+    Actuation,
+    ActuatorTable,
+    SafeStop,
+    WithheldCounter,
+    arm_holdable,
+)
 from rover_hil.daemon.drives import DriveSet
-from rover_hil.daemon.feedback import FeedbackReader
+from rover_hil.daemon.feedback import FeedbackRead, FeedbackReader
 from rover_hil.daemon.operator import (
     OperatorLink,
     OperatorUpdate,
@@ -29,6 +40,8 @@ from rover_hil.daemon.operator import (
     shoulder_in_base,
 )
 from rover_hil.daemon.output import CycleOutput
+from rover_hil.daemon.safe_response import SafeResponse
+from rover_hil.daemon.safety import Mode, SafetySupervisor, Trigger
 from rover_hil.daemon.session import log_metadata
 from rover_hil.daemon.setpoints import SetpointSource
 from rover_hil.daemon.timing import Pacer
@@ -46,23 +59,32 @@ def cfg() -> Any:
 
 
 # --------------------------------------------------------------------------- DriveSet
-def test_drive_set_brings_up_exchanges_and_stops_against_the_emulator(cfg: Any) -> None:
-    """Open + configure + enable, a first complete snapshot, an armed write, the orderly stop
-    (every step named, two exchanges each, NMT frames at the end)."""
-    from drivers.bus import open_bus
-    from rover_hil.config.drives import bus_spec
-    from rover_hil.config.scenario import load_scenario
-
+@contextlib.contextmanager
+def _drive_set(cfg: Any) -> Iterator[DriveSet]:
+    """A real DriveSet on python-can virtual buses against the real emulator (its own thread)."""
     vcfg = virtual_config(cfg)
     emu_buses = {n: open_bus(bus_spec(n, b)) for n, b in vcfg.buses.items()}
     emu = Emulator(cfg, load_scenario("tcp-regulation"), buses=emu_buses)
-    import threading
-
     stop = threading.Event()
     t = threading.Thread(target=emu.run, kwargs={"stop": stop, "idle_timeout_s": 20.0}, daemon=True)
     t.start()
     drives = DriveSet(tuple(cfg.buses), drive_bus_factory(vcfg, lockstep=True), int(2e6))
     try:
+        yield drives
+    finally:
+        drives.close()
+        drives.close()  # idempotent
+        stop.set()
+        t.join(10)
+        emu.close()
+        for b in emu_buses.values():
+            b.shutdown()
+
+
+def test_drive_set_brings_up_exchanges_and_stops_against_the_emulator(cfg: Any) -> None:
+    """Open + configure + enable, a first complete snapshot, an armed write, the orderly stop
+    (every step named, two exchanges each, NMT frames at the end)."""
+    with _drive_set(cfg) as drives:
         drives.open_and_configure()
         drives.enable()
         table = ActuatorTable(cfg)
@@ -81,14 +103,49 @@ def test_drive_set_brings_up_exchanges_and_stops_against_the_emulator(cfg: Any) 
         assert steps == ["quick_stop", "disable", "pre_operational"]
         assert len(exchanged) == 4 and all(set(e) == set(cfg.buses) for e in exchanged)
         assert frames and all(f for f in frames[0].values())  # NMT pre-operational on every bus
-    finally:
-        drives.close()
-        drives.close()  # idempotent
-        stop.set()
-        t.join(10)
-        emu.close()
-        for b in emu_buses.values():
-            b.shutdown()
+
+
+# --------------------------------------------------------------------------- SafeResponse
+@pytest.mark.parametrize("arm_fresh", [True, False])
+def test_safe_response_quick_stops_by_case_and_the_drives_obey(cfg: Any, arm_fresh: bool) -> None:
+    """Fresh, armed arm: wheels + steering quick-stopped at the trip, the arm after its gravity
+    hold; stale arm feedback: every drive at once. Judged from the drives' own statuswords."""
+    table = ActuatorTable(cfg)
+    reader = FeedbackReader(table, cfg.safety)
+    actuation = Actuation(table, cfg, 0.1)
+    sup = SafetySupervisor(deadline_miss_limit=5)
+    for m in (Mode.CONFIGURED, Mode.ENABLED, Mode.RUNNING):
+        sup.advance(m)
+    notes: list[Any] = []
+    with _drive_set(cfg) as drives:
+        drives.open_and_configure()
+        drives.enable()
+        _, read, _ = drives.first_complete(reader, notes.extend, 10)
+        for _ in range(4):  # armed: operation enabled seen on two consecutive SYNCs
+            drives.write(actuation.hold(np.zeros(10)))
+            read = reader.read(drives.exchange(), running=True)
+        resp = SafeResponse(table, sup, SafeStop(table, hold_cycles=3), drives, notes.append)
+        assert resp.arm_ok(read)
+        if not arm_fresh:
+            read = FeedbackRead(read.feedback, read.facts._replace(stale_nodes=("arm:3",)), ())
+        resp.respond(10, [(Trigger.ESTOP, "test")], read)
+        assert sup.mode is Mode.SAFE and resp.counters == {"safe_entries": 1}
+        assert any(n.message == "safe: estop: test" for n in notes)
+        stops = [n.message for n in notes if n.message.startswith("quick stop")]
+        assert len(stops) == 1 and ("arm:[" in stops[0]) is (not arm_fresh)
+        states: list[dict[str, str]] = []
+        for k in range(11, 40):
+            drives.write(actuation.hold(np.zeros(10)))
+            read = reader.read(drives.exchange(), running=False)
+            resp.respond(k, [], read)
+            states.append({a.name: str(getattr(d.state, "value", d.state))
+                           for a in table if (d := read.feedback.drives.get(a.name)) is not None})
+        stops = [n.message for n in notes if n.message.startswith("quick stop")]
+        assert len(stops) == 2 if arm_fresh else len(stops) == 1  # the arm's, after its hold
+        assert sup.mode is Mode.SAFE and resp.counters == {"safe_entries": 1}  # latched, entered once
+        held = "operation_enabled"  # the arm during its hold (fresh case), quick-stopped otherwise
+        assert (states[0]["arm_1"] == held) is arm_fresh
+        assert all(st != "operation_enabled" for st in states[-1].values())  # in the end: every drive
 
 
 # --------------------------------------------------------------------------- Pacer

@@ -33,19 +33,20 @@ import numpy as np
 
 from rover_hil.config.drives import drive_bus_factory
 from rover_hil.config.rover import RoverConfig
-from rover_hil.control import PlatformSetpoint, QpStatus, make_controller
+from rover_hil.control import QpStatus, make_controller
 from rover_hil.daemon.actuation import (
     Actuation,
     ActuatorTable,
     SafeStop,
     WithheldCounter,
-    arm_holdable,
 )
 from rover_hil.daemon.drives import DriveSet
 from rover_hil.daemon.estimator import OdometryEstimator, RoverEstimate
-from rover_hil.daemon.feedback import FeedbackRead, FeedbackReader, Note
+from rover_hil.daemon.feedback import FeedbackReader, Note
 from rover_hil.daemon.operator import OperatorLink, WorkspaceCentre, shoulder_in_base
 from rover_hil.daemon.output import CycleOutput
+from rover_hil.daemon.realtime import quiet_gc
+from rover_hil.daemon.safe_response import SafeResponse
 from rover_hil.daemon.safety import Mode, SafetySupervisor, Trigger
 from rover_hil.daemon.setpoints import SetpointSource
 from rover_hil.daemon.timing import Clock, LoopTiming, Pacer
@@ -129,14 +130,10 @@ class Daemon:
         self.feedback = FeedbackReader(self.table, cfg.safety)
         self.actuation = Actuation(self.table, cfg, self.model.wheel_radius_m)
         self.supervisor = SafetySupervisor(deadline_miss_limit=cfg.safety.deadline_miss_limit)
-        self.safe_stop = SafeStop(self.table, hold_cycles=round(cfg.safety.safe_hold_s * cfg.rate_hz))
         self.withheld = WithheldCounter(self.table, cfg.safety.withheld_cycles_max)
         self.timing = LoopTiming(cfg.period_ns, cfg.loop.timing_window)
         self.setpoints = SetpointSource(scenario, cfg.controller.mode)
-        inbox = latch = None
-        if telemetry is not None and cfg.telemetry.commands.enabled:
-            inbox, latch = telemetry.subscribe_commands(), telemetry.subscribe_estop()
-        self.operator = OperatorLink(inbox, command_validator, estop_latch=latch)
+        self.operator = OperatorLink.from_telemetry(telemetry, cfg.telemetry.commands.enabled, command_validator)
         self.out = CycleOutput(cfg.rover_id, cfg.period_ns, tuple(cfg.buses), recorder=recorder,
                                telemetry=telemetry, record_raw=record_raw,
                                base_height_m=self.model.base_height_m)
@@ -146,6 +143,9 @@ class Daemon:
             bus_factory = drive_bus_factory(bus_config or cfg, feedback=cfg.loop.realtime_feedback,
                                             lockstep=clock == "fast")
         self.drives = DriveSet(tuple(cfg.buses), bus_factory, int(cfg.loop.receive_timeout_ms * 1e6))
+        self.safe = SafeResponse(self.table, self.supervisor,
+                                 SafeStop(self.table, hold_cycles=round(cfg.safety.safe_hold_s * cfg.rate_hz)),
+                                 self.drives, self._note)
         self.controller: Any = None
         self.estimator: OdometryEstimator | None = None
         self.workspace_centre = WorkspaceCentre(shoulder_in_base(self.model),
@@ -156,7 +156,7 @@ class Daemon:
         self._hand_over_ns = 0
         self._closed = False
         self._tcp_err = float("nan")
-        self._counters: dict[str, int] = {"qp_fallbacks": 0, "steering_off": 0, "safe_entries": 0}
+        self._counters: dict[str, int] = {"qp_fallbacks": 0, "steering_off": 0}
         self._steer_static = np.asarray(cfg.controller.steering_rad, dtype=float)
 
     @property
@@ -168,7 +168,7 @@ class Daemon:
     def counters(self) -> dict[str, int]:
         """All counters of the run (feedback, operator, withheld and the loop's own), one flat dict."""
         return {**self.feedback.counters, **self.operator.counters, **self._counters,
-                **self.withheld.counters, "events_logged": self.out.events}
+                **self.safe.counters, **self.withheld.counters, "events_logged": self.out.events}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -211,12 +211,14 @@ class Daemon:
         self._note(Note("info", "lifecycle", "running"))
         fired0 = self.supervisor.evaluate(read.facts)
         if fired0:
-            self._enter_safe(fired0, read)
-        gc.collect()
-        gc.freeze()  # the loop allocates little; no collector pauses in it (a gen-0 pass in the slack)
-        gc_was_enabled = gc.isenabled()
-        gc.disable()
-        t_wall0 = time.monotonic()
+            self.safe.enter(0, fired0, read)
+        with quiet_gc():
+            t_wall0 = time.monotonic()
+            self._loop(max_cycles, should_stop, progress)
+        return self._summary(time.monotonic() - t_wall0)
+
+    def _loop(self, max_cycles: int | None, should_stop: Callable[[], bool] | None,
+              progress: Callable[[int], None] | None) -> None:
         pacer = Pacer(self.cfg.period_ns)
         self._last_cycle_ns = time.monotonic_ns()
         try:
@@ -234,10 +236,6 @@ class Daemon:
                     gc.collect(0)
         finally:
             self._hand_over()  # the last cycle's record
-            if gc_was_enabled:
-                gc.enable()
-            gc.unfreeze()
-        return self._summary(time.monotonic() - t_wall0)
 
     def _init_control(self, est: RoverEstimate) -> None:
         terms = self._model_terms(est)
@@ -305,11 +303,7 @@ class Daemon:
                                     estop=self.operator.estop_latched, setpoint_stale=self.operator.expire_setpoint(self.setpoints),
                                     withheld=self.withheld.over_limit())
         fired = self.supervisor.evaluate(facts)
-        if fired and self.supervisor.mode is not Mode.SAFE:
-            self._enter_safe(fired, read)
-        elif self.supervisor.mode is Mode.SAFE:
-            self.supervisor.trip(fired)  # later reasons are kept too
-            self._quick_stop(self.safe_stop.step(k, self._arm_ok(read)), self.safe_stop.reason)
+        self.safe.respond(k, fired, read)
         # 3. write (commands for the next SYNC); the record is built once that SYNC is out
         if self.supervisor.mode is Mode.RUNNING:
             self.drives.write(self.actuation.running(result.u))
@@ -319,14 +313,10 @@ class Daemon:
                                                   fb.steer_rad))
         t5 = time.monotonic_ns()
         tm.add_stage("write", t5 - t4)
-        if isinstance(setpoint, PlatformSetpoint):
-            tcp_des_pos, tcp_des_R, base_des = self.setpoints.anchor_pos, self.setpoints.anchor_R, setpoint.xytheta
-        else:
-            tcp_des_pos, tcp_des_R, base_des = setpoint.pos_W, setpoint.R_WD, None
+        tcp_des_pos, tcp_des_R, base_des = self.setpoints.desired_pose(setpoint)
         self._tcp_err = float(np.linalg.norm(terms.tcp_pos_W - tcp_des_pos))
         self.out.keep(dict(k=k, t_s=t_ctrl, mode=self.supervisor.mode.value, est=est, fb=fb, terms=terms,
-                           result=result, tcp_des_pos=np.array(tcp_des_pos), tcp_des_R=np.array(tcp_des_R),
-                           base_des=base_des, compute_us=(t4 - t2) / 1000.0, period_us=dt_s * 1e6,
+                           result=result, tcp_des_pos=tcp_des_pos, tcp_des_R=tcp_des_R, base_des=base_des, compute_us=(t4 - t2) / 1000.0, period_us=dt_s * 1e6,
                            overruns=tm.overruns, sent=dict(self.drives.sent)), snaps)
         tm.add_stage("cycle", time.monotonic_ns() - t_start)
         return CycleStatus(k, self.supervisor.mode, fb.complete, result.status.value, tuple(fired),
@@ -338,27 +328,7 @@ class Daemon:
         if self._hand_over_ns:
             self.timing.add_stage("record", self._hand_over_ns)
 
-    # ------------------------------------------------------------------ safety and the operator
-    def _enter_safe(self, fired: list[tuple[Trigger, str]], read: FeedbackRead) -> None:
-        """Trip the supervisor; on the transition start the safe stop and say why (once)."""
-        if self.supervisor.trip(fired):
-            self._counters["safe_entries"] += 1
-            for trig, why in fired:
-                self._note(Note("error", "safety", f"safe: {trig.value}: {why}"))
-            log.warning("entered safe: %s", "; ".join(f"{t.value}: {w}" for t, w in fired))
-            nodes = self.safe_stop.enter(self.cycle_no, self._arm_ok(read))
-            self._quick_stop(nodes, self.safe_stop.reason or "wheels and steering: quick stop; arm: gravity hold")
-
-    def _quick_stop(self, nodes: dict[str, list[int]], why: str) -> None:
-        if nodes:
-            self.drives.quick_stop(nodes)
-            self._note(Note("warning", "safety",
-                            f"quick stop {', '.join(f'{b}:{ids}' for b, ids in nodes.items())}: {why}"))
-
-    def _arm_ok(self, read: FeedbackRead) -> bool:
-        return arm_holdable(self.table, read.feedback.drives,
-                            set(read.facts.stale_nodes) | set(read.facts.fault_nodes), self.drives.sent)
-
+    # ------------------------------------------------------------------ the operator
     def _operator_commands(self) -> None:
         upd = self.operator.poll(self.cycle_no, self.workspace_centre)
         self._notes(upd.notes)
@@ -377,7 +347,7 @@ class Daemon:
             return False
         self.supervisor.fault_reset()
         self.supervisor.advance(Mode.RUNNING)
-        self.safe_stop.leave()
+        self.safe.leave()
         self.withheld.clear_runs()
         self.feedback.reset_enable_counters()
         self.setpoints.command = None
@@ -400,14 +370,12 @@ class Daemon:
 
     # ------------------------------------------------------------------ shutdown
     def _summary(self, wall_s: float) -> RunSummary:
-        s = RunSummary(cycles=self.cycle_no, duration_s=self.cycle_no * self.cfg.period_s, wall_s=wall_s,
-                       final_mode=self.supervisor.mode.value,
-                       safety_reasons=[(t.value, w) for t, w in self.supervisor.reasons],
-                       tcp_error_m=self._tcp_err, timing=self.timing.summary(), counters=self.counters,
-                       sync_offset=self.sync_offset or 0)
-        if self.telemetry is not None:
-            s.telemetry = dict(self.telemetry.stats)
-        return s
+        return RunSummary(cycles=self.cycle_no, duration_s=self.cycle_no * self.cfg.period_s, wall_s=wall_s,
+                          final_mode=self.supervisor.mode.value,
+                          safety_reasons=[(t.value, w) for t, w in self.supervisor.reasons],
+                          tcp_error_m=self._tcp_err, timing=self.timing.summary(), counters=self.counters,
+                          sync_offset=self.sync_offset or 0,
+                          telemetry=dict(self.telemetry.stats) if self.telemetry is not None else {})
 
     def stop(self) -> None:
         """Orderly stop (idempotent): quick stop, disable, NMT pre-operational, close the buses

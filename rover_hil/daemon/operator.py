@@ -71,6 +71,14 @@ class OperatorLink:
         self.counters: dict[str, int] = {"commands_accepted": 0, "commands_rejected": 0,
                                          "commands_dropped": 0, "estops": 0, "fault_resets_refused": 0}
 
+    @classmethod
+    def from_telemetry(cls, telemetry: Any | None, enabled: bool, validator: Any | None) -> OperatorLink:
+        """The link of a daemon: the telemetry's command inbox and E-stop latch when commands are
+        ``enabled`` (``telemetry.commands.enabled``), else a link that never receives anything."""
+        if telemetry is None or not enabled:
+            return cls(None, validator)
+        return cls(telemetry.subscribe_commands(), validator, estop_latch=telemetry.subscribe_estop())
+
     def estop(self, arrival: int | None = None) -> None:
         """Latch an E-stop now (the API path; received ones come through the latch or inbox)."""
         if self.estop_latch is not None and arrival is None:

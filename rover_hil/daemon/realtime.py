@@ -1,4 +1,4 @@
-"""Process set-up for a control loop: single-threaded BLAS, CPU pinning, SCHED_FIFO.
+"""Process set-up for a control loop: single-threaded BLAS, CPU pinning, SCHED_FIFO, a quiet GC.
 
 Everything here is optional and best-effort: what the machine does not permit is skipped and
 returned as a warning, never an error.
@@ -6,6 +6,7 @@ returned as a warning, never an error.
 
 from __future__ import annotations
 
+import gc
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -58,6 +59,23 @@ def apply_realtime_settings(cpu: int | None, sched_fifo: bool, priority: int) ->
         except (OSError, AttributeError) as err:
             warnings.append(f"SCHED_FIFO skipped: {err}")
     return warnings
+
+
+@contextmanager
+def quiet_gc() -> Iterator[None]:
+    """No collector pauses inside the ``with`` block: collect and freeze what exists (start-up's
+    objects are never scanned again), disable automatic collection; afterwards re-enable it (if it
+    was) and unfreeze. The loop allocates little; it runs a generation-0 pass in its own slack."""
+    gc.collect()
+    gc.freeze()
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+        gc.unfreeze()
 
 
 @contextmanager

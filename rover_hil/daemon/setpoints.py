@@ -79,6 +79,16 @@ class SetpointSource:
             raise ControlError("SetpointSource.platform() before anchor()")
         return self.anchor_base.copy()
 
+    def desired_pose(self, setpoint: TcpSetpoint | PlatformSetpoint
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """What the cycle record shows as desired: (TCP position [m] (3,) in W, TCP orientation
+        R_WD (3, 3), desired base (x, y, θ) or None). In platform mode the arm holds its anchor."""
+        if isinstance(setpoint, PlatformSetpoint):
+            if self.anchor_pos is None or self.anchor_R is None:
+                raise ControlError("SetpointSource.desired_pose() before anchor()")
+            return np.array(self.anchor_pos), np.array(self.anchor_R), setpoint.xytheta
+        return np.array(setpoint.pos_W), np.array(setpoint.R_WD), None
+
     def at(self, t_s: float) -> TcpSetpoint | PlatformSetpoint:
         """The setpoint of the controller's mode at control time ``t_s`` [s]."""
         if self.mode == "platform":
