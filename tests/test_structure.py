@@ -7,6 +7,8 @@ edge the layering forbids. Module-level imports must also form no cycle.
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -121,3 +123,15 @@ def test_module_level_imports_have_no_cycle() -> None:
         if m not in state:
             cycle = visit(m)
             assert cycle is None, " -> ".join(cycle)
+
+
+@pytest.mark.parametrize(("module", "heavy"), [
+    ("rover_hil.replay.run", ("pybullet", "zenoh", "matplotlib")),  # replay: no emulator, no network
+    ("rover_hil.daemon.session", ("pybullet", "zenoh", "matplotlib")),  # zenoh only with telemetry on
+    ("rover_hil.cli.app", ("pybullet", "zenoh", "matplotlib", "pinocchio")),  # --help stays fast
+])
+def test_heavy_imports_stay_where_they_are_needed(module: str, heavy: tuple[str, ...]) -> None:
+    code = f"import sys, {module}; print(sorted(m for m in {heavy!r} if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=ROOT, timeout=120).stdout.strip()
+    assert out == "[]", f"{module} imports {out}"

@@ -47,10 +47,14 @@ import yaml
 from rover_hil.bench.compute import run_bench, stats_us
 from rover_hil.config.rover import RoverConfig, load_config
 from rover_hil.config.scenario import load_scenario
+from rover_hil.daemon.session import run_daemon
 from rover_hil.daemon.timing import LATE_FRACTION, Clock
 from rover_hil.errors import RoverHilError
 from rover_hil.fileio import write_text_atomic
 from rover_hil.recorder.logtools import read_messages
+from rover_hil.replay.input import load_replay_input
+from rover_hil.replay.run import run_replay
+from rover_hil.sim.launch import cpu_split, run_sim
 
 __all__ = ["LoopBenchError", "run_loop_bench", "render_markdown", "machine"]
 
@@ -141,7 +145,6 @@ def _cpu_hog() -> Iterator[None]:
 
 
 def _sim(cfg_path: Path, scenario: str, duration_s: float, clock: Clock, log: Path) -> Any:
-    from rover_hil.sim.launch import run_sim
 
     res = run_sim(cfg_path, scenario, duration_s=duration_s, clock=clock, log_path=log, telemetry=True)
     if res.summary is None:
@@ -175,9 +178,6 @@ def lockstep(cfg_path: Path, scenario: str, duration_s: float, tmp: Path) -> dic
 
 def replay(log: Path) -> dict[str, Any]:
     """Loop speed of the synchronous player and of the threaded baseline; the whole command."""
-    from rover_hil.replay.input import load_replay_input
-    from rover_hil.replay.run import run_replay
-
     out: dict[str, Any] = {"log": log.name}
     for transport, key in (("sync", "speed_x"), ("virtual", "baseline_threaded_speed_x")):
         inp = load_replay_input(log)
@@ -250,9 +250,6 @@ def _responders(cfg: RoverConfig) -> list[subprocess.Popen]:
 def daemon_alone(cfg_path: Path, rate_hz: float, duration_s: float, tmp: Path) -> dict[str, Any]:
     """The daemon in real time against :mod:`drivers.fake` on the other core: CPU per cycle of
     the process (all its threads: recorder, telemetry) and of the loop thread; missed deadlines."""
-    from rover_hil.daemon.session import run_daemon
-    from rover_hil.sim.launch import cpu_split
-
     base = load_config(cfg_path)
     cfg = base.with_overrides({"rate_hz": rate_hz})
     d_cpu, r_cpu = cpu_split(cfg.loop.cpu)

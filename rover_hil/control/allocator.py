@@ -28,6 +28,7 @@ import piqp
 from rover_hil.config.rover import N_ARM, N_U, N_WHEELS, AllocationConfig
 from rover_hil.control.qp import QpSolver, SolverStatus, make_solver
 from rover_hil.control.types import QpStatus
+from rover_hil.errors import ControlError
 
 __all__ = ["SolverChain", "input_weights", "solve_literal"]
 
@@ -103,8 +104,6 @@ def solve_literal(*, q_u: np.ndarray, q_r: np.ndarray, q_n: np.ndarray, N: np.nd
 
     Returns: (u (10,), F (6,), τ_N (n,)). Raises ControlError if piqp does not solve it.
     """
-    from rover_hil.errors import ControlError
-
     n = B.shape[0]
     nv = N_U + 6 + n
     P = np.zeros((nv, nv))

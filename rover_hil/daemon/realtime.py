@@ -6,6 +6,7 @@ returned as a warning, never an error.
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import os
 from collections.abc import Iterator
@@ -23,8 +24,6 @@ def limit_blas_threads(n: int = 1) -> list[str]:
     ``OPENBLAS_NUM_THREADS=1`` before numpy is imported (what threadpoolctl does). Linux only;
     returns the libraries changed.
     """
-    import ctypes
-
     changed: list[str] = []
     try:
         with open("/proc/self/maps") as fh:

@@ -20,10 +20,13 @@ from pathlib import Path
 from typing import Any
 
 from rover_hil.config.rover import RoverConfig
+from rover_hil.daemon.loop import Daemon
+from rover_hil.daemon.realtime import limit_blas_threads, realtime_settings
 from rover_hil.daemon.safety import Mode
 from rover_hil.daemon.timing import Clock
 from rover_hil.errors import StartupError
 from rover_hil.provenance import provenance
+from rover_hil.recorder.writer import Recorder
 
 log = logging.getLogger(__name__)
 
@@ -89,8 +92,6 @@ def log_attachments(cfg: RoverConfig) -> dict[str, bytes]:
 
 def open_recorder(cfg: RoverConfig, path: Path, scenario: Any | None, clock: str, base_yaml: str) -> Any:
     """A started MCAP recorder at ``path`` with the run's metadata and attachments."""
-    from rover_hil.recorder.writer import Recorder
-
     return Recorder(path, metadata=log_metadata(cfg, scenario, clock, base_yaml),
                     attachments=log_attachments(cfg), chunk_size_bytes=cfg.recorder.chunk_size_bytes,
                     max_chunk_duration_ns=int(cfg.recorder.max_chunk_duration_s * 1e9),
@@ -101,7 +102,7 @@ def open_telemetry(cfg: RoverConfig) -> Any | None:
     """The zenoh telemetry publisher of ``cfg.telemetry``, or None when telemetry is disabled."""
     if not cfg.telemetry.enabled:
         return None
-    from rover_hil.telemetry.link import TelemetryPublisher
+    from rover_hil.telemetry.link import TelemetryPublisher  # (zenoh: only when telemetry is on)
 
     t = cfg.telemetry
     return TelemetryPublisher(cfg.rover_id, mode=t.mode, listen=t.listen, connect=t.connect,
@@ -113,7 +114,7 @@ def make_validator(cfg: RoverConfig) -> Any | None:
     """The operator command validator of the config, or None when commands are disabled."""
     if not cfg.telemetry.commands.enabled:
         return None
-    from rover_hil.telemetry.commands import CommandValidator
+    from rover_hil.telemetry.commands import CommandValidator  # (zenoh: only when commands are on)
 
     return CommandValidator(rover_id=cfg.rover_id, ttl_max_s=cfg.safety.setpoint_ttl_max_s,
                             workspace_center_m=(0.0, 0.0, 0.6),  # moved with the base every cycle by the daemon
@@ -153,8 +154,6 @@ def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration
     """Start the daemon, run it, stop it in order. Never leaves a drive enabled on error.
 
     ``cpu``: pin the daemon to this CPU (default ``loop.cpu``)."""
-    from rover_hil.daemon.realtime import limit_blas_threads, realtime_settings
-
     limit_blas_threads(1)
     # the recorder / telemetry threads must not keep the loop thread waiting for the GIL
     sys.setswitchinterval(2e-4)
@@ -170,7 +169,6 @@ def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration
 def _run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration_s: float | None,
                 log_path: Path | None, base_yaml: str, bus_factory: Callable[[str], Any] | None,
                 progress: Callable[[int], None] | None, startup_wait_s: float, telemetry: bool) -> RunResult:
-    from rover_hil.daemon.loop import Daemon
 
     recorder = open_recorder(cfg, log_path, scenario, clock, base_yaml) if (log_path and cfg.recorder.enabled) else None
     tel = open_telemetry(cfg) if telemetry else None

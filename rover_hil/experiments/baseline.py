@@ -34,6 +34,7 @@ from rover_hil.control import (
 )
 from rover_hil.control.allocator import input_weights
 from rover_hil.control.platform import planar_impedance_b
+from rover_hil.errors import ControlError
 from rover_hil.model import ModelTerms
 
 __all__ = ["BASELINE_SOLVER", "PlainPlatformController", "PlainWholeBodyController",
@@ -166,7 +167,6 @@ def make_plain_controller(qp_controller: WholeBodyController | PlatformControlle
                                     q_arm_hold=qp_controller.q_hold)
         p.set_limits(qp_controller.u_min, qp_controller.u_max)
         return p
-    from rover_hil.errors import ControlError
 
     raise ControlError(f"no plain counterpart of {type(qp_controller).__name__}; valid: "
                        "['WholeBodyController', 'PlatformController']")

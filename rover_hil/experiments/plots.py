@@ -22,8 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.reader import make_reader
 
 from rover_hil.errors import RoverHilError
+from rover_hil.recorder.logtools import read_messages
 from rover_hil.telemetry.schemas import topic
 
 __all__ = ["PlotError", "RunData", "load_run", "plot_log", "plot_run", "truth_offset"]
@@ -103,10 +105,6 @@ def load_run(path: str | Path, rover_id: str | None = None) -> RunData:
 
     Raises :class:`PlotError` if the log has no cycle topic (the message lists the topics found).
     """
-    from mcap.reader import make_reader
-
-    from rover_hil.recorder.logtools import read_messages
-
     p = Path(path)
     if not p.is_file():
         raise PlotError(f"log {p} does not exist")

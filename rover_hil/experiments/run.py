@@ -27,8 +27,15 @@ from typing import Any
 
 import numpy as np
 
+from rover_hil.config.rover import default_config_path, load_config
+from rover_hil.config.scenario import load_scenario
+from rover_hil.daemon.session import open_recorder
+from rover_hil.errors import ControlError, StartupError
+from rover_hil.experiments.baseline import make_plain_controller
 from rover_hil.experiments.plots import PlotError, RunData, load_run, plot_run
 from rover_hil.fileio import write_text_atomic
+from rover_hil.sim.inproc import run_inprocess
+from rover_hil.telemetry import schemas
 
 __all__ = [
     "CONTROLLERS", "EXPERIMENTS", "ExperimentResult", "Relation", "energy_j", "evaluate_platform_push",
@@ -499,8 +506,6 @@ def evaluate_torque_limit(d: RunData, plain: RunData | None = None,
 # ------------------------------------------------------------------------------ running
 def _plain(qp_controller: Any) -> Any:
     """The daemon's controller factory for the plain baseline (same gains, no QP)."""
-    from rover_hil.experiments.baseline import make_plain_controller
-
     return make_plain_controller(qp_controller)
 
 
@@ -519,15 +524,7 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
     this only matters on a loaded machine, where a 3 ms deadline made cycles use stale
     feedback, which made runs irreproducible and could end them in ``safe``.
     """
-    from rover_hil.config.rover import default_config_path, load_config
-    from rover_hil.config.scenario import load_scenario
-    from rover_hil.daemon.session import open_recorder
-    from rover_hil.errors import StartupError
-    from rover_hil.sim.inproc import run_inprocess
-    from rover_hil.telemetry import schemas
-
     if controller not in CONTROLLERS:
-        from rover_hil.errors import ControlError
 
         raise ControlError(f"controller {controller!r} invalid; valid: {list(CONTROLLERS)}")
     base = load_config(Path(config_path) if config_path else default_config_path("sim.yaml"))
@@ -603,8 +600,6 @@ def run_all(out_dir: str | Path, *, duration_scale: float = 1.0, baseline: bool 
     (default ``out_dir/logs``). ``duration_scale`` multiplies each scenario's duration.
     ``reuse_logs``: evaluate logs already in ``logs_dir`` instead of running them again.
     """
-    from rover_hil.config.scenario import load_scenario
-
     if duration_scale <= 0:
         raise PlotError(f"duration_scale must be > 0, got {duration_scale}")
     names = list(EXPERIMENTS) if only is None else list(only)

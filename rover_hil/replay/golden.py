@@ -24,8 +24,14 @@ from typing import Any
 import numpy as np
 
 from rover_hil import __version__
+from rover_hil.config.rover import default_config_path, load_config
+from rover_hil.config.scenario import list_scenarios, load_scenario
+from rover_hil.daemon.session import open_recorder
+from rover_hil.errors import ConfigError
 from rover_hil.fileio import write_text_atomic
 from rover_hil.provenance import source_revision
+from rover_hil.recorder.logtools import read_messages
+from rover_hil.sim.inproc import run_inprocess
 from rover_hil.telemetry.schemas import topic
 
 log = logging.getLogger(__name__)
@@ -61,8 +67,6 @@ def golden_duration_s(scenario: str, duration_s: float | None = None) -> float:
 
 def _measure(log_path: Path, rover_id: str) -> dict[str, Any]:
     """A few numbers from the cycle topic of a finished log (what the run shows)."""
-    from rover_hil.recorder.logtools import read_messages
-
     recs = [m for _t, _lt, m in read_messages(log_path, [topic(rover_id, "tlm", "cycle")])]
     recs.sort(key=lambda r: int(r["cycle"]))
     if not recs:
@@ -105,11 +109,6 @@ def regenerate_one(scenario: str, out_dir: str | Path, *, duration_s: float | No
         duration_s: control time [s]; default :func:`golden_duration_s`.
         config_path: base config; default the shipped ``configs/sim.yaml``.
     """
-    from rover_hil.config.rover import default_config_path, load_config
-    from rover_hil.config.scenario import load_scenario
-    from rover_hil.daemon.session import open_recorder
-    from rover_hil.sim.inproc import run_inprocess
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     base = load_config(config_path or default_config_path("sim.yaml"))
@@ -165,9 +164,6 @@ def regenerate(out_dir: str | Path = "logs", duration_s: float | None = None, *,
     ``duration_s`` [s] overrides the per-scenario duration of :func:`golden_duration_s`;
     ``progress(name)`` is called before each run.
     """
-    from rover_hil.config.scenario import list_scenarios
-    from rover_hil.errors import ConfigError
-
     names = list(scenarios) if scenarios else list_scenarios()
     known = list_scenarios()
     for n in names:

@@ -17,8 +17,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import yaml
+from mcap.reader import make_reader
+
 from drivers import codec
+from rover_hil.config.rover import load_config, parse_config
+from rover_hil.config.scenario import parse_scenario
 from rover_hil.errors import ReplayError
+from rover_hil.recorder.logtools import RAW_CAN_TOPIC_RE, read_messages
 from rover_hil.telemetry.schemas import topic
 
 log = logging.getLogger(__name__)
@@ -67,7 +73,6 @@ class ReplayInput:
 
 
 def _read_metadata_and_attachments(path: Path) -> tuple[dict[str, dict[str, str]], dict[str, bytes]]:
-    from mcap.reader import make_reader
 
     md: dict[str, dict[str, str]] = {}
     att: dict[str, bytes] = {}
@@ -90,10 +95,6 @@ def _materialise_config(yaml_text: str, attachments: Mapping[str, bytes], workdi
     Nothing read from the log chooses a path: the attachments named by the config (by file name)
     are written into ``workdir`` under names the replayer picks (``model/rover.urdf``,
     ``model/cia402_cst.eds``, ``model/cia402_csp.eds``) and the config is pointed at them."""
-    import yaml
-
-    from rover_hil.config.rover import parse_config
-
     base = parse_config(yaml_text, base_dir=workdir, source="log metadata 'config'")
     data = yaml.safe_load(yaml_text) or {}
     eds = data.get("eds") or {}
@@ -120,10 +121,6 @@ def load_replay_input(log_path: str | Path, *, config_path: str | Path | None = 
             still applied); default: the log's own config and model files.
         workdir: where the log's model files are written (default: a new temporary folder).
     """
-    from rover_hil.config.rover import load_config
-    from rover_hil.config.scenario import parse_scenario
-    from rover_hil.recorder.logtools import RAW_CAN_TOPIC_RE, read_messages
-
     p = Path(log_path)
     if not p.is_file():
         raise ReplayError(f"no such log file: {p}")

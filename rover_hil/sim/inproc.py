@@ -15,8 +15,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from drivers.bus import open_bus
 from rover_hil.config.drives import bus_spec
 from rover_hil.config.rover import RoverConfig
+from rover_hil.daemon.loop import Daemon
+from rover_hil.daemon.realtime import limit_blas_threads
+from rover_hil.sim.truth import relabel_truth
 
 _run_ids = itertools.count()
 
@@ -55,10 +59,7 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
     daemon, ``wall`` for a real-time one; a lock-step daemon against wall-clock drives is how a
     test freezes the master while the drives' watchdogs keep counting).
     """
-    from drivers.bus import open_bus
-    from rover_hil.daemon.loop import Daemon
-    from rover_hil.daemon.realtime import limit_blas_threads
-    from rover_hil.sim.truth import relabel_truth
+    # (pybullet: imported only where an emulator runs, not by replay, which uses virtual_config)
     from sim_backend.emulator import Emulator
 
     limit_blas_threads(1)
