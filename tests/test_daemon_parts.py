@@ -155,11 +155,13 @@ def test_pacer_keeps_absolute_deadlines_and_flags_an_overrun() -> None:
     d0 = p.next_deadline_ns
     p.wait()
     assert time.monotonic_ns() >= d0 - 1_000_000  # slept to (about) the deadline, not before
-    assert p.end(now_ns=d0 + period // 2) is False  # within its slot
+    assert p.end(now_ns=d0 + period // 2) == 0  # within its slot
     assert p.next_deadline_ns == d0 + period  # absolute: no drift from when end() ran
-    assert p.end(now_ns=d0 + 3 * period) is True  # overran into the next slot
+    assert p.end(now_ns=d0 + 3 * period) == 2  # two slots went by: two missed deadlines
+    assert p.next_deadline_ns == d0 + 4 * period  # the next slot after now: skipped, no burst
+    assert p.end(now_ns=d0 + 5 * period) == 0  # back on the grid at once
     late = p.next_deadline_ns + 20 * period
-    assert p.end(now_ns=late) is True
+    assert p.end(now_ns=late) == 20
     assert p.next_deadline_ns == late + period  # hopelessly late: re-anchored, no burst of cycles
 
 

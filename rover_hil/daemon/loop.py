@@ -231,7 +231,7 @@ class Daemon:
                 if status.peer_lost:
                     log.error("lock-step: the drive side stopped answering; run ended in safe")
                     break
-                self.timing.end_cycle(missed_deadline=self.clock == "realtime" and pacer.end())
+                self.timing.end_cycle(missed_deadline=pacer.end() if self.clock == "realtime" else 0)
                 if self.cycle_no % (250 if self.clock == "realtime" else 1000) == 0:
                     gc.collect(0)
         finally:

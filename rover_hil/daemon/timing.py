@@ -98,12 +98,13 @@ class LoopTiming:
         """Periods longer than nominal by more than :data:`LATE_FRACTION`, the whole run."""
         return sum(self.late_bins)
 
-    def end_cycle(self, *, missed_deadline: bool) -> None:
-        """Count a cycle; a missed deadline counts as an overrun and extends the run of misses."""
+    def end_cycle(self, *, missed_deadline: int | bool) -> None:
+        """Count a cycle and the deadlines it missed (:meth:`Pacer.end`; a bool counts as 0 / 1):
+        each is an overrun and extends the run of consecutive misses; a cycle on time ends it."""
         self.cycles += 1
         if missed_deadline:
-            self.overruns += 1
-            self.consecutive_misses += 1
+            self.overruns += int(missed_deadline)
+            self.consecutive_misses += int(missed_deadline)
             self.max_consecutive_misses = max(self.max_consecutive_misses, self.consecutive_misses)
         else:
             self.consecutive_misses = 0
@@ -133,15 +134,17 @@ def vars_(f: StageFigures) -> dict[str, float]:
 class Pacer:
     """Absolute deadlines of a real-time loop on ``time.monotonic_ns`` (no drift, no spinning).
 
-    :meth:`wait` sleeps until ``early_ns`` before the next deadline (the cycle's blocking
-    receive covers the rest); :meth:`end` judges the cycle that just ran: missed when it
-    overran into the next slot. A hopelessly late loop is re-anchored instead of bursting.
+    The loop's slots are ``[D, D + period)`` on a fixed grid. :meth:`wait` sleeps until
+    ``early_ns`` before the next slot (the cycle's blocking receive covers the rest); :meth:`end`
+    judges the cycle that just ran: it missed as many deadlines as slots went by before it ended
+    (0: it ended within the next slot's start). Missed slots are *skipped*, never made up in a
+    burst of back-to-back cycles: after a stall the loop is on the grid again at once, so one
+    hiccup counts as the periods it lost, not as a run of late catch-up cycles.
     """
 
-    def __init__(self, period_ns: int, *, early_ns: int = 200_000, reanchor_periods: int = 10) -> None:
+    def __init__(self, period_ns: int, *, early_ns: int = 200_000) -> None:
         self.period_ns = int(period_ns)
         self.early_ns = int(early_ns)
-        self.reanchor_periods = int(reanchor_periods)
         self.next_deadline_ns = time.monotonic_ns() + self.period_ns
 
     def wait(self) -> None:
@@ -150,11 +153,14 @@ class Pacer:
         if remaining > 0:
             time.sleep(remaining / 1e9)
 
-    def end(self, now_ns: int | None = None) -> bool:
-        """After a cycle: True if it missed its deadline; moves to the next deadline."""
+    def end(self, now_ns: int | None = None) -> int:
+        """After a cycle that started at slot ``D``: the deadlines it missed -- 0 if it ended by
+        ``D + period``, else the slots that went by -- and the next slot: the first one after now."""
         now = time.monotonic_ns() if now_ns is None else now_ns
-        missed = now > self.next_deadline_ns + self.period_ns
-        self.next_deadline_ns += self.period_ns
-        if now > self.next_deadline_ns + self.reanchor_periods * self.period_ns:
-            self.next_deadline_ns = now + self.period_ns
-        return missed
+        slot_end = self.next_deadline_ns + self.period_ns
+        if now <= slot_end:
+            self.next_deadline_ns = slot_end
+            return 0
+        missed = (now - self.next_deadline_ns) // self.period_ns  # >= 1
+        self.next_deadline_ns += (missed + 1) * self.period_ns
+        return int(missed)
