@@ -39,7 +39,7 @@ class DriveBusLike(Protocol):
     def configure(self) -> None:
         """SDO-configure every node and NMT-start them; raises on failure."""
         ...
-    def write(self, commands: Mapping[int, NodeCommand], *, armed: bool = True) -> dict[int, SentCommand]:
+    def write(self, commands: Mapping[int, NodeCommand], *, armed: bool = True) -> Mapping[int, SentCommand]:
         """Encode every node's RPDO1 for the next exchange; per node, what the frame carries."""
         ...
     def quick_stop(self, node_ids: list[int] | None = None) -> None:
@@ -70,7 +70,7 @@ class DriveSet:
         self._factory = factory
         self._receive_timeout_ns = int(receive_timeout_ns)
         self.buses: dict[str, DriveBusLike] = {}
-        self.sent: dict[str, dict[int, SentCommand]] = {}  # bus -> node -> what the last write encoded
+        self.sent: dict[str, Mapping[int, SentCommand]] = {}  # bus -> node -> what the last write encoded
 
     def __iter__(self) -> Iterator[DriveBusLike]:
         return iter(self.buses.values())
