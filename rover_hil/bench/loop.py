@@ -292,7 +292,8 @@ def daemon_alone(cfg_path: Path, rate_hz: float, duration_s: float, tmp: Path) -
         "rate_hz": rate_hz, "cycles": s.cycles, "final_mode": s.final_mode,
         "process_cpu_per_cycle_us": (ru1 - marks["ru0"]) / n * 1e6,
         "loop_thread_cpu_per_cycle_us": (th1 - marks["th0"]) / n * 1e6,
-        "missed_deadlines": misses, "missed_fraction": misses / max(1, s.cycles),
+        "missed_deadlines": misses,  # slots that went by without a cycle (Pacer skips them)
+        "missed_fraction": misses / max(1, s.cycles + misses),  # of all slots of the run
         "periods": timing.get("period", {}), "stages": timing.get("stages", {}),
         "safety_reasons": [list(r) for r in s.safety_reasons],
     }
@@ -386,7 +387,7 @@ def render_markdown(res: dict[str, Any], goals: dict[str, str] | None = None) ->
         lines.append(
             f"| daemon alone vs drivers.fake at {_f(a['rate_hz'])} Hz: CPU per cycle | "
             f"{_f(a['process_cpu_per_cycle_us'])} µs process ({_f(a['loop_thread_cpu_per_cycle_us'])} µs "
-            f"loop thread); {_f(100 * a['missed_fraction'], 2)} % missed | — | ≤ 500 µs; 1 kHz ≤ 0.1 % misses |")
+            f"loop thread); {_f(100 * a['missed_fraction'], 2)} % of slots missed | — | ≤ 500 µs; 1 kHz ≤ 0.1 % misses |")
     lines.append(
         f"| in-loop compute (model + impedance + QP), median | "
         f"{_f(ilc['lockstep_loop'].get('median_us'))} µs in the lock-step loop | "
