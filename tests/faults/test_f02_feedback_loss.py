@@ -107,7 +107,10 @@ def test_intermittent_losses_below_threshold_are_tolerated(figures: Any) -> None
 def test_heartbeat_lost_safe_within_timeout(figures: Any) -> None:
     """Arm drive 5 stops its heartbeat (0x1017 = 0) while its TPDOs go on (drivers.fake drive side)."""
     hb_ms = 300
-    with FakeRun({"safety.heartbeat_timeout_ms": hb_ms}) as fr:
+    # a wide receive window and a long TPDO staleness bound: on a loaded machine the drive side's
+    # thread may answer late for a few cycles, which must not be what trips safe here
+    with FakeRun({"safety.heartbeat_timeout_ms": hb_ms, "loop.receive_timeout_ms": 50.0,
+                  "safety.stale_cycles": 50}) as fr:
         fr.start_drives()
         fr.daemon.start()
         st: dict[str, Any] = {}
