@@ -23,6 +23,8 @@ from rover_hil.config.scenario import load_scenario, parse_scenario
 from rover_hil.daemon.loop import Daemon
 from rover_hil.recorder.memory import MemoryRecorder
 from rover_hil.sim.inproc import run_inprocess
+from rover_hil.telemetry.commands import CommandValidator
+from rover_hil.telemetry.link import CommandInbox
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -230,3 +232,13 @@ class FakeRun:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def open_command_channel(d: Any, queue_size: int = 16) -> CommandInbox:
+    """Give a started daemon an operator command channel without zenoh: the real validator (TTL
+    bound 1 s, workspace sphere of 1.2 m around the shoulder) and a real inbox the test puts
+    payloads into, as the zenoh subscriber would. Returns the inbox."""
+    d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
+                                            workspace_radius_m=1.2)
+    d.operator.inbox = CommandInbox(queue_size)
+    return d.operator.inbox

@@ -169,11 +169,7 @@ class CommandInbox:
     def close(self) -> None:
         """Undeclare the zenoh subscriber (idempotent)."""
         sub, self._subscriber = self._subscriber, None
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except zenoh.ZError as exc:
-                _log.debug("command subscriber undeclare: %s", exc)
+        _undeclare(sub, "command subscriber")
 
 
 class EstopLatch:
@@ -203,11 +199,17 @@ class EstopLatch:
     def close(self) -> None:
         """Undeclare the zenoh subscriber (idempotent)."""
         sub, self._subscriber = self._subscriber, None
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except zenoh.ZError as exc:
-                _log.debug("E-stop subscriber undeclare: %s", exc)
+        _undeclare(sub, "E-stop subscriber")
+
+
+def _undeclare(sub: Any, what: str) -> None:
+    """Undeclare a zenoh subscriber, if there is one; a zenoh error at shutdown is only logged."""
+    if sub is None:
+        return
+    try:
+        sub.undeclare()
+    except zenoh.ZError as exc:
+        _log.debug("%s undeclare: %s", what, exc)
 
 
 class TelemetryPublisher:

@@ -20,10 +20,9 @@ from collections import Counter
 from typing import Any
 
 import numpy as np
-from daemonkit import run, scenario
+from daemonkit import open_command_channel, run, scenario
 
-from rover_hil.telemetry.commands import CommandValidator, RejectReason
-from rover_hil.telemetry.link import CommandInbox
+from rover_hil.telemetry.commands import RejectReason
 
 PER_CYCLE = 100
 CYCLES = 1012  # fuzz from cycle 10 on: 1002 x 100 = 100 200 payloads
@@ -107,9 +106,7 @@ def test_command_fuzz_100k_payloads_nothing_moves(figures: Any) -> None:
     st: dict[str, Any] = {"cats": Counter(), "sent": 0}
 
     def hook(d: Any) -> None:
-        d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
-                                       workspace_radius_m=1.2)
-        d.operator.inbox = CommandInbox(4 * PER_CYCLE)
+        open_command_channel(d, 4 * PER_CYCLE)
         st["d"] = d
 
     def progress(k: int) -> None:
@@ -165,9 +162,7 @@ def test_garbage_on_the_estop_key_is_an_estop() -> None:
     st: dict[str, Any] = {}
 
     def hook(d: Any) -> None:
-        d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
-                                                workspace_radius_m=1.2)
-        d.operator.inbox = CommandInbox(16)
+        open_command_channel(d)
         st["d"] = d
 
     def progress(k: int) -> None:

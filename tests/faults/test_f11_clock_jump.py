@@ -18,11 +18,9 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 import pytest
-from daemonkit import RealtimeDaemon, run, scenario
+from daemonkit import RealtimeDaemon, open_command_channel, run, scenario
 
 import rover_hil.daemon.operator as daemon_mod
-from rover_hil.telemetry.commands import CommandValidator
-from rover_hil.telemetry.link import CommandInbox
 
 JUMP_CYCLE = 250
 CYCLES = 500
@@ -56,9 +54,7 @@ def _run_with_jump(monkeypatch: pytest.MonkeyPatch, jump_s: float) -> dict[str, 
     st: dict[str, Any] = {"seq": 0, "accepted_at": []}
 
     def hook(d: Any) -> None:
-        d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
-                                       workspace_radius_m=1.2)
-        d.operator.inbox = CommandInbox(16)
+        open_command_channel(d)
         st["d"] = d
 
     def progress(k: int) -> None:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from daemonkit import first_safe, reasons, run, scenario
+from daemonkit import first_safe, open_command_channel, reasons, run, scenario
 from mcap.reader import make_reader
 from netns import netns_shell, requires_netns
 
@@ -129,11 +129,7 @@ def test_setpoint_ttl_ends_still(figures: Any) -> None:
     st: dict[str, Any] = {"seq": 0}
 
     def hook(d: Any) -> None:
-        from rover_hil.telemetry.link import CommandInbox
-
-        d.operator.validator = CommandValidator(rover_id="lru", ttl_max_s=1.0, workspace_center_m=(0, 0, 0.6),
-                                                workspace_radius_m=1.2)
-        d.operator.inbox = CommandInbox(16)
+        open_command_channel(d)
         st["d"] = d
 
     def progress(k: int) -> None:
