@@ -15,10 +15,14 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from rover_hil.recorder.writer import register_rover_topics
 from rover_hil.telemetry import schemas
 from rover_hil.telemetry.records import CycleRecord, RawCanRecord
 
 log = logging.getLogger(__name__)
+
+#: The daemon's event topics (``/rover/<id>/evt/<name>``).
+EVENT_NAMES = ("lifecycle", "safety", "bus", "command")
 
 
 class CycleOutput:
@@ -57,15 +61,7 @@ class CycleOutput:
         if self._registered or self.recorder is None:
             self._registered = True
             return
-        r = self.recorder
-        r.register(self._topic("tlm", "cycle"), "rover_hil.Cycle", schemas.CYCLE_SCHEMA)
-        r.register(self._topic("tlm", "transforms"), "foxglove.FrameTransforms",
-                   schemas.FRAME_TRANSFORMS_SCHEMA)
-        r.register(self._topic("tlm", "joint_states"), "rover_hil.JointState", schemas.JOINT_STATE_SCHEMA)
-        for name in self.buses:
-            r.register(self._topic("raw", "can", name), "rover_hil.RawCan", schemas.RAW_CAN_SCHEMA)
-        for ev in ("lifecycle", "safety", "bus", "command"):
-            r.register(self._topic("evt", ev), "foxglove.Log", schemas.LOG_SCHEMA)
+        register_rover_topics(self.recorder, self.rover_id, buses=self.buses, events=EVENT_NAMES)
         self._registered = True
 
     def event(self, cycle: int, level: str, name: str, message: str) -> None:

@@ -447,7 +447,7 @@ def _media_type(name: str) -> str:
 
 
 def register_rover_topics(
-    recorder: Recorder,
+    recorder: Any,
     rover_id: str,
     *,
     buses: Sequence[str] = ("wheels", "arm"),
@@ -456,7 +456,9 @@ def register_rover_topics(
     transforms: bool = True,
     joint_states: bool = True,
 ) -> dict[str, str]:
-    """Register the DESIGN.md §6 topics of one rover and return them by role.
+    """Register the DESIGN.md §6 topics of one rover on ``recorder`` (anything with
+    ``register(topic, schema_name, schema)``: :class:`Recorder`, the in-memory recorder) and return
+    them by role. The daemon's own registration is this function (``CycleOutput.register``).
 
     Roles: ``"cycle"``, ``"truth"`` (if ``truth``), ``"raw/<bus>"`` per bus, ``"evt/<name>"`` per
     event name, ``"transforms"`` (``/rover/<id>/tlm/transforms``, foxglove.FrameTransforms) and
