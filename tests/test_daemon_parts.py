@@ -39,7 +39,7 @@ from rover_hil.daemon.operator import (
     WorkspaceCentre,
     shoulder_in_base,
 )
-from rover_hil.daemon.output import CycleOutput
+from rover_hil.daemon.output import CycleOutput, RecordSink, TelemetrySink
 from rover_hil.daemon.safe_response import SafeResponse
 from rover_hil.daemon.safety import Mode, SafetySupervisor, Trigger
 from rover_hil.daemon.session import log_metadata
@@ -47,7 +47,9 @@ from rover_hil.daemon.setpoints import SetpointSource
 from rover_hil.daemon.timing import Pacer
 from rover_hil.model import RoverModel
 from rover_hil.recorder.memory import MemoryRecorder
+from rover_hil.recorder.writer import Recorder
 from rover_hil.sim.inproc import virtual_config
+from rover_hil.telemetry.link import TelemetryPublisher
 from sim_backend.emulator import Emulator
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -277,3 +279,17 @@ def test_log_metadata_names_code_and_resolved_config(cfg: Any) -> None:
     resolved = json.loads(meta["config"]["resolved_json"])
     assert resolved["controller"]["nullspace"]["stiffness_nm_rad"] == 7.0
     assert meta["config"]["yaml"] == cfg.source_yaml
+
+
+def test_the_recorders_and_the_link_are_what_the_daemon_takes(tmp_path: Path) -> None:
+    """The real recorder, the in-memory one and the zenoh publisher class fill the daemon's sink
+    protocols (what CycleOutput calls), so a sink can be swapped without touching the daemon."""
+    rec = Recorder(tmp_path / "x.mcap", metadata={})
+    try:
+        assert isinstance(rec, RecordSink) and isinstance(MemoryRecorder(), RecordSink)
+    finally:
+        rec.close()
+    assert not isinstance(object(), RecordSink)
+    for name in ("publish", "publish_cycle", "subscribe_commands", "subscribe_estop", "stats"):
+        assert hasattr(TelemetryPublisher, name), name
+    assert not isinstance(MemoryRecorder(), TelemetrySink)

@@ -44,7 +44,7 @@ from rover_hil.daemon.drives import DriveSet
 from rover_hil.daemon.estimator import OdometryEstimator, RoverEstimate
 from rover_hil.daemon.feedback import FeedbackReader, Note
 from rover_hil.daemon.operator import OperatorLink, WorkspaceCentre, shoulder_in_base
-from rover_hil.daemon.output import CycleOutput
+from rover_hil.daemon.output import CycleOutput, RecordSink, TelemetrySink
 from rover_hil.daemon.realtime import quiet_gc
 from rover_hil.daemon.safe_response import SafeResponse
 from rover_hil.daemon.safety import Mode, SafetySupervisor, Trigger
@@ -118,7 +118,7 @@ class Daemon:
 
     def __init__(self, cfg: RoverConfig, *, scenario: Any | None = None, clock: Clock = "realtime",
                  bus_factory: Callable[[str], Any] | None = None, bus_config: RoverConfig | None = None,
-                 recorder: Any | None = None, telemetry: Any | None = None, record_raw: bool = True,
+                 recorder: RecordSink | None = None, telemetry: TelemetrySink | None = None, record_raw: bool = True,
                  command_validator: Any | None = None, period_source: Callable[[int], int] | None = None,
                  controller_factory: Callable[..., Any] | None = None) -> None:
         if clock not in ("realtime", "fast"):

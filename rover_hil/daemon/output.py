@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import pinocchio as pin
@@ -23,6 +23,50 @@ log = logging.getLogger(__name__)
 
 #: The daemon's event topics (``/rover/<id>/evt/<name>``).
 EVENT_NAMES = ("lifecycle", "safety", "bus", "command")
+
+
+@runtime_checkable
+class RecordSink(Protocol):
+    """What the daemon uses of a recorder (:class:`rover_hil.recorder.writer.Recorder`, the
+    in-memory :class:`rover_hil.recorder.memory.MemoryRecorder`)."""
+
+    def register(self, topic: str, schema_name: str, schema: Mapping[str, Any]) -> None:
+        """Declare ``topic`` with its schema."""
+        ...
+
+    def record(self, topic: str, log_time_ns: int, message: Any) -> bool:
+        """Keep one message (a record, a dict or JSON bytes); False if it was dropped."""
+        ...
+
+    def record_many(self, items: Any) -> bool:
+        """Keep several ``(topic, log_time_ns, message)``; False if they were dropped."""
+        ...
+
+
+@runtime_checkable
+class TelemetrySink(Protocol):
+    """What the daemon uses of the zenoh link (:class:`rover_hil.telemetry.link.TelemetryPublisher`)."""
+
+    def publish(self, kind_and_name: str, record: dict[str, Any] | bytes) -> None:
+        """One message on ``rover/<id>/<kind>/<name>`` (never blocks)."""
+        ...
+
+    def publish_cycle(self, cycle: int, record: Any) -> None:
+        """The cycle record (decimated)."""
+        ...
+
+    def subscribe_commands(self, queue_size: int = 64) -> Any:
+        """The operator command inbox."""
+        ...
+
+    def subscribe_estop(self) -> Any:
+        """The E-stop's own latch."""
+        ...
+
+    @property
+    def stats(self) -> Mapping[str, int]:
+        """Counters of the link."""
+        ...
 
 
 class CycleOutput:
@@ -38,8 +82,8 @@ class CycleOutput:
         base_height_m: base origin above ground [m] (the world -> base_link transform).
     """
 
-    def __init__(self, rover_id: str, period_ns: int, buses: tuple[str, ...], *, recorder: Any | None,
-                 telemetry: Any | None, record_raw: bool, base_height_m: float) -> None:
+    def __init__(self, rover_id: str, period_ns: int, buses: tuple[str, ...], *, recorder: RecordSink | None,
+                 telemetry: TelemetrySink | None, record_raw: bool, base_height_m: float) -> None:
         self.rover_id = rover_id
         self.period_ns = int(period_ns)
         self.buses = buses
