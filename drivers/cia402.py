@@ -73,6 +73,10 @@ def state_from_statusword(statusword: int) -> Cia402State:
     return Cia402State.UNKNOWN
 
 
+#: 0x605A quick-stop option codes that stay in QUICK_STOP_ACTIVE after the ramp (CiA 402: 5..8).
+QUICK_STOP_OPTIONS_STAY = range(5, 9)
+
+
 def next_state(state: Cia402State, controlword: int, previous_controlword: int,
                quick_stop_option: int = 2) -> Cia402State:
     """One evaluation of the device control state machine for a received controlword.
@@ -82,7 +86,10 @@ def next_state(state: Cia402State, controlword: int, previous_controlword: int,
         controlword: controlword now in force (0x6040).
         previous_controlword: controlword of the previous evaluation (fault-reset edge).
         quick_stop_option: 0x605A; 5..8 keep the drive in QUICK_STOP_ACTIVE, where enable
-            operation resumes, other values fall through to SWITCH_ON_DISABLED.
+            operation resumes (transition 16); with 1..4 it stays QUICK_STOP_ACTIVE while quick
+            stop is commanded -- the drive itself leaves to SWITCH_ON_DISABLED once its ramp has
+            brought it to rest (transition 12, "quick stop completed"), which a state machine
+            without the motion cannot judge -- and any other command ends it there at once.
     """
     S = Cia402State
     if state in (S.FAULT, S.FAULT_REACTION_ACTIVE):
@@ -94,8 +101,10 @@ def next_state(state: Cia402State, controlword: int, previous_controlword: int,
     if state is S.QUICK_STOP_ACTIVE:
         if not controlword & 0x02:
             return S.SWITCH_ON_DISABLED
-        if 5 <= quick_stop_option <= 8:
+        if quick_stop_option in QUICK_STOP_OPTIONS_STAY:
             return S.OPERATION_ENABLED if controlword & 0x0F == 0x0F else state
+        if controlword & 0x06 == 0x02:  # still quick stop: the drive ends it at rest
+            return state
         return S.SWITCH_ON_DISABLED
     if not controlword & 0x02:  # disable voltage
         return S.SWITCH_ON_DISABLED

@@ -35,7 +35,7 @@ import canopen
 
 from drivers import codec
 from drivers.bus import DriveCanBus
-from drivers.cia402 import STATUSWORD_OF, Cia402State, next_state
+from drivers.cia402 import QUICK_STOP_OPTIONS_STAY, STATUSWORD_OF, Cia402State, next_state
 from drivers.codec import FrameKind
 from drivers.eds import object_dictionary
 from drivers.errors import SpecError
@@ -54,8 +54,6 @@ ERR_REG_COMMUNICATION = 0x10
 _NS_PER_MS = 1_000_000
 #: a quick-stop ramp has ended when its target is 0 and the joint moves slower than this [rad/s]
 RAMP_STOPPED_RAD_S = 0.02
-#: 0x605A quick-stop option codes that stay in "quick stop active" after the ramp (5..8)
-_QS_STAY = range(5, 9)
 #: the state machine is a pure function of few inputs: evaluated once per distinct input
 _next_state = functools.lru_cache(maxsize=1024)(next_state)
 
@@ -270,7 +268,7 @@ class DriveNode:
             self._ramp = None
             if self.state is Cia402State.FAULT_REACTION_ACTIVE:
                 self.state = Cia402State.FAULT
-            elif self.state is Cia402State.QUICK_STOP_ACTIVE and self.get(0x605A, 0) not in _QS_STAY:
+            elif self.state is Cia402State.QUICK_STOP_ACTIVE and self.get(0x605A, 0) not in QUICK_STOP_OPTIONS_STAY:
                 self.state = Cia402State.SWITCH_ON_DISABLED
             self._update_status()
 

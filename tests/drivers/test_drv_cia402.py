@@ -48,8 +48,11 @@ def test_no_shortcuts():
 
 
 def test_quick_stop_options():
-    assert next_state(S.QUICK_STOP_ACTIVE, 0x02, 0x02, quick_stop_option=2) is (
-        S.SWITCH_ON_DISABLED)
+    # 1..4: quick stop active while quick stop is commanded (the drive ends it at rest, see
+    # test_drv_drive); any other command ends it at once
+    assert next_state(S.QUICK_STOP_ACTIVE, 0x02, 0x02, quick_stop_option=2) is S.QUICK_STOP_ACTIVE
+    assert next_state(S.QUICK_STOP_ACTIVE, 0x06, 0x02, quick_stop_option=2) is S.SWITCH_ON_DISABLED
+    assert next_state(S.QUICK_STOP_ACTIVE, 0x00, 0x02, quick_stop_option=2) is S.SWITCH_ON_DISABLED
     assert next_state(S.QUICK_STOP_ACTIVE, 0x02, 0x02, quick_stop_option=6) is (
         S.QUICK_STOP_ACTIVE)
     assert next_state(S.QUICK_STOP_ACTIVE, 0x0F, 0x02, quick_stop_option=6) is (

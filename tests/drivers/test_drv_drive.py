@@ -237,3 +237,26 @@ def test_garbage_never_raises(data, cob):
     for m in out:  # only SDO answers / boot-up ever come back from handle()
         assert codec.classify(m.arbitration_id)[0] in (FrameKind.SDO_TX, FrameKind.HEARTBEAT,
                                                        FrameKind.EMCY)
+
+
+def test_quick_stop_ramps_to_rest_then_switch_on_disabled():
+    """0x605A = 2: quick stop active for the whole ramp (0.5 rad/s at 10 rad/s²: 50 ms) while the
+    master keeps commanding quick stop, then switch on disabled with the brake, at rest."""
+    n = node()
+    assert n.get(0x605A) == 2
+    start(n)
+    enable(n)
+    moving = DriveFeedback(position_rad=1.0, velocity_rad_s=0.5, torque_nm=0.0)
+    cycle(n, 0x0F, 0, 0, fb=moving)
+    states, holds, times = [], [], []
+    for i in range(1, 25):  # quick stop every 4 ms; the joint follows the ramp target
+        t = i * 4 * MS
+        v = max(0.0, 0.5 - 10.0 * (t - 4 * MS) * 1e-9)
+        cycle(n, 0x02, 0, t, fb=DriveFeedback(position_rad=1.0, velocity_rad_s=v, torque_nm=0.0))
+        states.append(n.state)
+        holds.append(n.command.hold)
+        times.append(t)
+    k = states.index(Cia402State.SWITCH_ON_DISABLED)  # the first SYNC at rest
+    assert times[k] >= 54 * MS  # not before the ramp (from 4 ms, 50 ms long) is over
+    assert all(s is Cia402State.QUICK_STOP_ACTIVE for s in states[:k]) and set(holds[:k]) == {"ramp"}
+    assert all(s is Cia402State.SWITCH_ON_DISABLED for s in states[k:]) and set(holds[k:]) == {"brake"}
