@@ -38,7 +38,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from types import MappingProxyType
 from typing import Literal, NamedTuple
@@ -459,20 +459,19 @@ class DriveBus:
         enable_buses([self])
 
     # --- commands that change the controlword of the following exchanges --------------------
-    def _disarm(self) -> None:
-        for st in self._nodes.values():
+    def _disarm(self, node_ids: Iterable[int] | None = None) -> None:
+        for n in self._nodes if node_ids is None else node_ids:
+            st = self._nodes[n]
             st.armed = False
             st.oe_streak = 0
 
     def quick_stop(self, node_ids: Sequence[int] | None = None) -> None:
         """Controlword 0x0002 (quick stop) for every node (or ``node_ids``) from the next write
         on: the drive ramps to rest (0x6085), then its brake holds (0x605A = 2)."""
-        targets = self._nodes.keys() if node_ids is None else node_ids
+        targets = list(self._nodes) if node_ids is None else list(node_ids)
+        self._disarm(targets)
         for n in targets:
-            st = self._nodes[n]
-            st.armed = False
-            st.oe_streak = 0
-            st.cw = CW_QUICK_STOP
+            self._nodes[n].cw = CW_QUICK_STOP
 
     def disable(self) -> None:
         """Controlword 0x0006 (shutdown: power stage off) from the next write on."""

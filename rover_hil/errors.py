@@ -6,6 +6,10 @@ objects), never exceptions. Exceptions are for misuse and for phases that cannot
 
 from __future__ import annotations
 
+#: Exit codes of every command (DESIGN.md section 5): ok, runtime failure, bad usage or bad
+#: config, safety stop.
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFE = 0, 1, 2, 3
+
 
 class RoverHilError(Exception):
     """Base of every exception raised by ``rover_hil``."""

@@ -160,9 +160,7 @@ class FaultyBus:
     def send(self, msg: can.Message) -> bool:
         """Send ``msg`` through the bus's faults in force now; False if it did not go out."""
         if self._faultless:
-            ok = self.bus.send(msg)
-            self.sent += ok
-            return ok
+            return self._raw_send(msg)
         t = self.t_s
         if self._bus_off_t is not None and t >= self._bus_off_t:
             return False

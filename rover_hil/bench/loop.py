@@ -349,7 +349,7 @@ def _f(x: Any, nd: int = 0) -> str:
         return "n/a"
 
 
-def render_markdown(res: dict[str, Any], goals: dict[str, str] | None = None) -> str:
+def render_markdown(res: dict[str, Any]) -> str:
     """docs/performance.md from a :func:`run_loop_bench` result (figures, baselines, machine)."""
     m = res["machine"]
     ls, rp, rt = res["lockstep"], res["replay"], res["realtime"]
@@ -397,6 +397,4 @@ def render_markdown(res: dict[str, Any], goals: dict[str, str] | None = None) ->
               f"median {_f(rt['answer_latency'].get('median_us'))} µs, p99 "
               f"{_f(rt['answer_latency'].get('p99_us'))} µs; safe entries: "
               f"{rt['safety_reasons'] or 'none'}; overruns {rt['overruns']}.", ""]
-    if goals:
-        lines += ["## Against the goals", ""] + [f"- {k}: {v}" for k, v in goals.items()] + [""]
     return "\n".join(lines)

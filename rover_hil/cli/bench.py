@@ -9,7 +9,8 @@ from pathlib import Path
 
 import click
 
-from rover_hil.cli.common import EXIT_FAILURE, console, err_console, load_config_option
+from rover_hil.cli.common import console, err_console, load_config_option
+from rover_hil.errors import EXIT_FAILURE
 from rover_hil.fileio import write_text_atomic
 
 

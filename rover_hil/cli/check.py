@@ -7,8 +7,8 @@ from pathlib import Path
 
 import click
 
-from rover_hil.cli.common import EXIT_USAGE, console, err_console, fail_config, load_config_option
-from rover_hil.errors import ConfigError
+from rover_hil.cli.common import console, err_console, fail_config, load_config_option
+from rover_hil.errors import EXIT_USAGE, ConfigError
 
 
 @click.command("check-config")

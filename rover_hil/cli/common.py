@@ -17,12 +17,11 @@ from typing import TYPE_CHECKING, Any, NoReturn, overload
 
 from rich.console import Console
 
-from rover_hil.errors import ConfigError
+from rover_hil.errors import EXIT_USAGE, ConfigError
 
 if TYPE_CHECKING:  # (the CLI imports heavy parts inside the commands)
     from rover_hil.config.scenario import Scenario
 
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFE = 0, 1, 2, 3
 console = Console(stderr=False, highlight=False)
 err_console = Console(stderr=True, highlight=False)
 #: runs with at least this many cycles get a progress bar (on a terminal)

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import click
 
-from rover_hil.cli.common import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, console, err_console
+from rover_hil.cli.common import console, err_console
+from rover_hil.errors import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 
 
 @click.command("plot")

@@ -7,8 +7,8 @@ from typing import Any
 
 import click
 
-from rover_hil.cli.common import EXIT_FAILURE, EXIT_USAGE, console, err_console
-from rover_hil.errors import RoverHilError
+from rover_hil.cli.common import console, err_console
+from rover_hil.errors import EXIT_FAILURE, EXIT_USAGE, RoverHilError
 
 
 @click.group("log")

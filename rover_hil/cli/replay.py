@@ -9,16 +9,8 @@ from typing import Any
 
 import click
 
-from rover_hil.cli.common import (
-    EXIT_FAILURE,
-    EXIT_OK,
-    EXIT_USAGE,
-    console,
-    cycle_progress,
-    err_console,
-    fail_config,
-)
-from rover_hil.errors import ConfigError, RoverHilError
+from rover_hil.cli.common import console, cycle_progress, err_console, fail_config
+from rover_hil.errors import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ConfigError, RoverHilError
 from rover_hil.fileio import write_text_atomic
 
 

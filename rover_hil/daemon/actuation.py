@@ -64,10 +64,6 @@ class ActuatorTable:
     def __iter__(self) -> Iterator[Actuator]:
         return iter(self.all)
 
-    def bus_has(self, bus: str, role: Role) -> bool:
-        """True if ``bus`` carries an actuator of ``role``."""
-        return any(a.role == role for a in self.by_bus.get(bus, ()))
-
 
 class Actuation:
     """The write step's mapping: running command, start-up hold and the ``safe`` command.

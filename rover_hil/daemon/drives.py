@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol, cast
 
@@ -71,9 +71,6 @@ class DriveSet:
         self._receive_timeout_ns = int(receive_timeout_ns)
         self.buses: dict[str, DriveBusLike] = {}
         self.sent: dict[str, Mapping[int, SentCommand]] = {}  # bus -> node -> what the last write encoded
-
-    def __iter__(self) -> Iterator[DriveBusLike]:
-        return iter(self.buses.values())
 
     @property
     def sync_count(self) -> int:

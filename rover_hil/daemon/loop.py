@@ -315,9 +315,11 @@ class Daemon:
         tm.add_stage("write", t5 - t4)
         tcp_des_pos, tcp_des_R, base_des = self.setpoints.desired_pose(setpoint)
         self._tcp_err = float(np.linalg.norm(terms.tcp_pos_W - tcp_des_pos))
-        self.out.keep(dict(k=k, t_s=t_ctrl, mode=self.supervisor.mode.value, est=est, fb=fb, terms=terms,
-                           result=result, tcp_des_pos=tcp_des_pos, tcp_des_R=tcp_des_R, base_des=base_des, compute_us=(t4 - t2) / 1000.0, period_us=dt_s * 1e6,
-                           overruns=tm.overruns, sent=dict(self.drives.sent)), snaps)
+        if self.out.active:  # (the record's inputs only when a recorder or telemetry listens)
+            self.out.keep(dict(k=k, t_s=t_ctrl, mode=self.supervisor.mode.value, est=est, fb=fb, terms=terms,
+                               result=result, tcp_des_pos=tcp_des_pos, tcp_des_R=tcp_des_R, base_des=base_des,
+                               compute_us=(t4 - t2) / 1000.0, period_us=dt_s * 1e6,
+                               overruns=tm.overruns, sent=dict(self.drives.sent)), snaps)
         tm.add_stage("cycle", time.monotonic_ns() - t_start)
         return CycleStatus(k, self.supervisor.mode, fb.complete, result.status.value, tuple(fired),
                            peer_lost=bool(facts.peer_lost))

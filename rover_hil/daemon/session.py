@@ -24,13 +24,12 @@ from rover_hil.daemon.loop import Daemon
 from rover_hil.daemon.realtime import limit_blas_threads, realtime_settings
 from rover_hil.daemon.safety import Mode
 from rover_hil.daemon.timing import Clock
-from rover_hil.errors import StartupError
+from rover_hil.errors import EXIT_FAILURE, EXIT_OK, EXIT_SAFE, StartupError
 from rover_hil.provenance import provenance
 from rover_hil.recorder.writer import Recorder
 
 log = logging.getLogger(__name__)
 
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFE = 0, 1, 2, 3
 
 
 @dataclass

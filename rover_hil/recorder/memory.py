@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import threading
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 from rover_hil.recorder.writer import RecorderStats
@@ -74,15 +74,6 @@ class MemoryRecorder:
         """``(log_time_ns, message as dict)`` of one topic, in record order."""
         return [(lt, as_dict(m)) for t, lt, m in self.messages if t == topic]
 
-    def decoded(self, topics: Iterable[str] | None = None) -> list[tuple[str, int, dict[str, Any]]]:
-        """The messages of ``topics`` (all if None) decoded to dicts, in record order."""
-        want = None if topics is None else set(topics)
-        out = []
-        for t, lt, m in self.messages:
-            if want is not None and t not in want:
-                continue
-            out.append((t, lt, as_dict(m)))
-        return out
 
 
 def as_dict(message: Any) -> dict[str, Any]:

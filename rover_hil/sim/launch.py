@@ -14,8 +14,9 @@ from pathlib import Path
 
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario
-from rover_hil.daemon.session import EXIT_FAILURE, RunResult, run_daemon, spawn_emulator, stop_child
+from rover_hil.daemon.session import RunResult, run_daemon, spawn_emulator, stop_child
 from rover_hil.daemon.timing import Clock
+from rover_hil.errors import EXIT_FAILURE
 from rover_hil.recorder.merge import merge_logs
 from rover_hil.sim.truth import relabel_truth
 from rover_hil.telemetry.schemas import topic
