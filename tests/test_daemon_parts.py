@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from drivers.bus import open_bus
-from drivers.master import SentCommand
+from drivers.master import RawFrame, SentCommand
 from rover_hil import __version__
 from rover_hil.config.drives import bus_spec, drive_bus_factory
 from rover_hil.config.rover import load_config
@@ -32,19 +32,21 @@ from rover_hil.daemon.actuation import (
     arm_holdable,
 )
 from rover_hil.daemon.drives import DriveSet
-from rover_hil.daemon.feedback import FeedbackRead, FeedbackReader
+from rover_hil.daemon.feedback import Feedback, FeedbackRead, FeedbackReader, Note
 from rover_hil.daemon.operator import (
     OperatorLink,
     OperatorUpdate,
     WorkspaceCentre,
     shoulder_in_base,
 )
-from rover_hil.daemon.output import CycleOutput, RecordSink, TelemetrySink
+from rover_hil.daemon.output import CycleOutput, RecordSink, StopLog, TelemetrySink
 from rover_hil.daemon.safe_response import SafeResponse
 from rover_hil.daemon.safety import Mode, SafetySupervisor, Trigger
 from rover_hil.daemon.session import log_metadata
 from rover_hil.daemon.setpoints import SetpointSource
-from rover_hil.daemon.timing import Pacer
+from rover_hil.daemon.timing import Pacer, PeriodMeter
+from rover_hil.daemon.update import ControlStep, ControlUpdate
+from rover_hil.errors import ControlError
 from rover_hil.model import RoverModel
 from rover_hil.recorder.memory import MemoryRecorder
 from rover_hil.recorder.writer import Recorder
@@ -168,6 +170,45 @@ def test_pacer_keeps_absolute_deadlines_and_flags_an_overrun() -> None:
 
 
 # --------------------------------------------------------------------------- withheld, arm hold
+def test_period_meter_is_simulated_time_in_lockstep_and_measured_in_real_time() -> None:
+    fast = PeriodMeter("fast", 4_000_000)
+    assert [fast.period(k, t) for k, t in ((1, 0), (2, 9_999_999), (3, 10_000_000))] == [4_000_000] * 3
+    rt = PeriodMeter("realtime", 4_000_000)
+    assert rt.period(1, 123) == 4_000_000  # never started: one nominal period, not the clock's epoch
+    rt.restart(1_000_000)
+    assert [rt.period(k, t) for k, t in ((1, 5_000_000), (2, 9_500_000))] == [4_000_000, 4_500_000]
+    logged = PeriodMeter("fast", 4_000_000, lambda k: 3_000_000 + k)
+    assert logged.period(7, 0) == 3_000_007
+
+
+def _feedback(cfg: Any, q: np.ndarray, steer: np.ndarray | None = None) -> Feedback:
+    steer = np.asarray(cfg.controller.steering_rad, dtype=float) if steer is None else steer
+    return Feedback(q, np.zeros(6), steer, np.zeros(4), np.zeros(10), {}, True, True)
+
+
+def test_control_update_anchors_at_the_first_estimate_and_holds_there_against_gravity(cfg: Any) -> None:
+    """At the anchor and at rest the impedance wrench is zero, the null-space target is the
+    arm's own pose, so the command is the gravity compensation g_u (eqs. 12-28 at equilibrium)."""
+    model = RoverModel.from_config(cfg)
+    sp = SetpointSource(None, cfg.controller.mode)
+    cu = ControlUpdate(model, cfg, sp, np.array([1.0, 2.0, 0.3]))
+    fb = _feedback(cfg, np.array([0.1, -0.5, 1.0, 0.0, 0.6, 0.0]))
+    with pytest.raises(ControlError, match="before start"):
+        cu.control(cu.estimate(fb, 0.0), 0.0, time.monotonic_ns)
+    terms = cu.start(fb)
+    assert np.allclose(sp.anchor_pos, terms.tcp_pos_W) and np.allclose(sp.anchor_base, [1.0, 2.0, 0.3])
+    g_u = terms.g_u.copy()
+    step = cu.control(cu.estimate(fb, cfg.period_s), cfg.period_s, time.monotonic_ns)
+    assert step.result.status.value == "ok" and step.tcp_error_m < 1e-12
+    assert np.allclose(step.result.F_imp, 0.0, atol=1e-9)
+    assert np.allclose(step.result.u, g_u, atol=1e-9) and np.abs(g_u).max() > 0.5
+    st = step.stages_ns()
+    assert st["model"] + st["impedance"] + st["allocation"] == st["compute"] == step.compute_ns > 0
+    assert cu.counters == {"qp_fallbacks": 0, "steering_off": 0}
+    cu.estimate(_feedback(cfg, fb.q_arm_rad, fb.steer_rad + 0.06), cfg.period_s)  # steering off the set
+    assert cu.counters["steering_off"] == 1
+
+
 def _sent(table: ActuatorTable, withheld: dict[str, str]) -> dict[str, dict[int, SentCommand]]:
     out: dict[str, dict[int, SentCommand]] = {}
     for a in table:
@@ -252,16 +293,48 @@ def test_cycle_output_keeps_then_hands_over_one_record(cfg: Any) -> None:
                              u_min=-np.ones(10), u_max=np.ones(10), J_u=0.0, J_R=0.0, J_N=0.0,
                              status=SimpleNamespace(value="ok"), iterations=3, solve_us=5.0,
                              tau_R=np.zeros(7), tau_N_des=np.zeros(7))
-    out.keep(dict(k=7, t_s=0.028, mode="running", est=est, fb=fb, terms=terms, result=result,
-                  tcp_des_pos=np.array([0.5, 0.0, 0.6]), tcp_des_R=np.eye(3), base_des=None,
-                  compute_us=100.0, period_us=4000.0, overruns=0, sent={"arm": {}}), {})
+    step = ControlStep(terms, None, result, np.array([0.5, 0.0, 0.6]), np.eye(3), None,  # type: ignore[arg-type]
+                       model_ns=20_000, compute_ns=100_000)
+    out.keep(dict(k=7, t_s=0.028, mode="running", est=est, fb=fb, step=step, period_us=4000.0, overruns=0,
+                  sent={"arm": {}}), {})
     assert rec.messages == []  # kept, not yet written
     assert out.hand_over(sent_as_u) > 0 and calls == [{"arm": {}}]
     (topic, t_ns, m), = rec.messages
     assert topic.endswith("/tlm/cycle") and t_ns == 7 * cfg.period_ns
     d = m.to_dict()
     assert d["cycle"] == 7 and d["u_sent"] == list(np.arange(10.0)) and d["withheld"] == {"arm_1": "not_armed"}
+    assert d["compute_us"] == 100.0 and d["tcp_des_pos"] == [0.5, 0.0, 0.6]
     assert out.hand_over(sent_as_u) == 0  # handed over once
+
+
+def test_stop_log_numbers_the_stops_frames_on_from_the_last_cycle(cfg: Any) -> None:
+    rec = MemoryRecorder()
+    out = CycleOutput(cfg.rover_id, cfg.period_ns, tuple(cfg.buses), recorder=rec, telemetry=None,
+                      record_raw=True, base_height_m=0.35)
+    notes: list[Note] = []
+    stop = StopLog(out, 41, notes.append)
+    bus = next(iter(cfg.buses))
+    sync = RawFrame(0, "tx", 0x080, 0, b"")
+    for step in ("quick_stop", "disable"):
+        stop.step(step)
+        for _ in range(2):
+            stop.exchanged({bus: SimpleNamespace(frames=(sync,))})
+    stop.step("pre_operational")
+    stop.frames({bus: [RawFrame(0, "tx", 0x000, 2, bytes([0x80, 0]))]})
+    assert [n.message for n in notes] == ["orderly stop: quick stop", "orderly stop: disable",
+                                          "orderly stop: NMT pre-operational"]
+    cycles = [(m.cycle, t_ns // cfg.period_ns, m.frames[0].id) for _, t_ns, m in rec.messages]
+    assert cycles == [(42, 42, 0x080), (43, 43, 0x080), (44, 44, 0x080), (45, 45, 0x080), (46, 46, 0x000)]
+
+
+def test_setpoints_restart_forgets_the_operator_and_holds_the_base_where_it_is() -> None:
+    sp = SetpointSource(None, "platform")
+    sp.anchor(np.array([0.5, 0.0, 0.6]), np.eye(3), np.zeros(3))
+    sp.command = SimpleNamespace(kind="platform", xytheta=(3.0, 0.0, 0.0))
+    assert np.allclose(sp.platform(0.0), [3.0, 0.0, 0.0])
+    sp.restart(np.array([1.0, 0.5, 0.2]))
+    assert sp.command is None and np.allclose(sp.platform(0.0), [1.0, 0.5, 0.2])
+    assert np.allclose(sp.tcp(0.0)[0], [0.5, 0.0, 0.6])  # the TCP anchor stays
 
 
 def test_log_metadata_names_code_and_resolved_config(cfg: Any) -> None:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import gc
 import logging
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +33,7 @@ import numpy as np
 
 from rover_hil.config.drives import drive_bus_factory
 from rover_hil.config.rover import RoverConfig
-from rover_hil.control import QpStatus, make_controller
+from rover_hil.control import QpStatus
 from rover_hil.daemon.actuation import (
     Actuation,
     ActuatorTable,
@@ -41,22 +41,21 @@ from rover_hil.daemon.actuation import (
     WithheldCounter,
 )
 from rover_hil.daemon.drives import DriveSet
-from rover_hil.daemon.estimator import OdometryEstimator, RoverEstimate
 from rover_hil.daemon.feedback import FeedbackReader, Note
 from rover_hil.daemon.operator import OperatorLink, WorkspaceCentre, shoulder_in_base
-from rover_hil.daemon.output import CycleOutput, RecordSink, TelemetrySink
+from rover_hil.daemon.output import CycleOutput, RecordSink, StopLog, TelemetrySink
 from rover_hil.daemon.realtime import quiet_gc
 from rover_hil.daemon.safe_response import SafeResponse
 from rover_hil.daemon.safety import Mode, SafetySupervisor, Trigger
 from rover_hil.daemon.setpoints import SetpointSource
-from rover_hil.daemon.timing import Clock, LoopTiming, Pacer
+from rover_hil.daemon.timing import Clock, LoopTiming, Pacer, PeriodMeter
+from rover_hil.daemon.update import ControlUpdate
 from rover_hil.errors import StartupError
-from rover_hil.model import N_BASE, RoverModel, update_model
+from rover_hil.model import N_BASE, RoverModel
 
 log = logging.getLogger(__name__)
 
 STARTUP_SNAPSHOT_TRIES = 50  # unarmed exchanges to wait for a first complete snapshot
-STEER_TOLERANCE_RAD = 0.05  # measured steering this far from the static set is counted
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,7 +112,7 @@ class Daemon:
             operator's zenoh commands (None: commands are not accepted).
         period_source: ``k -> period_ns`` of cycle k (replay of a real-time log).
         controller_factory: ``qp_controller -> controller`` applied once the QP controller is built
-            (e.g. the plain transposed-Jacobian baseline).
+            (e.g. the plain transposed-Jacobian baseline; :class:`~rover_hil.daemon.update.ControlUpdate`).
     """
 
     def __init__(self, cfg: RoverConfig, *, scenario: Any | None = None, clock: Clock = "realtime",
@@ -125,7 +124,6 @@ class Daemon:
             raise ValueError(f"clock={clock!r}: choose 'realtime' or 'fast'")
         self.cfg, self.scenario, self.clock, self.telemetry = cfg, scenario, clock, telemetry
         self.model = RoverModel.from_config(cfg)
-        self.mstate = self.model.create_state()
         self.table = ActuatorTable(cfg)
         self.feedback = FeedbackReader(self.table, cfg.safety)
         self.actuation = Actuation(self.table, cfg, self.model.wheel_radius_m)
@@ -133,12 +131,14 @@ class Daemon:
         self.withheld = WithheldCounter(self.table, cfg.safety.withheld_cycles_max)
         self.timing = LoopTiming(cfg.period_ns, cfg.loop.timing_window)
         self.setpoints = SetpointSource(scenario, cfg.controller.mode)
+        base0 = np.zeros(3) if scenario is None else np.asarray(scenario.initial.base_xytheta, dtype=float)
+        self.update = ControlUpdate(self.model, cfg, self.setpoints, base0, controller_factory)
         self.operator = OperatorLink.from_telemetry(telemetry, cfg.telemetry.commands.enabled, command_validator)
+        self.workspace_centre = WorkspaceCentre(shoulder_in_base(self.model), lambda: self.update.estimator.pose)
         self.out = CycleOutput(cfg.rover_id, cfg.period_ns, tuple(cfg.buses), recorder=recorder,
                                telemetry=telemetry, record_raw=record_raw,
                                base_height_m=self.model.base_height_m)
-        self.period_source = period_source
-        self._controller_factory = controller_factory
+        self.periods = PeriodMeter(clock, cfg.period_ns, period_source)
         if bus_factory is None:
             bus_factory = drive_bus_factory(bus_config or cfg, feedback=cfg.loop.realtime_feedback,
                                             lockstep=clock == "fast")
@@ -146,18 +146,11 @@ class Daemon:
         self.safe = SafeResponse(self.table, self.supervisor,
                                  SafeStop(self.table, hold_cycles=round(cfg.safety.safe_hold_s * cfg.rate_hz)),
                                  self.drives, self._note)
-        self.controller: Any = None
-        self.estimator: OdometryEstimator | None = None
-        self.workspace_centre = WorkspaceCentre(shoulder_in_base(self.model),
-                                                lambda: self.estimator.pose)  # type: ignore[union-attr]
         self.cycle_no = 0
         self.sync_offset: int | None = None
-        self._last_cycle_ns = 0
         self._hand_over_ns = 0
         self._closed = False
         self._tcp_err = float("nan")
-        self._counters: dict[str, int] = {"qp_fallbacks": 0, "steering_off": 0}
-        self._steer_static = np.asarray(cfg.controller.steering_rad, dtype=float)
 
     @property
     def buses(self) -> dict[str, Any]:
@@ -167,7 +160,7 @@ class Daemon:
     @property
     def counters(self) -> dict[str, int]:
         """All counters of the run (feedback, operator, withheld and the loop's own), one flat dict."""
-        return {**self.feedback.counters, **self.operator.counters, **self._counters,
+        return {**self.feedback.counters, **self.operator.counters, **self.update.counters,
                 **self.safe.counters, **self.withheld.counters, "events_logged": self.out.events}
 
     # ------------------------------------------------------------------ lifecycle
@@ -198,15 +191,11 @@ class Daemon:
             max_cycles = int(round(duration_s * self.cfg.rate_hz))
         self.out.register()
         sync_base = self.drives.sync_count  # SYNCs of start-up: a drive side counting SYNCs is ahead
-        snaps, read, tries = self.drives.first_complete(self.feedback, self._notes, STARTUP_SNAPSHOT_TRIES)
+        snaps, read, tries = self.drives.first_complete(self.feedback, lambda ns: self._note(*ns),
+                                                       STARTUP_SNAPSHOT_TRIES)
         self.sync_offset = sync_base + tries - 1
         self.out.raw(0, snaps)
-        fb = read.feedback
-        base0 = np.zeros(3) if self.scenario is None else np.asarray(self.scenario.initial.base_xytheta, dtype=float)
-        self.estimator = OdometryEstimator(self.model.wheel_positions_m, self.model.wheel_radius_m, base0)
-        est = self.estimator.update(q_arm_rad=fb.q_arm_rad, dq_arm_rad_s=fb.dq_arm_rad_s,
-                                    steer_rad=self._steer_static, wheel_omega_rad_s=fb.wheel_omega_rad_s, dt_s=0.0)
-        self._init_control(est)
+        self.drives.write(self.actuation.hold(self.update.start(read.feedback).g_u))
         self.supervisor.advance(Mode.RUNNING)
         self._note(Note("info", "lifecycle", "running"))
         fired0 = self.supervisor.evaluate(read.facts)
@@ -220,7 +209,7 @@ class Daemon:
     def _loop(self, max_cycles: int | None, should_stop: Callable[[], bool] | None,
               progress: Callable[[int], None] | None) -> None:
         pacer = Pacer(self.cfg.period_ns)
-        self._last_cycle_ns = time.monotonic_ns()
+        self.periods.restart(time.monotonic_ns())
         try:
             while not (max_cycles is not None and self.cycle_no >= max_cycles) and not (should_stop and should_stop()):
                 if self.clock == "realtime":
@@ -237,35 +226,15 @@ class Daemon:
         finally:
             self._hand_over()  # the last cycle's record
 
-    def _init_control(self, est: RoverEstimate) -> None:
-        terms = self._model_terms(est)
-        self.setpoints.anchor(terms.tcp_pos_W, terms.R_WT, est.base_xytheta)
-        target = self.cfg.controller.nullspace.target_rad
-        q0 = np.asarray(target, dtype=float) if target is not None else est.q_arm_rad.copy()
-        self.controller = make_controller(self.model, self.cfg.controller, q_arm0=q0)
-        if self._controller_factory is not None:  # e.g. the plain baseline of `rover-hil experiments`
-            self.controller = self._controller_factory(self.controller)
-        self.drives.write(self.actuation.hold(terms.g_u))
-
-    def _model_terms(self, est: RoverEstimate) -> Any:
-        """Eqs. (1)-(11) at the estimate (views into the model state, valid for this cycle)."""
-        return update_model(self.model, self.mstate, base_xytheta=est.base_xytheta,
-                            twist_base_b=est.twist_base_b, q_arm=est.q_arm_rad,
-                            dq_arm=est.dq_arm_rad_s, steering_rad=est.steer_rad)
-
     # ------------------------------------------------------------------ the cycle
     def cycle(self) -> CycleStatus:
         """One read -> update -> write cycle. Never raises for bus trouble."""
         self.cycle_no += 1
         k, tm = self.cycle_no, self.timing
         t_start = time.monotonic_ns()
-        if self.period_source is not None:
-            p_ns = int(self.period_source(k))
-        else:
-            p_ns = t_start - self._last_cycle_ns if self.clock == "realtime" else self.cfg.period_ns
+        p_ns = self.periods.period(k, t_start)
         dt_s = p_ns / 1e9
         tm.add_period(p_ns)
-        self._last_cycle_ns = t_start
         t_ctrl = k * self.cfg.period_s
         # 1. read (the previous cycle's record is handed over while the drives answer)
         self._hand_over_ns = 0
@@ -273,31 +242,17 @@ class Daemon:
         t1 = time.monotonic_ns()
         tm.add_stage("read", t1 - t_start - self._hand_over_ns)
         read = self.feedback.read(snaps, running=self.supervisor.mode is Mode.RUNNING)
-        self._notes(read.notes)
+        self._note(*read.notes)
         fb = read.feedback
-        # static steering (paper Sec. II-A): model and odometry use the commanded set; the measured
-        # angles are only checked against it
-        est = self.estimator.update(q_arm_rad=fb.q_arm_rad, dq_arm_rad_s=fb.dq_arm_rad_s,  # type: ignore[union-attr]
-                                    steer_rad=self._steer_static, wheel_omega_rad_s=fb.wheel_omega_rad_s,
-                                    dt_s=dt_s)
-        if np.max(np.abs(fb.steer_rad - self._steer_static)) > STEER_TOLERANCE_RAD:
-            self._counters["steering_off"] += 1
+        est = self.update.estimate(fb, dt_s)
         t2 = time.monotonic_ns()
         tm.add_stage("estimate", t2 - t1)
         self._operator_commands()
-        # 2. update: model, setpoint, controller, safety
-        terms = self._model_terms(est)
-        t3 = time.monotonic_ns()
-        tm.add_stage("model", t3 - t2)
-        setpoint = self.setpoints.at(t_ctrl)
-        result = self.controller.step(terms, setpoint, est)
-        t4 = time.monotonic_ns()
-        imp_ns = int(result.stage_us.get("impedance", 0.0) * 1000)
-        tm.add_stage("impedance", imp_ns)
-        tm.add_stage("allocation", max(0, (t4 - t3) - imp_ns))
-        tm.add_stage("compute", t4 - t2)
-        if result.status is not QpStatus.OK and result.status is not QpStatus.FAILED_SAFE_COMMAND:
-            self._counters["qp_fallbacks"] += 1
+        # 2. update: model, setpoint, controller (eqs. 1-28), then safety
+        step = self.update.control(est, t_ctrl, time.monotonic_ns)
+        result, terms = step.result, step.terms
+        for stage, ns in step.stages_ns().items():
+            tm.add_stage(stage, ns)
         facts = read.facts._replace(qp_failed=result.status is QpStatus.FAILED_SAFE_COMMAND,
                                     consecutive_deadline_misses=tm.consecutive_misses,
                                     estop=self.operator.estop_latched, setpoint_stale=self.operator.expire_setpoint(self.setpoints),
@@ -305,21 +260,18 @@ class Daemon:
         fired = self.supervisor.evaluate(facts)
         self.safe.respond(k, fired, read)
         # 3. write (commands for the next SYNC); the record is built once that SYNC is out
+        t4 = time.monotonic_ns()
         if self.supervisor.mode is Mode.RUNNING:
             self.drives.write(self.actuation.running(result.u))
             self.withheld.count(self.drives.sent)
         else:
             self.drives.write(self.actuation.safe(terms.g_u, terms.M_bar[N_BASE:, N_BASE:], est.dq_arm_rad_s,
                                                   fb.steer_rad))
-        t5 = time.monotonic_ns()
-        tm.add_stage("write", t5 - t4)
-        tcp_des_pos, tcp_des_R, base_des = self.setpoints.desired_pose(setpoint)
-        self._tcp_err = float(np.linalg.norm(terms.tcp_pos_W - tcp_des_pos))
+        tm.add_stage("write", time.monotonic_ns() - t4)
+        self._tcp_err = step.tcp_error_m
         if self.out.active:  # (the record's inputs only when a recorder or telemetry listens)
-            self.out.keep(dict(k=k, t_s=t_ctrl, mode=self.supervisor.mode.value, est=est, fb=fb, terms=terms,
-                               result=result, tcp_des_pos=tcp_des_pos, tcp_des_R=tcp_des_R, base_des=base_des,
-                               compute_us=(t4 - t2) / 1000.0, period_us=dt_s * 1e6,
-                               overruns=tm.overruns, sent=dict(self.drives.sent)), snaps)
+            self.out.keep(dict(k=k, t_s=t_ctrl, mode=self.supervisor.mode.value, est=est, fb=fb, step=step,
+                               period_us=dt_s * 1e6, overruns=tm.overruns, sent=dict(self.drives.sent)), snaps)
         tm.add_stage("cycle", time.monotonic_ns() - t_start)
         return CycleStatus(k, self.supervisor.mode, fb.complete, result.status.value, tuple(fired),
                            peer_lost=bool(facts.peer_lost))
@@ -333,7 +285,7 @@ class Daemon:
     # ------------------------------------------------------------------ the operator
     def _operator_commands(self) -> None:
         upd = self.operator.poll(self.cycle_no, self.workspace_centre)
-        self._notes(upd.notes)
+        self._note(*upd.notes)
         if self.operator.apply(upd, self.setpoints, self.cycle_no * self.cfg.period_s):
             self.fault_reset()
 
@@ -347,15 +299,11 @@ class Daemon:
         except Exception as err:  # start-up phase errors: stay safe, say why
             self._note(Note("error", "safety", f"fault reset failed: {err}"))
             return False
-        self.supervisor.fault_reset()
-        self.supervisor.advance(Mode.RUNNING)
         self.safe.leave()
         self.withheld.clear_runs()
         self.feedback.reset_enable_counters()
-        self.setpoints.command = None
         self.operator.clear_setpoint()
-        if self.estimator is not None:
-            self.setpoints.anchor_base = self.estimator.pose
+        self.setpoints.restart(self.update.estimator.pose)
         self._note(Note("info", "safety", "fault reset: running again"))
         return True
 
@@ -363,12 +311,9 @@ class Daemon:
         """Latch the E-stop (the next cycle enters ``safe``)."""
         self.operator.estop()
 
-    def _note(self, n: Note) -> None:
-        self.out.event(self.cycle_no, n.level, n.name, n.message)
-
-    def _notes(self, notes: Any) -> None:
+    def _note(self, *notes: Note) -> None:
         for n in notes:
-            self._note(n)
+            self.out.event(self.cycle_no, n.level, n.name, n.message)
 
     # ------------------------------------------------------------------ shutdown
     def _summary(self, wall_s: float) -> RunSummary:
@@ -381,23 +326,14 @@ class Daemon:
 
     def stop(self) -> None:
         """Orderly stop (idempotent): quick stop, disable, NMT pre-operational, close the buses
-        (:meth:`DriveSet.stop_steps`). Every frame of it is logged (raw CAN of the cycles after
-        the last control cycle) with a lifecycle event per step, so a log alone shows that the
-        drives ended safe."""
+        (:meth:`DriveSet.stop_steps`); every frame of it is logged (:class:`StopLog`)."""
         if self._closed:
             return
         self._closed = True
         self._hand_over()  # the last cycle's record
-        k = [self.cycle_no]
-
-        def exchanged(snaps: Mapping[str, Any]) -> None:
-            k[0] += 1
-            self.out.raw(k[0], snaps)
-
         if self.drives.buses:
-            self.drives.stop_steps(
-                on_step=lambda step: self._note(Note("info", "lifecycle", f"orderly stop: {_STEP_NAMES[step]}")),
-                on_exchange=exchanged, on_frames=lambda frames: self.out.raw_frames(k[0] + 1, frames))
+            stop_log = StopLog(self.out, self.cycle_no, self._note)
+            self.drives.stop_steps(stop_log.step, stop_log.exchanged, stop_log.frames)
         if self.supervisor.mode is not Mode.SAFE:
             self.supervisor.advance(Mode.STOPPED)
         self._note(Note("info", "lifecycle", "stopped"))
@@ -408,9 +344,6 @@ class Daemon:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-
-_STEP_NAMES = {"quick_stop": "quick stop", "disable": "disable", "pre_operational": "NMT pre-operational"}
 
 
 def default_log_path(scenario: str | None) -> Path:

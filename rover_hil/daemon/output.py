@@ -10,14 +10,18 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Mapping
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 import pinocchio as pin
 
+from rover_hil.daemon.feedback import Note
 from rover_hil.recorder.writer import register_rover_topics
 from rover_hil.telemetry import schemas
 from rover_hil.telemetry.records import CycleRecord, RawCanRecord
+
+if TYPE_CHECKING:  # (the record only reads the step's fields)
+    from rover_hil.daemon.update import ControlStep
 
 log = logging.getLogger(__name__)
 
@@ -193,26 +197,57 @@ class CycleOutput:
         return [(self._topic("tlm", "transforms"), t_ns, tf), (self._topic("tlm", "joint_states"), t_ns, js)]
 
 
+_STOP_STEP_NAMES = {"quick_stop": "quick stop", "disable": "disable", "pre_operational": "NMT pre-operational"}
+
+
+class StopLog:
+    """The orderly stop in the log (:meth:`rover_hil.daemon.drives.DriveSet.stop_steps`'s three
+    callbacks): a lifecycle event per step, the raw frames of every exchange numbered on from the
+    last control cycle, and the NMT frames after them -- so a log alone shows the drives ended safe.
+
+    Args:
+        out: where the frames go. last_cycle: the last control cycle's number.
+        note: the daemon's event sink (events carry the last control cycle's number).
+    """
+
+    def __init__(self, out: CycleOutput, last_cycle: int, note: Callable[[Note], None]) -> None:
+        self._out, self._note = out, note
+        self.cycle = int(last_cycle)
+
+    def step(self, step: str) -> None:
+        """A step of the stop is set (``quick_stop``, ``disable`` or ``pre_operational``)."""
+        self._note(Note("info", "lifecycle", f"orderly stop: {_STOP_STEP_NAMES[step]}"))
+
+    def exchanged(self, snaps: Mapping[str, Any]) -> None:
+        """One exchange of the stop: its raw frames as the next cycle."""
+        self.cycle += 1
+        self._out.raw(self.cycle, snaps)
+
+    def frames(self, frames: Mapping[str, Any]) -> None:
+        """Frames sent outside an exchange (the NMT), after the last exchange."""
+        self._out.raw_frames(self.cycle + 1, frames)
+
+
 def _quat_wxyz(R: np.ndarray) -> np.ndarray:
     q = pin.Quaternion(np.asarray(R))
     return np.array([q.w, q.x, q.y, q.z])
 
 
-def cycle_record(*, k: int, t_s: float, mode: str, est: Any, fb: Any, terms: Any, result: Any,
-                 tcp_des_pos: np.ndarray, tcp_des_R: np.ndarray, base_des: np.ndarray | None,
-                 compute_us: float, period_us: float, overruns: int, u_sent: np.ndarray,
-                 withheld: Mapping[str, str]) -> CycleRecord:
+def cycle_record(*, k: int, t_s: float, mode: str, est: Any, fb: Any, step: ControlStep, period_us: float,
+                 overruns: int, u_sent: np.ndarray, withheld: Mapping[str, str]) -> CycleRecord:
     """The ``/rover/<id>/tlm/cycle`` record of one cycle (plain values; encoded later).
 
+    ``step``: the cycle's update (model terms, controller result, desired pose, compute time);
     ``u_sent`` (10,): what the RPDOs carry, in the units of ``u``; ``withheld``: actuator -> reason."""
+    terms, result, compute_us = step.terms, step.result, step.compute_ns / 1000.0
     return CycleRecord(
         cycle=k, t=t_s, mode=mode, q_arm=est.q_arm_rad, dq_arm=est.dq_arm_rad_s, steer=fb.steer_rad,
         wheel_vel=est.wheel_omega_rad_s, base_xytheta=est.base_xytheta, tcp_pos=terms.tcp_pos_W.copy(),
-        tcp_quat=_quat_wxyz(terms.R_WT), tcp_des_pos=np.array(tcp_des_pos, dtype=float),
-        tcp_des_quat=_quat_wxyz(tcp_des_R), F_imp=result.F_imp, F=result.F, tau_N=result.tau_N,
+        tcp_quat=_quat_wxyz(terms.R_WT), tcp_des_pos=np.array(step.tcp_des_pos, dtype=float),
+        tcp_des_quat=_quat_wxyz(step.tcp_des_R), F_imp=result.F_imp, F=result.F, tau_N=result.tau_N,
         u=result.u, u_min=result.u_min, u_max=result.u_max, J_u=result.J_u, J_R=result.J_R,
         J_N=result.J_N, qp_status=result.status.value, qp_iter=int(result.iterations),
         qp_us=result.solve_us, compute_us=compute_us, period_us=period_us, u_sent=u_sent,
         tau_R=result.tau_R, tau_N_des=result.tau_N_des, overruns=overruns,
         drives={n: {"state": d.state.value, "fresh": d.fresh, "age": d.age_cycles} for n, d in fb.drives.items()},
-        withheld=dict(withheld), base_des_xytheta=None if base_des is None else np.array(base_des, dtype=float))
+        withheld=dict(withheld), base_des_xytheta=None if step.base_des is None else np.array(step.base_des, dtype=float))

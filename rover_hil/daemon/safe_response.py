@@ -66,7 +66,10 @@ class SafeResponse:
         self._quick_stop(nodes, self.safe_stop.reason or "wheels and steering: quick stop; arm: gravity hold")
 
     def leave(self) -> None:
-        """A fault reset took the rover out of ``safe``: the next trip starts afresh."""
+        """A fault reset succeeded (the drives are enabled again): the supervisor leaves ``safe``
+        for ``running`` and the next trip starts afresh."""
+        self.supervisor.fault_reset()
+        self.supervisor.advance(Mode.RUNNING)
         self.safe_stop.leave()
 
     def _quick_stop(self, nodes: dict[str, list[int]], why: str) -> None:

@@ -42,6 +42,12 @@ class SetpointSource:
         self.anchor_R = np.array(R_WT, dtype=float)
         self.anchor_base = np.array(base_xytheta, dtype=float)
 
+    def restart(self, base_xytheta: np.ndarray) -> None:
+        """After a fault reset: forget the operator's setpoint; a platform hold is where the base
+        is now (x [m], y [m], θ [rad] in W). The TCP anchor stays (the scenario's reference)."""
+        self.command = None
+        self.anchor_base = np.array(base_xytheta, dtype=float)
+
     def set_hold(self, t_s: float, on: bool) -> None:
         """Operator mode ``hold`` freezes the setpoint where it is now; ``track`` follows again."""
         if not on:

@@ -8,6 +8,7 @@ since the start of the run.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -129,6 +130,31 @@ class LoopTiming:
 def vars_(f: StageFigures) -> dict[str, float]:
     """Figures as a plain dict (``median_us``, ``p99_us``, ``max_us``), rounded to 0.01 µs."""
     return {"median_us": round(f.median_us, 2), "p99_us": round(f.p99_us, 2), "max_us": round(f.max_us, 2)}
+
+
+class PeriodMeter:
+    """The period [ns] each cycle covers: measured between cycle starts on the wall clock
+    (``realtime``), nominal in lock-step (``fast``: simulated time only), or given per cycle
+    (``period_source``: ``k -> ns``, the replay of a real-time log)."""
+
+    def __init__(self, clock: Clock, period_ns: int,
+                 period_source: Callable[[int], int] | None = None) -> None:
+        self.clock, self.period_ns, self.period_source = clock, int(period_ns), period_source
+        self._last_ns: int | None = None
+
+    def period(self, k: int, start_ns: int) -> int:
+        """The period of cycle ``k``, which started at ``start_ns`` (monotonic) [ns]. The first
+        measured cycle of a real-time run counts one nominal period."""
+        last, self._last_ns = self._last_ns, start_ns
+        if self.period_source is not None:
+            return int(self.period_source(k))
+        if self.clock == "fast" or last is None:
+            return self.period_ns
+        return start_ns - last
+
+    def restart(self, now_ns: int) -> None:
+        """The loop starts (or resumes) at ``now_ns``: the next period is measured from it."""
+        self._last_ns = now_ns
 
 
 class Pacer:
