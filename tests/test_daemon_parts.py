@@ -18,8 +18,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.bus import open_bus
-from drivers.master import RawFrame, SentCommand
+from drivers.bus import BusEvent, open_bus
+from drivers.cia402 import Cia402State
+from drivers.codec import Emcy
+from drivers.master import BusSnapshot, NodeFeedback, RawFrame, SentCommand
 from rover_hil import __version__
 from rover_hil.config.drives import bus_spec, drive_bus_factory
 from rover_hil.config.rover import load_config
@@ -170,6 +172,117 @@ def test_pacer_keeps_absolute_deadlines_and_flags_an_overrun() -> None:
 
 
 # --------------------------------------------------------------------------- withheld, arm hold
+def _snapshots(cfg: Any, *, state: Cia402State = Cia402State.OPERATION_ENABLED, **per_node: dict[str, Any]
+               ) -> dict[str, BusSnapshot]:
+    """Every node of ``cfg`` fresh in ``state`` at position = 0.1 * node [rad], velocity = node
+    [rad/s], torque = -node [Nm]; ``per_node["<bus>:<node>"]`` replaces fields of one node."""
+    snaps = {}
+    for name in cfg.buses:
+        nodes = {}
+        for a in (a for a in cfg.actuators if a.bus == name):
+            nf = NodeFeedback(a.node, 0x0027, state, 0.1 * a.node, float(a.node), -float(a.node), 0, 8,
+                              True, 0, 5, False)
+            nodes[a.node] = nf._replace(**per_node.get(f"{name}:{a.node}", {}))
+        snaps[name] = BusSnapshot(name, 3, nodes, True, (), (), 0)
+    return snaps
+
+
+def test_feedback_reader_maps_nodes_to_arrays_and_states_the_facts(cfg: Any) -> None:
+    """Snapshots -> arrays in actuator order (arm by joint, wheels then arm in the torques),
+    and the facts the supervisor judges: stale, fault, overspeed, EMCY, not enabled."""
+    table = ActuatorTable(cfg)
+    reader = FeedbackReader(table, cfg.safety)
+    r = reader.read(_snapshots(cfg), running=True)
+    arm = [a for a in table if a.role == "arm"]
+    wheels = [a for a in table if a.role == "wheel"]
+    assert np.allclose(r.feedback.q_arm_rad, [0.1 * a.node for a in sorted(arm, key=lambda a: a.index)])
+    assert np.allclose(r.feedback.wheel_omega_rad_s, [float(a.node) for a in sorted(wheels, key=lambda a: a.index)])
+    assert np.allclose(r.feedback.torque_nm[4:], [-float(a.node) for a in sorted(arm, key=lambda a: a.index)])
+    assert r.feedback.complete and r.feedback.finite and r.facts.stale_nodes == () and r.notes == ()
+    w = wheels[0]
+    a0 = arm[0]
+    emcy = BusEvent("emcy", a0.bus, 0, node_id=a0.node, emcy=Emcy(0x8130, 0x11, b"\0" * 5))
+    snaps = _snapshots(cfg, **{f"{a0.bus}:{a0.node}": {"fresh": False, "age_cycles": cfg.safety.stale_cycles,
+                                                       "position_rad": 9.0},
+                               f"{w.bus}:{w.node}": {"velocity_rad_s": cfg.safety.max_wheel_speed_rad_s + 1.0},
+                               f"{arm[1].bus}:{arm[1].node}": {"state": Cia402State.FAULT}})
+    snaps[a0.bus] = snaps[a0.bus]._replace(complete=False, events=(emcy,))
+    r2 = reader.read(snaps, running=True)
+    assert not r2.feedback.complete
+    assert r2.feedback.q_arm_rad[a0.index] == pytest.approx(0.1 * a0.node)  # not fresh: the last good value
+    assert r2.facts.stale_nodes == (a0.tag,) and r2.facts.fault_nodes == (arm[1].tag,)
+    assert len(r2.facts.overspeed) == 1 and r2.facts.overspeed[0].startswith(w.name)
+    assert r2.facts.emcy == (f"{a0.bus}:{a0.node} code 0x8130",) and r2.notes[0].level == "error"
+    assert reader.counters["incomplete_snapshots"] == 1 and reader.counters["stale_node_cycles"] == 1
+    bad = _snapshots(cfg, **{f"{a0.bus}:{a0.node}": {"position_rad": float("nan")}})
+    r3 = reader.read(bad, running=True)
+    assert r3.facts.non_finite_state and not r3.feedback.finite
+    off = [reader.read(_snapshots(cfg, state=Cia402State.SWITCH_ON_DISABLED), running=True).facts.not_enabled
+           for _ in range(cfg.safety.stale_cycles)]
+    assert all(not x for x in off[:-1]) and len(off[-1]) == len(list(table))  # after stale_cycles cycles, each
+
+
+def test_actuation_maps_u_to_node_commands_and_reads_the_wire_back_in_u(cfg: Any) -> None:
+    """Wheel force [N] -> wheel torque F * r [Nm], arm torques as they are, steering at the static
+    set; what the wire carried, read back, is u again (and a withheld drive is named)."""
+    table = ActuatorTable(cfg)
+    act = Actuation(table, cfg, 0.2)
+    u = np.arange(1.0, 11.0)
+    cmds = act.running(u)
+    sent: dict[str, dict[int, SentCommand]] = {name: {} for name in cfg.buses}
+    for a in table:
+        c = cmds[a.bus][a.node]
+        if a.role == "wheel":
+            assert c.torque_nm == pytest.approx(u[a.index] * 0.2) and c.position_rad is None
+        elif a.role == "arm":
+            assert c.torque_nm == u[4 + a.index]
+        else:
+            assert c.position_rad == cfg.controller.steering_rad[a.index]
+        value = c.torque_nm if c.position_rad is None else c.position_rad
+        sent[a.bus][a.node] = SentCommand(0x000F, 0, value, "not_armed" if a.name == "arm_3" else None)
+    back, withheld = act.sent_as_u(sent)
+    assert np.allclose(back, u) and withheld == {"arm_3": "not_armed"}
+    g_u = np.array([5.0, 5.0, 5.0, 5.0, 1.0, 1e3, -1e3, 0.0, 0.5, 0.0])
+    hold = act.hold(g_u)
+    lim = np.asarray(cfg.controller.limits.arm_torque_nm)
+    for a in table:
+        c = hold[a.bus][a.node]
+        if a.role == "wheel":
+            assert c.torque_nm == 0.0  # the base is not pushed before the first controlled cycle
+        elif a.role == "arm":
+            assert c.torque_nm == pytest.approx(np.clip(g_u[4 + a.index], -lim[a.index], lim[a.index]))
+
+
+def test_the_safe_law_damps_the_arm_with_its_own_inertia(cfg: Any) -> None:
+    """tau = g - M_arm dq / T_stop: at rest it is the gravity hold; moving, the damping opposes
+    the motion with the arm's inertia (the velocity decays with time constant T_stop)."""
+    table = ActuatorTable(cfg)
+    act = Actuation(table, cfg, 0.2)
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    M = A @ A.T * 0.05 + np.eye(6) * 0.1
+    g_u = np.zeros(10)
+    g_u[4:] = [0.0, 2.0, -1.0, 0.0, 0.3, 0.0]
+    steer = np.array([0.1, -0.1, 0.2, -0.2])
+    dq = np.array([0.2, -0.1, 0.05, 0.3, 0.0, -0.2])
+    cmds = act.safe(g_u, M, dq, steer)
+    tau = np.zeros(6)
+    for a in table:
+        c = cmds[a.bus][a.node]
+        if a.role == "arm":
+            tau[a.index] = c.torque_nm
+        elif a.role == "wheel":
+            assert c.torque_nm == 0.0
+        else:
+            assert c.position_rad == steer[a.index]  # held where it is, not driven to the set
+    expected = g_u[4:] - M @ dq / cfg.safety.safe_arm_stop_time_s
+    lim = np.asarray(cfg.controller.limits.arm_torque_nm)
+    assert np.allclose(tau, np.clip(expected, -lim, lim))
+    assert float((tau - g_u[4:]) @ dq) < 0.0  # the damping power is negative: it brakes
+    still = act.safe(g_u, M, np.zeros(6), steer)
+    assert all(still[a.bus][a.node].torque_nm == pytest.approx(g_u[4 + a.index]) for a in table if a.role == "arm")
+
+
 def test_period_meter_is_simulated_time_in_lockstep_and_measured_in_real_time() -> None:
     fast = PeriodMeter("fast", 4_000_000)
     assert [fast.period(k, t) for k, t in ((1, 0), (2, 9_999_999), (3, 10_000_000))] == [4_000_000] * 3
