@@ -136,8 +136,13 @@ def test_sigstop_of_the_daemon_process_trips_the_drives(tmp_path: Path, figures:
     assert "exit=" in out, out[-3000:]
     assert log.exists(), out[-3000:]
     cycles = [m for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])]
+    # the first cycle after SIGCONT is the one whose period spans the freeze (the Pacer skips the
+    # slots that went by); a shared machine may already have gone safe before it (stale feedback
+    # in real time), which this test does not judge
+    resume = next((c["cycle"] for c in cycles if c["period_us"] > 0.5e6 * FREEZE_S), None)
+    assert resume is not None, out[-2000:]
     first = first_safe(cycles)
-    assert first is not None, out[-2000:]
+    assert first is not None and first <= resume + 2, (first, resume, out[-2000:])
     emcy: dict[str, int] = {}
     for bus in ("wheels", "arm"):
         for _, _, m in read_messages(log, topics=[f"/rover/lru/raw/can/{bus}"]):
@@ -147,11 +152,10 @@ def test_sigstop_of_the_daemon_process_trips_the_drives(tmp_path: Path, figures:
     assert len(emcy) == 14, emcy  # every drive's watchdog tripped (EMCY 0x8130) ...
     # ... and the daemon read them right after it resumed (the first resumed cycle may already trip on
     # the drives' stale heartbeats)
-    assert all(first <= k <= first + 2 for k in emcy.values()), (first, emcy)
-    assert all(c["mode"] == "running" for c in cycles if c["cycle"] < first)
-    modes_after = {c["mode"] for c in cycles if c["cycle"] >= first}
+    assert all(resume <= k <= resume + 2 for k in emcy.values()), (resume, emcy)
+    modes_after = {c["mode"] for c in cycles if c["cycle"] >= resume + 2}
     assert modes_after == {"safe"}
-    truth = [m for _, _, m in read_messages(log, topics=["/rover/lru/sim/truth"]) if m["cycle"] > first + 1]
+    truth = [m for _, _, m in read_messages(log, topics=["/rover/lru/sim/truth"]) if m["cycle"] > resume + 2]
     assert truth and all(max(abs(x) for x in t["wheel_torque"]) == 0.0 for t in truth)
     figures("1", {
         "title": f"SIGSTOP of the daemon process for {FREEZE_S} s (rover-hil sim, emulator in its own process, netns)",
