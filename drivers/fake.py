@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import queue
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from drivers.bus import DriveCanBus, open_bus
@@ -37,18 +38,20 @@ def eds_for(a: ActuatorSpec, eds_dir: Path = EDS_DIR) -> Path:
 
 
 class FakeDrives:
-    """Drive nodes of one bus plus a loop (``run`` or a background ``start``)."""
+    """Drive nodes of one bus plus a loop (``run`` or a background ``start``); ``start_rad``:
+    node id -> start angle [rad] (default 0)."""
 
     def __init__(self, bus: DriveCanBus, actuators: Sequence[ActuatorSpec], *,
                  eds_dir: Path = EDS_DIR, watchdog: WatchdogReaction = "quick_stop",
-                 period_s: float = 0.004, hold: bool = False) -> None:
+                 period_s: float = 0.004, hold: bool = False,
+                 start_rad: Mapping[int, float] | None = None) -> None:
         self.hold = hold
         self.nodes = [DriveNode(a, eds_for(a, eds_dir), watchdog=watchdog) for a in actuators]
         self.server = DriveServer(bus, self.nodes)
         self.period_s = period_s
         self.silent: set[int] = set()  # node ids that stop answering SYNC (tests)
         self.syncs = 0
-        self._q = {n.node_id: 0.0 for n in self.nodes}
+        self._q = {n.node_id: float((start_rad or {}).get(n.node_id, 0.0)) for n in self.nodes}
         self._v = {n.node_id: 0.0 for n in self.nodes}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -120,6 +123,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--ready-file", default=None, help="touch this file once the bus is open")
     p.add_argument("--hold", action="store_true",
                    help="CST joints stay where they are (report the commanded torque only)")
+    p.add_argument("--start-rad", default=None, metavar="Q1,Q2,...",
+                   help="start angles [rad] of the bus's nodes in node-id order (default: all 0; "
+                        "e.g. a non-singular arm pose, so a controller can run against --hold)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     acts = wheels_actuators() if args.bus == "wheels" else arm_actuators()
@@ -128,8 +134,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if multicast and port is None:
         port = 43113 if args.bus == "wheels" else 43114
     spec = BusSpec(args.bus, args.interface, args.channel, port=port if multicast else None)
+    start = None
+    if args.start_rad is not None:
+        try:
+            values = [float(x) for x in args.start_rad.split(",")]
+        except ValueError:
+            p.error(f"--start-rad {args.start_rad!r}: give {len(acts)} comma-separated angles [rad]")
+        if len(values) != len(acts) or not all(math.isfinite(v) for v in values):
+            p.error(f"--start-rad {args.start_rad!r}: give {len(acts)} finite comma-separated angles [rad]")
+        start = dict(zip(sorted(a.node_id for a in acts), values, strict=True))
     with open_bus(spec) as bus:
-        fake = FakeDrives(bus, acts, watchdog=args.watchdog, hold=args.hold)
+        fake = FakeDrives(bus, acts, watchdog=args.watchdog, hold=args.hold, start_rad=start)
         if args.ready_file:
             Path(args.ready_file).touch()
         try:

@@ -13,8 +13,10 @@ each beside its baseline, measured in the same run on the same machine:
   periods (> +10 %), safe entries and their causes; beside the floor of this machine, the
   overshoot of a plain ``time.sleep`` of the same period in an idle process;
 * **daemon alone** -- the daemon in real time against the lightest responder
-  (:mod:`drivers.fake`, one process per bus, on the other core): CPU per cycle of the whole
-  daemon process and of its loop thread, missed deadlines, at the config's rate and at 1 kHz;
+  (:mod:`drivers.fake`, one process per bus, on the other core, the arm held still at the
+  scenario's start pose so the controller runs and the daemon stays ``running``; missed
+  deadlines are counted, not a safe trigger): CPU per cycle of the whole daemon process and of
+  its loop thread, missed deadlines, at the config's rate and at 1 kHz;
 * **in-loop compute** -- model + impedance + QP as the loop sees it (the lock-step run's
   ``compute`` stage, caches after I/O), beside the same sequence back to back
   (:func:`rover_hil.bench.compute.run_bench`) and with a sleep of one period between cycles.
@@ -36,7 +38,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -235,25 +237,35 @@ def realtime(cfg_path: Path, scenario: str, duration_s: float, tmp: Path) -> dic
     }
 
 
-def _responders(cfg: RoverConfig) -> list[subprocess.Popen]:
-    """One :mod:`drivers.fake` process per bus of ``cfg`` (its interface, channel and port)."""
+def _responders(cfg: RoverConfig, q_arm_rad: Sequence[float]) -> list[subprocess.Popen]:
+    """One :mod:`drivers.fake` process per bus of ``cfg`` (its interface, channel and port),
+    holding still; the arm at ``q_arm_rad`` (a non-singular pose: the controller runs, the
+    daemon stays ``running``; at the fake's default of 0 the arm is stretched out and singular)."""
     procs = []
     for name, b in cfg.buses.items():
         argv = [sys.executable, "-m", "drivers.fake", "--bus", name, "--interface", b.interface,
                 "--channel", b.channel, "--watchdog", "off", "--hold"]
+        arm = sorted((a.node, q_arm_rad[i]) for i, a in enumerate(x for x in cfg.actuators if x.name.startswith("arm_"))
+                     if a.bus == name)
+        if arm:
+            argv += ["--start-rad", ",".join(repr(float(q)) for _, q in arm)]
         if b.port is not None:
             argv += ["--port", str(b.port)]
         procs.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     return procs
 
 
-def daemon_alone(cfg_path: Path, rate_hz: float, duration_s: float, tmp: Path) -> dict[str, Any]:
-    """The daemon in real time against :mod:`drivers.fake` on the other core: CPU per cycle of
-    the process (all its threads: recorder, telemetry) and of the loop thread; missed deadlines."""
+def daemon_alone(cfg_path: Path, rate_hz: float, duration_s: float, tmp: Path,
+                 scenario: str = "tcp-regulation") -> dict[str, Any]:
+    """The daemon in real time against :mod:`drivers.fake` on the other core, the arm held at the
+    scenario's start pose (the daemon runs its controller, holding the anchor): CPU per cycle of
+    the process (all its threads: recorder, telemetry) and of the loop thread; missed deadlines;
+    the cycles spent ``running`` (the figure is only the controller's if that is all of them)."""
     base = load_config(cfg_path)
-    cfg = base.with_overrides({"rate_hz": rate_hz})
+    # missed deadlines are counted, not acted on: the figure is the running loop's, not safe's
+    cfg = base.with_overrides({"rate_hz": rate_hz, "safety.deadline_miss_limit": 1_000_000})
     d_cpu, r_cpu = cpu_split(cfg.loop.cpu)
-    procs = _responders(cfg)
+    procs = _responders(cfg, load_scenario(scenario).initial.q_arm_rad)
     if r_cpu is not None:
         for p in procs:
             try:
@@ -342,6 +354,11 @@ def run_loop_bench(cfg_path: Path, *, scenario: str = "tcp-regulation", lockstep
     return out
 
 
+def _reasons(a: Mapping[str, Any]) -> str:
+    r = a.get("safety_reasons") or []
+    return f" ({'; '.join(f'{t}: {w}' for t, w in r)})" if r else ""
+
+
 def _f(x: Any, nd: int = 0) -> str:
     try:
         return f"{float(x):.{nd}f}"
@@ -387,7 +404,8 @@ def render_markdown(res: dict[str, Any]) -> str:
         lines.append(
             f"| daemon alone vs drivers.fake at {_f(a['rate_hz'])} Hz: CPU per cycle | "
             f"{_f(a['process_cpu_per_cycle_us'])} µs process ({_f(a['loop_thread_cpu_per_cycle_us'])} µs "
-            f"loop thread); {_f(100 * a['missed_fraction'], 2)} % of slots missed | — | ≤ 500 µs; 1 kHz ≤ 0.1 % misses |")
+            f"loop thread); {_f(100 * a['missed_fraction'], 2)} % of slots missed; final mode "
+            f"{a['final_mode']}{_reasons(a)} | — | ≤ 500 µs; 1 kHz ≤ 0.1 % misses |")
     lines.append(
         f"| in-loop compute (model + impedance + QP), median | "
         f"{_f(ilc['lockstep_loop'].get('median_us'))} µs in the lock-step loop | "
