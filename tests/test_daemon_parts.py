@@ -440,6 +440,32 @@ def test_stop_log_numbers_the_stops_frames_on_from_the_last_cycle(cfg: Any) -> N
     assert cycles == [(42, 42, 0x080), (43, 43, 0x080), (44, 44, 0x080), (45, 45, 0x080), (46, 46, 0x000)]
 
 
+def test_setpoint_is_built_again_exactly_when_what_it_is_made_of_changes() -> None:
+    """The reused setpoint is never stale: same inputs, same object; a moving trajectory, an
+    operator command, a hold or a new anchor each give the setpoint they define."""
+    sc = load_scenario("tcp-regulation")  # ramp 0.5 s .. 1.5 s, then held
+    sp = SetpointSource(sc, "whole_body")
+    sp.anchor(np.array([0.5, 0.0, 0.6]), np.eye(3), np.zeros(3))
+    a, b = sp.at(0.1), sp.at(0.2)
+    assert a is b and np.allclose(a.pos_W, [0.5, 0.0, 0.6])  # before the ramp: the anchor
+    ramp = [sp.at(t) for t in (0.8, 0.9, 1.0)]
+    assert len({id(x) for x in ramp}) == 3 and ramp[0].pos_W[0] < ramp[1].pos_W[0] < ramp[2].pos_W[0]
+    end = sp.at(2.0)
+    assert sp.at(3.0) is end and end.pos_W[0] == pytest.approx(0.62)
+    cmd = SimpleNamespace(kind="tcp", pos_m=(0.4, 0.1, 0.5), quat_wxyz=(1.0, 0.0, 0.0, 0.0))
+    sp.command = cmd
+    c = sp.at(3.0)
+    assert c is not end and np.allclose(c.pos_W, [0.4, 0.1, 0.5]) and sp.at(3.1) is c
+    sp.set_hold(3.1, True)
+    h = sp.at(4.0)
+    assert np.allclose(h.pos_W, [0.4, 0.1, 0.5]) and sp.at(5.0) is h
+    sp.set_hold(5.0, False)
+    sp.command = None
+    assert sp.at(5.0).pos_W[0] == pytest.approx(0.62)
+    sp.anchor(np.array([0.0, 0.0, 1.0]), np.eye(3), np.zeros(3))
+    assert np.allclose(sp.at(5.0).pos_W, [0.12, 0.0, 1.0])
+
+
 def test_setpoints_restart_forgets_the_operator_and_holds_the_base_where_it_is() -> None:
     sp = SetpointSource(None, "platform")
     sp.anchor(np.array([0.5, 0.0, 0.6]), np.eye(3), np.zeros(3))

@@ -35,6 +35,7 @@ class SetpointSource:
         self.anchor_base: np.ndarray | None = None
         self.command: Any | None = None  # latest accepted operator SetpointCommand
         self.hold: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # frozen (pos, R, base)
+        self._last_tcp: tuple[tuple[Any, ...], TcpSetpoint, tuple[float, ...] | None] | None = None
 
     def anchor(self, tcp_pos_W: np.ndarray, R_WT: np.ndarray, base_xytheta: np.ndarray) -> None:
         """Set the anchor: TCP position (3,) m and rotation (3, 3) in W, base pose (3,)."""
@@ -96,8 +97,23 @@ class SetpointSource:
         return np.array(setpoint.pos_W), np.array(setpoint.R_WD), None
 
     def at(self, t_s: float) -> TcpSetpoint | PlatformSetpoint:
-        """The setpoint of the controller's mode at control time ``t_s`` [s]."""
+        """The setpoint of the controller's mode at control time ``t_s`` [s].
+
+        A TCP setpoint is built again only when what it is made of changed (anchor, hold,
+        operator command, the scenario's offset at ``t_s``); otherwise the last one (immutable,
+        equal) is returned: holding a pose costs no validation per cycle."""
         if self.mode == "platform":
             return PlatformSetpoint(xytheta=self.platform(t_s))
+        offset = None
+        if (self.hold is None and getattr(self.command, "kind", "") != "tcp"
+                and self.scenario is not None and self.scenario.setpoint.kind == "tcp"):
+            dp, drot = self.scenario.setpoint_offset(t_s)
+            offset = (*np.asarray(dp, dtype=float).tolist(), *np.asarray(drot, dtype=float).tolist())
+        refs = (self.anchor_pos, self.anchor_R, self.hold, self.command)
+        last = self._last_tcp
+        if last is not None and last[2] == offset and all(a is b for a, b in zip(last[0], refs, strict=True)):
+            return last[1]
         pos, R = self.tcp(t_s)
-        return TcpSetpoint(pos_W=pos, R_WD=R)
+        sp = TcpSetpoint(pos_W=pos, R_WD=R)
+        self._last_tcp = (refs, sp, offset)
+        return sp

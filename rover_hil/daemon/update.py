@@ -17,6 +17,7 @@ controller there. The daemon reads the operator's commands between the two steps
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -64,7 +65,8 @@ class ControlStep:
     @property
     def tcp_error_m(self) -> float:
         """|TCP position - desired| [m] of this cycle."""
-        return float(np.linalg.norm(self.terms.tcp_pos_W - self.tcp_des_pos))
+        d = self.terms.tcp_pos_W - self.tcp_des_pos
+        return math.sqrt(float(d @ d))  # (what np.linalg.norm computes for a vector)
 
 
 class ControlUpdate:
@@ -86,6 +88,7 @@ class ControlUpdate:
         self._state = model.create_state()
         self._factory = controller_factory
         self._steer_static = np.asarray(cfg.controller.steering_rad, dtype=float)
+        self._steer_list = self._steer_static.tolist()
         self.estimator = OdometryEstimator(model.wheel_positions_m, model.wheel_radius_m, base_xytheta0)
         self.controller: Any = None
         self.counters: dict[str, int] = {"qp_fallbacks": 0, "steering_off": 0}
@@ -95,7 +98,7 @@ class ControlUpdate:
         est = self.estimator.update(q_arm_rad=fb.q_arm_rad, dq_arm_rad_s=fb.dq_arm_rad_s,
                                     steer_rad=self._steer_static, wheel_omega_rad_s=fb.wheel_omega_rad_s,
                                     dt_s=dt_s)
-        if np.max(np.abs(fb.steer_rad - self._steer_static)) > STEER_TOLERANCE_RAD:
+        if any(abs(m - c) > STEER_TOLERANCE_RAD for m, c in zip(fb.steer_rad.tolist(), self._steer_list, strict=True)):
             self.counters["steering_off"] += 1
         return est
 
