@@ -266,6 +266,29 @@ class DriveCanBus:
             if self.bus_off or self._closed or (deadline is not None and time.monotonic() >= deadline):
                 return None  # bus off: nothing more will come, let the caller see it now
 
+    def recv_batch(self, timeout_s: float | None) -> list[can.Message]:
+        """Every data frame already taken from the interface, in order, waiting up to
+        ``timeout_s`` seconds (like :meth:`recv`) while there is none; [] after the timeout.
+        What a caller does not use goes back with :meth:`unread_front`, so a batch changes no
+        frame's order or fate, only the cost per frame."""
+        unread = self._unread
+        if not unread:
+            first = self.recv(timeout_s)  # (fills the local queue with the rest of its batch)
+            if first is None:
+                return []
+            out = [first]
+        else:
+            out = []
+        self._received += len(unread)
+        out.extend(unread)
+        unread.clear()
+        return out
+
+    def unread_front(self, msgs: Sequence[can.Message]) -> None:
+        """Put frames of a :meth:`recv_batch` back, in order, ahead of everything unread."""
+        self._unread.extendleft(reversed(msgs))
+        self._received -= len(msgs)
+
     def _accept_tagged(self, msg: can.Message) -> bool:
         tag = msg.channel if isinstance(msg.channel, str) else ""
         token, _, seq_s = tag.partition(":")

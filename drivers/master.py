@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -76,7 +77,9 @@ _FAULT_RESET_HOLD_CYCLES = 100
 #: wall clock: the window of a start-up / shutdown exchange is at least this long [ns] (returns
 #: as soon as every answer is in, so fast drives never wait for it)
 STARTUP_WINDOW_NS = 100_000_000
-_HUNG_GUARD_NS = 250_000_000  # lock-step window once the peer is presumed gone
+_HUNG_GUARD_NS = 250_000_000
+_TPDO1_UNPACK = codec.TPDO1_STRUCT.unpack  # (statusword, position counts, torque permille)
+_TPDO2_UNPACK = codec.TPDO2_STRUCT.unpack  # (velocity counts/s, error code, mode display)  # lock-step window once the peer is presumed gone
 _SYNC_TRIES = 3  # attempts to send one SYNC before the window is given up (no answer can come)
 _HB_OPERATIONAL = codec.encode_heartbeat(codec.HB_OPERATIONAL)
 _NODE_FRAMES = frozenset({FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY, FrameKind.HEARTBEAT})
@@ -584,14 +587,13 @@ class DriveBus:
         window = self.feedback == "previous_sync" and not self.lockstep
         now = self._now_ns()
         fixed = self._stamp_ns() if self.lockstep else None  # lock-step: simulated time of this SYNC
-        while True:
-            msg = self.bus.recv(0.0)
-            if msg is None:
-                break
-            data = bytes(msg.data)
-            frames.append(RawFrame(fixed or time.time_ns(), "rx", msg.arbitration_id, len(data), data))
-            if self._receive(msg.arbitration_id, data, self.cycle - 1, window, events, now) is None:
-                dropped += 1
+        recv_batch, receive, prev = self.bus.recv_batch, self._receive, self.cycle - 1
+        while batch := recv_batch(0.0):
+            for msg in batch:
+                data = bytes(msg.data)
+                frames.append(RawFrame(fixed or time.time_ns(), "rx", msg.arbitration_id, len(data), data))
+                if receive(msg.arbitration_id, data, prev, window, events, now) is None:
+                    dropped += 1
         # 2. outputs, SYNC, master heartbeat -- one burst on the wire
         sync_frame = (codec.COB_SYNC, codec.encode_sync())
         burst = [*out, sync_frame, (codec.COB_HEARTBEAT + codec.MASTER_NODE_ID, _HB_OPERATIONAL)]
@@ -663,8 +665,11 @@ class DriveBus:
             return kind if self._note_async(kind, node, data, t_ns, events) else None
         try:
             if kind is FrameKind.TPDO1:
-                rec = codec.decode_tpdo1(data)
-                st.statusword, st.position_counts, st.torque_permille = rec
+                try:
+                    st.statusword, st.position_counts, st.torque_permille = _TPDO1_UNPACK(data)
+                except struct.error:
+                    codec.decode_tpdo1(data)  # raises the FrameError that says why
+                    raise
                 st.have_position = True
                 st.last_tpdo1_ns = t_ns
                 if st.tpdo1_sync == sync:  # two in one window: the first answered an older SYNC
@@ -675,8 +680,11 @@ class DriveBus:
                 if in_window:
                     st.fresh1_sync = sync
             else:
-                rec2 = codec.decode_tpdo2(data)
-                st.velocity_counts_s, st.error_code, st.mode_display = rec2
+                try:
+                    st.velocity_counts_s, st.error_code, st.mode_display = _TPDO2_UNPACK(data)
+                except struct.error:
+                    codec.decode_tpdo2(data)  # raises the FrameError that says why
+                    raise
                 if st.spec.tpdo2_every > 1:  # learn on which SYNCs it comes
                     st.tpdo2_phase = sync % st.spec.tpdo2_every
                 if in_window:
@@ -719,26 +727,34 @@ class DriveBus:
             deadline = deadline_ns if deadline_ns is not None else self._t_sync + self.receive_timeout_ns
         now = self._now_ns()
         fixed = self._stamp_ns() if self.lockstep else None  # lock-step: simulated time of this SYNC
-        recv = self.bus.recv
+        bus = self.bus
+        recv_batch, receive, mono = bus.recv_batch, self._receive, time.monotonic_ns
         want1 = {n for n, st in self._nodes.items() if st.fresh1_sync != c}
         want2 = {n for n, st in self._nodes.items() if st.fresh2_sync != c and self._tpdo2_due(st, c)}
-        while same_sync and synced and (want1 or want2) and not self.bus.bus_off:
-            remaining = deadline - time.monotonic_ns()
+        # frame by frame as they came (a batch only saves the receive call per frame; what is left
+        # of it when the window closes goes back for the next exchange)
+        batch: list[can.Message] = []
+        i = 0
+        while same_sync and synced and (want1 or want2) and not bus.bus_off:
+            remaining = deadline - mono()
             if remaining <= 0:
                 if self.lockstep and not self.hung:
                     self.hung = True
-                    events.append(BusEvent("hang", self.name, time.monotonic_ns(),
+                    events.append(BusEvent("hang", self.name, mono(),
                                            detail=f"lock-step: no complete answer to SYNC {c} within "
                                                   f"{self.hang_guard_ns / 1e9:.0f} s of wall-clock time "
                                                   f"(drive side gone or stopped?)"))
                 break
-            msg = recv(remaining / 1e9)
-            if msg is None:
-                continue
+            if i == len(batch):
+                batch, i = recv_batch(remaining / 1e9), 0
+                if not batch:
+                    continue
+            msg = batch[i]
+            i += 1
             cob = msg.arbitration_id
             data = bytes(msg.data)
             frames.append(RawFrame(fixed or time.time_ns(), "rx", cob, len(data), data))
-            kind = self._receive(cob, data, c, True, events, now if fixed else self._now_ns())
+            kind = receive(cob, data, c, True, events, now if fixed else self._now_ns())
             if kind is FrameKind.TPDO1:
                 want1.discard(cob & 0x7F)
             elif kind is FrameKind.TPDO2:
@@ -747,6 +763,8 @@ class DriveBus:
                 dropped += 1
             elif kind is FrameKind.TIME and self.lockstep:
                 break  # the drive side closed its answer to this SYNC
+        if i < len(batch):
+            bus.unread_front(batch[i:])
         # the sync whose answers this snapshot holds
         sync = c if same_sync else c - 1
         complete = self._complete(sync)
@@ -772,14 +790,13 @@ class DriveBus:
                         st.cw = CW_DISABLE_VOLTAGE
             stale = (now - st.last_hb_ns > self.heartbeat_timeout_ns
                      or now - st.last_tpdo1_ns > self.heartbeat_timeout_ns)
+            # (positional, the spec's conversions written out: counts_to_rad, counts_s_to_rad_s,
+            # permille_to_joint_torque_nm -- the same expressions, the same bits)
+            per_rad = a.counts_per_output_rad
             nodes[n] = NodeFeedback(
-                node_id=n, statusword=st.statusword, state=state,
-                position_rad=a.counts_to_rad(st.position_counts),
-                velocity_rad_s=a.counts_s_to_rad_s(st.velocity_counts_s),
-                torque_nm=a.permille_to_joint_torque_nm(st.torque_permille),
-                error_code=st.error_code, mode_display=st.mode_display, fresh=is_fresh,
-                age_cycles=0 if is_fresh else c - max(st.tpdo1_sync, -1),
-                heartbeat_state=st.hb_state, stale=stale)
+                n, st.statusword, state, st.position_counts / per_rad, st.velocity_counts_s / per_rad,
+                st.torque_permille * a.joint_nm_per_permille, st.error_code, st.mode_display, is_fresh,
+                0 if is_fresh else c - max(st.tpdo1_sync, -1), st.hb_state, stale)
         events.extend(self.bus.drain_events())
         snap = BusSnapshot(bus=self.name, cycle=c, nodes=MappingProxyType(nodes),
                            complete=complete, events=tuple(events), frames=tuple(frames),
