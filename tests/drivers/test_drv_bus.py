@@ -29,6 +29,29 @@ def test_send_recv_and_stats(spec):
         assert a.stats.sent == 1 and b.stats.received == 1
 
 
+def test_a_batch_keeps_order_and_what_is_put_back_comes_first(spec):
+    """recv_batch hands out what has arrived, in order; unread_front puts the unused rest back
+    ahead of everything else, so taking frames in batches changes no frame's order."""
+    with open_bus(spec) as a, open_bus(spec) as b:
+        assert b.recv_batch(0.0) == []
+        for i in range(5):
+            assert a.send_frame(0x181 + i, bytes([i]))
+        got = []
+        while len(got) < 5:
+            got += b.recv_batch(1.0)
+        assert [m.arbitration_id for m in got] == [0x181, 0x182, 0x183, 0x184, 0x185]
+        assert b.stats.received == 5
+        b.unread_front(got[2:])
+        assert b.stats.received == 2
+        assert a.send_frame(0x190, b"")
+        assert b.recv(1.0).arbitration_id == 0x183  # what was put back comes first ...
+        rest = b.recv_batch(1.0)
+        while not any(m.arbitration_id == 0x190 for m in rest):
+            rest += b.recv_batch(1.0)
+        assert [m.arbitration_id for m in rest] == [0x184, 0x185, 0x190]  # ... then the new frame
+        assert b.stats.received == 6
+
+
 def test_env_and_canrc_are_ignored(spec, monkeypatch, tmp_path):
     monkeypatch.setenv("CAN_INTERFACE", "udp_multicast")
     monkeypatch.setenv("CAN_CHANNEL", "239.0.0.1")
