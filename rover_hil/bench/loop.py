@@ -233,6 +233,7 @@ def realtime(cfg_path: Path, scenario: str, duration_s: float, tmp: Path) -> dic
         "safety_reasons": [list(r) for r in s.safety_reasons],
         "overruns": int(s.timing.get("overruns", 0)), "counters": dict(s.counters),
         "compute": s.timing.get("stages", {}).get("compute", {}),
+        "stages": s.timing.get("stages", {}),  # per stage median / p99 / max: where a stall sat
         "baseline_sleep_floor": sleep_floor(cfg.period_s, min(2000, int(10 * cfg.rate_hz))),
     }
 
