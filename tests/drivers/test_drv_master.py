@@ -15,7 +15,7 @@ from drivers.demo import arm_actuators, wheels_actuators
 from drivers.drive import EMCY_HEARTBEAT_ERROR
 from drivers.errors import DriveStartupError
 from drivers.fake import EDS_DIR, FakeDrives
-from drivers.master import DriveBus, NodeCommand
+from drivers.master import HEARTBEAT_CONSUMER_MS, DriveBus, NodeCommand
 from drivers.spec import BusSpec
 
 OE = Cia402State.OPERATION_ENABLED
@@ -26,15 +26,34 @@ def vspec():
     return BusSpec("wheels", "virtual", f"test-{uuid.uuid4().hex}")
 
 
-@pytest.fixture
-def rig(vspec):
-    """Configured + enabled master on the wheels set, fake drives in a thread."""
+def _rig(vspec, consumer_ms: int):
     drive_bus = open_bus(vspec)
     fake = FakeDrives(drive_bus, wheels_actuators()).start()
     master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=60,
-                      receive_timeout_s=0.05, enable_step_timeout_s=1.0)
+                      receive_timeout_s=0.05, enable_step_timeout_s=1.0,
+                      master_heartbeat_consumer_ms=consumer_ms)
     master.configure()
     master.enable()
+    return master, fake, drive_bus
+
+
+@pytest.fixture
+def rig(vspec):
+    """Configured + enabled master on the wheels set, fake drives in a thread. The drives wait
+    1 s for the master's heartbeat: these tests are not about the watchdog, and a shared
+    machine stalls a wall-clock thread for tens of ms now and then (with the 50 ms default a
+    stall during the enable sequence faults a drive halfway through it)."""
+    master, fake, drive_bus = _rig(vspec, 1000)
+    yield master, fake, vspec
+    master.close()
+    fake.stop()
+    drive_bus.shutdown()
+
+
+@pytest.fixture
+def watchdog_rig(vspec):
+    """The rig with the default 50 ms master-heartbeat consumer time (the watchdog's own test)."""
+    master, fake, drive_bus = _rig(vspec, HEARTBEAT_CONSUMER_MS)
     yield master, fake, vspec
     master.close()
     fake.stop()
@@ -47,7 +66,7 @@ def test_configure_writes_and_reads_back(rig):
         assert n.operational
         assert n.get(0x6060) == n.spec.mode_code
         assert n.get(0x1017) == 20
-        assert n.get(0x1016, 1) == (0x7F << 16) | 50
+        assert n.get(0x1016, 1) == (0x7F << 16) | master.master_heartbeat_consumer_ms == (0x7F << 16) | 1000
         assert n.get(0x6007) == 3
         assert n.get(0x1801, 2) == n.spec.tpdo2_every
         assert n.get(0x1600, 2) == (0x60710010 if n.spec.mode == "cst" else 0x607A0020)
@@ -170,8 +189,8 @@ def test_bad_frames_counted_and_dropped(rig):
     assert s.nodes[1].position_rad == pytest.approx(pos, abs=1e-3)
 
 
-def test_master_silence_trips_drive_watchdog(rig):
-    master, fake, _ = rig
+def test_master_silence_trips_drive_watchdog(watchdog_rig):
+    master, fake, _ = watchdog_rig
     master.exchange({1: NodeCommand(torque_nm=1.0)})
     master.exchange({1: NodeCommand(torque_nm=1.0)})
     assert fake.nodes[0].command.torque_nm == pytest.approx(1.0)
@@ -237,7 +256,8 @@ def test_previous_sync_feedback_never_waits_and_uses_last_periods_answers(vspec)
     drive_bus = open_bus(vspec)
     fake = FakeDrives(drive_bus, wheels_actuators()).start()
     master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=500,
-                      receive_timeout_s=0.05, enable_step_timeout_s=1.0)
+                      receive_timeout_s=0.05, enable_step_timeout_s=1.0,
+                      master_heartbeat_consumer_ms=1000)  # (a stall must not fault a drive here)
     try:
         master.configure()
         master.enable()

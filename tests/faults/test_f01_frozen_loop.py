@@ -150,9 +150,10 @@ def test_sigstop_of_the_daemon_process_trips_the_drives(tmp_path: Path, figures:
                 if f["dir"] == "rx" and 0x81 <= f["id"] <= 0x88 and f["data"].startswith("3081"):
                     emcy.setdefault(f"{bus}:{f['id'] - 0x80}", m["cycle"])
     assert len(emcy) == 14, emcy  # every drive's watchdog tripped (EMCY 0x8130) ...
-    # ... and the daemon read them right after it resumed (the first resumed cycle may already trip on
-    # the drives' stale heartbeats)
-    assert all(resume <= k <= resume + 2 for k in emcy.values()), (resume, emcy)
+    # ... and the daemon read them right after it resumed: in the cycle the stop interrupted (its
+    # receive goes on after SIGCONT; the next cycle is the one whose period spans the freeze) or
+    # the two after it (the first resumed cycle may already trip on the drives' stale heartbeats)
+    assert all(resume - 1 <= k <= resume + 2 for k in emcy.values()), (resume, emcy)
     modes_after = {c["mode"] for c in cycles if c["cycle"] >= resume + 2}
     assert modes_after == {"safe"}
     truth = [m for _, _, m in read_messages(log, topics=["/rover/lru/sim/truth"]) if m["cycle"] > resume + 2]
