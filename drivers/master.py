@@ -77,9 +77,9 @@ _FAULT_RESET_HOLD_CYCLES = 100
 #: wall clock: the window of a start-up / shutdown exchange is at least this long [ns] (returns
 #: as soon as every answer is in, so fast drives never wait for it)
 STARTUP_WINDOW_NS = 100_000_000
-_HUNG_GUARD_NS = 250_000_000
+_HUNG_GUARD_NS = 250_000_000  # lock-step window once the peer is presumed gone
 _TPDO1_UNPACK = codec.TPDO1_STRUCT.unpack  # (statusword, position counts, torque permille)
-_TPDO2_UNPACK = codec.TPDO2_STRUCT.unpack  # (velocity counts/s, error code, mode display)  # lock-step window once the peer is presumed gone
+_TPDO2_UNPACK = codec.TPDO2_STRUCT.unpack  # (velocity counts/s, error code, mode display)
 _SYNC_TRIES = 3  # attempts to send one SYNC before the window is given up (no answer can come)
 _HB_OPERATIONAL = codec.encode_heartbeat(codec.HB_OPERATIONAL)
 _NODE_FRAMES = frozenset({FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY, FrameKind.HEARTBEAT})
