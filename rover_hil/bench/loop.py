@@ -49,6 +49,7 @@ import yaml
 from rover_hil.bench.compute import run_bench, stats_us
 from rover_hil.config.rover import RoverConfig, load_config
 from rover_hil.config.scenario import load_scenario
+from rover_hil.daemon.actuation import ActuatorTable
 from rover_hil.daemon.session import run_daemon
 from rover_hil.daemon.timing import LATE_FRACTION, Clock
 from rover_hil.errors import RoverHilError
@@ -246,8 +247,7 @@ def _responders(cfg: RoverConfig, q_arm_rad: Sequence[float]) -> list[subprocess
     for name, b in cfg.buses.items():
         argv = [sys.executable, "-m", "drivers.fake", "--bus", name, "--interface", b.interface,
                 "--channel", b.channel, "--watchdog", "off", "--hold"]
-        arm = sorted((a.node, q_arm_rad[i]) for i, a in enumerate(x for x in cfg.actuators if x.name.startswith("arm_"))
-                     if a.bus == name)
+        arm = sorted((a.node, q_arm_rad[a.index]) for a in ActuatorTable(cfg) if a.role == "arm" and a.bus == name)
         if arm:
             argv += ["--start-rad", ",".join(repr(float(q)) for _, q in arm)]
         if b.port is not None:

@@ -61,6 +61,11 @@ class SetpointSource:
 
     def tcp(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Desired TCP position (3,) [m] and rotation R_WD (3, 3), world frame W."""
+        return self._tcp(t_s, None)
+
+    def _tcp(self, t_s: float, offset: tuple[np.ndarray, np.ndarray] | None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`tcp`, with the scenario's offset at ``t_s`` already computed (or None)."""
         if self.anchor_pos is None or self.anchor_R is None:
             raise ControlError("SetpointSource.tcp() before anchor()")
         if self.hold is not None:
@@ -70,7 +75,7 @@ class SetpointSource:
             R = pin.Quaternion(q[0], q[1], q[2], q[3]).normalized().toRotationMatrix()
             return np.asarray(self.command.pos_m, dtype=float), R
         if self.scenario is not None and self.scenario.setpoint.kind == "tcp":
-            dp, drot = self.scenario.setpoint_offset(t_s)
+            dp, drot = self.scenario.setpoint_offset(t_s) if offset is None else offset
             return self.anchor_pos + dp, pin.exp3(np.asarray(drot, dtype=float)) @ self.anchor_R
         return self.anchor_pos.copy(), self.anchor_R.copy()
 
@@ -104,16 +109,18 @@ class SetpointSource:
         equal) is returned: holding a pose costs no validation per cycle."""
         if self.mode == "platform":
             return PlatformSetpoint(xytheta=self.platform(t_s))
+        offset_arrays = None
         offset = None
         if (self.hold is None and getattr(self.command, "kind", "") != "tcp"
                 and self.scenario is not None and self.scenario.setpoint.kind == "tcp"):
-            dp, drot = self.scenario.setpoint_offset(t_s)
+            offset_arrays = self.scenario.setpoint_offset(t_s)
+            dp, drot = offset_arrays
             offset = (*np.asarray(dp, dtype=float).tolist(), *np.asarray(drot, dtype=float).tolist())
         refs = (self.anchor_pos, self.anchor_R, self.hold, self.command)
         last = self._last_tcp
         if last is not None and last[2] == offset and all(a is b for a, b in zip(last[0], refs, strict=True)):
             return last[1]
-        pos, R = self.tcp(t_s)
+        pos, R = self._tcp(t_s, offset_arrays)  # (the offset is computed once per cycle)
         sp = TcpSetpoint(pos_W=pos, R_WD=R)
         self._last_tcp = (refs, sp, offset)
         return sp
