@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -597,11 +598,15 @@ class DriveServer:
 
     def poll(self, timeout_s: float, now_ns: Callable[[], int]) -> SyncEvent | None:
         """Receive and handle frames until a SYNC arrives (its event is returned) or
-        ``timeout_s`` passes (None). Blocks in the bus receive, never spins."""
+        ``timeout_s`` of wall-clock time passes (None). Blocks in the bus receive, never spins.
+
+        ``now_ns`` is the drives' clock for their timers: ``time.monotonic_ns``, or in
+        lock-step the simulated time of the next SYNC, which stands still between SYNCs (then
+        the timers only run at a SYNC, and the wait is bounded by ``timeout_s`` alone).
+        """
         if not self._booted:
             self.boot(now_ns())
-        t0 = now_ns()
-        deadline = t0 + int(timeout_s * 1e9)
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
         while True:
             # Frames already queued (e.g. the master's heartbeat after this process stalled) are
             # handled before any watchdog check, so a stall of the drive side never trips it.
@@ -609,7 +614,7 @@ class DriveServer:
             if msg is None:
                 t = now_ns()
                 self._tick(t)
-                remaining_ns = deadline - t
+                remaining_ns = deadline - time.monotonic_ns()
                 if remaining_ns <= 0:
                     return None
                 wait_ns = min(remaining_ns, max(self._next_tick_ns - t, 0))

@@ -25,6 +25,7 @@ from pathlib import Path
 from drivers.bus import DriveCanBus, open_bus
 from drivers.demo import arm_actuators, wheels_actuators
 from drivers.drive import DriveFeedback, DriveNode, DriveServer, WatchdogReaction
+from drivers.errors import SpecError
 from drivers.spec import INTERFACES, MULTICAST_INTERFACES, ActuatorSpec, BusSpec
 
 log = logging.getLogger(__name__)
@@ -38,13 +39,25 @@ def eds_for(a: ActuatorSpec, eds_dir: Path = EDS_DIR) -> Path:
 
 
 class FakeDrives:
-    """Drive nodes of one bus plus a loop (``run`` or a background ``start``); ``start_rad``:
-    node id -> start angle [rad] (default 0)."""
+    """Drive nodes of one bus plus a loop (``run`` or a background ``start``).
+
+    Args:
+        start_rad: node id -> start angle [rad] (default 0).
+        period_s: the integration step of the CST nodes' unit inertia [s].
+        lockstep_period_ns: None -- the drives' clock is ``time.monotonic_ns`` (heartbeats,
+            watchdog); a period [ns] -- **lock-step** like the emulator's: the clock is the
+            number of SYNCs answered times the period, and every answer ends with the TIME frame
+            (0x100) that closes the master's window, so the frames do not depend on machine load.
+    """
 
     def __init__(self, bus: DriveCanBus, actuators: Sequence[ActuatorSpec], *,
                  eds_dir: Path = EDS_DIR, watchdog: WatchdogReaction = "quick_stop",
                  period_s: float = 0.004, hold: bool = False,
-                 start_rad: Mapping[int, float] | None = None) -> None:
+                 start_rad: Mapping[int, float] | None = None,
+                 lockstep_period_ns: int | None = None) -> None:
+        if lockstep_period_ns is not None and not (isinstance(lockstep_period_ns, int) and lockstep_period_ns > 0):
+            raise SpecError(f"lockstep_period_ns={lockstep_period_ns!r}: give the SYNC period in ns (> 0) or None")
+        self.lockstep_period_ns = lockstep_period_ns
         self.hold = hold
         self.nodes = [DriveNode(a, eds_for(a, eds_dir), watchdog=watchdog) for a in actuators]
         self.server = DriveServer(bus, self.nodes)
@@ -78,16 +91,34 @@ class FakeDrives:
                 fb[i] = DriveFeedback(self._q[i], self._v[i], c.torque_nm)
         return {i: f for i, f in fb.items() if i not in self.silent}
 
-    def step(self, timeout_s: float) -> bool:
-        """Serve until one SYNC was answered (True) or ``timeout_s`` passed (False)."""
+    def now_ns(self) -> int:
+        """The drives' clock [ns]: wall (``time.monotonic_ns``), or in lock-step the simulated
+        time of the next SYNC (SYNCs answered times the period)."""
+        if self.lockstep_period_ns is None:
+            return time.monotonic_ns()
+        return self.syncs * self.lockstep_period_ns
+
+    def _apply_faults(self) -> None:
         while not self._faults.empty():
             node_id, code = self._faults.get()
-            for m in self.server.nodes[node_id].inject_fault(code, time.monotonic_ns()):
+            for m in self.server.nodes[node_id].inject_fault(code, self.now_ns()):
                 self.server.bus.send(m)
-        ev = self.server.poll(timeout_s, time.monotonic_ns)
+
+    def step(self, timeout_s: float) -> bool:
+        """Serve until one SYNC was answered (True) or ``timeout_s`` passed (False).
+
+        A fault injected before a SYNC was sent is in that SYNC's answer (faults are applied
+        before waiting and again once the SYNC came), whenever this thread got to run.
+        """
+        self._apply_faults()
+        ev = self.server.poll(timeout_s, self.now_ns)
         if ev is None:
             return False
-        self.server.answer_sync(self._feedback(), time.monotonic_ns())
+        self._apply_faults()
+        now = self.now_ns()
+        self.server.answer_sync(self._feedback(), now)
+        if self.lockstep_period_ns is not None:
+            self.server.close_answer(now)
         self.syncs += 1
         return True
 

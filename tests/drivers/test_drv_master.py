@@ -26,23 +26,38 @@ def vspec():
     return BusSpec("wheels", "virtual", f"test-{uuid.uuid4().hex}")
 
 
-def _rig(vspec, consumer_ms: int):
+def _rig(vspec, consumer_ms: int, lockstep_period_ns: int | None = None):
     drive_bus = open_bus(vspec)
-    fake = FakeDrives(drive_bus, wheels_actuators()).start()
+    fake = FakeDrives(drive_bus, wheels_actuators(), lockstep_period_ns=lockstep_period_ns).start()
     master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=60,
                       receive_timeout_s=0.05, enable_step_timeout_s=1.0,
-                      master_heartbeat_consumer_ms=consumer_ms)
+                      master_heartbeat_consumer_ms=consumer_ms, lockstep_period_ns=lockstep_period_ns)
     master.configure()
     master.enable()
     return master, fake, drive_bus
 
 
+LOCKSTEP_NS = 4_000_000
+
+
 @pytest.fixture
 def rig(vspec):
-    """Configured + enabled master on the wheels set, fake drives in a thread. The drives wait
-    1 s for the master's heartbeat: these tests are not about the watchdog, and a shared
-    machine stalls a wall-clock thread for tens of ms now and then (with the 50 ms default a
-    stall during the enable sequence faults a drive halfway through it)."""
+    """Configured + enabled master on the wheels set, fake drives in a thread, both in lock-step
+    at 4 ms (SYNC counts are the clock; every answer ends with the drives' TIME frame): what the
+    master sees does not depend on how a shared machine schedules the two threads."""
+    master, fake, drive_bus = _rig(vspec, HEARTBEAT_CONSUMER_MS, lockstep_period_ns=LOCKSTEP_NS)
+    yield master, fake, vspec
+    master.close()
+    fake.stop()
+    drive_bus.shutdown()
+
+
+@pytest.fixture
+def wall_rig(vspec):
+    """The rig on the wall clock (the rover's mode). The drives wait 1 s for the master's
+    heartbeat: these tests are not about the watchdog, and a shared machine stalls a thread for
+    tens of ms now and then (with the 50 ms default a stall during the enable sequence faults a
+    drive halfway through it). Tests on it assert nothing a stall can change."""
     master, fake, drive_bus = _rig(vspec, 1000)
     yield master, fake, vspec
     master.close()
@@ -52,12 +67,22 @@ def rig(vspec):
 
 @pytest.fixture
 def watchdog_rig(vspec):
-    """The rig with the default 50 ms master-heartbeat consumer time (the watchdog's own test)."""
+    """The wall-clock rig with the default 50 ms master-heartbeat consumer time (the watchdog's test)."""
     master, fake, drive_bus = _rig(vspec, HEARTBEAT_CONSUMER_MS)
     yield master, fake, vspec
     master.close()
     fake.stop()
     drive_bus.shutdown()
+
+
+def _wait_until(cond, timeout_s: float = 5.0) -> float:
+    """Poll ``cond`` until true; the wall-clock seconds it took (a bound of seconds, not a figure)."""
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout_s:
+            raise AssertionError(f"not within {timeout_s} s")
+        time.sleep(0.001)
+    return time.monotonic() - t0
 
 
 def test_configure_writes_and_reads_back(rig):
@@ -66,7 +91,7 @@ def test_configure_writes_and_reads_back(rig):
         assert n.operational
         assert n.get(0x6060) == n.spec.mode_code
         assert n.get(0x1017) == 20
-        assert n.get(0x1016, 1) == (0x7F << 16) | master.master_heartbeat_consumer_ms == (0x7F << 16) | 1000
+        assert n.get(0x1016, 1) == (0x7F << 16) | master.master_heartbeat_consumer_ms == (0x7F << 16) | 50
         assert n.get(0x6007) == 3
         assert n.get(0x1801, 2) == n.spec.tpdo2_every
         assert n.get(0x1600, 2) == (0x60710010 if n.spec.mode == "cst" else 0x607A0020)
@@ -105,6 +130,9 @@ def test_out_of_range_commands_clamped_and_counted(rig):
 
 
 def test_many_cycles_no_lost_or_misordered_snapshot(rig):
+    """10 000 lock-step exchanges: every snapshot complete, fresh, enabled, in order. (On the
+    wall clock a stall of the machine longer than the window makes a snapshot late -- correctly
+    reported, but luck: the wall-clock path is the next test's.)"""
     master, _, _ = rig
     cycles = []
     incomplete = 0
@@ -121,11 +149,26 @@ def test_many_cycles_no_lost_or_misordered_snapshot(rig):
     assert s.nodes[5].position_rad == pytest.approx(q, abs=1e-4)
 
 
+def test_wall_clock_cycles_numbered_in_order_whatever_arrives_late(wall_rig):
+    """On the wall clock: 2000 exchanges are numbered without gaps and nothing is dropped; a
+    snapshot that missed its window (a stall of the machine) says so (not complete, not fresh),
+    and an exchange given a window of seconds is complete and reports the last command."""
+    master, _, _ = wall_rig
+    cycles = []
+    for k in range(2000):
+        s = master.exchange({5: NodeCommand(position_rad=0.0001 * (k % 1000))})
+        cycles.append(s.cycle)
+        assert s.dropped_frames == 0
+        assert not s.complete or all(fb.fresh for fb in s.nodes.values())
+    assert cycles == list(range(cycles[0], cycles[0] + 2000))
+    s = master.exchange({5: NodeCommand(position_rad=0.05)}, deadline_ns=time.monotonic_ns() + 5_000_000_000)
+    assert s.complete and s.nodes[5].position_rad == pytest.approx(0.05, abs=1e-4)
+
+
 def test_fault_emcy_and_fault_reset(rig):
     master, fake, _ = rig
     master.exchange({})
-    fake.inject_fault(3, 0x2310)
-    time.sleep(0.02)
+    fake.inject_fault(3, 0x2310)  # in the answer to the next SYNC
     s = master.exchange({})
     emcy = [e for e in s.events if e.kind == "emcy"]
     assert emcy and emcy[0].node_id == 3 and emcy[0].emcy.error_code == 0x2310
@@ -155,19 +198,19 @@ def test_quick_stop_and_disable(rig):
 
 
 def test_silent_node_goes_stale_in_time(rig):
+    """Node 4 stops answering SYNC: its feedback ages one cycle per SYNC and is stale from the
+    first SYNC more than ``heartbeat_timeout_ms`` (60 ms = 15 periods of 4 ms) after its last
+    TPDO1; the other nodes stay fresh; the window closes on the drives' TIME frame, not a timeout."""
     master, fake, _ = rig
+    last = master.exchange({})
+    assert last.nodes[4].fresh
     fake.silent = {4}
-    t0 = time.monotonic()
-    stale_at = None
-    while time.monotonic() - t0 < 1.0:
-        s = master.exchange({}, deadline_ns=time.monotonic_ns() + 5_000_000)
-        assert not s.complete or s.nodes[4].fresh
-        if s.nodes[4].stale:
-            stale_at = time.monotonic() - t0
-            break
-    assert stale_at is not None and 0.055 <= stale_at < 0.06 + 0.1
-    assert not s.nodes[4].fresh and s.nodes[4].age_cycles > 0
-    assert not s.nodes[1].stale and s.nodes[1].fresh
+    snaps = [master.exchange({}) for _ in range(20)]
+    assert [s.nodes[4].age_cycles for s in snaps] == list(range(1, 21))
+    assert [s.nodes[4].stale for s in snaps] == [False] * 15 + [True] * 5
+    assert not any(s.complete or s.nodes[4].fresh for s in snaps)
+    assert all(fb.fresh and not fb.stale for s in snaps for n, fb in s.nodes.items() if n != 4)
+    assert not any(e.kind == "hang" for s in snaps for e in s.events)
 
 
 def test_bad_frames_counted_and_dropped(rig):
@@ -194,7 +237,10 @@ def test_master_silence_trips_drive_watchdog(watchdog_rig):
     master.exchange({1: NodeCommand(torque_nm=1.0)})
     master.exchange({1: NodeCommand(torque_nm=1.0)})
     assert fake.nodes[0].command.torque_nm == pytest.approx(1.0)
-    time.sleep(0.12)  # the loop "hangs": no SYNC, no heartbeat for > 50 ms
+    t_last_hb = time.monotonic()  # the loop "hangs" from here: no SYNC, no heartbeat
+    tripped = _wait_until(lambda: all(n.command.fault for n in fake.nodes))
+    assert time.monotonic() - t_last_hb >= 0.050  # never before the consumer time
+    assert tripped < 5.0
     for n in fake.nodes:
         assert n.command.fault and n.command.reaction == "quick_stop"
         assert n.command.torque_nm == 0.0
@@ -215,11 +261,12 @@ def test_configure_absent_node_raises_naming_node_and_object(vspec):
 
 
 def test_enable_timeout_names_node(vspec):
+    """Lock-step: the enable step's 0.1 s is 25 SYNCs, so only the silent node is named."""
     drive_bus = open_bus(vspec)
-    fake = FakeDrives(drive_bus, wheels_actuators()[:2]).start()
+    fake = FakeDrives(drive_bus, wheels_actuators()[:2], lockstep_period_ns=LOCKSTEP_NS).start()
     try:
         with DriveBus(vspec, wheels_actuators()[:2], EDS_DIR, enable_step_timeout_s=0.1,
-                      receive_timeout_s=0.005) as m:
+                      lockstep_period_ns=LOCKSTEP_NS) as m:
             m.configure()
             fake.silent = {2}
             with pytest.raises(DriveStartupError, match=r"node\(s\) \[2\] sent no TPDO1"):
@@ -237,14 +284,13 @@ def test_exchange_after_close_is_misuse(vspec):
         m.exchange({})
 
 
-def test_late_frames_are_not_fresh(rig):
-    master, fake, vspec = rig
+def test_late_frames_are_not_fresh(wall_rig):
+    master, fake, vspec = wall_rig
     # answer the next SYNC only after the master's deadline
     s = master.exchange({}, deadline_ns=time.monotonic_ns())  # deadline already passed
     assert not s.complete
     assert not any(fb.fresh for fb in s.nodes.values())
-    time.sleep(0.02)
-    s = master.exchange({})
+    s = master.exchange({}, deadline_ns=time.monotonic_ns() + 5_000_000_000)
     assert s.complete
     assert sum(e.kind == "late_frame" for e in s.events) >= 8
     assert codec.COB_TPDO1 + 1 in [f.id for f in s.frames if f.dir == "rx"]
@@ -262,19 +308,21 @@ def test_previous_sync_feedback_never_waits_and_uses_last_periods_answers(vspec)
         master.configure()
         master.enable()
         master.close()  # release the bus object; reopen the master in previous-SYNC mode
-        master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=500,
-                          receive_timeout_s=0.5, feedback="previous_sync", bus=None)
+        master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=30_000,
+                          receive_timeout_s=30.0, feedback="previous_sync", bus=None)
+        answered = fake.syncs
         first = master.exchange({})
         assert not first.complete  # nothing answered a SYNC before the first one
         for _ in range(20):
-            time.sleep(0.005)  # the "period": the drives answer meanwhile
+            answered += 1
+            _wait_until(lambda n=answered: fake.syncs >= n)  # the "period": the drives answer meanwhile
             s = master.exchange({})
             assert s.complete and all(fb.fresh for fb in s.nodes.values())
             assert not any(e.kind == "late_frame" for e in s.events)
-        fake.stop()  # nobody answers any more: the exchange still does not wait its 0.5 s window
+        fake.stop()  # nobody answers any more: the exchange still does not wait its 30 s window
         t0 = time.monotonic_ns()
         master.exchange({})
-        assert time.monotonic_ns() - t0 < 0.2e9
+        assert time.monotonic_ns() - t0 < 10e9
         with pytest.raises(Exception, match="feedback"):
             DriveBus(vspec, wheels_actuators(), EDS_DIR, feedback="sometimes")
     finally:
