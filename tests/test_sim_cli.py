@@ -94,3 +94,25 @@ def test_sim_signal_leaves_a_readable_log(tmp_path: Path, sig: str) -> None:
         li = info(tmp_path / "recovered.mcap")
         n = li.topics.get("/rover/lru/tlm/cycle", 0)
         assert n > 100  # the cycles up to the last complete chunk survive
+
+
+@requires_netns
+def test_sim_runs_a_scenario_file_given_by_a_relative_path(tmp_path: Path) -> None:
+    """A scenario that is not shipped, named by a path relative to the working directory: the
+    emulator process loads the same file (it once got the bare name and failed: "unknown
+    scenario"), with the file's initial arm pose, so the daemon's first TCP is the truth's."""
+    src = (Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "tcp-regulation.yaml").read_text()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "bent-arm.yaml").write_text(
+        src.replace("name: tcp-regulation", "name: bent-arm")
+           .replace("q_arm_rad: [0.0, -0.35, 1.9, 0.0, 1.0, 0.0]", "q_arm_rad: [0.3, -0.5, 1.7, 0.2, 1.1, -0.1]"))
+    log = tmp_path / "run.mcap"
+    r = netns_shell(f"cd {tmp_path} && $PYTHON -m rover_hil.cli sim --no-isolate --scenario mine/bent-arm.yaml "
+                    f"--fast --duration 1 --log {log}", timeout_s=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    cycles = [m for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])]
+    truth = {m["cycle"]: m for _, _, m in read_messages(log, topics=["/rover/lru/sim/truth"])}
+    assert [c["cycle"] for c in cycles] == list(range(1, 251))
+    first = cycles[0]
+    assert first["q_arm"][0] == pytest.approx(0.3, abs=1e-3)
+    assert first["tcp_pos"] == pytest.approx(truth[1]["tcp_pos"], abs=2e-3)

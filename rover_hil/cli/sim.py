@@ -43,7 +43,7 @@ def sim(config: str | None, scenario: str, duration: float | None, realtime: boo
     lp = Path(log_path) if log_path else default_log_path(sc.name)
     total = 0 if realtime else int(round(dur * cfg.rate_hz))  # (real time: the clock is the bar)
     with cycle_progress(sc.name, total) as progress:
-        res = run_sim(cfg_path, sc.name, duration_s=dur, clock="realtime" if realtime else "fast",
+        res = run_sim(cfg_path, scenario, duration_s=dur, clock="realtime" if realtime else "fast",
                       log_path=lp, progress=progress)
     print_summary(res, f"rover-hil sim: {sc.name}")
     sys.exit(res.exit_code)

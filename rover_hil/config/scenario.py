@@ -358,10 +358,21 @@ def parse_scenario(text: str, *, source: str = "<string>", stem: str | None = No
     return sc
 
 
+def _is_file_reference(s: str) -> bool:
+    return s.endswith((".yaml", ".yml")) or "/" in s
+
+
+def scenario_reference(name_or_path: str | Path) -> str:
+    """What another process (the emulator) loads the same scenario by: a bare name as it is, a
+    file by its absolute path (the child may run in another working directory)."""
+    s = str(name_or_path)
+    return str(Path(s).resolve()) if _is_file_reference(s) else s
+
+
 def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO) -> Scenario:
     """Load a scenario by bare name (looked up in ``configs/scenarios/``) or by file path."""
     s = str(name_or_path)
-    if s.endswith((".yaml", ".yml")) or "/" in s:
+    if _is_file_reference(s):
         p = Path(s)
     else:
         p = scenario_dir() / f"{s}.yaml"

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from rover_hil.config.rover import load_config
-from rover_hil.config.scenario import load_scenario
+from rover_hil.config.scenario import load_scenario, scenario_reference
 from rover_hil.daemon.session import RunResult, run_daemon, spawn_emulator, stop_child
 from rover_hil.daemon.timing import Clock
 from rover_hil.errors import EXIT_FAILURE
@@ -38,7 +38,7 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
     for p in (part, truth):
         p.unlink(missing_ok=True)
     daemon_cpu, emu_cpu = cpu_split(cfg.loop.cpu)
-    emu = spawn_emulator(Path(config_path), sc.name, truth, watchdog=watchdog,
+    emu = spawn_emulator(Path(config_path), scenario_reference(scenario_name), truth, watchdog=watchdog,
                          clock="sync" if clock == "fast" else "wall", cpu=emu_cpu)
     try:
         res = run_daemon(cfg, scenario=sc, clock=clock, duration_s=duration_s, log_path=part,
