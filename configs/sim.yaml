@@ -47,10 +47,14 @@ controller:
 safety:
   stale_cycles: 3
   deadline_miss_limit: 5
-  # The emulator shares 2 cores with the daemon (and CI): wall-clock timeouts are longer than on
-  # the rover itself (lru.yaml: 100 ms / 50 ms); lock-step staleness is still stale_cycles.
+  # The emulator shares 2 cores with the daemon (and CI): the daemon's wall-clock staleness is
+  # longer than on the rover itself (lru.yaml: 100 ms); lock-step staleness is still stale_cycles.
   heartbeat_timeout_ms: 500
-  master_heartbeat_ms: 500
+  # The drives' watchdog on the master's heartbeat: a dead or stopped daemon leaves every drive on
+  # its last torque for this long. 100 ms keeps the TCP within 1 mm when the daemon is killed with
+  # the arm in motion (500 ms let it fall 25-114 mm: tests/faults/test_f13_safe_still.py); a
+  # stall of the daemon this long on a shared machine is a safe stop, never motion.
+  master_heartbeat_ms: 100
   setpoint_ttl_max_s: 1.0
   workspace_radius_m: 1.2
 loop:

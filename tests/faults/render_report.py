@@ -59,6 +59,14 @@ FINDINGS = """
 Observed while building the suite (the tests above pin the current behaviour; an xfail test
 fails until its change is made):
 
+- **A dead daemon with the arm in motion** (item 13, found 2026-12-17 when a loaded machine made
+  "3 s in" land during tcp-regulation's step): with `configs/sim.yaml`'s 500 ms master-heartbeat
+  consumer time the drives kept their last torque for half a second and the TCP fell 25-114 mm
+  before the watchdog's quick stop (kills 0.2-1.1 s into the step; 0.2-6 mm at rest). Fixed by a
+  100 ms consumer time (the TCP coasts 15-16 mm at 0.17 m/s, then is held); the process tests now
+  run a scenario whose TCP circles at 0.17 m/s, allow the speed times 100 ms of coasting on top of
+  the 10 mm, and require the arm at rest and held 250 ms after the trigger.
+
 - **Setpoint TTL on the wall clock** (item 11): found by `test_backward_jump_does_not_stretch_the_setpoint_ttl`
   (then an xfail): after a backward wall-clock jump the last accepted setpoint never expired, so the
   stale-setpoint trigger was defeated. Fixed in 4e55847 (TTL counted on `time.monotonic_ns` from

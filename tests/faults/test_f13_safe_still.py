@@ -3,7 +3,12 @@
 Every way into ``safe`` must end with the arm held and the base stopped: after the trigger the
 TCP drops at most 10 mm and the base travels at most 20 mm (``/rover/<id>/sim/truth``, not the
 commands we meant to send). In process (lock-step) for the triggers a scenario or the operator
-makes; in a loopback-only namespace, on the wall clock, for the ones that stop a process.
+makes; in a loopback-only namespace, on the wall clock, for the ones that stop a process. When
+a process stops or dies nothing can act before the drives' watchdog
+(``safety.master_heartbeat_ms``) or, for a stopped emulator, before the daemon's quick stop
+reaches the resumed drives: they keep their last torque meanwhile (CiA 301), so a TCP in motion
+may coast its speed for ``COAST_S`` on top of the 10 mm, and must be held from ``HELD_AFTER_S``
+after the trigger on (watchdog, then the drives' quick-stop ramp).
 
 Also pinned here: a late TPDO1 never zeroes an enabled drive's command; a command the bus withholds
 while running is counted, recorded and trips ``command_withheld``; what the log says went to a
@@ -13,6 +18,7 @@ drive (``u_sent``) is what its RPDO carried.
 from __future__ import annotations
 
 import json
+import math
 import socket
 import time
 from pathlib import Path
@@ -33,6 +39,9 @@ from rover_hil.telemetry.link import TelemetryPublisher
 REPO = Path(__file__).resolve().parents[2]
 TCP_DROP_MAX_M = 0.010
 BASE_TRAVEL_MAX_M = 0.020
+COAST_S = 0.100  # the longest a dead master may leave the drives on their last torque
+HELD_AFTER_S = 0.250  # by then the arm is at rest and held (100 ms watchdog + the ramp + slack)
+HELD_MAX_M = 0.002
 
 
 def still_after(truth: list[dict], k0: int) -> tuple[float, float]:
@@ -45,12 +54,14 @@ def still_after(truth: list[dict], k0: int) -> tuple[float, float]:
     return max(drop, 0.0), travel
 
 
-def _row(figures: Any, trigger: str, k: int, drop: float, travel: float, why: list[str], how: str) -> None:
+def _row(figures: Any, trigger: str, k: int, drop: float, travel: float, why: list[str], how: str,
+         coast_m: float = 0.0) -> None:
+    allowed = f"max {TCP_DROP_MAX_M * 1000:.0f}" + (f" + {coast_m * 1000:.1f} coasting" if coast_m else "")
     figures("13", {
         "title": f"Safe stop: {trigger}",
         "injected": how,
         "daemon": f"safe in cycle {k} ({', '.join(sorted(set(why)))}); TCP drop {drop * 1000:.2f} mm "
-                  f"(max {TCP_DROP_MAX_M * 1000:.0f}), base travel {travel * 1000:.2f} mm (max "
+                  f"({allowed}), base travel {travel * 1000:.2f} mm (max "
                   f"{BASE_TRAVEL_MAX_M * 1000:.0f}), from the emulator's ground truth",
         "lost": "nothing: arm held, base stopped",
         "trigger": trigger, "tcp_drop_mm": round(drop * 1000, 2), "base_travel_mm": round(travel * 1000, 2),
@@ -295,6 +306,43 @@ def _rt_config(tmp_path: Path) -> Path:
     return p
 
 
+def _moving_scenario(tmp_path: Path) -> Path:
+    """tcp-regulation whose TCP setpoint circles in the x-z plane from 0.5 s to 60 s (radius
+    0.06 m, one turn per 2 s: 0.19 m/s, the speed of the shipped step's steepest part; the
+    paper's gains): whenever a signal lands, the arm is moving, against gravity or with it."""
+    data = yaml.safe_load((REPO / "configs" / "scenarios" / "tcp-regulation.yaml").read_text())
+    data["name"] = "tcp-circle"
+    data["duration_s"] = 60.0
+    r, turn_s = 0.06, 2.0
+    points: list[dict[str, Any]] = [{"t_s": 0.0, "pos_m": [0.0, 0.0, 0.0], "rot_rad": [0.0, 0.0, 0.0]},
+                                    {"t_s": 0.5, "pos_m": [0.0, 0.0, 0.0]}]
+    for i in range(1, 596):
+        phi = 2.0 * math.pi * 0.1 * i / turn_s
+        points.append({"t_s": round(0.5 + 0.1 * i, 2),
+                       "pos_m": [round(r * (1.0 - math.cos(phi)), 6), 0.0, round(r * math.sin(phi), 6)]})
+    data["setpoint"]["waypoints"] = points
+    out = tmp_path / "tcp-circle.yaml"
+    out.write_text(yaml.safe_dump(data))
+    return out
+
+
+def tcp_speed_before(truth: list[dict], k: int, cycles: int = 25) -> float:
+    """The TCP's mean speed [m/s] over the ``cycles`` control cycles up to cycle ``k`` (ground
+    truth; 25 cycles = 0.1 s at 250 Hz)."""
+    recs = sorted((t for t in truth if not t.get("free_run") and k - cycles <= t["cycle"] <= k),
+                  key=lambda t: t["cycle"])
+    if len(recs) < 2:
+        return 0.0
+    path = sum(float(np.linalg.norm(np.subtract(b["tcp_pos"], a["tcp_pos"]))) for a, b in zip(recs, recs[1:], strict=False))
+    return path / (recs[-1]["t"] - recs[0]["t"])
+
+
+def tcp_motion_after(truth: list[dict], t0_s: float) -> float:
+    """How far [m] the TCP moves away from where it is at time ``t0_s`` from then on (held: ~0)."""
+    later = [t["tcp_pos"] for t in sorted(truth, key=lambda t: t["t"]) if t["t"] >= t0_s]
+    return max(float(np.linalg.norm(np.subtract(p, later[0]))) for p in later)
+
+
 def _truth_of(path: Path) -> list[dict]:
     with path.open("rb") as f:
         return [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic.endswith("/sim/truth")]
@@ -306,15 +354,17 @@ def _truth_of(path: Path) -> list[dict]:
 def test_stopped_or_killed_process_ends_still(tmp_path: Path, victim: str, signal_: str, pause_s: float,
                                               figures: Any) -> None:
     """`rover-hil sim --realtime` (daemon and emulator in their own processes) in a loopback-only
-    namespace; 3 s in, the victim gets SIGSTOP (then SIGCONT) or SIGKILL. A stopped or dead daemon:
-    every drive's watchdog quick-stops it (the world runs on meanwhile); a stopped emulator: the
-    daemon's feedback goes stale and it quick-stops everything."""
+    namespace, the TCP circling (:func:`_moving_scenario`); 3 s in, the victim gets SIGSTOP (then
+    SIGCONT) or SIGKILL. A stopped or dead daemon: every drive's watchdog quick-stops it after
+    ``safety.master_heartbeat_ms`` (the world runs on meanwhile, the drives on their last torque);
+    a stopped emulator: the daemon's feedback goes stale and it quick-stops everything."""
     log = tmp_path / "run.mcap"
     cfg = _rt_config(tmp_path)
+    scen = _moving_scenario(tmp_path)
     pid = "$PID" if victim == "daemon" else "$EMU"  # the emulator is the sim process's child
     after = f"sleep {pause_s}; kill -CONT {pid}" if signal_ == "STOP" else "sleep 3"
     script = f"""
-        $PYTHON -m rover_hil.cli sim --no-isolate --config {cfg} --scenario tcp-regulation --realtime --duration 60 --log {log} &
+        $PYTHON -m rover_hil.cli sim --no-isolate --config {cfg} --scenario {scen} --realtime --duration 60 --log {log} &
         PID=$!
         for i in $(seq 1 300); do [ -e {log}.daemon.part ] && break; sleep 0.1; done
         sleep 3
@@ -335,10 +385,12 @@ def test_stopped_or_killed_process_ends_still(tmp_path: Path, victim: str, signa
         # the daemon is gone: judge from the last truth the daemon's SYNC answered
         k0 = max(t["cycle"] for t in truth if not t.get("free_run"))
         drop, travel = still_after(truth, k0)
+        speed = tcp_speed_before(truth, k0)
         freerun = sum(1 for t in truth if t.get("free_run"))
         assert freerun > 100  # the world ran on without the master ...
+        coast, t_trig = speed * COAST_S, next(t["t"] for t in truth if t["cycle"] == k0 and not t.get("free_run"))
         _row(figures, "SIGKILL of the daemon (sim process)", k0, drop, travel, ["drives' watchdog"],
-             f"kill -KILL 3 s in; the emulator ran {freerun} periods on its own")
+             f"kill -KILL 3 s in, TCP at {speed:.2f} m/s; the emulator ran {freerun} periods on its own", coast)
     else:
         cycles = [m for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])]
         k0 = first_safe(cycles)
@@ -348,6 +400,13 @@ def test_stopped_or_killed_process_ends_still(tmp_path: Path, victim: str, signa
         # the trigger: the last cycle before the pause (the freeze) or the safe entry, whichever first
         k_trig = min(k0, max(c["cycle"] for c in cycles if c["mode"] == "running"))
         drop, travel = still_after(truth, k_trig)
+        speed = tcp_speed_before(truth, k_trig)
+        coast = speed * COAST_S  # (a stopped emulator resumes with the drives on their last torque)
+        t_trig = next(t["t"] for t in truth if t["cycle"] >= k_trig and not t.get("free_run"))
         _row(figures, f"SIG{signal_} of the {victim} for {pause_s} s", k0, drop, travel,
-             [w.split(":")[1].strip() for w in why], f"kill -{signal_} 3 s in, SIGCONT after {pause_s} s")
-    assert drop <= TCP_DROP_MAX_M and travel <= BASE_TRAVEL_MAX_M, (drop, travel)
+             [w.split(":")[1].strip() for w in why],
+             f"kill -{signal_} 3 s in, TCP at {speed:.2f} m/s, SIGCONT after {pause_s} s", coast)
+    assert speed >= 0.05, speed  # the arm was moving when the signal came
+    assert drop <= TCP_DROP_MAX_M + coast and travel <= BASE_TRAVEL_MAX_M, (drop, coast, travel, speed)
+    held = tcp_motion_after(truth, t_trig + HELD_AFTER_S)
+    assert held <= HELD_MAX_M, (held, speed)  # at rest and held from HELD_AFTER_S on
