@@ -26,11 +26,14 @@ from rover_hil.recorder.logtools import read_messages
 
 FREEZE_S = 1.5
 SLACK_MS = 200  # the drive side checks its watchdog every few ms; the machine is shared
+# The drives' watchdog in these tests: well inside the freeze, and well above the 100-ms stalls a
+# shared machine gives a thread now and then (configs/sim.yaml's 100 ms is judged by item 13).
+WATCHDOG = {"safety.master_heartbeat_ms": 500}
 
 
 def test_frozen_loop_starves_the_drive_watchdogs(figures: Any) -> None:
     sc = scenario()
-    hb_ms = config(sc).safety.master_heartbeat_ms
+    hb_ms = config(sc, WATCHDOG).safety.master_heartbeat_ms
     st: dict[str, Any] = {}
 
     def hook(d: Any) -> None:
@@ -44,7 +47,7 @@ def test_frozen_loop_starves_the_drive_watchdogs(figures: Any) -> None:
 
     try:  # the drives on the wall clock (master_heartbeat_ms as configured), the master lock-step
         res, rec = run(sc, 0.6, daemon_hook=hook, progress=progress, emulator_clock="wall",
-                       overrides={"safety.heartbeat_timeout_ms": 2000})
+                       overrides={"safety.heartbeat_timeout_ms": 2000, **WATCHDOG})
     finally:
         for p in st.get("peers", {}).values():
             p.close()
@@ -116,6 +119,7 @@ def test_sigstop_of_the_daemon_process_trips_the_drives(tmp_path: Path, figures:
     cfg = tmp_path / "sim.yaml"
     data = yaml.safe_load((Path(__file__).resolve().parents[2] / "configs" / "sim.yaml").read_text())
     data["safety"]["deadline_miss_limit"] = 100_000
+    data["safety"]["master_heartbeat_ms"] = WATCHDOG["safety.master_heartbeat_ms"]
     data["urdf"] = str(Path(__file__).resolve().parents[2] / "configs" / "urdf" / "lru.urdf")
     data["eds"] = {m: str(Path(__file__).resolve().parents[2] / "configs" / "eds" / f"cia402_{m}.eds")
                    for m in ("cst", "csp")}

@@ -307,18 +307,18 @@ def _rt_config(tmp_path: Path) -> Path:
 
 
 def _moving_scenario(tmp_path: Path) -> Path:
-    """tcp-regulation whose TCP setpoint circles in the x-z plane from 0.5 s to 60 s (radius
-    0.06 m, one turn per 2 s: 0.19 m/s, the speed of the shipped step's steepest part; the
-    paper's gains): whenever a signal lands, the arm is moving, against gravity or with it."""
+    """tcp-regulation whose TCP setpoint circles in the x-z plane from the first cycle to 60 s
+    (radius 0.06 m, one turn per 2 s: 0.19 m/s, the speed of the shipped step's steepest part;
+    the paper's gains): wherever a signal lands (start-up takes 1-3 s of the "3 s in" on a
+    loaded machine), the arm is moving, against gravity or with it."""
     data = yaml.safe_load((REPO / "configs" / "scenarios" / "tcp-regulation.yaml").read_text())
     data["name"] = "tcp-circle"
     data["duration_s"] = 60.0
     r, turn_s = 0.06, 2.0
-    points: list[dict[str, Any]] = [{"t_s": 0.0, "pos_m": [0.0, 0.0, 0.0], "rot_rad": [0.0, 0.0, 0.0]},
-                                    {"t_s": 0.5, "pos_m": [0.0, 0.0, 0.0]}]
-    for i in range(1, 596):
+    points: list[dict[str, Any]] = [{"t_s": 0.0, "pos_m": [0.0, 0.0, 0.0], "rot_rad": [0.0, 0.0, 0.0]}]
+    for i in range(1, 600):
         phi = 2.0 * math.pi * 0.1 * i / turn_s
-        points.append({"t_s": round(0.5 + 0.1 * i, 2),
+        points.append({"t_s": round(0.1 * i, 2),
                        "pos_m": [round(r * (1.0 - math.cos(phi)), 6), 0.0, round(r * math.sin(phi), 6)]})
     data["setpoint"]["waypoints"] = points
     out = tmp_path / "tcp-circle.yaml"
