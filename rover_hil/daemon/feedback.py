@@ -183,6 +183,9 @@ class FeedbackReader:
                 elif kind == "bus_off":
                     bus_off.append(bus_name)
                     notes.append(Note("error", "bus", f"{bus_name}: bus off {ev.detail}"))
+                elif kind == "overload":  # the feedback may be behind a flood: a bus error
+                    bus_off.append(f"{bus_name} (overload)")
+                    notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))
                 elif kind == "hang":
                     peer_lost.append(f"{bus_name}: {ev.detail}")
                     notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))

@@ -2,7 +2,11 @@
 
 The drive side is ``drivers.fake`` (answers at once, no physics): the in-process pybullet emulator
 shares the GIL with a realtime loop and cannot hold the 3 ms receive window on a loaded machine,
-which would trip ``safe`` before the flood starts. A third participant floods the wheels bus with junk frames of the highest priority (COB-ID 0x001)
+which would trip ``safe`` before the flood starts. The flood offers what a saturated 1 Mbit/s bus
+carries (8 000 frames/s). It offered 20 000 until 2026-12-17, more than any real bus carries: the
+virtual bus queues without bound what the loop cannot read (a kernel would drop it), and a loop
+that could not keep up drained for ever and never sent its SYNC; the drain is now bounded
+(``test_a_flood_faster_than_the_drain_does_not_hold_the_sync_back``). A third participant floods the wheels bus with junk frames of the highest priority (COB-ID 0x001)
 paced in batches of 20, from cycle 100 on. Pass: deadline misses are detected (counted), the rover
 enters ``safe``, no exception escapes, and memory stays bounded: the process RSS at the end of the
 flood is within 10 % of its value 1 s into the flood.
@@ -16,7 +20,7 @@ from typing import Any
 
 from daemonkit import FakeRun, MemRecorder, Peer, first_safe
 
-FLOOD_HZ = 20_000  # offered; several times what a 1 Mbit/s bus carries (~8 000 frames/s)
+FLOOD_HZ = 8_000  # offered: what a saturated 1 Mbit/s bus carries (~8 000 frames/s)
 BATCH = 20
 
 
