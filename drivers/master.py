@@ -280,11 +280,11 @@ def pdo_configuration(a: ActuatorSpec, *, master_heartbeat_consumer_ms: int = HE
     return w
 
 
-#: wall-clock time [ns] the frames waiting before a SYNC are read for at most (a 1 Mbit/s bus
-#: carries ~32 frames per 4 ms period: tens of us to read): beyond it an ``overload`` event and
-#: the SYNC goes out, the rest is read after it (a flood faster than the loop reads would
-#: otherwise hold the SYNC back for ever)
-DRAIN_MAX_NS = 10_000_000
+#: wall-clock time [ns] the frames waiting before a SYNC are read for at most, on the wall clock
+#: (a 1 Mbit/s bus carries ~32 frames per 4 ms period: tens of us to read): if more still wait,
+#: an ``overload`` event and the SYNC goes out, the rest is read after it (a flood faster than
+#: the loop reads would otherwise hold the SYNC back for ever). Lock-step: the hang guard.
+DRAIN_MAX_NS = 20_000_000
 
 
 class DriveBus:
@@ -596,17 +596,21 @@ class DriveBus:
         fixed = self._stamp_ns() if self.lockstep else None  # lock-step: simulated time of this SYNC
         recv_batch, receive, prev = self.bus.recv_batch, self._receive, self.cycle - 1
         # a flood faster than we read must not hold the SYNC back for ever: DRAIN_MAX_NS at most
-        t_drain_end = time.monotonic_ns() + DRAIN_MAX_NS
+        # on the wall clock; in lock-step (where the frames must not depend on machine load) the
+        # hang guard of seconds
+        limit_ns = self.hang_guard_ns if self.lockstep else DRAIN_MAX_NS
+        t_drain_end = time.monotonic_ns() + limit_ns
         while batch := recv_batch(0.0):
             for msg in batch:
                 data = bytes(msg.data)
                 frames.append(RawFrame(fixed or time.time_ns(), "rx", msg.arbitration_id, len(data), data))
                 if receive(msg.arbitration_id, data, prev, window, events, now) is None:
                     dropped += 1
-            if time.monotonic_ns() >= t_drain_end:
+            if time.monotonic_ns() >= t_drain_end and (rest := recv_batch(0.0)):
+                self.bus.unread_front(rest)
                 events.append(BusEvent("overload", self.name, time.monotonic_ns(),
                                        detail=f"frames still waiting at SYNC {self.cycle} after "
-                                              f"{DRAIN_MAX_NS // 1_000_000} ms of reading: the bus carries "
+                                              f"{limit_ns // 1_000_000} ms of reading: the bus carries "
                                               f"more than the loop reads (flood?); the rest is read later"))
                 break
         # 2. outputs, SYNC, master heartbeat -- one burst on the wire

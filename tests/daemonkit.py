@@ -174,7 +174,9 @@ class FakeRun:
 
     For drive-side states the emulator cannot be put in (a drive that starts in fault, a drive whose
     heartbeat stops while its TPDOs go on). ``fakes[bus]`` are the drive sides; ``peers[bus]`` sniff
-    every frame; ``daemon`` is built but not started.
+    every frame; ``daemon`` is built but not started. The fakes run on the wall clock, so their
+    master-heartbeat watchdog gets 500 ms unless ``overrides`` say otherwise (a shared machine
+    stalls a thread for 100 ms now and then; sim.yaml's 100 ms is judged by item 13).
     """
 
     def __init__(self, overrides: dict[str, Any] | None = None, *, clock: str = "fast",
@@ -185,9 +187,7 @@ class FakeRun:
         from rover_hil.config.drives import actuator_spec, bus_spec
         from rover_hil.sim.inproc import virtual_config
 
-        cfg = load_config(CONFIGS / "sim.yaml")
-        if overrides:
-            cfg = cfg.with_overrides(overrides)
+        cfg = load_config(CONFIGS / "sim.yaml").with_overrides({"safety.master_heartbeat_ms": 500, **(overrides or {})})
         self.cfg = vcfg = virtual_config(cfg)
         self.rec = recorder if recorder is not None else MemRecorder()
         self.fake_buses = {n: open_bus(bus_spec(n, b)) for n, b in vcfg.buses.items()}

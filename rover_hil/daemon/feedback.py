@@ -21,7 +21,7 @@ from rover_hil.daemon.actuation import ActuatorTable
 from rover_hil.daemon.safety import CycleFacts
 
 #: bus events that become a warning in the event log (the others are only counted)
-NOTABLE_BUS_EVENTS = frozenset({"error_passive", "send_failed", "error_frame"})
+NOTABLE_BUS_EVENTS = frozenset({"error_passive", "send_failed", "error_frame", "overload"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,9 +183,6 @@ class FeedbackReader:
                 elif kind == "bus_off":
                     bus_off.append(bus_name)
                     notes.append(Note("error", "bus", f"{bus_name}: bus off {ev.detail}"))
-                elif kind == "overload":  # the feedback may be behind a flood: a bus error
-                    bus_off.append(f"{bus_name} (overload)")
-                    notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))
                 elif kind == "hang":
                     peer_lost.append(f"{bus_name}: {ev.detail}")
                     notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))

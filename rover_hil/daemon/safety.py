@@ -50,7 +50,7 @@ class CycleFacts(NamedTuple):
     stale_nodes: tuple[str, ...] = ()
     fault_nodes: tuple[str, ...] = ()
     emcy: tuple[str, ...] = ()
-    bus_off: tuple[str, ...] = ()  # buses off, or overloaded ("wheels (overload)")
+    bus_off: tuple[str, ...] = ()
     qp_failed: bool = False
     consecutive_deadline_misses: int = 0
     estop: bool = False

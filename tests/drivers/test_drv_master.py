@@ -331,13 +331,14 @@ def test_previous_sync_feedback_never_waits_and_uses_last_periods_answers(vspec)
         drive_bus.shutdown()
 
 
-def test_a_flood_faster_than_the_drain_does_not_hold_the_sync_back(rig):
-    """50 000 junk frames wait when the exchange begins (more than any real bus carries in a
-    period): they are read for DRAIN_MAX_NS at most, an ``overload`` event says so, the SYNC goes
-    out, the rest is read later, every junk frame is counted as dropped, and the exchanges end
-    instead of draining for ever (they once did, under a flood the loop could not keep up with)."""
-    master, _, vspec = rig
-    master.exchange({})
+def test_a_flood_faster_than_the_drain_does_not_hold_the_sync_back(wall_rig):
+    """Wall clock: 50 000 junk frames wait when the exchange begins (more than any real bus
+    carries in a second): they are read for DRAIN_MAX_NS at most, an ``overload`` event says so,
+    the SYNC goes out, the rest is read later, every junk frame is counted as dropped, and the
+    exchanges end instead of draining for ever (they once did, under a flood the loop could not
+    keep up with). In lock-step the bound is the hang guard of seconds."""
+    master, _, vspec = wall_rig
+    master.exchange({}, deadline_ns=time.monotonic_ns() + 5_000_000_000)
     with can.Bus(interface="virtual", channel=vspec.channel, receive_own_messages=False) as evil:
         for _ in range(50_000):
             evil.send(can.Message(arbitration_id=0x001, data=bytes(8), is_extended_id=False))
@@ -346,11 +347,11 @@ def test_a_flood_faster_than_the_drain_does_not_hold_the_sync_back(rig):
     assert [f.id for f in s.frames if f.dir == "tx"].count(codec.COB_SYNC) == 1  # the SYNC went out
     assert 0 < next(i for i, f in enumerate(s.frames) if f.dir == "tx") < 50_000  # read before it
     dropped = s.dropped_frames
-    for _ in range(100):
+    for _ in range(200):
         if dropped >= 50_000:
             break
         s = master.exchange({})
         dropped += s.dropped_frames
     assert dropped == 50_000
-    s = master.exchange({})
+    s = master.exchange({}, deadline_ns=time.monotonic_ns() + 5_000_000_000)
     assert s.complete and not any(e.kind == "overload" for e in s.events)
