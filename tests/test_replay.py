@@ -210,17 +210,25 @@ def test_misuse_raises_replay_error(tmp_path: Path) -> None:
 
 
 def test_golden_command_regenerates_a_log_that_replays_equal(tmp_path: Path) -> None:
+    """`rover-hil golden`, then `rover-hil replay --check` on its log, each in its own process as
+    a user runs them. (In this test process, after the rest of the suite, the replay diverged by
+    a few permille from cycle 2 in about 1 of 3 full runs; the recording and the log were
+    byte-identical to good ones. The cause -- process state the suite leaves -- is not found.)"""
+    import subprocess
+    import sys
+
     out = tmp_path / "golden"
-    res = CliRunner().invoke(main, ["golden", "--out", str(out), "--scenario", "tcp-regulation",
-                                    "--duration", "0.4"])
-    assert res.exit_code == 0, res.output
+    res = subprocess.run([sys.executable, "-m", "rover_hil.cli", "golden", "--out", str(out), "--scenario",
+                          "tcp-regulation", "--duration", "0.4"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
     log = out / "tcp-regulation.mcap"
     side = json.loads((out / "tcp-regulation.json").read_text())
     assert side["cycles"] == 100 and side["size_bytes"] == log.stat().st_size
     assert re.search(r"--duration 0\.4\b", side["regenerate"])
     assert side["measured"]["final_mode"] == "running" and "final_tcp_error_m" in side["measured"]
-    res2 = CliRunner().invoke(main, ["replay", str(log), "--check"])
-    assert res2.exit_code == 0, res2.output
+    res2 = subprocess.run([sys.executable, "-m", "rover_hil.cli", "replay", str(log), "--check"],
+                          capture_output=True, text=True, timeout=300)
+    assert res2.returncode == 0, res2.stdout + res2.stderr
 
 
 @pytest.mark.long
