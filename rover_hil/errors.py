@@ -9,6 +9,10 @@ from __future__ import annotations
 #: Exit codes of every command (DESIGN.md section 5): ok, runtime failure, bad usage or bad
 #: config, safety stop.
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFE = 0, 1, 2, 3
+#: A stop signal (SIGTERM, SIGINT / Ctrl-C) ended a command before its work was done (start-up,
+#: a replay, a merge): 128 + SIGINT, as shells report Ctrl-C. A signal *during* a daemon run is
+#: its orderly stop instead (exit 0, or 3 when it ended in ``safe``). docs/departures.md.
+EXIT_INTERRUPTED = 130
 
 
 class RoverHilError(Exception):
@@ -36,6 +40,16 @@ class ControlError(RoverHilError):
 
 class StartupError(RoverHilError):
     """Bringing the drives up failed (SDO read-back, enable sequence timeout...). Exit code 1."""
+
+
+class Interrupted(RoverHilError):
+    """A stop signal arrived before the command's work was done. Exit code
+    :data:`EXIT_INTERRUPTED`."""
+
+
+class StartupInterrupted(StartupError, Interrupted):
+    """SIGTERM/SIGINT arrived before the first control cycle: start-up stopped at its next step,
+    no cycle ran and every drive was left disabled (exit :data:`EXIT_INTERRUPTED`)."""
 
 
 class LifecycleError(RoverHilError, RuntimeError):

@@ -11,6 +11,8 @@
 ``replay``, ``golden`` :mod:`rover_hil.cli.replay`
 ``plot``, ``experiments``  :mod:`rover_hil.cli.experiments`
 =====================  ==========================================
+
+Every subcommand's failures leave through :mod:`rover_hil.cli.boundary` (one line, one exit code).
 """
 
 from __future__ import annotations
@@ -19,18 +21,22 @@ import click
 
 from rover_hil import __version__
 from rover_hil.cli import bench, check, emulator, experiments, log, monitor, replay, run, sim
+from rover_hil.cli.boundary import BoundaryGroup, raise_on_sigterm
 from rover_hil.cli.common import setup_logging
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=BoundaryGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="rover-hil")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
 def main(verbose: int) -> None:
     """rover_hil: whole-body impedance control of a rover with an arm, over CANopen CiA 402.
 
     Start with `rover-hil sim`: the emulator and the daemon on the embedded default config.
+
+    Exit codes: 0 ok, 1 runtime failure, 2 bad usage or bad config, 3 safety stop, 130 interrupted.
     """
     setup_logging(verbose)
+    raise_on_sigterm()
 
 
 for _cmd in (run.run, sim.sim, emulator.emulator, monitor.monitor, check.check_config, bench.bench,

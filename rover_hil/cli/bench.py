@@ -9,21 +9,21 @@ from pathlib import Path
 
 import click
 
-from rover_hil.cli.common import console, err_console, load_config_option
+from rover_hil.cli.common import COUNT, OUT_FILE, SECONDS, console, err_console, load_config_option
 from rover_hil.errors import EXIT_FAILURE
 from rover_hil.fileio import write_text_atomic
 
 
 @click.command()
 @click.option("--config", "config", default=None, type=click.Path(dir_okay=False))
-@click.option("--cycles", type=int, default=3000, show_default=True)
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write all figures here.")
+@click.option("--cycles", type=COUNT, default=3000, show_default=True)
+@click.option("--json", "json_path", type=OUT_FILE, default=None, help="Write all figures here.")
 @click.option("--no-baselines", is_flag=True, help="Skip the qpsolvers baselines.")
 @click.option("--loop", is_flag=True,
               help="Also the loop figures: lock-step and replay speed, real-time periods, the daemon "
                    "against the lightest responder, in-loop compute (each beside its baseline; ~2 min).")
-@click.option("--realtime-s", type=float, default=30.0, show_default=True, help="--loop: real-time run length.")
-@click.option("--report", "report_path", type=click.Path(dir_okay=False), default=None,
+@click.option("--realtime-s", type=SECONDS, default=30.0, show_default=True, help="--loop: real-time run length.")
+@click.option("--report", "report_path", type=OUT_FILE, default=None,
               help="--loop: write the figures as Markdown here (e.g. docs/performance.md).")
 def bench(config: str | None, cycles: int, json_path: str | None, no_baselines: bool, loop: bool,
           realtime_s: float, report_path: str | None) -> None:

@@ -9,12 +9,15 @@ values), 3 safety stop. Subcommand modules import heavy parts of rover_hil insid
 from __future__ import annotations
 
 import logging
+import math
+import os
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn, overload
 
+import click
 from rich.console import Console
 
 from rover_hil.errors import EXIT_USAGE, ConfigError
@@ -23,14 +26,75 @@ if TYPE_CHECKING:  # (the CLI imports heavy parts inside the commands)
     from rover_hil.config.scenario import Scenario
 
 console = Console(stderr=False, highlight=False)
-err_console = Console(stderr=True, highlight=False)
+err_console = Console(stderr=True, highlight=False, soft_wrap=True)  # (one message, one line)
 #: runs with at least this many cycles get a progress bar (on a terminal)
 PROGRESS_MIN_CYCLES = 1000
 
 
+class Positive(click.ParamType):
+    """A finite number above ``low`` (``nan``, ``inf`` and values at or below ``low`` are refused
+    with the option named); ``integer``: whole numbers only. ``unit`` goes into the message."""
+
+    def __init__(self, *, integer: bool = False, low: float = 0.0, unit: str = "") -> None:
+        self.integer, self.low, self.unit = integer, low, unit
+        self.name = "integer" if integer else "float"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        """The number, or a usage error (exit 2) naming what is valid."""
+        kind = "a whole number" if self.integer else "a finite number"
+        valid = f"{kind} above {self.low:g}{(' ' + self.unit) if self.unit else ''}"
+        try:
+            x = int(value) if self.integer else float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not {kind}; valid: {valid}", param, ctx)
+        if not math.isfinite(x) or x <= self.low:
+            self.fail(f"{value!r} is out of range; valid: {valid}", param, ctx)
+        return x
+
+
+class Output(click.ParamType):
+    """A path the command will write: a file (``folder=False``) whose folder exists and is
+    writable, or a folder (``folder=True``, created if missing) under a writable existing
+    parent. Refused at parse time (exit 2, option named), before any work is done."""
+
+    name = "path"
+
+    def __init__(self, *, folder: bool = False) -> None:
+        self.folder = folder
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        """``value`` as given, or a usage error naming the path and what is wrong with it."""
+        p = Path(value)
+        if self.folder:
+            if p.exists() and not p.is_dir():
+                self.fail(f"{value} exists and is not a folder", param, ctx)
+            probe = p
+            while not probe.exists():
+                probe = probe.parent
+        else:
+            if p.is_dir():
+                self.fail(f"{value} is a folder; give a file name", param, ctx)
+            probe = p.parent
+            if not probe.is_dir():
+                self.fail(f"folder {probe} does not exist (create it, or write elsewhere)", param, ctx)
+        if not os.access(probe, os.W_OK | os.X_OK):
+            self.fail(f"folder {probe} is not writable", param, ctx)
+        return value
+
+
+#: the seconds of a run (``--duration``): finite, above 0
+SECONDS = Positive(unit="s")
+#: a count (``--cycles``): a whole number above 0
+COUNT = Positive(integer=True)
+#: a file / a folder the command writes
+OUT_FILE, OUT_DIR = Output(), Output(folder=True)
+
+
 def fail_config(err: Exception) -> NoReturn:
     """One line naming the file, field and valid values; exit 2."""
-    err_console.print(f"[bold red]config error:[/] {err}")
+    from rich.markup import escape
+
+    err_console.print(f"[bold red]config error:[/] {escape(' '.join(str(err).split()))}")
     sys.exit(EXIT_USAGE)
 
 

@@ -6,17 +6,17 @@ import sys
 
 import click
 
-from rover_hil.cli.common import load_config_option, scenario_option
+from rover_hil.cli.common import OUT_FILE, SECONDS, load_config_option, scenario_option
 
 
 @click.command()
 @click.option("--config", "config", default=None, type=click.Path(dir_okay=False),
               help="Rover config (default: configs/sim.yaml).")
 @click.option("--scenario", default="tcp-regulation", show_default=True)
-@click.option("--truth-log", type=click.Path(dir_okay=False), default=None, help="MCAP file for the ground truth.")
+@click.option("--truth-log", type=OUT_FILE, default=None, help="MCAP file for the ground truth.")
 @click.option("--watchdog", type=click.Choice(["off", "quick_stop", "brake"]), default="quick_stop", show_default=True,
               help="Drive reaction when the master heartbeat stops.")
-@click.option("--idle-timeout", type=float, default=30.0, show_default=True, help="Exit after this long without SYNC.")
+@click.option("--idle-timeout", type=SECONDS, default=30.0, show_default=True, help="Exit after this long without SYNC.")
 @click.option("--clock", type=click.Choice(["sync", "wall"]), default="sync", show_default=True,
               help="Drive timers on simulated time (lock-step: the SYNC count) or on the wall clock "
                    "(against a daemon in --realtime).")

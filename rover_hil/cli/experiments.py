@@ -7,13 +7,13 @@ from pathlib import Path
 
 import click
 
-from rover_hil.cli.common import console, err_console
+from rover_hil.cli.common import OUT_DIR, Positive, console, err_console
 from rover_hil.errors import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 
 
 @click.command("plot")
 @click.argument("log", type=click.Path(exists=True, dir_okay=False))
-@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
+@click.option("-o", "--out", "out_dir", required=True, type=OUT_DIR,
               help="Directory for the PNGs (created).")
 def plot_cmd(log: str, out_dir: str) -> None:
     """PNGs of a run log: trajectories vs setpoints, wheels, torques, sqrt(J_R), sqrt(J_N)."""
@@ -30,10 +30,10 @@ def plot_cmd(log: str, out_dir: str) -> None:
 
 @click.command("experiments")
 @click.option("--out", "out_dir", default="experiments-out", show_default=True,
-              type=click.Path(file_okay=False), help="Directory for results.md and figures/.")
-@click.option("--logs", "logs_dir", default=None, type=click.Path(file_okay=False),
+              type=OUT_DIR, help="Directory for results.md and figures/.")
+@click.option("--logs", "logs_dir", default=None, type=OUT_DIR,
               help="Directory for the MCAP logs (default: OUT/logs).")
-@click.option("--duration-scale", type=float, default=1.0, show_default=True,
+@click.option("--duration-scale", type=Positive(), default=1.0, show_default=True,
               help="Multiply every scenario's duration by this (e.g. 0.5 for a quick look).")
 @click.option("--baseline/--no-baseline", default=True, show_default=True,
               help="Also run the plain clipped-Jacobian baseline (no QP) for comparison.")

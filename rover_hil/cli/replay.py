@@ -4,13 +4,21 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import click
 
-from rover_hil.cli.common import console, cycle_progress, err_console, fail_config
-from rover_hil.errors import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ConfigError, RoverHilError
+from rover_hil.cli.common import (
+    OUT_DIR,
+    OUT_FILE,
+    SECONDS,
+    console,
+    cycle_progress,
+    err_console,
+)
+from rover_hil.errors import EXIT_FAILURE, EXIT_OK
 from rover_hil.fileio import write_text_atomic
 
 
@@ -19,31 +27,33 @@ from rover_hil.fileio import write_text_atomic
 @click.option("--check", is_flag=True, help="Compare the replayed RPDOs, modes and events with the recorded ones (exit 1 if they differ).")
 @click.option("--config", "config", default=None, type=click.Path(exists=True, dir_okay=False),
               help="Replace the config stored in the log (the scenario's overrides still apply).")
-@click.option("--report", "report_path", type=click.Path(dir_okay=False), default=None, help="Write the report as JSON here.")
-@click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None, help="Also record the replay as MCAP here.")
+@click.option("--report", "report_path", type=OUT_FILE, default=None, help="Write the report as JSON here.")
+@click.option("--out", "out_path", type=OUT_FILE, default=None, help="Also record the replay as MCAP here.")
 @click.option("--transport", type=click.Choice(["sync", "virtual", "network"]), default="sync", show_default=True,
               help="How the recorded drives reach the daemon: sync (in the daemon's thread), virtual (a thread "
                    "per python-can virtual bus), network (the config's own buses; only inside a loopback-only namespace).")
 def replay(log: str, check: bool, config: str | None, report_path: str | None, out_path: str | None,
            transport: str) -> None:
-    """Re-run the daemon (lock-step) against the drive answers recorded in LOG."""
-    from rover_hil.errors import ReplayError
+    """Re-run the daemon (lock-step) against the drive answers recorded in LOG.
+
+    Ctrl-C or SIGTERM stops the replay after the current cycle (exit 130, nothing compared, no
+    report; ``--out`` keeps the cycles replayed)."""
+    from rover_hil.daemon.session import StopFlag
+    from rover_hil.errors import Interrupted
     from rover_hil.replay.compare import summary_lines
     from rover_hil.replay.input import load_replay_input
 
+    inp = load_replay_input(log, config_path=config)
+    stop = StopFlag()
+    stop.install()
     try:
-        inp = load_replay_input(log, config_path=config)
-    except ConfigError as err:
-        fail_config(err)
-        return
-    except ReplayError as err:
-        err_console.print(f"[red]{err}[/]")
-        sys.exit(EXIT_USAGE)
-    try:
-        rep = _run_replay_with_progress(log, inp, transport, out_path)
-    except RoverHilError as err:  # e.g. a --config whose drives the player cannot bring up
-        err_console.print(f"[red]replay failed:[/] {err}")
-        sys.exit(EXIT_FAILURE)
+        rep = _run_replay_with_progress(log, inp, transport, out_path, stop)
+    finally:
+        stop.restore()
+    if stop():
+        kept = f"; {out_path} holds the cycles replayed" if out_path else ""
+        raise Interrupted(f"replay of {log} interrupted by {stop.signal_name or 'a stop request'}: "
+                          f"nothing compared, no report written{kept}")
     for line in summary_lines(rep, max_channels=None if check else 0):
         console.print(line, markup=False)
     if report_path:
@@ -54,29 +64,27 @@ def replay(log: str, check: bool, config: str | None, report_path: str | None, o
     sys.exit(EXIT_FAILURE if any(n.startswith("player:") for n in rep.notes) else EXIT_OK)
 
 
-def _run_replay_with_progress(log: str, inp: Any, transport: str, out_path: str | None) -> Any:
+def _run_replay_with_progress(log: str, inp: Any, transport: str, out_path: str | None,
+                              should_stop: Callable[[], bool]) -> Any:
     from rover_hil.replay.run import replay_log
 
     with cycle_progress("replay", inp.cycles) as progress:
-        return replay_log(log, inp=inp, transport=transport, out_path=out_path, progress=progress)[0]
+        return replay_log(log, inp=inp, transport=transport, out_path=out_path, progress=progress,
+                          should_stop=should_stop)[0]
 
 
 @click.command()
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="logs", show_default=True,
+@click.option("--out", "out_dir", type=OUT_DIR, default="logs", show_default=True,
               help="Folder of the golden logs.")
-@click.option("--duration", type=float, default=None,
+@click.option("--duration", type=SECONDS, default=None,
               help="Seconds of control time for every scenario (default: per scenario, 2-3 s).")
 @click.option("--scenario", "scenarios", multiple=True, help="Only these scenarios (repeatable; default: all shipped).")
 def golden(out_dir: str, duration: float | None, scenarios: tuple[str, ...]) -> None:
     """Regenerate the golden logs (one short lock-step run per shipped scenario) and their sidecars."""
     from rover_hil.replay.golden import MAX_LOG_BYTES, regenerate
 
-    try:
-        results = regenerate(out_dir, duration, scenarios=scenarios or None,
-                             progress=lambda n: console.print(f"running {n} ...", markup=False))
-    except ConfigError as err:
-        fail_config(err)
-        return
+    results = regenerate(out_dir, duration, scenarios=scenarios or None,
+                         progress=lambda n: console.print(f"running {n} ...", markup=False))
     too_big = False
     for r in results:
         m = r.sidecar.get("measured", {})

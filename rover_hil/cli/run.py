@@ -7,14 +7,20 @@ from pathlib import Path
 
 import click
 
-from rover_hil.cli.common import load_config_option, print_summary, scenario_option
+from rover_hil.cli.common import (
+    OUT_FILE,
+    SECONDS,
+    load_config_option,
+    print_summary,
+    scenario_option,
+)
 
 
 @click.command()
 @click.option("--config", "config", required=True, type=click.Path(dir_okay=False), help="Rover config YAML.")
 @click.option("--scenario", default=None, help="Scenario whose setpoint trajectory to follow (default: hold).")
-@click.option("--duration", type=float, default=None, help="Stop after this many seconds (default: until SIGTERM).")
-@click.option("--log", "log_path", type=click.Path(dir_okay=False), default=None, help="MCAP log path.")
+@click.option("--duration", type=SECONDS, default=None, help="Stop after this many seconds (default: until SIGTERM).")
+@click.option("--log", "log_path", type=OUT_FILE, default=None, help="MCAP log path.")
 @click.option("--fast/--realtime", default=False, help="Lock-step clock (only against an emulator).")
 def run(config: str, scenario: str | None, duration: float | None, log_path: str | None, fast: bool) -> None:
     """The daemon on real CAN (the rover): `rover-hil run --config configs/lru.yaml`."""

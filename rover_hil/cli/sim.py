@@ -8,17 +8,24 @@ from pathlib import Path
 
 import click
 
-from rover_hil.cli.common import cycle_progress, load_config_option, print_summary, scenario_option
+from rover_hil.cli.common import (
+    OUT_FILE,
+    SECONDS,
+    cycle_progress,
+    load_config_option,
+    print_summary,
+    scenario_option,
+)
 
 
 @click.command()
 @click.option("--config", "config", default=None, type=click.Path(dir_okay=False),
               help="Rover config (default: the shipped configs/sim.yaml).")
 @click.option("--scenario", default="tcp-regulation", show_default=True, help="Scenario name or file.")
-@click.option("--duration", type=float, default=None, help="Seconds of control time (default: the scenario's).")
+@click.option("--duration", type=SECONDS, default=None, help="Seconds of control time (default: the scenario's).")
 @click.option("--realtime/--fast", default=False, show_default=True,
               help="Real-time clock, or lock-step (default: reproducible at any wall-clock speed).")
-@click.option("--log", "log_path", type=click.Path(dir_okay=False), default=None, help="MCAP log path.")
+@click.option("--log", "log_path", type=OUT_FILE, default=None, help="MCAP log path.")
 @click.option("--isolate/--no-isolate", default=True, show_default=True,
               help="Run inside a loopback-only network namespace when the machine allows it.")
 def sim(config: str | None, scenario: str, duration: float | None, realtime: bool, log_path: str | None,

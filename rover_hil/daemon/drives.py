@@ -107,12 +107,14 @@ class DriveSet:
         return cast("list[DriveBus]", list(self.buses.values()))
 
     def close(self) -> None:
-        """Close every bus (idempotent; a failing one is logged, the others still close)."""
+        """Close every bus and forget it (idempotent; a failing one is logged, the others still
+        close): after a failed start-up the orderly stop finds no bus left to exchange on."""
         for name, bus in self.buses.items():
             try:
                 bus.close()
             except Exception as err:  # noqa: BLE001 - shutdown goes on for the other buses
                 log.warning("bus %s: close failed: %s", name, err)
+        self.buses.clear()
 
     # --- the cycle ---------------------------------------------------------------------------
     def write(self, commands: Mapping[str, Mapping[int, NodeCommand]] | None, *, armed: bool = True) -> None:

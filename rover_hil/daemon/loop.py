@@ -164,13 +164,17 @@ class Daemon:
                 **self.safe.counters, **self.withheld.counters, "events_logged": self.out.events}
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> None:
+    def start(self, check: Callable[[], None] | None = None) -> None:
         """Lifecycle init -> configured -> enabled: open buses, SDO configuration, enable sequence.
 
         Raises :class:`StartupError` naming the bus/node when a step fails (no drive stays enabled).
+        ``check()`` runs between the steps and may raise (e.g. :class:`StartupInterrupted`); the
+        buses are then closed the same way.
         """
         try:
             self.drives.open_and_configure()
+            if check is not None:
+                check()
             self.supervisor.advance(Mode.CONFIGURED)
             self._note(Note("info", "lifecycle", "configured"))
             self.drives.enable()

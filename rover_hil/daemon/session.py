@@ -24,7 +24,14 @@ from rover_hil.daemon.loop import Daemon
 from rover_hil.daemon.realtime import limit_blas_threads, realtime_settings
 from rover_hil.daemon.safety import Mode
 from rover_hil.daemon.timing import Clock
-from rover_hil.errors import EXIT_FAILURE, EXIT_OK, EXIT_SAFE, StartupError
+from rover_hil.errors import (
+    EXIT_FAILURE,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_SAFE,
+    StartupError,
+    StartupInterrupted,
+)
 from rover_hil.provenance import provenance
 from rover_hil.recorder.writer import Recorder
 
@@ -126,6 +133,8 @@ class StopFlag:
 
     def __init__(self) -> None:
         self.event = threading.Event()
+        #: the name of the signal that set the flag ("" before one arrived)
+        self.signal_name = ""
         self._old: dict[int, Any] = {}
 
     def install(self) -> None:
@@ -133,7 +142,17 @@ class StopFlag:
         if threading.current_thread() is not threading.main_thread():
             return
         for sig in (signal.SIGTERM, signal.SIGINT):
-            self._old[sig] = signal.signal(sig, lambda *_: self.event.set())
+            self._old[sig] = signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        self.signal_name = self.signal_name or signal.Signals(signum).name
+        self.event.set()
+
+    def check_startup(self) -> None:
+        """Raise :class:`StartupInterrupted` if a stop was requested (start-up's own check)."""
+        if self.event.is_set():
+            raise StartupInterrupted(f"start-up interrupted by {self.signal_name or 'a stop request'}: "
+                                     "no control cycle ran, every drive was left disabled")
 
     def restore(self) -> None:
         """Put back the signal handlers :meth:`install` replaced."""
@@ -179,15 +198,20 @@ def _run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duratio
                         telemetry=tel, command_validator=make_validator(cfg))
         deadline = time.monotonic() + startup_wait_s
         while True:
+            stop.check_startup()
             try:
-                daemon.start()
+                daemon.start(stop.check_startup)
                 break
+            except StartupInterrupted:
+                raise
             except StartupError as err:
-                if time.monotonic() > deadline or stop():
+                stop.check_startup()
+                if time.monotonic() > deadline:
                     raise
                 log.info("drives not ready yet (%s); retrying", err)
                 daemon.supervisor.mode = Mode.INIT
-                time.sleep(0.5)
+                stop.event.wait(0.5)
+        stop.check_startup()
         summary = daemon.run(duration_s=duration_s, should_stop=stop, progress=progress)
         daemon.stop()
         if recorder is not None:
@@ -197,6 +221,8 @@ def _run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duratio
         summary.log_path = str(log_path) if log_path else None
         code = EXIT_SAFE if summary.final_mode == Mode.SAFE.value else EXIT_OK
         return RunResult(code, summary, log_path)
+    except StartupInterrupted as err:
+        return RunResult(EXIT_INTERRUPTED, None, log_path, str(err))
     except StartupError as err:
         return RunResult(EXIT_FAILURE, None, log_path, f"start-up failed: {err}")
     finally:

@@ -46,10 +46,12 @@ TRANSPORTS = ("sync", "virtual", "network")
 
 
 def run_replay(inp: ReplayInput, *, transport: str = "sync",
-               progress: Callable[[int], None] | None = None, forward: Any | None = None) -> ReplayRun:
+               progress: Callable[[int], None] | None = None, forward: Any | None = None,
+               should_stop: Callable[[], bool] | None = None) -> ReplayRun:
     """Run the daemon against the recorded drive answers of ``inp`` (see :data:`TRANSPORTS`).
 
-    ``progress(k)`` is called after every cycle ``k``; ``forward`` is an optional real recorder.
+    ``progress(k)`` is called after every cycle ``k``; ``forward`` is an optional real recorder;
+    ``should_stop()`` true ends the run after the current cycle (a stop signal).
     """
     if transport not in TRANSPORTS:
         raise ReplayError(f"transport={transport!r}: choose one of {list(TRANSPORTS)}")
@@ -88,7 +90,7 @@ def run_replay(inp: ReplayInput, *, transport: str = "sync",
         else:
             for name, msgs in drives.begin_playback().items():
                 players[name].deliver(msgs)
-        summary = daemon.run(max_cycles=inp.cycles, progress=progress)
+        summary = daemon.run(max_cycles=inp.cycles, progress=progress, should_stop=should_stop)
     finally:
         daemon.stop()
         if threaded is not None:
@@ -103,9 +105,10 @@ def run_replay(inp: ReplayInput, *, transport: str = "sync",
 
 def replay_log(log_path: str | Path, *, config_path: str | Path | None = None,
                transport: str = "sync", progress: Callable[[int], None] | None = None,
-               out_path: str | Path | None = None, inp: ReplayInput | None = None
-               ) -> tuple[ReplayReport, ReplayRun]:
-    """Load, replay and compare ``log_path``; ``out_path`` also writes the replay as MCAP.
+               out_path: str | Path | None = None, inp: ReplayInput | None = None,
+               should_stop: Callable[[], bool] | None = None) -> tuple[ReplayReport, ReplayRun]:
+    """Load, replay and compare ``log_path``; ``out_path`` also writes the replay as MCAP;
+    ``should_stop`` as in :func:`run_replay`.
 
     ``inp``: an already loaded :func:`load_replay_input` of the same log (its ``workdir`` is
     removed afterwards either way)."""
@@ -115,7 +118,7 @@ def replay_log(log_path: str | Path, *, config_path: str | Path | None = None,
     try:
         if out_path is not None:
             forward = open_recorder(inp.cfg, Path(out_path), inp.scenario, "fast", inp.cfg.source_yaml)
-        run = run_replay(inp, transport=transport, progress=progress, forward=forward)
+        run = run_replay(inp, transport=transport, progress=progress, forward=forward, should_stop=should_stop)
         return compare(inp, run), run
     finally:
         shutil.rmtree(inp.workdir, ignore_errors=True)

@@ -93,6 +93,11 @@ def open_session(
         conf.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_COMMAND_BYTES))
         return zenoh.open(conf)
     except zenoh.ZError as exc:
+        if "Address already in use" in str(exc):
+            raise TelemetryError(
+                f"telemetry.listen {', '.join(listen or ()) or '(from the zenoh config)'}: the address is in use (another rover-hil daemon "
+                "or zenoh router on this host?); stop it, or give telemetry.listen a free port"
+            ) from exc
         raise TelemetryError(
             f"cannot open zenoh session (mode={mode}, listen={listen}, connect={connect}, "
             f"config={zenoh_config_path}): {exc}"
