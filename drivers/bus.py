@@ -45,11 +45,11 @@ log = logging.getLogger(__name__)
 
 BusEventKind = Literal[
     "bus_off", "error_passive", "error_frame", "send_failed", "recv_failed", "gap",
-    "bad_frame", "emcy", "late_frame", "hang", "overload",
+    "bad_frame", "emcy", "late_frame", "hang", "overload", "second_master",
 ]
 BUS_EVENT_KINDS: tuple[str, ...] = ("bus_off", "error_passive", "error_frame", "send_failed",
                                     "recv_failed", "gap", "bad_frame", "emcy", "late_frame", "hang",
-                                    "overload")
+                                    "overload", "second_master")
 
 # Linux SocketCAN error-class bits (linux/can/error.h)
 _CAN_ERR_CRTL = 0x00000004

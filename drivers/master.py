@@ -83,6 +83,19 @@ _TPDO2_UNPACK = codec.TPDO2_STRUCT.unpack  # (velocity counts/s, error code, mod
 _SYNC_TRIES = 3  # attempts to send one SYNC before the window is given up (no answer can come)
 _HB_OPERATIONAL = codec.encode_heartbeat(codec.HB_OPERATIONAL)
 _NODE_FRAMES = frozenset({FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY, FrameKind.HEARTBEAT})
+#: frames only a CANopen master sends (besides its heartbeat, node MASTER_NODE_ID): a bus never
+#: hears its own, so one received means another master drives these nodes too
+_MASTER_FRAMES = frozenset({FrameKind.NMT, FrameKind.SYNC, FrameKind.RPDO1, FrameKind.RPDO2, FrameKind.SDO_RX})
+
+
+def master_frame(cob: int) -> str | None:
+    """What a master sent, when ``cob`` is a frame only a master sends (SYNC, NMT, RPDOs, SDO
+    requests, the master's heartbeat) -- e.g. ``"SYNC (0x080)"``; None for any other frame."""
+    kind, node = codec.classify(cob)
+    if kind in _MASTER_FRAMES or (kind is FrameKind.HEARTBEAT and node == codec.MASTER_NODE_ID):
+        name = "master heartbeat" if kind is FrameKind.HEARTBEAT else kind.value.upper().replace("_", " ")
+        return f"{name} (0x{cob:03X})"
+    return None
 
 
 class RawFrame(NamedTuple):
@@ -353,6 +366,7 @@ class DriveBus:
         self._open: tuple = ()
         self._out: tuple[list[tuple[int, bytes]], dict[int, SentCommand]] | None = None
         self.hung = False  # lock-step: a window hit the hang guard (the drive side is gone)
+        self._foreign_master: str | None = None  # configure: what another master was heard sending
 
     @property
     def lockstep(self) -> bool:
@@ -392,6 +406,7 @@ class DriveBus:
             node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
             network.add_node(node)
             remote[a.node_id] = node
+        self._foreign_master = None
         pump.start()
         try:
             self._send(codec.COB_NMT, codec.encode_nmt(codec.NMT_PRE_OPERATIONAL, 0), None)
@@ -399,9 +414,15 @@ class DriveBus:
                 self._configure_node(a, remote[a.node_id])
             for a in self.actuators:
                 self._send(codec.COB_NMT, codec.encode_nmt(codec.NMT_START, a.node_id), None)
+        except Exception as err:
+            if self._foreign_master is not None:  # the cause of the SDO failure, named
+                raise DriveStartupError(self._foreign_master) from err
+            raise
         finally:
             stop.set()
             pump.join()
+        if self._foreign_master is not None:
+            raise DriveStartupError(self._foreign_master)
         now = self._now_ns()
         for st in self._nodes.values():
             st.last_tpdo1_ns = now
@@ -409,10 +430,18 @@ class DriveBus:
             st.cw = CW_DISABLE_VOLTAGE
         log.info("bus %s: %d node(s) configured and started", self.name, len(self.actuators))
 
+    def _second_master(self, what: str) -> str:
+        return (f"another CANopen master is on bus {self.name} ({self.spec.channel}): it sent {what}; "
+                "is a second rover-hil (or another tool) running on these CAN channels? Stop it, or "
+                "give this run its own channels")
+
     def _pump(self, network: canopen.Network, stop: threading.Event) -> None:
         while not stop.is_set():
             msg = self.bus.recv(0.02)
             if msg is None:
+                continue
+            if self._foreign_master is None and (what := master_frame(msg.arbitration_id)) is not None:
+                self._foreign_master = self._second_master(what)
                 continue
             kind, node = codec.classify(msg.arbitration_id)
             if kind is FrameKind.HEARTBEAT or kind is FrameKind.EMCY:
@@ -665,6 +694,10 @@ class DriveBus:
         ``in_window``: it came in time for it; ``t_ns``: the bus clock now. Returns its kind,
         None if it was dropped."""
         kind, node = codec.classify(cob)
+        if (what := master_frame(cob)) is not None:
+            events.append(BusEvent("second_master", self.name, t_ns, node_id=node or None, arbitration_id=cob,
+                                   detail=self._second_master(what)))
+            return None
         if kind is FrameKind.TIME:  # lock-step: the drive side's answer to SYNC ``sync`` is complete
             if self.lockstep_period_ns is not None and len(data) == codec.DLC_TIME and \
                     codec.decode_time(data) == sync * self.lockstep_period_ns // 1_000_000:

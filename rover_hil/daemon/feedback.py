@@ -130,6 +130,7 @@ class FeedbackReader:
         not_enabled: list[str] = []
         emcy: list[str] = []
         bus_off: list[str] = []
+        second_master: list[str] = []
         peer_lost: list[str] = []
         notes: list[Note] = []
         drives: dict[str, Any] = {}
@@ -183,6 +184,10 @@ class FeedbackReader:
                 elif kind == "bus_off":
                     bus_off.append(bus_name)
                     notes.append(Note("error", "bus", f"{bus_name}: bus off {ev.detail}"))
+                elif kind == "second_master":
+                    if not second_master:  # (one note per cycle: the other master sends many)
+                        notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))
+                    second_master.append(bus_name)
                 elif kind == "hang":
                     peer_lost.append(f"{bus_name}: {ev.detail}")
                     notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))
@@ -196,7 +201,8 @@ class FeedbackReader:
         fb = Feedback(q_arm_rad=q_arm, dq_arm_rad_s=dq_arm, steer_rad=steer, wheel_omega_rad_s=wheel,
                       torque_nm=tau, drives=drives, complete=complete, finite=finite)
         facts = CycleFacts(stale_nodes=tuple(stale), fault_nodes=tuple(faults), emcy=tuple(emcy),
-                           bus_off=tuple(bus_off), non_finite_state=not finite,
+                           bus_off=tuple(bus_off), second_master=tuple(sorted(set(second_master))),
+                           non_finite_state=not finite,
                            overspeed=tuple(overspeed), not_enabled=tuple(not_enabled),
                            peer_lost=tuple(peer_lost))
         return FeedbackRead(fb, facts, tuple(notes))

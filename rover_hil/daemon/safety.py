@@ -51,6 +51,8 @@ class CycleFacts(NamedTuple):
     fault_nodes: tuple[str, ...] = ()
     emcy: tuple[str, ...] = ()
     bus_off: tuple[str, ...] = ()
+    #: ``bus: what the other master sent``: a frame only a master sends came from someone else
+    second_master: tuple[str, ...] = ()
     qp_failed: bool = False
     consecutive_deadline_misses: int = 0
     estop: bool = False
@@ -95,8 +97,8 @@ class SafetySupervisor:
             fired.append((Trigger.DRIVE_FAULT, ", ".join(facts.fault_nodes)))
         if facts.emcy:
             fired.append((Trigger.EMCY, ", ".join(facts.emcy)))
-        if facts.bus_off:
-            fired.append((Trigger.BUS_ERROR, ", ".join(facts.bus_off)))
+        if facts.bus_off or facts.second_master:
+            fired.append((Trigger.BUS_ERROR, ", ".join((*facts.bus_off, *facts.second_master))))
         if facts.qp_failed:
             fired.append((Trigger.QP_FAILURE, "both QP solvers failed; bounded safe command sent"))
         if facts.consecutive_deadline_misses >= self.deadline_miss_limit:

@@ -355,3 +355,51 @@ def test_a_flood_faster_than_the_drain_does_not_hold_the_sync_back(wall_rig):
     assert dropped == 50_000
     s = master.exchange({}, deadline_ns=time.monotonic_ns() + 5_000_000_000)
     assert s.complete and not any(e.kind == "overload" for e in s.events)
+
+
+def test_a_second_master_on_the_bus_is_named_by_the_running_master(rig):
+    """A frame only a master sends (an RPDO to a node we do not drive, a SYNC) from another
+    participant: the next snapshot carries one ``second_master`` event per frame naming the bus,
+    its channel and what was sent; the frame itself is dropped."""
+    master, _fake, vspec = rig
+    other = can.Bus(interface="virtual", channel=vspec.channel)
+    try:
+        other.send(can.Message(arbitration_id=0x264, data=bytes(8), is_extended_id=False))
+        snaps = [master.exchange({}) for _ in range(3)]
+    finally:
+        other.shutdown()
+    seen = [e for s in snaps for e in s.events if e.kind == "second_master"]
+    assert len(seen) == 1 and seen[0].arbitration_id == 0x264
+    assert f"another CANopen master is on bus wheels ({vspec.channel}): it sent RPDO1 (0x264)" in seen[0].detail
+    assert sum(s.dropped_frames for s in snaps) >= 1
+    assert not any(e.kind == "second_master" for e in master.exchange({}).events)
+
+
+def test_configure_with_another_master_running_fails_naming_it(vspec):
+    """Another master is already SYNCing the drives: start-up refuses with the cause named (not
+    the SDO read-back error the collision would otherwise surface as)."""
+    import threading
+
+    drive_bus = open_bus(vspec)
+    fake = FakeDrives(drive_bus, wheels_actuators()).start()
+    other = can.Bus(interface="virtual", channel=vspec.channel)
+    stop = threading.Event()
+
+    def first_master() -> None:
+        while not stop.is_set():
+            other.send(can.Message(arbitration_id=codec.COB_SYNC, data=b"", is_extended_id=False))
+            stop.wait(0.004)
+
+    t = threading.Thread(target=first_master, daemon=True)
+    t.start()
+    master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=60, receive_timeout_s=0.05)
+    try:
+        with pytest.raises(DriveStartupError, match=r"another CANopen master is on bus wheels .*it sent SYNC \(0x080\)"):
+            master.configure()
+    finally:
+        stop.set()
+        t.join()
+        master.close()
+        other.shutdown()
+        fake.stop()
+        drive_bus.shutdown()

@@ -76,6 +76,37 @@ def test_error_passive_is_a_warning_and_bus_off_frame_is_safe(figures: Any) -> N
     })
 
 
+def test_a_second_master_on_the_bus_is_safe_and_named(figures: Any) -> None:
+    """Another master (say a second rover-hil on the same CAN channels) starts SYNCing the wheel
+    drives at cycle 100: the daemon reads the foreign SYNC in the next cycle, goes ``safe``
+    (bus_error) and its event names the bus, the channel and what the other master sent."""
+    st: dict[str, Any] = {}
+
+    def hook(d: Any) -> None:
+        st["peer"] = Peer.on(d, "wheels", listen=False)
+
+    def progress(k: int) -> None:
+        if k >= 100:
+            st["peer"].send(0x080, b"")
+
+    try:
+        res, rec = run(scenario(), 0.6, daemon_hook=hook, progress=progress)
+    finally:
+        st["peer"].close()
+    modes = {x["cycle"]: x["mode"] for x in rec.cycles()}
+    named = [e for e in rec.events("bus") if "another CANopen master is on bus wheels" in e]
+    assert all(modes[k] == "running" for k in range(1, 101))
+    assert modes[101] == "safe"
+    assert reasons(res) == ["bus_error"]
+    assert named and "it sent SYNC (0x080)" in named[0]
+    figures("4", {
+        "title": "A second master: SYNC frames from another participant on the wheels bus from cycle 100",
+        "injected": "one SYNC (0x080) per cycle from a third participant",
+        "daemon": f"second_master read in cycle 101 -> safe ({', '.join(reasons(res))}); event: {named[0][:90]}...",
+        "lost": "nothing: the other master is named, the rover held",
+    })
+
+
 class _EnobufsRaw:
     """The daemon's python-can bus with ENOBUFS on a seeded pattern of sends (every ``every``-th
     send in the window), as the kernel reports a full transmit queue."""
