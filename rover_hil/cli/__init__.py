@@ -1,5 +1,48 @@
-"""The ``rover-hil`` command line (click): the only place that prints."""
+"""The ``rover-hil`` command line (click): the only place that prints.
 
-from rover_hil.cli.app import main
+:func:`entry` is the console script (and ``python -m rover_hil.cli``); the click group itself is
+:data:`rover_hil.cli.app.main`.
+"""
 
-__all__ = ["main"]
+from __future__ import annotations
+
+import os
+import sys
+
+#: 128 + SIGINT (rover_hil.errors.EXIT_INTERRUPTED; repeated here so nothing is imported first)
+_EXIT_INTERRUPTED = 130
+
+
+def entry() -> None:
+    """Run the ``rover-hil`` command; a Ctrl-C at any point ends in one line and exit 130.
+
+    Two cases the click group cannot handle itself: Ctrl-C while the command's modules are still
+    being imported (before the group exists), and CPython's own exit after an interrupt: when a
+    ``KeyboardInterrupt`` passed through an extension's ``PyRun_*`` call (pinocchio runs Python
+    code that way while it loads) CPython kills itself with SIGINT at exit, even though the
+    interrupt was handled. An interrupted command therefore ends with ``os._exit(130)`` once its
+    ``finally`` blocks ran and the streams are flushed.
+    """
+    try:
+        from rover_hil.cli.app import main
+
+        main()
+    except KeyboardInterrupt:
+        sys.stderr.write("interrupted (SIGINT)\n")
+        _exit_interrupted()
+    except SystemExit as done:
+        if done.code == _EXIT_INTERRUPTED:
+            _exit_interrupted()
+        raise
+
+
+def _exit_interrupted() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say
+            pass
+    os._exit(_EXIT_INTERRUPTED)
+
+
+__all__ = ["entry"]

@@ -1,5 +1,5 @@
 """``python -m rover_hil.cli``: the same as the ``rover-hil`` command."""
 
-from rover_hil.cli.app import main
+from rover_hil.cli import entry
 
-main()
+entry()

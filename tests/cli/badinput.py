@@ -53,8 +53,26 @@ def run_cli(argv: Sequence[str], cwd: Path, *, timeout_s: float = DEFAULT_TIMEOU
                           stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout_s)
 
 
+#: what each row did in this session, by row id (tests/cli/conftest.py writes it to
+#: build/badinput.json; tests/faults/render_report.py renders the table of docs/reliability.md)
+RESULTS: dict[str, dict[str, object]] = {}
+
+
 def check_row(row: Bad, tmp: Path) -> subprocess.CompletedProcess[str]:
-    """Run ``row`` in ``tmp`` and assert the contract above; returns the finished process."""
+    """Run ``row`` in ``tmp`` and assert the contract above; returns the finished process.
+    The outcome (passed or not, the exit code, the matched line) goes to :data:`RESULTS`."""
+    res: dict[str, object] = {"id": row.id, "command": " ".join(a for a in row.argv[:2] if not a.startswith("-")),
+                              "argv": " ".join(a.replace("{tmp}", "TMP").replace(str(REPO) + "/", "")
+                                               for a in row.argv),
+                              "want_code": row.code, "passed": False}
+    RESULTS[row.id] = res
+    p = _check_row(row, tmp)
+    line = next(ln for ln in p.stderr.splitlines() if ln.strip() and re.search(row.message, ln))
+    res.update(passed=True, code=p.returncode, line=line.strip().replace(str(tmp), "TMP").replace(str(REPO) + "/", ""))
+    return p
+
+
+def _check_row(row: Bad, tmp: Path) -> subprocess.CompletedProcess[str]:
     if row.prepare is not None:
         row.prepare(tmp)
     argv = [a.replace("{tmp}", str(tmp)) for a in row.argv]

@@ -2,6 +2,7 @@
 
     /tmp/venv/bin/pytest tests/faults                      # writes build/reliability.json
     ROVER_HIL_SOAK_S=60 pytest -m long tests/faults        # optional: adds the soak row
+    pytest tests/cli                                       # writes build/badinput.json
     python tests/faults/render_report.py                   # writes docs/reliability.md
 
 Every number in the tables comes from that JSON (i.e. from the last run of each test).
@@ -16,6 +17,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 SRC = REPO / "build" / "reliability.json"
+#: the bad-input table's outcomes (tests/cli, written by tests/cli/conftest.py)
+BAD_SRC = REPO / "build" / "badinput.json"
 DST = REPO / "docs" / "reliability.md"
 
 ITEMS = {
@@ -104,7 +107,28 @@ def _md(s: object) -> str:
     return str(s).replace("|", "\\|").replace("\n", " ")
 
 
-def render(rows: list[dict]) -> str:
+def render_bad_input(rows: list[dict]) -> list[str]:
+    """The bad-input section: counts per subcommand, then every row with its one line."""
+    out = ["\n## Bad input: every subcommand against a table of hostile inputs (issue 13)\n",
+           "Each row runs `rover-hil ARGV` in a fresh process (`tests/cli/badinput.py`) and passes when "
+           "it exits with the row's code, stderr holds no traceback, and exactly one stderr line matches "
+           "the row's message (the line shown; `TMP` is the test's folder).\n",
+           "| command | rows | passed | exit 1 | exit 2 | exit 130 |\n|---|---|---|---|---|---|"]
+    by: dict[str, list[dict]] = {}
+    for r in rows:
+        by.setdefault(r["command"], []).append(r)
+    for cmd, rs in sorted(by.items()):
+        n = {c: sum(r["want_code"] == c for r in rs) for c in (1, 2, 130)}
+        out.append(f"| `{_md(cmd)}` | {len(rs)} | {sum(bool(r['passed']) for r in rs)} | {n[1]} | {n[2]} | {n[130]} |")
+    out.append(f"| **all** | {len(rows)} | {sum(bool(r['passed']) for r in rows)} | | | |\n")
+    out.append("| row | argv | exit | the line |\n|---|---|---|---|")
+    for r in sorted(rows, key=lambda r: (r["command"], r["id"])):
+        got = r.get("code", "not met")
+        out.append(f"| `{_md(r['id'])}` | `{_md(r['argv'])}` | {got} | {_md(r.get('line', 'FAILED'))} |")
+    return out
+
+
+def render(rows: list[dict], bad_rows: list[dict] | None = None) -> str:
     out = [HEADER]
     by: dict[str, list[dict]] = {}
     for r in rows:
@@ -130,6 +154,8 @@ def render(rows: list[dict]) -> str:
             test = r["test"].split("::", 1)[-1]
             out.append(f"| {_md(r.get('title', ''))} | {_md(r.get('injected', ''))} | {_md(r.get('daemon', ''))} | "
                        f"{_md(r.get('lost', ''))} | `{_md(test)}` ({time.strftime('%Y-%m-%d %H:%M', time.gmtime(r['t_unix_s']))} UTC) |")
+    if bad_rows:
+        out += render_bad_input(bad_rows)
     out.append(FINDINGS)
     return "\n".join(out) + "\n"
 
@@ -139,7 +165,8 @@ def main() -> int:
         sys.stderr.write(f"{SRC} not found: run the fault suite first (pytest tests/faults)\n")
         return 2
     rows = json.loads(SRC.read_text())["rows"]
-    DST.write_text(render(rows))
+    bad_rows = json.loads(BAD_SRC.read_text())["rows"] if BAD_SRC.exists() else []
+    DST.write_text(render(rows, bad_rows))
     sys.stdout.write(f"wrote {DST} ({len(rows)} rows)\n")
     return 0
 
