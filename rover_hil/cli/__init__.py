@@ -17,11 +17,12 @@ def entry() -> None:
     """Run the ``rover-hil`` command; a Ctrl-C at any point ends in one line and exit 130.
 
     Two cases the click group cannot handle itself: Ctrl-C while the command's modules are still
-    being imported (before the group exists), and CPython's own exit after an interrupt: when a
-    ``KeyboardInterrupt`` passed through an extension's ``PyRun_*`` call (pinocchio runs Python
-    code that way while it loads) CPython kills itself with SIGINT at exit, even though the
-    interrupt was handled. An interrupted command therefore ends with ``os._exit(130)`` once its
-    ``finally`` blocks ran and the streams are flushed.
+    being imported (before the group exists), and CPython's own exit after an interrupt: a Ctrl-C
+    that landed while ``replay`` loaded its log exited by SIGINT (-2) although the boundary had
+    handled it and printed its line (CPython sets its unhandled-interrupt flag when the interrupt
+    passes through some C-level entry points; which one here was not pinned down). An interrupted
+    command therefore ends with ``os._exit(130)`` once its ``finally`` blocks ran and the streams
+    are flushed.
     """
     try:
         from rover_hil.cli.app import main
