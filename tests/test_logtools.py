@@ -5,7 +5,9 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import shutil
+import struct
 import tempfile
 from functools import cache
 from pathlib import Path
@@ -19,14 +21,24 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
+from rover_hil.errors import ConfigError
 from rover_hil.recorder.logtools import (
+    DamagedLogError,
     LogError,
+    LogUsageError,
     export_candump,
     export_csv,
     format_candump_line,
     info,
     read_messages,
     recover,
+)
+from rover_hil.recorder.reading import (
+    MAX_CHUNK_BYTES,
+    MAX_COMPRESSION_RATIO,
+    MIN_CHUNK_ALLOWANCE_BYTES,
+    chunk_limit_bytes,
+    open_log,
 )
 from rover_hil.recorder.writer import Recorder
 from rover_hil.telemetry import schemas as S
@@ -302,3 +314,114 @@ def test_errors_share_the_package_base(tmp_path: Path) -> None:
 
     with pytest.raises(RoverHilError):
         info(tmp_path / "missing.mcap")
+
+
+# ----------------------------------------------------------------------------- issue 13: hostile logs
+def _chunk_offset(blob: bytes) -> int:
+    pos = 8
+    while True:
+        op, length = struct.unpack_from("<BQ", blob, pos)
+        if op == 0x06:
+            return pos
+        pos += 9 + length
+
+
+def test_a_chunk_that_lies_about_its_size_is_damage_found_before_decompressing(tmp_path: Path) -> None:
+    blob, _chunks = reference_log()
+    off = _chunk_offset(blob)
+    bad = bytearray(blob)
+    struct.pack_into("<Q", bad, off + 9 + 16, 4 << 30)  # uncompressed_size: 4 GiB
+    path = tmp_path / "lying.mcap"
+    path.write_bytes(bytes(bad))
+    with pytest.raises(DamagedLogError, match=rf"lying\.mcap .*at offset {off}: chunk claims "
+                       "4294967296 uncompressed bytes") as exc:
+        open_log(path)
+    assert exc.value.offset == off and exc.value.path == path
+    with pytest.raises(DamagedLogError):
+        list(read_messages(path))
+    inf = info(path)  # info reads what it can and says where it stopped
+    assert not inf.complete and inf.corrupt and f"offset {off}" in inf.damage
+    assert inf.message_count == 0 and inf.metadata  # the metadata before the chunk is read
+    rep = recover(path, tmp_path / "rec.mcap")
+    assert rep.status == "recovered" and rep.messages_kept == 0 and rep.metadata_kept == 1
+
+
+def test_chunk_limit_is_bounded_by_ratio_and_ceiling() -> None:
+    assert chunk_limit_bytes(10) == MIN_CHUNK_ALLOWANCE_BYTES
+    assert chunk_limit_bytes(100_000) == 100_000 * MAX_COMPRESSION_RATIO
+    assert chunk_limit_bytes(10**9) == MAX_CHUNK_BYTES
+
+
+def test_an_understated_chunk_is_never_inflated_beyond_its_header(tmp_path: Path) -> None:
+    """A chunk claiming 100 bytes whose zstd frame inflates to 16 MiB: damage, read 101 bytes."""
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import DataEnd, Header
+
+    def rec(r: object) -> bytes:
+        b = RecordBuilder()
+        r.write(b)  # type: ignore[attr-defined]
+        return b.end()
+
+    data = zstandard.ZstdCompressor(write_content_size=False).compress(b"\0" * (16 << 20))
+    chunk = Chunk(compression="zstd", data=data, message_start_time=0, message_end_time=0,
+                  uncompressed_crc=0, uncompressed_size=100)
+    path = tmp_path / "bomb.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + rec(Header(profile="", library="x")) + rec(chunk)
+                     + rec(DataEnd(data_section_crc=0)))
+    with pytest.raises(DamagedLogError, match="chunk decompresses to more bytes, its header says 100"):
+        open_log(path)
+
+
+def test_outputs_never_replace_a_log(tmp_path: Path) -> None:
+    blob, _ = reference_log()
+    src = tmp_path / "src.mcap"
+    src.write_bytes(blob)
+    os.link(src, tmp_path / "hard.mcap")
+    (tmp_path / "sym.mcap").symlink_to(src)
+    (tmp_path / "other.mcap").write_bytes(blob)
+    for out, how in (("hard.mcap", "a hard link"), ("sym.mcap", "a symbolic link"),
+                     ("src.mcap", "the same path")):
+        with pytest.raises(LogUsageError, match=how):
+            recover(src, tmp_path / out)
+        with pytest.raises(LogUsageError, match=how):
+            export_csv(src, tmp_path / out)
+    with pytest.raises(LogUsageError, match="existing MCAP log .*--force"):
+        recover(src, tmp_path / "other.mcap", replace_log=False)
+    for out in ("hard.mcap", "src.mcap"):  # replace_log never means the source itself
+        with pytest.raises(LogUsageError, match="itself"):
+            recover(src, tmp_path / out, replace_log=True)
+    with pytest.raises(ConfigError):  # the CLI's exit 2
+        export_csv(src, tmp_path / "other.mcap")
+    assert src.read_bytes() == blob and (tmp_path / "other.mcap").read_bytes() == blob
+    assert not list(tmp_path.glob("*.part")) and not list(tmp_path.glob(".*.part"))
+
+
+def test_read_messages_rejects_non_json_and_non_objects(tmp_path: Path) -> None:
+    path = tmp_path / "j.mcap"
+    with Recorder(path, metadata={}) as r:
+        r.register(CYCLE, "rover_hil.Cycle", S.CYCLE_SCHEMA)
+        r.record(CYCLE, T0, {"cycle": 0})
+    index = open_log(path)
+    assert [m for *_, m in read_messages(index)] == [{"cycle": 0}]
+    bad = tmp_path / "bad.mcap"
+    buf = io.BytesIO()
+    from mcap.writer import Writer
+    w = Writer(buf)
+    w.start()
+    cid = w.register_channel(CYCLE, "json", 0)
+    w.add_message(cid, 5, b"[1, 2]", 5)
+    w.finish()
+    bad.write_bytes(buf.getvalue())
+    with pytest.raises(LogError, match=r"bad\.mcap: the message on /rover/lru/tlm/cycle at log time 5 ns is a JSON list"):
+        list(read_messages(bad))
+
+
+def test_candump_refuses_malformed_frames(tmp_path: Path) -> None:
+    path = tmp_path / "f.mcap"
+    with Recorder(path, metadata={}) as r:
+        r.register(raw_topic("arm"), "rover_hil.RawCan", S.RAW_CAN_SCHEMA)
+        r.record(raw_topic("arm"), T0, {"cycle": 0, "frames": [{"t_ns": 1, "id": 5, "data": "zz"}]})
+    with pytest.raises(LogError, match=r"f\.mcap: a frame on /rover/lru/raw/can/arm at log time \d+ ns is malformed"):
+        export_candump(path, tmp_path / "out.log")
+    assert not (tmp_path / "out.log").exists()

@@ -1,4 +1,10 @@
-"""`rover-hil log`: info, recover, export."""
+"""`rover-hil log`: info, recover, export.
+
+Errors leave through the CLI's boundary (:mod:`rover_hil.cli.boundary`): a missing, foreign or
+damaged log is exit 1, an output that would overwrite the log (or another log) exit 2, each as
+one stderr line naming the file. ``log info`` prints what it could read of a damaged file and
+then fails (exit 1) with the line saying where it is damaged.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +13,18 @@ from typing import Any
 
 import click
 
-from rover_hil.cli.common import console, err_console
-from rover_hil.errors import EXIT_FAILURE, EXIT_USAGE, RoverHilError
+from rover_hil.cli.common import OUT_FILE, console, err_console
+from rover_hil.errors import EXIT_USAGE
+
+#: longest text (a topic, the run's metadata) printed from a log [characters]
+_MAX_NAME_CHARS, _MAX_VALUE_CHARS = 200, 2000
+
+
+def _shown(value: Any, limit: int = _MAX_NAME_CHARS) -> str:
+    """``value`` as printable text: control characters escaped (no terminal escapes from a
+    hostile log), at most ``limit`` characters."""
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(value))
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 @click.group("log")
@@ -19,31 +35,35 @@ def log_group() -> None:
 @log_group.command("info")
 @click.argument("log", type=click.Path(exists=True, dir_okay=False))
 def log_info(log: str) -> None:
-    """Topics, counts, duration, config summary, drops and cycle gaps."""
+    """Topics, counts, duration, config summary, drops and cycle gaps; whether the file is complete.
+
+    Exit 1 if the file is damaged (truncated or corrupt): what could be read is printed first.
+    """
+    from rich.markup import escape
     from rich.table import Table
 
-    from rover_hil.recorder.logtools import info
+    from rover_hil.recorder.logtools import DamagedLogError, info
 
-    try:
-        li = info(log)
-    except RoverHilError as err:
-        err_console.print(f"[red]{err}[/]")
-        sys.exit(EXIT_FAILURE)
-    except ValueError as err:
-        err_console.print(f"[red]{err}[/]")
-        sys.exit(EXIT_FAILURE)
-    t = Table(title=f"{log}: {li.duration_s:.2f} s")
+    li = info(log)
+    t = Table(title=escape(f"{_shown(log)}: {li.duration_s:.2f} s"))
     t.add_column("topic")
     t.add_column("messages", justify="right")
     for name, n in sorted(li.topics.items()):
-        t.add_row(name, str(n))
+        t.add_row(escape(_shown(name)), str(n))
     console.print(t)
     for k, v in _log_info_extras(li).items():
-        console.print(f"{k}: {v}")
+        console.print(f"{k}: {_shown(v, _MAX_VALUE_CHARS)}", markup=False)
+    if li.damage:
+        raise DamagedLogError(li.damage, path=li.path, offset=li.readable_bytes,
+                              reason=li.stop_reason)
 
 
 def _log_info_extras(li: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {
+        "complete": "yes" if li.complete else f"no ({li.stop_reason})",
+        "size": f"{li.file_bytes} bytes ({li.readable_bytes} readable), {li.chunks} chunks, "
+                f"{li.message_count} messages",
+    }
     for k in ("cycle_gaps", "gaps", "drops", "recorder", "summary"):
         if hasattr(li, k):
             out[k] = getattr(li, k)
@@ -55,28 +75,39 @@ def _log_info_extras(li: Any) -> dict[str, Any]:
 
 @log_group.command("recover")
 @click.argument("log", type=click.Path(exists=True, dir_okay=False))
-@click.argument("out", type=click.Path(dir_okay=False))
-def log_recover(log: str, out: str) -> None:
-    """Rewrite a truncated log (as after a crash) into a complete, indexed file."""
+@click.argument("out", type=OUT_FILE)
+@click.option("--force", is_flag=True, help="Replace OUT even if it is an existing MCAP log (never LOG itself).")
+def log_recover(log: str, out: str, force: bool) -> None:
+    """Rewrite a truncated log (as after a crash) into a complete, indexed file OUT.
+
+    OUT is written atomically; it is never LOG itself (nor a link to it) and, without --force,
+    never another existing MCAP log (exit 2).
+    """
     from rover_hil.recorder.logtools import recover
 
-    rep = recover(log, out)
+    rep = recover(log, out, replace_log=force)
     console.print(rep)
 
 
 @log_group.command("export")
 @click.argument("log", type=click.Path(exists=True, dir_okay=False))
-@click.option("--candump", "candump", type=click.Path(), default=None, help="Directory for one candump -l file per bus.")
-@click.option("--csv", "csv_path", type=click.Path(dir_okay=False), default=None, help="CSV of the cycle topic.")
-def log_export(log: str, candump: str | None, csv_path: str | None) -> None:
-    """Export raw CAN (candump -l format, for canplayer) or the cycle topic (CSV)."""
+@click.option("--candump", "candump", type=click.Path(), default=None,
+              help="Directory for one candump -l file per bus (or a .log file for all buses).")
+@click.option("--csv", "csv_path", type=OUT_FILE, default=None, help="CSV of the cycle topic.")
+@click.option("--topic", "topic", default=None,
+              help="Topic of the CSV (default: the log's one /rover/<id>/tlm/cycle).")
+def log_export(log: str, candump: str | None, csv_path: str | None, topic: str | None) -> None:
+    """Export raw CAN (candump -l format, for canplayer) or the cycle topic (CSV).
+
+    Outputs are written atomically, never over LOG or another MCAP log (exit 2).
+    """
     from rover_hil.recorder.logtools import export_candump, export_csv
 
     if not candump and not csv_path:
-        err_console.print("give --candump DIR and/or --csv FILE")
+        err_console.print("log export: give --candump DIR and/or --csv FILE", markup=False)
         sys.exit(EXIT_USAGE)
     if candump:
         for p in export_candump(log, candump):
-            console.print(f"wrote {p}")
+            console.print(f"wrote {p}", markup=False)
     if csv_path:
-        console.print(f"wrote {export_csv(log, csv_path)}")
+        console.print(f"wrote {export_csv(log, csv_path, topic=topic)}", markup=False)

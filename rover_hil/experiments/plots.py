@@ -22,11 +22,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.reader import make_reader
 
 from rover_hil.errors import RoverHilError
 from rover_hil.recorder.logtools import read_messages
-from rover_hil.telemetry.schemas import topic
+from rover_hil.recorder.reading import LogError, open_log
+from rover_hil.telemetry.schemas import TelemetryError, topic
 
 __all__ = ["PlotError", "RunData", "load_run", "plot_log", "plot_run", "truth_offset"]
 
@@ -103,33 +103,40 @@ def _stack(rows: list[dict[str, Any]], name: str, width: int) -> np.ndarray:
 def load_run(path: str | Path, rover_id: str | None = None) -> RunData:
     """Read a run log into :class:`RunData` (cycles in 'running' mode and all of them otherwise).
 
-    Raises :class:`PlotError` if the log has no cycle topic (the message lists the topics found).
+    The log is read through :mod:`rover_hil.recorder.reading` (bounded and checked; a truncated
+    log up to its last complete record). Raises :class:`PlotError` if the log has no cycle topic
+    (the message lists the topics found); :class:`rover_hil.recorder.reading.LogError` if it is
+    no MCAP file, is corrupt (``DamagedLogError``) or its records are malformed.
     """
     p = Path(path)
     if not p.is_file():
         raise PlotError(f"log {p} does not exist")
-    meta: dict[str, str] = {}
-    topics: list[str] = []
-    try:
-        with open(p, "rb") as f:
-            reader = make_reader(f)
-            for m in reader.iter_metadata():
-                if m.name == "rover_hil":
-                    meta = dict(m.metadata)
-            summary = reader.get_summary()
-            if summary is not None:
-                topics = sorted(c.topic for c in summary.channels.values())
-    except Exception as err:  # noqa: BLE001 - unreadable summary: topics from the scan below
-        log.debug("no summary in %s: %s", p, err)
+    index = open_log(p)
+    meta = dict(index.metadata.get("rover_hil", {}))
+    topics = sorted(set(index.topics))
     rid = rover_id or meta.get("rover_id") or "lru"
-    t_cycle, t_truth = topic(rid, "tlm", "cycle"), topic(rid, "sim", "truth")
+    try:
+        t_cycle, t_truth = topic(rid, "tlm", "cycle"), topic(rid, "sim", "truth")
+    except TelemetryError as err:
+        raise LogError(f"{p}: its rover_hil metadata's rover_id is unusable ({err})") from None
     cyc: list[dict[str, Any]] = []
     tru: list[dict[str, Any]] = []
-    for name, _t, msg in read_messages(p, [t_cycle, t_truth]):
+    for name, _t, msg in read_messages(index, [t_cycle, t_truth]):
         (cyc if name == t_cycle else tru).append(msg)
     if not cyc:
         raise PlotError(f"log {p} has no messages on {t_cycle}; topics in the log: "
                         f"{topics or 'none found'}")
+    try:
+        return _run_data(cyc, tru, meta)
+    except (KeyError, TypeError, ValueError, IndexError, OverflowError) as err:
+        raise LogError(f"{p}: the records on {t_cycle} or {t_truth} are malformed "
+                       f"({type(err).__name__}: {str(err)[:80]}); is this a rover_hil log?") from None
+
+
+def _run_data(cyc: list[dict[str, Any]], tru: list[dict[str, Any]],
+              meta: dict[str, str]) -> RunData:
+    """:class:`RunData` of the decoded cycle and truth records (KeyError, TypeError or
+    ValueError if a record lacks or mistypes a field)."""
     cyc.sort(key=lambda r: r["cycle"])
     tru.sort(key=lambda r: r["cycle"])
     cycle = {k: _stack(cyc, k, w) for k, w in CYCLE_FIELDS.items()}
