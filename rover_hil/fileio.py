@@ -14,17 +14,32 @@ from pathlib import Path
 from typing import IO, Any
 
 
+def _read_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: the mode a plain ``open`` would give a new file: 0o666 less the process umask (read once, at
+#: import, while nothing else runs: reading the umask means setting it)
+NEW_FILE_MODE = 0o666 & ~_read_umask()
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | Path, mode: str = "wb", **kwargs: Any) -> Iterator[IO[Any]]:
     """``open(path, mode)`` for writing, atomically: the file object writes a temporary file
     beside ``path``, which replaces ``path`` only when the block ends without an exception (else
-    it is removed and ``path`` is untouched). ``mode``: ``"w"`` / ``"wb"``; ``kwargs`` go to
+    it is removed and ``path`` is untouched). The new file gets the permissions ``open`` would
+    give it (those of the file it replaces, if any). ``mode``: ``"w"`` / ``"wb"``; ``kwargs`` go to
     :func:`open` (``encoding``, ``newline``). Raises ``OSError`` as ``open``."""
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_open: mode {mode!r} invalid; valid: 'w', 'wb'")
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent or ".")
     try:
+        # mkstemp makes the file 0600; the result gets what ``open`` would give it (or keeps the
+        # mode of the file it replaces)
+        os.fchmod(fd, path.stat().st_mode & 0o7777 if path.is_file() else NEW_FILE_MODE)
         with os.fdopen(fd, mode, **kwargs) as f:
             yield f
             f.flush()

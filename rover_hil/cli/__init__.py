@@ -21,8 +21,8 @@ def entry() -> None:
     that landed while ``replay`` loaded its log exited by SIGINT (-2) although the boundary had
     handled it and printed its line (CPython sets its unhandled-interrupt flag when the interrupt
     passes through some C-level entry points; which one here was not pinned down). An interrupted
-    command therefore ends with ``os._exit(130)`` once its ``finally`` blocks ran and the streams
-    are flushed.
+    command therefore ends with ``os._exit(130)`` once its ``finally`` blocks and the ``atexit``
+    handlers ran and the streams are flushed.
     """
     try:
         from rover_hil.cli.app import main
@@ -38,6 +38,12 @@ def entry() -> None:
 
 
 def _exit_interrupted() -> None:
+    import atexit
+
+    try:  # what a normal exit would still do (e.g. remove replay's temporary model folder)
+        atexit._run_exitfuncs()
+    except BaseException:  # noqa: BLE001 - a second Ctrl-C, a failing handler: leave all the same
+        pass
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
