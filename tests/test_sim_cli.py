@@ -11,7 +11,7 @@ import pytest
 from mcap.reader import make_reader
 from netns import netns_shell, requires_netns
 
-from rover_hil.recorder.logtools import info, read_messages, recover
+from rover_hil.recorder.logtools import info, read_messages
 
 SUBSCRIBER = textwrap.dedent("""
     import json, sys, time, zenoh
@@ -64,36 +64,47 @@ def test_sim_fast_end_to_end_with_independent_subscriber(tmp_path: Path) -> None
     assert len(seen) >= 20 and all(c % 10 == 0 for c in seen)  # decimated telemetry arrived
 
 
+#: waits until the MCAP file argv[1] holds >= argv[2] cycle records (exit 1 after argv[3] s)
+POLL = """
+import sys, time
+from rover_hil.recorder.logtools import info
+t_end = time.monotonic() + float(sys.argv[3])
+while time.monotonic() < t_end:
+    try:
+        if info(sys.argv[1]).topics.get("/rover/lru/tlm/cycle", 0) >= int(sys.argv[2]):
+            sys.exit(0)
+    except Exception:
+        pass
+    time.sleep(0.2)
+sys.exit(1)
+"""
+
+
 @requires_netns
-@pytest.mark.parametrize("sig", ["TERM", "KILL"])
-def test_sim_signal_leaves_a_readable_log(tmp_path: Path, sig: str) -> None:
+def test_sim_sigterm_stops_in_order_and_merges(tmp_path: Path) -> None:
+    """SIGTERM once the named log (written from the first cycle) holds 150 cycles: the orderly
+    stop, exit 0, the truth merged in and the log replaced by the complete merged file. (SIGKILL,
+    a killed emulator, a full disk: tests/cli/test_sim_endings.py.)"""
     log = tmp_path / "run.mcap"
+    (tmp_path / "poll.py").write_text(POLL)
     script = f"""
         $PYTHON -m rover_hil.cli sim --no-isolate --scenario tcp-regulation --fast --duration 120 --log {log} &
         PID=$!
-        for i in $(seq 1 200); do [ -e {log}.daemon.part ] && break; sleep 0.1; done
-        sleep 4
-        kill -{sig} $PID
+        $PYTHON {tmp_path}/poll.py {log} 150 180 || echo "no progress"
+        kill -TERM $PID
         wait $PID
         echo "exit=$?"
-        pkill -f "rover_hil.cli emulator" || true
     """
-    r = netns_shell(script, timeout_s=120)
+    r = netns_shell(script, timeout_s=240)
     out = r.stdout + r.stderr
-    if sig == "TERM":
-        assert "exit=0" in out, out[-3000:]
-        li = info(log)  # the orderly stop closed and merged the file
-        assert li.complete and li.topics["/rover/lru/tlm/cycle"] > 100
-        cycles = [m["cycle"] for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])]
-        assert cycles == list(range(1, len(cycles) + 1))
-    else:
-        part = Path(f"{log}.daemon.part")
-        assert part.exists(), out[-3000:]
-        rep = recover(part, tmp_path / "recovered.mcap")
-        assert rep.messages_kept > 0
-        li = info(tmp_path / "recovered.mcap")
-        n = li.topics.get("/rover/lru/tlm/cycle", 0)
-        assert n > 100  # the cycles up to the last complete chunk survive
+    assert "exit=0" in out and "no progress" not in out, out[-3000:]
+    li = info(log)  # the orderly stop closed and merged the file
+    assert li.complete and li.topics["/rover/lru/tlm/cycle"] >= 150
+    cycles = [m["cycle"] for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])]
+    assert cycles == list(range(1, len(cycles) + 1))
+    truth = {m["cycle"] for _, _, m in read_messages(log, topics=["/rover/lru/sim/truth"])}
+    assert set(cycles) <= truth
+    assert not (tmp_path / "run.mcap.truth.part").exists()
 
 
 @requires_netns

@@ -184,6 +184,8 @@ def print_summary(res: Any, title: str) -> None:
         t.add_row("counters", ", ".join(f"{k}={v}" for k, v in s.counters.items() if v))
     if s.log_path:
         t.add_row("log", s.log_path)
+    if getattr(res, "message", ""):  # (sim: what the log kept, e.g. truth cut off by a killed emulator)
+        t.add_row("note", res.message)
     console.print(t)
     held = holding_the_rate(s)
     if held:

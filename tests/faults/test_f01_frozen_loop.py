@@ -127,7 +127,7 @@ def test_sigstop_of_the_daemon_process_trips_the_drives(tmp_path: Path, figures:
     script = f"""
         $PYTHON -m rover_hil.cli sim --no-isolate --config {cfg} --scenario tcp-regulation --realtime --duration 120 --log {log} &
         PID=$!
-        for i in $(seq 1 300); do [ -e {log}.daemon.part ] && break; sleep 0.1; done
+        for i in $(seq 1 300); do [ -e {log} ] && break; sleep 0.1; done
         sleep 3
         kill -STOP $PID; sleep {FREEZE_S}; kill -CONT $PID
         sleep 2

@@ -366,7 +366,7 @@ def test_stopped_or_killed_process_ends_still(tmp_path: Path, victim: str, signa
     script = f"""
         $PYTHON -m rover_hil.cli sim --no-isolate --config {cfg} --scenario {scen} --realtime --duration 60 --log {log} &
         PID=$!
-        for i in $(seq 1 300); do [ -e {log}.daemon.part ] && break; sleep 0.1; done
+        for i in $(seq 1 300); do [ -e {log} ] && break; sleep 0.1; done
         sleep 3
         EMU=$(pgrep -P $PID | head -1)
         kill -{signal_} {pid}; {after}
