@@ -350,3 +350,58 @@ def test_register_from_the_loop_needs_no_writer_lock(tmp_path: Path) -> None:
         evs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[EVT_TOPIC])]
     assert topics == {CYCLE_TOPIC, EVT_TOPIC, "/rover/lru/evt/unused"}
     assert [e["message"] for e in evs] == ["late"]
+
+
+def _finished_log(path: Path, n: int) -> None:
+    with Recorder(path, metadata={"rover_hil": {"source": "test"}}, attachments={"config.yaml": b"a: 1\n"},
+                  chunk_size_bytes=2048) as r:
+        r.register(CYCLE_TOPIC, "rover_hil.Cycle", {"type": "object"})
+        for k in range(n):
+            r.record(CYCLE_TOPIC, k * 4_000_000, {"cycle": k, "pad": "x" * 64})
+
+
+def test_merge_reads_sources_with_the_tolerant_reader(tmp_path: Path) -> None:
+    """merge_logs reads through rover_hil.recorder.reading: the prefix index of a cut file never
+    raises, a finished file that is damaged before its footer fails the merge (dst untouched),
+    is_complete is the reader's completeness, and metadata/attachments keep their records."""
+    from rover_hil.recorder.merge import is_complete, merge_logs
+    from rover_hil.recorder.reading import DamagedLogError, has_footer, open_log_prefix
+
+    src, dst = tmp_path / "src.mcap", tmp_path / "dst.mcap"
+    _finished_log(src, 400)
+    data = src.read_bytes()
+    index = open_log_prefix(src, attachments=True)
+    assert index.complete and has_footer(src) and is_complete(src) and len(index.units) > 3
+    assert [a.name for a in index.attachment_records] == ["config.yaml"]
+    assert index.attachment_records[0].media_type and index.attachments["config.yaml"] == b"a: 1\n"
+    assert [m.name for m in index.metadata_records][0] == "rover_hil"
+    (channel,) = index.state.channels.values()
+    schema = index.schema_of(channel)
+    assert schema is not None and schema.name == "rover_hil.Cycle"
+
+    # a finished file with a flipped byte in a chunk: the merge fails, dst is left as it was
+    mid = index.units[2].offset + 60  # (inside its compressed data)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(data[:mid] + bytes([data[mid] ^ 0xFF]) + data[mid + 1:])
+    assert has_footer(bad) and not is_complete(bad)
+    dst.write_bytes(b"before")
+    with pytest.raises(DamagedLogError, match="is damaged"):
+        merge_logs(dst, [src, bad])
+    assert dst.read_bytes() == b"before"
+
+    # the same bytes without the footer: a cut-off source, read as far as readable
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:mid] + bytes([data[mid] ^ 0xFF]) + data[mid + 1:len(data) // 2])
+    prefix = open_log_prefix(cut)
+    assert prefix.state.corrupt and not has_footer(cut) and not is_complete(cut)
+    rep = merge_logs(dst, [src, cut])
+    s, c = rep.sources
+    assert s.complete and s.messages == 400 and s.reason == "complete"
+    assert not c.complete and 0 < c.messages < 400 and c.reason.startswith("unreadable from a record on (corrupt")
+    assert rep.messages == 400 + c.messages and c.metadata["rover_hil"] == {"source": "test"}
+    with dst.open("rb") as f:
+        reader = make_reader(f)
+        assert [a.name for a in reader.iter_attachments()] == ["config.yaml"]  # first source wins
+        got = [(m.log_time, m.sequence) for _, _, m in reader.iter_messages(log_time_order=False)]
+    assert got == sorted(got) and len(got) == rep.messages
+    assert not is_complete(tmp_path / "missing.mcap") and not is_complete(tmp_path)

@@ -2,12 +2,15 @@
 
 Messages are written in ``(log_time, source index, sequence)`` order of the sources, so ties in time
 are ordered deterministically, never by wall clock. Metadata and attachments of every source are kept
-(first source wins on a name clash). Sources are read with the official reader.
+(first source wins on a name clash). Sources are read with :mod:`rover_hil.recorder.reading`, the
+project's one tolerant reader (no index trusted, chunk sizes bounded, CRCs checked).
 
 A source need not be complete. One without its summary (its writer was killed, or stopped on a
-full disk) is read in file order with the official stream reader, as far as it is readable: every
-complete, CRC-valid chunk up to the first truncated or corrupt record (a chunk is kept whole or not
-at all). :class:`MergeReport` says, per source, whether it was complete and how far it was read.
+full disk) is read as far as it is readable (:func:`~rover_hil.recorder.reading.open_log_prefix`):
+every complete, CRC-valid chunk up to the first truncated or corrupt record (a chunk is kept whole
+or not at all). A source its writer finished (it ends with a footer) must be readable to its end:
+if it is not, it is damaged, not cut off, and the merge fails. :class:`MergeReport` says, per
+source, whether it was complete and how far it was read.
 
 ``dst`` may be one of the sources (the daemon's log, merged in place): the output goes to a
 temporary file beside ``dst`` that replaces it only when the merge succeeded
@@ -23,15 +26,19 @@ import stat
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
 
-from mcap.exceptions import EndOfFile
-from mcap.reader import make_reader
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Message, Schema
 from mcap.writer import CompressionType, Writer
 
 from rover_hil.fileio import atomic_open
+from rover_hil.recorder.reading import (
+    DamagedLogError,
+    LogError,
+    describe_damage,
+    has_footer,
+    iter_log_messages,
+    open_log_prefix,
+)
 
 __all__ = ["MergeReport", "Rewrite", "SourceRead", "is_complete", "merge_logs"]
 
@@ -44,8 +51,9 @@ _Item = tuple[int, int, int, "Schema | None", Channel, Message]
 class SourceRead:
     """How far one source was read.
 
-    ``complete``: the file has its summary and every message was read; else it was read in file
-    order up to ``reason`` (the first truncated or corrupt record). ``messages``: messages read;
+    ``complete``: the file is complete (readable to its DataEnd, footer and closing magic) and
+    every message was read; else it was read up to ``reason`` (the first truncated or corrupt
+    record). ``messages``: messages read;
     ``written``: of them, written to the output (a rewrite may drop some). ``metadata``: its
     metadata records by name (also those a first source's record of the same name shadowed).
     """
@@ -72,102 +80,46 @@ class MergeReport:
 
 
 def is_complete(path: str | Path) -> bool:
-    """True when ``path`` is an MCAP file with its summary section (its writer finished it)."""
+    """True when ``path`` is a complete MCAP file: readable to its DataEnd, footer and closing
+    magic (``LogIndex.complete`` of :mod:`rover_hil.recorder.reading`); False when it is
+    missing, not MCAP, truncated or corrupt."""
     try:
-        with open(path, "rb") as f:
-            return make_reader(f).get_summary() is not None
-    except Exception:  # noqa: BLE001 - any failure to find the summary means "not complete"
+        return open_log_prefix(path).complete
+    except LogError:
         return False
 
 
-class _Exact:
-    """A file whose ``read(n)`` returns exactly ``n`` bytes or raises :class:`EndOfFile`: the
-    stream reader then stops at a record cut off by the end of the file instead of parsing the
-    short rest."""
-
-    def __init__(self, f: IO[bytes]) -> None:
-        self._f = f
-
-    def read(self, n: int = -1) -> bytes:
-        data = self._f.read(n)
-        if n is not None and n >= 0 and len(data) < n:
-            raise EndOfFile()
-        return data
-
-
 class _Source:
-    """One source: its metadata, attachments and messages, read whole or as far as readable."""
+    """One source: its metadata, attachments and messages, read whole or as far as readable.
+
+    Raises :class:`~rover_hil.recorder.reading.DamagedLogError` for a finished (footer) source
+    that is not readable to its end, ``LogError`` for a missing or non-MCAP one."""
 
     def __init__(self, path: Path, idx: int) -> None:
         self.path, self.idx = path, idx
-        self.metadata: list[Metadata] = []
-        self.attachments: list[Attachment] = []
-        self.complete = is_complete(path)
+        self.index = index = open_log_prefix(path, attachments=True)
+        state = index.state
+        self.complete = state.complete
+        if not self.complete and has_footer(path):
+            raise DamagedLogError(describe_damage(path, state), path=index.path,
+                                  offset=state.damage_offset or 0, reason=state.stop_reason)
+        self.metadata = index.metadata_records
+        self.attachments = index.attachment_records
         self.messages = 0
         self.written = 0
-        self.reason = "complete"
-        self._in_order = True
         if self.complete:
-            with open(path, "rb") as f:
-                r = make_reader(f)
-                self.metadata = list(r.iter_metadata())
-                self.attachments = list(r.iter_attachments())
-        else:  # first pass: metadata, attachments, how many messages, whether in log-time order
-            last = None
-            for rec in self._records():
-                if isinstance(rec, Metadata):
-                    self.metadata.append(rec)
-                elif isinstance(rec, Attachment):
-                    self.attachments.append(rec)
-                elif isinstance(rec, Message):
-                    self.messages += 1
-                    if last is not None and rec.log_time < last:
-                        self._in_order = False
-                    last = rec.log_time
-
-    def _records(self) -> Iterator[Any]:
-        """Records of an incomplete file in file order, up to the first unreadable one (its
-        cause in ``reason``)."""
-        with open(self.path, "rb") as f:
-            try:
-                yield from StreamReader(_Exact(f), validate_crcs=True).records  # type: ignore[arg-type]
-                self.reason = "read to its end"
-            except EndOfFile:
-                self.reason = "truncated (the file ends inside a record or before its summary)"
-            except Exception as err:  # noqa: BLE001 - a corrupt record ends what is readable
-                self.reason = f"unreadable from a record on ({type(err).__name__}: {err})"
+            self.reason = "complete"
+        elif state.corrupt:
+            self.reason = f"unreadable from a record on ({state.stop_reason})"
+        else:
+            self.reason = "truncated (the file ends inside a record or before its summary)"
 
     def iter_messages(self) -> Iterator[_Item]:
-        """``(log_time, idx, sequence, schema, channel, message)`` in log-time order."""
-        if self.complete:
-            with open(self.path, "rb") as f:
-                for schema, channel, msg in make_reader(f).iter_messages(log_time_order=True):
-                    self.messages += 1
-                    yield (msg.log_time, self.idx, msg.sequence, schema, channel, msg)
-            return
-        items = self._stream_messages()
-        if not self._in_order:  # (events may be written after a later cycle's record)
-            items = iter(sorted(items, key=lambda it: it[0]))
-        yield from items
-
-    def _stream_messages(self) -> Iterator[_Item]:
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        left = self.messages  # (the first pass's count: the same prefix, however the tail reads)
-        reason = self.reason
-        for rec in self._records():
-            if left <= 0:
-                break
-            if isinstance(rec, Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                channels[rec.id] = rec
-            elif isinstance(rec, Message):
-                left -= 1
-                ch = channels.get(rec.channel_id)
-                if ch is not None:
-                    yield (rec.log_time, self.idx, rec.sequence, schemas.get(ch.schema_id), ch, rec)
-        self.reason = reason
+        """``(log_time, idx, sequence, schema, channel, message)`` in (log time, sequence) order."""
+        schema_of, idx = self.index.schema_of, self.idx
+        for channel, msg in iter_log_messages(self.index):
+            self.messages += 1
+            yield (msg.log_time, idx, msg.sequence, schema_of(channel), channel, msg)
 
     def read(self) -> SourceRead:
         """What was read (after :meth:`iter_messages` ran)."""
@@ -181,7 +133,8 @@ def merge_logs(dst: str | Path, srcs: Sequence[str | Path], *,
 
     ``rewrite[topic](log_time_ns, data)`` may relabel a message (new log time and payload) or drop
     it (None), e.g. to put the emulator's truth on the daemon's cycle numbers. Raises ``OSError``
-    (e.g. disk full) or the reader's error for a complete source that cannot be read; ``dst`` is
+    (e.g. disk full), :class:`~rover_hil.recorder.reading.DamagedLogError` for a complete source
+    that cannot be read to its end, or ``LogError`` for a missing or non-MCAP source; ``dst`` is
     then untouched.
     """
     rewrite = rewrite or {}

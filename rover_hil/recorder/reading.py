@@ -20,6 +20,9 @@ API:
 * :func:`open_log`: one pass over a log into a :class:`LogIndex` (channels, metadata,
   attachments, where the messages are). Raises :class:`DamagedLogError` on corruption, and on a
   truncation unless ``allow_truncated``.
+* :func:`open_log_prefix`: the same index of whatever is readable, never raising for damage
+  (the :class:`LogIndex` says how far the log is readable and why not further); with
+  :func:`has_footer` for whether its writer finished the file (the ``sim`` merge).
 * :func:`iter_log_messages`: the messages of a :class:`LogIndex` in (log time, sequence) order,
   re-reading one chunk at a time (memory stays about one chunk).
 
@@ -60,8 +63,10 @@ __all__ = [
     "check_log_file",
     "chunk_limit_bytes",
     "describe_damage",
+    "has_footer",
     "iter_log_messages",
     "open_log",
+    "open_log_prefix",
     "scan_messages",
     "scan_records",
 ]
@@ -376,6 +381,16 @@ def _note(state: ScanState, kind: str, payload: Any) -> None:
                 state.channels[rec.id] = rec
 
 
+def has_footer(path: str | Path) -> bool:
+    """True if the file ``path`` ends with a footer record and the closing magic: its writer
+    finished it. Only those last bytes are read; nothing in the footer is trusted or used (a
+    finished file may still be damaged before it: :func:`open_log` says). Raises
+    :class:`LogError` if there is no such file."""
+    p = check_log_file(path)
+    with open(p, "rb") as f:
+        return _has_footer(f, f.seek(0, io.SEEK_END))
+
+
 def _has_footer(f: BinaryIO, size: int) -> bool:
     """True if the stream ends with a footer record and the closing magic."""
     tail = _RECORD_HEADER.size + 20 + len(MAGIC)
@@ -420,6 +435,9 @@ class LogIndex:
     ``metadata``: name -> {key: value}; ``attachments``: name -> bytes (only with
     ``attachments=True``, else empty); ``attachment_sizes``: name -> size [bytes];
     ``state``: the scan (channels, schemas, completeness); ``units``: where the messages are.
+    ``metadata_records`` / ``attachment_records``: the records themselves in file order, a name
+    possibly repeated (``metadata`` keeps a name's last; attachment records, with their times
+    and media type, only with ``attachments=True``), for a tool that copies them (a merge).
     """
 
     path: Path
@@ -428,6 +446,8 @@ class LogIndex:
     attachments: dict[str, bytes] = field(default_factory=dict)
     attachment_sizes: dict[str, int] = field(default_factory=dict)
     units: list[_Unit] = field(default_factory=list)
+    metadata_records: list[Metadata] = field(default_factory=list)
+    attachment_records: list[Attachment] = field(default_factory=list)
 
     @property
     def complete(self) -> bool:
@@ -438,6 +458,11 @@ class LogIndex:
     def topics(self) -> list[str]:
         """Topics of the log's channels, in channel-id order (a topic may repeat)."""
         return [c.topic for _i, c in sorted(self.state.channels.items())]
+
+    def schema_of(self, channel: Channel) -> Schema | None:
+        """The schema of ``channel``: None for schema id 0 (no schema) or an id the log does
+        not define."""
+        return self.state.schemas.get(channel.schema_id) if channel.schema_id else None
 
 
 def open_log(path: str | Path, *, attachments: bool = False,
@@ -455,12 +480,8 @@ def open_log(path: str | Path, *, attachments: bool = False,
         LogError: no such file, or not an MCAP file.
         DamagedLogError: a corrupt record (or a truncation, see ``allow_truncated``).
     """
-    p = check_log_file(path)
-    state = ScanState(path=p)
-    index = LogIndex(path=p, state=state)
-    with open(p, "rb") as f:
-        for kind, payload, offset in scan_records(f, state):
-            _index_record(index, kind, payload, offset, keep_attachments=attachments)
+    index = open_log_prefix(path, attachments=attachments)
+    p, state = index.path, index.state
     truncated = not state.data_complete
     if state.corrupt or (truncated and (not allow_truncated or state.good_end_offset <= len(MAGIC))):
         raise DamagedLogError(describe_damage(p, state), path=p,
@@ -470,14 +491,39 @@ def open_log(path: str | Path, *, attachments: bool = False,
     return index
 
 
+def open_log_prefix(path: str | Path, *, attachments: bool = False) -> LogIndex:
+    """The :class:`LogIndex` of what is readable in the log at ``path``: like :func:`open_log`,
+    but damage never raises and nothing is logged.
+
+    The index holds every complete record up to the first truncated or corrupt one; a chunk is
+    one record, so it is indexed whole (decompressed and CRC-checked) or not at all. How far the
+    file was readable is in ``index.state``: ``complete``, ``data_complete``, ``corrupt``,
+    ``stop_reason``, ``damage_offset``, ``good_end_offset``. An empty file, or one cut inside or
+    right after the magic, gives an empty index. :func:`open_log` is this plus its policy on
+    damage; :func:`iter_log_messages` reads the index's messages.
+
+    Raises:
+        LogError: no such file, or not an MCAP file.
+    """
+    p = check_log_file(path)
+    state = ScanState(path=p)
+    index = LogIndex(path=p, state=state)
+    with open(p, "rb") as f:
+        for kind, payload, offset in scan_records(f, state):
+            _index_record(index, kind, payload, offset, keep_attachments=attachments)
+    return index
+
+
 def _index_record(index: LogIndex, kind: str, payload: Any, offset: int, *,
                   keep_attachments: bool) -> None:
     if kind == "metadata":
         index.metadata[payload.name] = dict(payload.metadata)
+        index.metadata_records.append(payload)
     elif kind == "attachment":
         index.attachment_sizes[payload.name] = len(payload.data)
         if keep_attachments:
             index.attachments[payload.name] = bytes(payload.data)
+            index.attachment_records.append(payload)
     elif kind in ("chunk", "message"):
         msgs = [r for r in payload if isinstance(r, Message)] if kind == "chunk" else [payload]
         if msgs:
