@@ -9,7 +9,6 @@ not open) the master side of each bus from them.
 from __future__ import annotations
 
 import functools
-import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from pathlib import Path
 
@@ -18,33 +17,11 @@ import can
 from drivers.bus import DriveCanBus
 from drivers.master import DriveBus
 from drivers.spec import MULTICAST_INTERFACES, ActuatorSpec, BusSpec
-from rover_hil.config.rover import WHEEL_KEYS, ActuatorConfig, BusConfig, RoverConfig
-from rover_hil.errors import ConfigError
+from rover_hil.config.rover import ActuatorConfig, BusConfig, RoverConfig
+from rover_hil.config.urdf import wheel_radius_from_urdf
 
-__all__ = ["actuator_spec", "bus_spec", "command_limits_nm", "drive_bus_factory",
-           "wheel_radius_from_urdf"]
-
-
-def wheel_radius_from_urdf(path: Path) -> float:
-    """Collision-cylinder radius of the four wheel links (all equal in the LRU URDF) [m].
-
-    Read from the URDF text (no model): both the controller's model and the drives' command
-    bounds (wheel force times radius) use it."""
-    try:
-        root = ET.parse(path).getroot()
-    except (OSError, ET.ParseError) as err:
-        raise ConfigError(f"cannot read the URDF: {err}", source=str(path)) from None
-    radii = []
-    for key in WHEEL_KEYS:
-        link = root.find(f"./link[@name='wheel_{key}']")
-        cyl = None if link is None else link.find("./collision/geometry/cylinder")
-        if cyl is None:
-            raise ConfigError(f"URDF link 'wheel_{key}' needs a collision cylinder (wheel radius)")
-        radii.append(float(cyl.attrib["radius"]))
-    if max(radii) - min(radii) > 1e-9:
-        raise ConfigError(f"wheels must have equal radii, got {radii}")
-    return radii[0]
-
+__all__ = ["actuator_spec", "bus_spec", "command_limits_nm", "drive_bus_factory", "drive_specs",
+           "eds_folder", "wheel_radius_from_urdf"]
 
 
 @functools.lru_cache(maxsize=16)
@@ -60,6 +37,20 @@ def command_limits_nm(cfg: RoverConfig) -> dict[str, float]:
     out = {a.name: float(lim.wheel_force_n) * r for a in cfg.wheels()}
     out.update({a.name: float(t) for a, t in zip(cfg.arm(), lim.arm_torque_nm, strict=True)})
     return out
+
+
+def drive_specs(cfg: RoverConfig) -> dict[str, list[ActuatorSpec]]:
+    """The drive specs of each bus, by bus name, as the master's side of the bus gets them (torque
+    commands bounded by :func:`command_limits_nm`)."""
+    limits = command_limits_nm(cfg)
+    return {name: [actuator_spec(a, limits.get(a.name)) for a in cfg.actuators if a.bus == name]
+            for name in cfg.buses}
+
+
+def eds_folder(cfg: RoverConfig) -> Path:
+    """The folder start-up reads the EDS files from: that of ``eds.cst``; each drive's file in
+    it is ``cia402_<mode>.eds`` (:class:`drivers.master.DriveBus` picks it by the drive's mode)."""
+    return cfg.eds_path("cst").parent
 
 
 def actuator_spec(a: ActuatorConfig, command_limit_nm: float | None = None) -> ActuatorSpec:
@@ -109,14 +100,14 @@ def drive_bus_factory(cfg: RoverConfig, *, heartbeat_timeout_ms: int | None = No
     Torque commands are bounded by :func:`command_limits_nm`. ``open_raw(name)``: the python-can
     bus to talk through instead of opening the config's (e.g. the replay's player).
     """
-    eds_dir = cfg.eds_path("cst").parent
+    eds_dir = eds_folder(cfg)
     hb = cfg.safety.heartbeat_timeout_ms if heartbeat_timeout_ms is None else heartbeat_timeout_ms
     rx = cfg.loop.receive_timeout_ms / 1000.0 if receive_timeout_s is None else receive_timeout_s
 
-    limits = command_limits_nm(cfg)
+    specs = drive_specs(cfg)
 
     def factory(name: str) -> DriveBus:
-        acts = [actuator_spec(a, limits.get(a.name)) for a in cfg.actuators if a.bus == name]
+        acts = specs[name]
         spec = bus_spec(name, cfg.buses[name])
         raw = None if open_raw is None else DriveCanBus(spec, open_raw(name))
         return DriveBus(spec, acts, eds_dir, bus=raw, heartbeat_timeout_ms=hb,

@@ -32,10 +32,11 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from rover_hil.config.rover import RoverConfig, _format_validation, shipped_configs_dir
+from rover_hil.config.fields import Ordered, Range, format_validation
+from rover_hil.config.rover import JOINT_RAD_MAX, RoverConfig, shipped_configs_dir
+from rover_hil.config.yamlio import load_yaml, read_text_file
 from rover_hil.errors import ConfigError
 
 __all__ = [
@@ -57,27 +58,39 @@ __all__ = [
 DEFAULT_SCENARIO = "tcp-regulation"
 FAULT_KINDS = ("node_silent", "drop_frames", "corrupt_frames", "delay_frames", "drive_fault", "bus_off")
 
-Vec3 = tuple[float, float, float]
-NonNegFloat = Annotated[float, Field(ge=0.0)]
+#: the longest scenario and the latest time anything in it may happen [s] (about 11 days)
+TIME_MAX_S = 1e6
+#: the farthest world coordinate a scenario may name [m]
+WORLD_MAX_M = 1e4
+
+# --- the ranges of the schema's numbers (fields.Range: finite and within both bounds) ----------
+TimeS = Annotated[float, Range(0.0, TIME_MAX_S, "s")]
+WorldM = Annotated[float, Range(-WORLD_MAX_M, WORLD_MAX_M, "m")]
+AngleRad = Annotated[float, Range(-JOINT_RAD_MAX, JOINT_RAD_MAX, "rad")]
+OffsetM = Annotated[float, Range(-100.0, 100.0, "m")]
+RotRad = Annotated[float, Range(-10.0, 10.0, "rad")]
+SteerRad = Annotated[float, Range(-math.pi, math.pi, "rad")]
+ForceN = Annotated[float, Range(-1e5, 1e5, "N")]
+TorqueNm = Annotated[float, Range(-1e4, 1e4, "Nm")]
+Friction = Annotated[float, Range(0.0, 100.0)]
+NodeId = Annotated[int, Range(1, 127)]
+Pose = tuple[WorldM, WorldM, AngleRad]  # W: x m, y m, theta rad
+Interval = Annotated[tuple[TimeS, TimeS], Ordered("start", "end")]
+WorldRange = Annotated[tuple[WorldM, WorldM], Ordered("start", "end")]
 
 
 class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
 
 
-def _interval(v: tuple[float, float], what: str) -> tuple[float, float]:
-    if not (math.isfinite(v[0]) and math.isfinite(v[1])) or not v[0] < v[1]:
-        raise ValueError(f"{what} must be finite [start, end] with start < end, got {list(v)}")
-    return v
-
-
 # --- initial state ------------------------------------------------------------------------
 class Initial(_Frozen):
     """Initial state of the emulated rover (the daemon reads it back from the drives)."""
 
-    base_xytheta: Vec3 = (0.0, 0.0, 0.0)  # W: m, m, rad
-    q_arm_rad: tuple[float, float, float, float, float, float] = (0.0, -0.35, 1.9, 0.0, 1.0, 0.0)
-    steering_rad: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    base_xytheta: Pose = (0.0, 0.0, 0.0)  # W: m, m, rad
+    q_arm_rad: tuple[AngleRad, AngleRad, AngleRad, AngleRad, AngleRad, AngleRad] = (
+        0.0, -0.35, 1.9, 0.0, 1.0, 0.0)
+    steering_rad: tuple[SteerRad, SteerRad, SteerRad, SteerRad] = (0.0, 0.0, 0.0, 0.0)
 
 
 # --- setpoint -----------------------------------------------------------------------------
@@ -85,10 +98,10 @@ class Waypoint(_Frozen):
     """One waypoint. ``tcp``: ``pos_m`` (W, m) and ``rot_rad`` (rotation vector, rad) offsets;
     ``platform``: ``xytheta`` absolute planar base pose (W: m, m, rad)."""
 
-    t_s: float = Field(ge=0.0)
-    pos_m: Vec3 | None = None
-    rot_rad: Vec3 | None = None
-    xytheta: Vec3 | None = None
+    t_s: TimeS
+    pos_m: tuple[OffsetM, OffsetM, OffsetM] | None = None
+    rot_rad: tuple[RotRad, RotRad, RotRad] | None = None
+    xytheta: Pose | None = None
 
 
 class Setpoint(_Frozen):
@@ -124,14 +137,9 @@ class Setpoint(_Frozen):
 class TerrainPatch(_Frozen):
     """Axis-aligned rectangle of the ground in W with its own friction coefficient."""
 
-    x_m: tuple[float, float]
-    y_m: tuple[float, float]
-    friction: NonNegFloat
-
-    @field_validator("x_m", "y_m")
-    @classmethod
-    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
-        return _interval(v, "range")
+    x_m: WorldRange
+    y_m: WorldRange
+    friction: Friction
 
     def contains(self, x_m: float, y_m: float) -> bool:
         """Whether the world point (x, y) [m] lies in the patch (closed lower, open upper edge)."""
@@ -143,10 +151,10 @@ class TerrainSpec(_Frozen):
     patch containing a point wins); ``slope_rad``: the ground's inclination, downhill towards +x
     of W [rad] (the emulator tilts gravity by it; the controller's model stays planar)."""
 
-    default_friction: NonNegFloat = 1.0
-    patches: tuple[TerrainPatch, ...] = ()
-    slope_rad: float = Field(default=0.0, ge=-0.5, le=0.5, allow_inf_nan=False,
-                             description="ground inclination, downhill towards +x of W [rad]")
+    default_friction: Friction = 1.0
+    patches: tuple[TerrainPatch, ...] = Field(default=(), max_length=1000)
+    slope_rad: Annotated[float, Range(-0.5, 0.5, "rad")] = Field(
+        default=0.0, description="ground inclination, downhill towards +x of W [rad]")
 
     def friction_at(self, x_m: float, y_m: float) -> float:
         """Effective friction coefficient at the world point (x, y) [m]."""
@@ -165,15 +173,10 @@ class WrenchSpec(_Frozen):
     """
 
     body: Literal["tcp", "base"]
-    t_s: tuple[float, float]
-    force_n: Vec3 = (0.0, 0.0, 0.0)
-    torque_nm: Vec3 = (0.0, 0.0, 0.0)
+    t_s: Interval
+    force_n: tuple[ForceN, ForceN, ForceN] = (0.0, 0.0, 0.0)
+    torque_nm: tuple[TorqueNm, TorqueNm, TorqueNm] = (0.0, 0.0, 0.0)
     profile: Literal["constant", "ramp", "half_sine"] = "constant"
-
-    @field_validator("t_s")
-    @classmethod
-    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
-        return _interval(v, "t_s")
 
     def scale_at(self, t_s: float) -> float:
         """Profile factor in [0, 1] at time ``t_s`` [s]."""
@@ -197,8 +200,8 @@ class NodeSilentFault(_FaultBase):
     """Node ``node`` on ``bus`` sends nothing from ``t_s`` on (and ignores what it hears)."""
 
     kind: Literal["node_silent"]
-    node: int = Field(ge=1, le=127)
-    t_s: float = Field(ge=0.0)
+    node: NodeId
+    t_s: TimeS
 
 
 class FrameFault(_FaultBase):
@@ -207,32 +210,27 @@ class FrameFault(_FaultBase):
     ``delay_ms`` each with ``probability``; the random draws come from ``seed`` alone."""
 
     kind: Literal["drop_frames", "corrupt_frames", "delay_frames"]
-    node: int | None = Field(default=None, ge=1, le=127)
-    t_s: tuple[float, float]
-    probability: float = Field(default=1.0, ge=0.0, le=1.0)
-    seed: int = Field(default=0, ge=0)
-    delay_ms: float = Field(default=5.0, ge=0.0)
-
-    @field_validator("t_s")
-    @classmethod
-    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
-        return _interval(v, "t_s")
+    node: NodeId | None = None
+    t_s: Interval
+    probability: Annotated[float, Range(0.0, 1.0)] = 1.0
+    seed: Annotated[int, Range(0, (1 << 63) - 1)] = 0
+    delay_ms: Annotated[float, Range(0.0, 10_000.0, "ms")] = 5.0
 
 
 class DriveFaultInjection(_FaultBase):
     """Drive ``node`` on ``bus`` faults at ``t_s`` with the CiA 301/402 ``error_code`` (EMCY)."""
 
     kind: Literal["drive_fault"]
-    node: int = Field(ge=1, le=127)
-    t_s: float = Field(ge=0.0)
-    error_code: int = Field(ge=1, le=0xFFFF)
+    node: NodeId
+    t_s: TimeS
+    error_code: Annotated[int, Range(1, 0xFFFF)]
 
 
 class BusOffFault(_FaultBase):
     """``bus`` goes bus-off at ``t_s``: an error frame, then silence from every node."""
 
     kind: Literal["bus_off"]
-    t_s: float = Field(ge=0.0)
+    t_s: TimeS
 
 
 Fault = Annotated[NodeSilentFault | FrameFault | DriveFaultInjection | BusOffFault,
@@ -243,9 +241,9 @@ Fault = Annotated[NodeSilentFault | FrameFault | DriveFaultInjection | BusOffFau
 class Scenario(_Frozen):
     """One scenario file. Immutable; :func:`load_scenario` builds it."""
 
-    name: str = Field(pattern=r"^[a-z0-9][a-z0-9.\-_]*$")
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9.\-_]*$", max_length=128)
     description: str = ""
-    duration_s: float = Field(default=10.0, gt=0.0)
+    duration_s: Annotated[float, Range(0.0, TIME_MAX_S, "s", lo_open=True)] = 10.0
     config_overrides: dict[str, Any] = Field(default_factory=dict)
     initial: Initial = Initial()
     setpoint: Setpoint = Setpoint()
@@ -343,16 +341,15 @@ def list_scenarios() -> list[str]:
 
 def parse_scenario(text: str, *, source: str = "<string>", stem: str | None = None) -> Scenario:
     """Validate YAML text into a :class:`Scenario`; ``stem`` (the file stem) must equal ``name``."""
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise ConfigError(f"not valid YAML: {err}", source=source) from None
+    data = load_yaml(text, source=source)
     if not isinstance(data, dict):
-        raise ConfigError("the file must hold a mapping of keys", source=source)
+        raise ConfigError("the file must hold a mapping of keys (name: ..., setpoint: ...; see "
+                          "configs/scenarios/)", source=source)
     try:
         sc = Scenario.model_validate({**data, "source_yaml": text})
     except ValidationError as err:
-        raise ConfigError(_format_validation(err), source=source) from None
+        raise ConfigError(format_validation(err, model=Scenario, skip=FAULT_KINDS),
+                          source=source) from None
     if stem is not None and sc.name != stem:
         raise ConfigError(f"name: '{sc.name}' must equal the file stem '{stem}'", source=source)
     return sc
@@ -378,9 +375,6 @@ def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO) -> Scenario:
         p = scenario_dir() / f"{s}.yaml"
         if not p.exists():
             raise ConfigError(f"unknown scenario '{s}'; valid: {', '.join(list_scenarios())}")
-    try:
-        text = p.read_text()
-    except OSError as err:
-        raise ConfigError(f"cannot read scenario: {err.strerror}", source=str(p)) from None
+    text = read_text_file(p, "scenario")
     return parse_scenario(text, source=str(p), stem=p.stem)
 

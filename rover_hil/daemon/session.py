@@ -172,6 +172,9 @@ def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration
     """Start the daemon, run it, stop it in order. Never leaves a drive enabled on error.
 
     ``cpu``: pin the daemon to this CPU (default ``loop.cpu``)."""
+    from rover_hil.config.preflight import preflight  # what check-config checks, before any bus
+
+    preflight(cfg, warn=log.warning)
     limit_blas_threads(1)
     # the recorder / telemetry threads must not keep the loop thread waiting for the GIL
     sys.setswitchinterval(2e-4)
