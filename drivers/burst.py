@@ -591,7 +591,14 @@ class BurstMulticastBus(BusABC):
     def recv_all(self, timeout: float | None = None) -> list[Message]:
         """Every frame there is, waiting up to ``timeout`` s for the first (like :meth:`recv`;
         the hook ``drivers.bus.DriveCanBus`` uses): a whole datagram for one call."""
-        first = self.recv(timeout)
+        rxq = self._rxq
+        if not rxq and timeout is not None and self._filters is None \
+                and not _BUS_LOG.isEnabledFor(BusABC.RECV_LOGGING_LEVEL):
+            # what BusABC.recv does without filters: _recv_internal returns a frame, or None
+            # once the timeout has passed (never a filtered-out frame)
+            first, _filtered = self._recv_internal(timeout)
+        else:
+            first = self.recv(timeout)
         if first is None:
             return []
         out = [first]

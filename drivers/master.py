@@ -82,6 +82,7 @@ _TPDO1_UNPACK = codec.TPDO1_STRUCT.unpack  # (statusword, position counts, torqu
 _TPDO2_UNPACK = codec.TPDO2_STRUCT.unpack  # (velocity counts/s, error code, mode display)
 _SYNC_TRIES = 3  # attempts to send one SYNC before the window is given up (no answer can come)
 _HB_OPERATIONAL = codec.encode_heartbeat(codec.HB_OPERATIONAL)
+_new_tuple = tuple.__new__  # a NamedTuple of the hot path from its fields in order (no keyword parsing)
 _NODE_FRAMES = frozenset({FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY, FrameKind.HEARTBEAT})
 #: frames only a CANopen master sends (besides its heartbeat, node MASTER_NODE_ID): a bus never
 #: hears its own, so one received means another master drives these nodes too
@@ -358,6 +359,12 @@ class DriveBus:
         self._epoch0_ns = time.time_ns()
         now = self._now_ns()
         self._nodes = {a.node_id: _NodeState(a, now) for a in self.actuators}
+        # the TPDOs of this bus's nodes by COB-ID: the frames of every cycle, decoded without
+        # classifying them first (the same kind and node state the classification gives)
+        self._tpdo_cobs: dict[int, tuple[FrameKind, _NodeState]] = {}
+        for n, st in self._nodes.items():
+            self._tpdo_cobs[codec.COB_TPDO1 + n] = (FrameKind.TPDO1, st)
+            self._tpdo_cobs[codec.COB_TPDO2 + n] = (FrameKind.TPDO2, st)
         self.clamps = ClampCounter()
         self._closed = False
         self._pending_events: list[BusEvent] = []
@@ -629,10 +636,11 @@ class DriveBus:
         # hang guard of seconds
         limit_ns = self.hang_guard_ns if self.lockstep else DRAIN_MAX_NS
         t_drain_end = time.monotonic_ns() + limit_ns
+        wall_ns = time.time_ns
         while batch := recv_batch(0.0):
             for msg in batch:
                 data = bytes(msg.data)
-                frames.append(RawFrame(fixed or time.time_ns(), "rx", msg.arbitration_id, len(data), data))
+                frames.append(_new_tuple(RawFrame, (fixed or wall_ns(), "rx", msg.arbitration_id, len(data), data)))
                 if receive(msg.arbitration_id, data, prev, window, events, now) is None:
                     dropped += 1
             if time.monotonic_ns() >= t_drain_end and (rest := recv_batch(0.0)):
@@ -650,8 +658,8 @@ class DriveBus:
             ok = [False] * len(burst)
         self._t_sync = time.monotonic_ns()
         stamp = self._stamp_ns()
-        frames.extend(RawFrame(stamp, "tx", cob, len(data), data) for (cob, data), sent_ok in zip(burst, ok, strict=True)
-                      if sent_ok)
+        frames.extend(_new_tuple(RawFrame, (stamp, "tx", cob, len(data), data))
+                      for (cob, data), sent_ok in zip(burst, ok, strict=True) if sent_ok)
         synced = ok[len(out)]
         for _ in range(_SYNC_TRIES - 1):
             # a SYNC the transport refused (ENOBUFS) is sent again at once: in lock-step the drive
@@ -693,28 +701,34 @@ class DriveBus:
         """Process one received frame (COB-ID, data) as an answer to SYNC ``sync``;
         ``in_window``: it came in time for it; ``t_ns``: the bus clock now. Returns its kind,
         None if it was dropped."""
-        kind, node = codec.classify(cob)
-        if (what := master_frame(cob)) is not None:
-            events.append(BusEvent("second_master", self.name, t_ns, node_id=node or None, arbitration_id=cob,
-                                   detail=self._second_master(what)))
-            return None
-        if kind is FrameKind.TIME:  # lock-step: the drive side's answer to SYNC ``sync`` is complete
-            if self.lockstep_period_ns is not None and len(data) == codec.DLC_TIME and \
-                    codec.decode_time(data) == sync * self.lockstep_period_ns // 1_000_000:
-                return kind
-            events.append(BusEvent("bad_frame", self.name, t_ns, arbitration_id=cob,
-                                   detail="TIME frame that does not close this SYNC's answer"))
-            return None
-        st = self._nodes.get(node)
-        if st is None or kind not in _NODE_FRAMES:
-            if kind is FrameKind.SDO_TX and st is not None:
-                return kind  # a late SDO answer: harmless
-            events.append(BusEvent("bad_frame", self.name, t_ns, node_id=node or None,
-                                   arbitration_id=cob,
-                                   detail=f"foreign or unknown frame ({kind.value})"))
-            return None
-        if kind in (FrameKind.HEARTBEAT, FrameKind.EMCY):
-            return kind if self._note_async(kind, node, data, t_ns, events) else None
+        tpdo = self._tpdo_cobs.get(cob)  # (a TPDO of a node of this bus: no master's frame)
+        if tpdo is not None:
+            kind, st = tpdo
+            node = cob & 0x7F
+        else:
+            kind, node = codec.classify(cob)
+            if (what := master_frame(cob)) is not None:
+                events.append(BusEvent("second_master", self.name, t_ns, node_id=node or None, arbitration_id=cob,
+                                       detail=self._second_master(what)))
+                return None
+            if kind is FrameKind.TIME:  # lock-step: the drive side's answer to SYNC ``sync`` is complete
+                if self.lockstep_period_ns is not None and len(data) == codec.DLC_TIME and \
+                        codec.decode_time(data) == sync * self.lockstep_period_ns // 1_000_000:
+                    return kind
+                events.append(BusEvent("bad_frame", self.name, t_ns, arbitration_id=cob,
+                                       detail="TIME frame that does not close this SYNC's answer"))
+                return None
+            found = self._nodes.get(node)
+            if found is None or kind not in _NODE_FRAMES:
+                if kind is FrameKind.SDO_TX and found is not None:
+                    return kind  # a late SDO answer: harmless
+                events.append(BusEvent("bad_frame", self.name, t_ns, node_id=node or None,
+                                       arbitration_id=cob,
+                                       detail=f"foreign or unknown frame ({kind.value})"))
+                return None
+            if kind in (FrameKind.HEARTBEAT, FrameKind.EMCY):
+                return kind if self._note_async(kind, node, data, t_ns, events) else None
+            st = found
         try:
             if kind is FrameKind.TPDO1:
                 try:
@@ -781,6 +795,7 @@ class DriveBus:
         fixed = self._stamp_ns() if self.lockstep else None  # lock-step: simulated time of this SYNC
         bus = self.bus
         recv_batch, receive, mono = bus.recv_batch, self._receive, time.monotonic_ns
+        wall_ns, bus_now = time.time_ns, self._now_ns
         want1 = {n for n, st in self._nodes.items() if st.fresh1_sync != c}
         want2 = {n for n, st in self._nodes.items() if st.fresh2_sync != c and self._tpdo2_due(st, c)}
         # frame by frame as they came (a batch only saves the receive call per frame; what is left
@@ -805,8 +820,8 @@ class DriveBus:
             i += 1
             cob = msg.arbitration_id
             data = bytes(msg.data)
-            frames.append(RawFrame(fixed or time.time_ns(), "rx", cob, len(data), data))
-            kind = receive(cob, data, c, True, events, now if fixed else self._now_ns())
+            frames.append(_new_tuple(RawFrame, (fixed or wall_ns(), "rx", cob, len(data), data)))
+            kind = receive(cob, data, c, True, events, now if fixed else bus_now())
             if kind is FrameKind.TPDO1:
                 want1.discard(cob & 0x7F)
             elif kind is FrameKind.TPDO2:
@@ -845,10 +860,10 @@ class DriveBus:
             # (positional, the spec's conversions written out: counts_to_rad, counts_s_to_rad_s,
             # permille_to_joint_torque_nm -- the same expressions, the same bits)
             per_rad = a.counts_per_output_rad
-            nodes[n] = NodeFeedback(
+            nodes[n] = _new_tuple(NodeFeedback, (
                 n, st.statusword, state, st.position_counts / per_rad, st.velocity_counts_s / per_rad,
                 st.torque_permille * a.joint_nm_per_permille, st.error_code, st.mode_display, is_fresh,
-                0 if is_fresh else c - max(st.tpdo1_sync, -1), st.hb_state, stale)
+                0 if is_fresh else c - max(st.tpdo1_sync, -1), st.hb_state, stale))
         events.extend(self.bus.drain_events())
         snap = BusSnapshot(bus=self.name, cycle=c, nodes=MappingProxyType(nodes),
                            complete=complete, events=tuple(events), frames=tuple(frames),

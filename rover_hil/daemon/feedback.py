@@ -121,7 +121,7 @@ class FeedbackReader:
         ``running``: the daemon is in ``running`` (only then does a drive out of "operation
         enabled" count towards ``drive_not_enabled``).
         """
-        last = self._last
+        last, counters = self._last, self.counters  # (its four keys are there from the start)
         q_arm, dq_arm, steer = last.q_arm.copy(), last.dq_arm.copy(), last.steer.copy()
         wheel, tau = last.wheel.copy(), last.tau.copy()
         stale: list[str] = []
@@ -155,7 +155,7 @@ class FeedbackReader:
                     tau[a.index] = nf.torque_nm
             else:
                 complete = False
-                self._count("stale_node_cycles")
+                counters["stale_node_cycles"] += 1
             if nf.stale or nf.age_cycles >= self._stale_cycles:
                 stale.append(tag)
             if state in _FAULT_STATES:
@@ -169,10 +169,10 @@ class FeedbackReader:
                 overspeed.append(f"{a.name} {nf.velocity_rad_s:.1f} rad/s")
         for bus_name, snap in snaps.items():
             complete = complete and bool(snap.complete)
-            self._count("dropped_frames", int(getattr(snap, "dropped_frames", 0)))
+            counters["dropped_frames"] += int(getattr(snap, "dropped_frames", 0))
             for ev in snap.events:
                 kind = getattr(ev, "kind", "")
-                self._count("events")
+                counters["events"] += 1
                 self._count(f"ev_{kind}")
                 if kind == "emcy":
                     code = ev.emcy.error_code if ev.emcy is not None else 0
@@ -197,7 +197,7 @@ class FeedbackReader:
         if finite:
             self._last = _LastGood(q_arm, dq_arm, steer, wheel, tau)
         if not complete:
-            self._count("incomplete_snapshots")
+            counters["incomplete_snapshots"] += 1
         fb = Feedback(q_arm_rad=q_arm, dq_arm_rad_s=dq_arm, steer_rad=steer, wheel_omega_rad_s=wheel,
                       torque_nm=tau, drives=drives, complete=complete, finite=finite)
         facts = CycleFacts(stale_nodes=tuple(stale), fault_nodes=tuple(faults), emcy=tuple(emcy),

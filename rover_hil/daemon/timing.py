@@ -40,16 +40,20 @@ class RingStat:
     """Fixed window of durations (us)."""
 
     def __init__(self, window: int) -> None:
-        self._buf = np.zeros(window)
+        self._size = int(window)
+        self._buf = [0.0] * self._size  # (a list: one store per add, no numpy scalar)
         self._n = 0
         self._i = 0
         self.max_us = 0.0
 
     def add(self, us: float) -> None:
         """Add one duration [µs]; once the window is full it replaces the oldest."""
-        self._buf[self._i] = us
-        self._i = (self._i + 1) % self._buf.size
-        self._n = min(self._n + 1, self._buf.size)
+        i = self._i
+        self._buf[i] = us
+        i += 1
+        self._i = 0 if i == self._size else i
+        if self._n < self._size:
+            self._n += 1
         if us > self.max_us:
             self.max_us = us
 
@@ -57,7 +61,7 @@ class RingStat:
         """Median and p99 over the window, the maximum since the start [µs]; zeros if empty."""
         if self._n == 0:
             return StageFigures(0.0, 0.0, 0.0)
-        w = self._buf[: self._n] if self._n < self._buf.size else self._buf
+        w = np.asarray(self._buf[: self._n] if self._n < self._size else self._buf, dtype=float)
         med, p99 = np.percentile(w, [50.0, 99.0])
         return StageFigures(float(med), float(p99), float(self.max_us))
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import json
 import math
+import operator
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any, NamedTuple
 
@@ -61,48 +63,92 @@ def _number(x: Any, digits: int | None) -> float:
     return round(v, digits) if digits is not None and math.isfinite(v) else v
 
 
+_K_ARRAY, _K_FLOAT, _K_INT, _K_OTHER = range(4)
+
+#: one C encoder, made once (``json.dumps`` makes a new one for every call; the same bytes)
+_ENCODE = json.encoder.c_make_encoder(  # type: ignore[attr-defined]
+    None, None, json.encoder.encode_basestring_ascii, None, ":", ",", False, False, True
+) if getattr(json.encoder, "c_make_encoder", None) is not None else None
+
+
+def _dumps(value: Any) -> str:
+    """``json.dumps(value, separators=(",", ":"))`` (NaN and inf as ``NaN`` / ``Infinity``)."""
+    if _ENCODE is None:  # pragma: no cover - a Python without the C accelerator
+        return json.dumps(value, separators=_JSON)
+    return "".join(_ENCODE(value, 0))
+
+
+class _Plan(NamedTuple):
+    """How :meth:`_Record.to_dict` walks a record class (made once per class)."""
+
+    get: Callable[[Any], tuple[Any, ...]]  # the record -> every field's value, in order
+    fields: tuple[tuple[str, int, int | None, bool], ...]  # name, kind code, digits, optional
+    arrays: tuple[tuple[int | None, tuple[int, ...]], ...]  # digits -> indices of its float[] fields
+
+
+def _plan(specs: tuple[FieldSpec, ...]) -> _Plan:
+    kinds = {"float[]": _K_ARRAY, "float": _K_FLOAT, "int": _K_INT}
+    groups: dict[int | None, list[int]] = {}
+    for i, s in enumerate(specs):
+        if s.kind == "float[]":
+            groups.setdefault(s.digits, []).append(i)
+    names = tuple(s.name for s in specs)
+    get = operator.attrgetter(*names) if len(names) > 1 else (lambda r: (getattr(r, names[0]),))
+    return _Plan(get,
+                 tuple((s.name, kinds.get(s.kind, _K_OTHER), s.digits, s.optional) for s in specs),
+                 tuple((d, tuple(ix)) for d, ix in groups.items()))
+
+
 class _Record:
     """JSON encoding shared by the record types (``__slots__`` dataclasses below)."""
 
     __slots__ = ()
     _specs: tuple[FieldSpec, ...] = ()
+    _plan: _Plan = _Plan(lambda r: (), (), ())
 
     def to_dict(self) -> dict[str, Any]:
         """The record as plain JSON values (arrays rounded to their field's digits)."""
-        specs = self._specs
-        values = [getattr(self, s.name) for s in specs]
+        plan = self._plan
+        values = plan.get(self)
         # every float array rounded at once (one numpy call per digits value, not per field)
         arrays: dict[int, list[float]] = {}
-        for digits in {s.digits for s in specs if s.kind == "float[]"}:
-            idx = [i for i, s in enumerate(specs) if s.kind == "float[]" and s.digits == digits
-                   and values[i] is not None]
+        for digits, group in plan.arrays:
+            idx = [i for i in group if values[i] is not None]
             if not idx:
                 continue
-            parts = [np.asarray(values[i], dtype=float).ravel() for i in idx]
-            flat = np.concatenate(parts)
+            raw = [values[i] for i in idx]
+            try:  # 1-D float arrays (what the loop gives) are joined as they are
+                flat = np.concatenate(raw)
+                sizes = [len(v) for v in raw]
+            except (ValueError, TypeError):
+                flat = None
+            if flat is None or flat.ndim != 1 or flat.dtype != np.float64:
+                parts = [np.asarray(v, dtype=float).ravel() for v in raw]
+                flat = np.concatenate(parts)
+                sizes = [part.size for part in parts]
             flat_l = (np.round(flat, digits) if digits is not None else flat).tolist()
             at = 0
-            for i, part in zip(idx, parts, strict=True):
-                arrays[i] = flat_l[at:at + part.size]
-                at += part.size
+            for i, n in zip(idx, sizes, strict=True):
+                arrays[i] = flat_l[at:at + n]
+                at += n
         out: dict[str, Any] = {}
-        for i, s in enumerate(specs):
+        for i, (name, kind, digits, optional) in enumerate(plan.fields):
             v = values[i]
-            if v is None and s.optional:
+            if v is None and optional:
                 continue
-            if s.kind == "float[]":
-                out[s.name] = arrays[i]
-            elif s.kind == "float":
-                out[s.name] = _number(v, s.digits)
-            elif s.kind == "int":
-                out[s.name] = int(v)
+            if kind == _K_ARRAY:
+                out[name] = arrays[i]
+            elif kind == _K_FLOAT:
+                out[name] = _number(v, digits)
+            elif kind == _K_INT:
+                out[name] = int(v)
             else:
-                out[s.name] = v
+                out[name] = v
         return out
 
     def to_json(self) -> bytes:
         """:meth:`to_dict` as compact JSON bytes (what the log and zenoh carry)."""
-        return json.dumps(self.to_dict(), separators=_JSON).encode()
+        return _dumps(self.to_dict()).encode()
 
 
 @dataclass(slots=True)
@@ -201,5 +247,6 @@ class RawCanRecord:
         return b'{"cycle":%d,"frames":[%s]}' % (int(self.cycle), frames.encode())
 
 
-CycleRecord._specs = field_specs(CycleRecord)
-TruthRecord._specs = field_specs(TruthRecord)
+for _cls in (CycleRecord, TruthRecord):
+    _cls._specs = field_specs(_cls)
+    _cls._plan = _plan(_cls._specs)
