@@ -802,7 +802,12 @@ class DriveBus:
         # of it when the window closes goes back for the next exchange)
         batch: list[can.Message] = []
         i = 0
-        while same_sync and synced and (want1 or want2) and not bus.bus_off:
+        # lock-step: the window closes on the drive side's TIME frame alone, never on the last
+        # TPDO: a drive side whose TIME follows its TPDOs in a second send (python-can virtual
+        # buses) would otherwise, when it is descheduled between the two, deliver the TIME into
+        # the next window -- a bad frame there and a frame order that depends on machine load
+        closing = self.lockstep
+        while same_sync and synced and (want1 or want2 or closing) and not bus.bus_off:
             remaining = deadline - mono()
             if remaining <= 0:
                 if self.lockstep and not self.hung:

@@ -403,3 +403,44 @@ def test_configure_with_another_master_running_fails_naming_it(vspec):
         other.shutdown()
         fake.stop()
         drive_bus.shutdown()
+
+
+class _LateTime:
+    """The drive side's bus, sending each TIME frame 20 ms after the answer's TPDOs (a drive
+    thread descheduled between its two sends, as a loaded machine does it now and then)."""
+
+    def __init__(self, bus) -> None:
+        self._bus = bus
+
+    def send(self, msg):
+        if msg.arbitration_id == codec.COB_TIME:
+            time.sleep(0.02)
+        return self._bus.send(msg)
+
+    def __getattr__(self, name):
+        return getattr(self._bus, name)
+
+
+def test_lockstep_window_closes_on_its_own_time_frame_however_late(vspec):
+    """Lock-step: every TPDO of SYNC k is in, but its TIME frame comes 20 ms later. The window
+    of SYNC k still waits for it: no TIME spills into the next window (where it would be a bad
+    frame, and the frame order would depend on the machine's load)."""
+    drive_bus = open_bus(vspec)
+    fake = FakeDrives(_LateTime(drive_bus), wheels_actuators(), lockstep_period_ns=LOCKSTEP_NS).start()
+    master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=60, receive_timeout_s=0.05,
+                      enable_step_timeout_s=1.0, lockstep_period_ns=LOCKSTEP_NS)
+    try:
+        master.configure()
+        master.enable()
+        snaps = [master.exchange({}) for _ in range(20)]
+    finally:
+        master.close()
+        fake.stop()
+        drive_bus.shutdown()
+    assert all(s.dropped_frames == 0 and not s.events for s in snaps), [
+        (s.cycle, [(e.kind, e.detail) for e in s.events]) for s in snaps if s.dropped_frames or s.events]
+    for s in snaps:  # each exchange ends with its own TIME, after this SYNC went out
+        rx = [f.id for f in s.frames if f.dir == "rx"]
+        tx_sync = next(i for i, f in enumerate(s.frames) if f.dir == "tx" and f.id == codec.COB_SYNC)
+        assert rx[-1] == codec.COB_TIME and rx.count(codec.COB_TIME) == 1
+        assert all(f.id != codec.COB_TIME for f in s.frames[:tx_sync])
