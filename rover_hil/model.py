@@ -40,8 +40,8 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import lapack
 
-from rover_hil.config.drives import wheel_radius_from_urdf
 from rover_hil.config.rover import N_ARM, N_U, N_WHEELS, WHEEL_KEYS, RoverConfig
+from rover_hil.config.urdf import ARM_JOINTS, load_urdf_model, model_joint, wheel_radius_from_urdf
 from rover_hil.errors import ModelError
 
 __all__ = [
@@ -165,17 +165,16 @@ class RoverModel:
         steer = np.asarray(steering_rad, dtype=float).reshape(-1)
         if steer.shape != (N_WHEELS,):
             raise ModelError(f"steering_rad needs {N_WHEELS} entries (fl, fr, rl, rr), got {steer.shape}")
-        full = pin.buildModelFromUrdf(str(urdf_path), pin.JointModelPlanar())
+        full = load_urdf_model(urdf_path)  # (the loader check-config's preflight uses)
         names = list(full.names)
-        arm_joints = [f"arm_joint_{i}" for i in range(1, N_ARM + 1)]
-        for j in arm_joints:
+        for j in ARM_JOINTS:
             if j not in names:
                 raise ModelError(f"URDF has no joint '{j}'; joints: {names[1:]}")
         q_full = pin.neutral(full)
         lock: list[int] = []
         for i, key in enumerate(WHEEL_KEYS):
             for prefix in ("steer", "wheel"):
-                jn = f"{prefix}_{key}_joint"
+                jn = model_joint(prefix, key)
                 if jn not in names:
                     raise ModelError(f"URDF has no joint '{jn}'; joints: {names[1:]}")
                 jid = full.getJointId(jn)

@@ -52,7 +52,7 @@ def read_text_file(path: str | Path, what: str = "config") -> str:
     try:
         if p.exists() and not p.is_file():
             raise ConfigError(f"cannot read {what}: not a regular file (a folder, device or pipe); "
-                              f"give a YAML file", source=str(p))
+                              f"give a regular file", source=str(p))
         with p.open("rb") as f:
             data = f.read(MAX_FILE_BYTES + 1)
     except OSError as err:

@@ -175,6 +175,10 @@ def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration
     from rover_hil.config.preflight import preflight  # what check-config checks, before any bus
 
     preflight(cfg, warn=log.warning)
+    if telemetry and cfg.telemetry.enabled and cfg.telemetry.zenoh_config:  # (a bad one: exit 2, not 1)
+        from rover_hil.telemetry.commands import load_zenoh_config
+
+        load_zenoh_config(cfg.resolve(cfg.telemetry.zenoh_config))
     limit_blas_threads(1)
     # the recorder / telemetry threads must not keep the loop thread waiting for the GIL
     sys.setswitchinterval(2e-4)

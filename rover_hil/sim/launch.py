@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rover_hil.config.preflight import preflight
 from rover_hil.config.rover import load_config
 from rover_hil.config.scenario import load_scenario, scenario_reference
 from rover_hil.daemon.session import RunResult, run_daemon, spawn_emulator, stop_child
@@ -56,6 +57,7 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
     base = load_config(config_path)
     sc = load_scenario(scenario_name)
     cfg = sc.apply(base)
+    preflight(cfg)  # (before the emulator, which looks joints up by name)
     log_path = Path(log_path)
     truth = truth_part_path(log_path)
     claim = claim_endpoints(run_endpoints(cfg, telemetry=telemetry), exclusive=True)

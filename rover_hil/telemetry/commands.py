@@ -771,7 +771,9 @@ def parse_json5(text: str) -> Any:
     strings, trailing commas, ``+`` signs, hexadecimal integers. Raises :class:`ConfigError` with
     the line number on anything else.
     """
-    return json.loads(_json5_to_json(text))
+    from rover_hil.config.yamlio import loads_json_strict  # (a key given twice is an error)
+
+    return loads_json_strict(_json5_to_json(text))
 
 
 _IDENT = re.compile(r"[A-Za-z_$][A-Za-z0-9_$]*")
@@ -894,11 +896,10 @@ def load_zenoh_config(path: str | Path, *, validate_with_zenoh: bool = True) -> 
     dictionary files are not opened until a session starts). Raises :class:`ConfigError` naming
     the file on a missing file, a syntax error or a config zenoh refuses.
     """
+    from rover_hil.config.yamlio import read_text_file
+
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ConfigError(f"cannot read zenoh config: {e.strerror}", source=str(p)) from None
+    text = read_text_file(p, "zenoh config")  # (a regular UTF-8 file of bounded size)
     try:
         data = parse_json5(text)
     except ConfigError as e:

@@ -99,6 +99,17 @@ _BAD_LIMIT = ("<robot name='x'><link name='a'/><joint name='j' type='revolute'><
 _CHECK = ["check-config", BAD]
 _FILE = r"bad\.yaml: "
 
+_DUP_MODE = '{\n  mode: "peer",\n  mode: "client",\n}\n'
+
+
+def _zenoh_config(text: str) -> Callable[[Path], None]:
+    """``prepare``: sim.yaml with ``telemetry.zenoh_config`` = a zenoh JSON5 file of ``text``."""
+    def mutate(doc: dict[str, Any], tmp: Path) -> None:
+        (tmp / "zenoh.json5").write_text(text)
+        doc["telemetry"]["zenoh_config"] = str(tmp / "zenoh.json5")
+    return _config(mutate)
+
+
 ROWS = [
     # --- item 1: an alias bomb is refused while the YAML is read ------------------------------
     Bad("alias-bomb", _CHECK, EXIT_USAGE, _FILE + r"line \d+: more than 20 YAML aliases",
@@ -182,6 +193,11 @@ ROWS = [
     Bad("run-joint-not-in-urdf", ["run", "--config", BAD, "--fast", "--duration", "1", "--log", "{tmp}/x.mcap"],
         EXIT_USAGE, _FILE + r"actuators\.13\.joint: 'arm_joint_7' is not a joint",
         prepare=_config(_set(("actuators", 13, "joint"), "arm_joint_7")), after=_not_created("x.mcap")),
+    Bad("zenoh-config-duplicate-key", _CHECK, EXIT_USAGE,
+        r"^config error: .*zenoh\.json5: line 3: duplicate key 'mode'", prepare=_zenoh_config(_DUP_MODE)),
+    Bad("run-zenoh-config-duplicate-key", ["run", "--config", BAD, "--fast", "--duration", "1", "--log", "{tmp}/x.mcap"],
+        EXIT_USAGE, r"^config error: .*zenoh\.json5: line 3: duplicate key 'mode'",
+        prepare=_zenoh_config(_DUP_MODE), after=_not_created("x.mcap")),
 ]
 
 
