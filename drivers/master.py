@@ -374,6 +374,9 @@ class DriveBus:
         self._out: tuple[list[tuple[int, bytes]], dict[int, SentCommand]] | None = None
         self.hung = False  # lock-step: a window hit the hang guard (the drive side is gone)
         self._foreign_master: str | None = None  # configure: what another master was heard sending
+        #: lock-step: the drive side ends its answers with a TIME frame (seen once; a drive side on
+        #: the wall clock under a lock-step master sends none, and its windows close on the TPDOs)
+        self.time_closes = False
 
     @property
     def lockstep(self) -> bool:
@@ -712,6 +715,7 @@ class DriveBus:
                                        detail=self._second_master(what)))
                 return None
             if kind is FrameKind.TIME:  # lock-step: the drive side's answer to SYNC ``sync`` is complete
+                self.time_closes = True
                 if self.lockstep_period_ns is not None and len(data) == codec.DLC_TIME and \
                         codec.decode_time(data) == sync * self.lockstep_period_ns // 1_000_000:
                     return kind
@@ -802,11 +806,12 @@ class DriveBus:
         # of it when the window closes goes back for the next exchange)
         batch: list[can.Message] = []
         i = 0
-        # lock-step: the window closes on the drive side's TIME frame alone, never on the last
-        # TPDO: a drive side whose TIME follows its TPDOs in a second send (python-can virtual
-        # buses) would otherwise, when it is descheduled between the two, deliver the TIME into
-        # the next window -- a bad frame there and a frame order that depends on machine load
-        closing = self.lockstep
+        # lock-step, once the drive side has shown it closes its answers with TIME: the window
+        # closes on that TIME frame alone, never on the last TPDO -- a drive side whose TIME
+        # follows its TPDOs in a second send (python-can virtual buses) would otherwise, when it
+        # is descheduled between the two, deliver the TIME into the next window (a bad frame
+        # there, and a frame order that depends on machine load)
+        closing = self.lockstep and self.time_closes
         while same_sync and synced and (want1 or want2 or closing) and not bus.bus_off:
             remaining = deadline - mono()
             if remaining <= 0:

@@ -37,6 +37,16 @@ def _sim_data() -> dict:
     return yaml.safe_load((CONFIGS / "sim.yaml").read_text())
 
 
+def _sim_data_with(path: tuple, value: object) -> dict:
+    """sim.yaml's data with the field at ``path`` (keys and list indices) set to ``value``."""
+    data = _sim_data()
+    node = data
+    for p in path[:-1]:
+        node = node[p]
+    node[path[-1]] = value
+    return data
+
+
 @pytest.mark.parametrize("name", ["lru.yaml", "sim.yaml"])
 def test_shipped_configs_load(name: str) -> None:
     cfg = load_config(CONFIGS / name)
@@ -71,11 +81,7 @@ def test_config_is_immutable() -> None:
     ],
 )
 def test_bad_value_names_field(path: tuple, value: object, expect: str) -> None:
-    data = _sim_data()
-    node = data
-    for p in path[:-1]:
-        node = node[p]
-    node[path[-1]] = value
+    data = _sim_data_with(path, value)
     with pytest.raises(ConfigError) as info:
         parse_config(yaml.safe_dump(data), base_dir=CONFIGS)
     assert expect in str(info.value)
@@ -200,11 +206,7 @@ def test_every_number_of_the_schema_has_a_range(model: type[BaseModel]) -> None:
     (("actuators", 2, "joint"), "wheel_fl_joint", "actuators.2.joint: 'wheel_fl_joint' is already the joint of 'wheel_fl'"),
 ])
 def test_numbers_and_addresses_name_the_valid_range(path: tuple, value: object, expect: str) -> None:
-    data = _sim_data()
-    node = data
-    for p in path[:-1]:
-        node = node[p]
-    node[path[-1]] = value
+    data = _sim_data_with(path, value)
     with pytest.raises(ConfigError) as info:
         parse_config(yaml.safe_dump(data), base_dir=CONFIGS, source="x.yaml")
     assert str(info.value).startswith("x.yaml: ")

@@ -422,9 +422,10 @@ class _LateTime:
 
 
 def test_lockstep_window_closes_on_its_own_time_frame_however_late(vspec):
-    """Lock-step: every TPDO of SYNC k is in, but its TIME frame comes 20 ms later. The window
-    of SYNC k still waits for it: no TIME spills into the next window (where it would be a bad
-    frame, and the frame order would depend on the machine's load)."""
+    """Lock-step: every TPDO of SYNC k is in, but its TIME frame comes 20 ms later. Once the
+    drive side has shown that it closes its answers with TIME (its first TIME, in the enable
+    sequence), the window of SYNC k waits for it: no TIME spills into the next window (where it
+    would be a bad frame, and the frame order would depend on the machine's load)."""
     drive_bus = open_bus(vspec)
     fake = FakeDrives(_LateTime(drive_bus), wheels_actuators(), lockstep_period_ns=LOCKSTEP_NS).start()
     master = DriveBus(vspec, wheels_actuators(), EDS_DIR, heartbeat_timeout_ms=60, receive_timeout_s=0.05,

@@ -77,9 +77,11 @@ def test_error_passive_is_a_warning_and_bus_off_frame_is_safe(figures: Any) -> N
 
 
 def test_a_second_master_on_the_bus_is_safe_and_named(figures: Any) -> None:
-    """Another master (say a second rover-hil on the same CAN channels) starts SYNCing the wheel
-    drives at cycle 100: the daemon reads the foreign SYNC in the next cycle, goes ``safe``
-    (bus_error) and its event names the bus, the channel and what the other master sent."""
+    """Another master (say a second rover-hil on the same CAN channels) starts sending RPDOs on
+    the wheels bus at cycle 100: the daemon reads the foreign RPDO in the next cycle, goes
+    ``safe`` (bus_error) and its event names the bus, the channel and what the other master sent.
+    (RPDOs to a node we do not drive: a foreign SYNC would also step the lock-step emulator out
+    of count with us, which ends a lock-step run in peer_lost after the hang guard.)"""
     st: dict[str, Any] = {}
 
     def hook(d: Any) -> None:
@@ -87,7 +89,7 @@ def test_a_second_master_on_the_bus_is_safe_and_named(figures: Any) -> None:
 
     def progress(k: int) -> None:
         if k >= 100:
-            st["peer"].send(0x080, b"")
+            st["peer"].send(0x264, bytes(8))  # RPDO1 of node 100
 
     try:
         res, rec = run(scenario(), 0.6, daemon_hook=hook, progress=progress)
@@ -98,10 +100,10 @@ def test_a_second_master_on_the_bus_is_safe_and_named(figures: Any) -> None:
     assert all(modes[k] == "running" for k in range(1, 101))
     assert modes[101] == "safe"
     assert reasons(res) == ["bus_error"]
-    assert named and "it sent SYNC (0x080)" in named[0]
+    assert named and "it sent RPDO1 (0x264)" in named[0]
     figures("4", {
-        "title": "A second master: SYNC frames from another participant on the wheels bus from cycle 100",
-        "injected": "one SYNC (0x080) per cycle from a third participant",
+        "title": "A second master: RPDOs from another participant on the wheels bus from cycle 100",
+        "injected": "one RPDO1 (0x264, node 100) per cycle from a third participant",
         "daemon": f"second_master read in cycle 101 -> safe ({', '.join(reasons(res))}); event: {named[0][:90]}...",
         "lost": "nothing: the other master is named, the rover held",
     })
