@@ -58,10 +58,15 @@ def run_cli(argv: Sequence[str], cwd: Path, *, timeout_s: float = DEFAULT_TIMEOU
 RESULTS: dict[str, dict[str, object]] = {}
 
 
+def command_of(argv: Sequence[str]) -> str:
+    """The subcommand an argv runs: ``"sim"``, ``"log info"`` (groups take their next word)."""
+    return " ".join(argv[:2]) if argv and argv[0] == "log" else (argv[0] if argv else "")
+
+
 def check_row(row: Bad, tmp: Path) -> subprocess.CompletedProcess[str]:
     """Run ``row`` in ``tmp`` and assert the contract above; returns the finished process.
     The outcome (passed or not, the exit code, the matched line) goes to :data:`RESULTS`."""
-    res: dict[str, object] = {"id": row.id, "command": " ".join(a for a in row.argv[:2] if not a.startswith("-")),
+    res: dict[str, object] = {"id": row.id, "command": command_of(row.argv),
                               "argv": " ".join(a.replace("{tmp}", "TMP").replace(str(REPO) + "/", "")
                                                for a in row.argv),
                               "want_code": row.code, "passed": False}

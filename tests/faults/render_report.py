@@ -70,6 +70,19 @@ fails until its change is made):
   run a scenario whose TCP circles at 0.17 m/s, allow the speed times 100 ms of coasting on top of
   the 10 mm, and require the arm at rest and held 250 ms after the trigger.
 
+- **A lock-step TIME frame in the wrong window** (found 2026-12-18: `test_many_cycles_no_lost_or_misordered_snapshot`
+  failed beside CPU hogs, on the code of 2026-12-17 too): the master closed a lock-step window as
+  soon as every TPDO was in; a drive side sending its TIME in a second send (FakeDrives and the
+  emulator on python-can `virtual` buses) and descheduled between the two delivered that TIME
+  into the next window, where it was a bad frame, with a frame order that depended on load.
+  Fixed: once the drive side has sent a TIME, the window closes on it alone
+  (`test_lockstep_window_closes_on_its_own_time_frame_however_late`, a 20 ms late TIME, fails
+  without the change).
+- **A second master** (item 4, found by the bad-input work of issue 13): two sims on the same CAN
+  channels collided with a misleading "SDO read-back" error or went `safe` on stale feedback after
+  72 s. Now frames only a master sends are named at configure (start-up fails naming the bus and
+  what was heard) and while running (`second_master` event, `safe` with `bus_error`).
+
 - **Setpoint TTL on the wall clock** (item 11): found by `test_backward_jump_does_not_stretch_the_setpoint_ttl`
   (then an xfail): after a backward wall-clock jump the last accepted setpoint never expired, so the
   stale-setpoint trigger was defeated. Fixed in 4e55847 (TTL counted on `time.monotonic_ns` from
@@ -113,14 +126,23 @@ def render_bad_input(rows: list[dict]) -> list[str]:
            "Each row runs `rover-hil ARGV` in a fresh process (`tests/cli/badinput.py`) and passes when "
            "it exits with the row's code, stderr holds no traceback, and exactly one stderr line matches "
            "the row's message (the line shown; `TMP` is the test's folder).\n",
-           "| command | rows | passed | exit 1 | exit 2 | exit 130 |\n|---|---|---|---|---|---|"]
+           "Stop signals are tested apart, as processes signalled mid-way (exit 130, one line, no "
+           "traceback): SIGTERM during `run`'s start-up (`test_sigterm_during_start_up_...`), Ctrl-C "
+           "while `replay` loads and while it runs (`test_ctrl_c_during_replay_...`), SIGTERM during "
+           "`sim`'s merge (`tests/cli/test_sim_endings.py`); so are the endings of `sim` (emulator "
+           "killed, `sim` SIGKILLed, a full disk) and a second master on the bus "
+           "(`tests/drivers/test_drv_master.py`, item 4 above).\n",
+           "| command | rows | passed | exit 1 | exit 2 |\n|---|---|---|---|---|"]
     by: dict[str, list[dict]] = {}
     for r in rows:
+        words = str(r["argv"]).split()
+        r["command"] = " ".join(words[:2]) if words[:1] == ["log"] else words[0]
         by.setdefault(r["command"], []).append(r)
     for cmd, rs in sorted(by.items()):
-        n = {c: sum(r["want_code"] == c for r in rs) for c in (1, 2, 130)}
-        out.append(f"| `{_md(cmd)}` | {len(rs)} | {sum(bool(r['passed']) for r in rs)} | {n[1]} | {n[2]} | {n[130]} |")
-    out.append(f"| **all** | {len(rows)} | {sum(bool(r['passed']) for r in rows)} | | | |\n")
+        n = {c: sum(r["want_code"] == c for r in rs) for c in (1, 2)}
+        out.append(f"| `{_md(cmd)}` | {len(rs)} | {sum(bool(r['passed']) for r in rs)} | {n[1]} | {n[2]} |")
+    n_all = {c: sum(r["want_code"] == c for r in rows) for c in (1, 2)}
+    out.append(f"| **all** | {len(rows)} | {sum(bool(r['passed']) for r in rows)} | {n_all[1]} | {n_all[2]} |\n")
     out.append("| row | argv | exit | the line |\n|---|---|---|---|")
     for r in sorted(rows, key=lambda r: (r["command"], r["id"])):
         got = r.get("code", "not met")
