@@ -53,14 +53,10 @@ def bench(config: str | None, cycles: int, json_path: str | None, no_baselines: 
         t.add_row(f"baseline {name}", f"{f['median_us']:.1f}", f"{f['p99_us']:.1f}", f"{f.get('max_dev', 0):.2e}")
     console.print(t)
     if loop:
-        from rover_hil.bench.loop import LoopBenchError, render_markdown, run_loop_bench
+        from rover_hil.bench.loop import render_markdown, run_loop_bench
 
-        try:
-            res["loop"] = run_loop_bench(cfg_path, realtime_s=realtime_s,
-                                         progress=lambda part: err_console.print(f"bench --loop: {part} ..."))
-        except LoopBenchError as err:
-            err_console.print(f"bench --loop: {err}")
-            sys.exit(EXIT_FAILURE)
+        res["loop"] = run_loop_bench(cfg_path, realtime_s=realtime_s,  # (LoopBenchError: exit 1)
+                                     progress=lambda part: err_console.print(f"bench --loop: {part} ..."))
         md = render_markdown(res["loop"])
         console.print(md)
         if report_path:

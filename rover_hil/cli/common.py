@@ -11,16 +11,13 @@ from __future__ import annotations
 import logging
 import math
 import os
-import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn, overload
+from typing import TYPE_CHECKING, Any, overload
 
 import click
 from rich.console import Console
-
-from rover_hil.errors import EXIT_USAGE, ConfigError
 
 if TYPE_CHECKING:  # (the CLI imports heavy parts inside the commands)
     from rover_hil.config.scenario import Scenario
@@ -90,23 +87,13 @@ COUNT = Positive(integer=True)
 OUT_FILE, OUT_DIR = Output(), Output(folder=True)
 
 
-def fail_config(err: Exception) -> NoReturn:
-    """One line naming the file, field and valid values; exit 2."""
-    from rich.markup import escape
-
-    err_console.print(f"[bold red]config error:[/] {escape(' '.join(str(err).split()))}")
-    sys.exit(EXIT_USAGE)
-
-
 def load_config_option(config: str | None) -> tuple[Any, Path]:
-    """The ``--config`` of a command (default: the shipped ``configs/sim.yaml``), or exit 2."""
+    """The ``--config`` of a command (default: the shipped ``configs/sim.yaml``); a bad one
+    raises :class:`ConfigError` (the boundary's exit 2)."""
     from rover_hil.config.rover import default_config_path, load_config
 
     path = Path(config) if config else default_config_path("sim.yaml")
-    try:
-        return load_config(path), path
-    except ConfigError as err:
-        fail_config(err)
+    return load_config(path), path
 
 
 @overload
@@ -115,17 +102,14 @@ def scenario_option(name: str, cfg: Any) -> tuple[Scenario, Any]: ...
 def scenario_option(name: None, cfg: Any) -> tuple[None, Any]: ...
 def scenario_option(name: str | None, cfg: Any) -> tuple[Scenario | None, Any]:
     """The ``--scenario`` of a command checked against ``cfg``: (scenario, cfg with its
-    overrides), ``(None, cfg)`` without one; exit 2 on a bad one."""
+    overrides), ``(None, cfg)`` without one; a bad one raises :class:`ConfigError` (exit 2)."""
     if name is None:
         return None, cfg
     from rover_hil.config.scenario import load_scenario
 
-    try:
-        sc = load_scenario(name)
-        sc.check_against(cfg)
-        return sc, sc.apply(cfg)
-    except ConfigError as err:
-        fail_config(err)
+    sc = load_scenario(name)
+    sc.check_against(cfg)
+    return sc, sc.apply(cfg)
 
 
 def setup_logging(verbose: int) -> None:

@@ -21,7 +21,9 @@ from daemonkit import CONFIGS
 
 from rover_hil.cli import app as cli
 from rover_hil.cli import common
+from rover_hil.cli.boundary import exit_code_of
 from rover_hil.config.rover import load_config
+from rover_hil.errors import ConfigError
 
 BAD_SCALAR = "#not-valid#"
 
@@ -129,17 +131,15 @@ def test_invalid_config_field_exit_2_naming_it(tmp_path: Path, case: tuple) -> N
 
 
 @pytest.mark.parametrize("case", SCENARIO_CASES, ids=[c[0] for c in SCENARIO_CASES])
-def test_invalid_scenario_field_exit_2_naming_it(tmp_path: Path, case: tuple,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_invalid_scenario_field_exit_2_naming_it(tmp_path: Path, case: tuple) -> None:
     cid, doc, field = case
     p = tmp_path / "platform-push.yaml"
     p.write_text(yaml.safe_dump(doc))
     cfg = load_config(CONFIGS / "sim.yaml")
-    with pytest.raises(SystemExit) as exc:
+    with pytest.raises(ConfigError) as exc:  # the CLI boundary's exit 2
         common.scenario_option(str(p), cfg)
-    assert exc.value.code == 2, cid
-    out = capsys.readouterr()
-    assert field in out.out + out.err, (cid, out)
+    assert exit_code_of(exc.value) == 2, cid
+    assert field in str(exc.value), (cid, str(exc.value))
     _results["scenario"].append(cid)
 
 
