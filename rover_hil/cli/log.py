@@ -9,6 +9,7 @@ then fails (exit 1) with the line saying where it is damaged.
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from typing import Any
 
 import click
@@ -84,9 +85,19 @@ def log_recover(log: str, out: str, force: bool) -> None:
     never another existing MCAP log (exit 2).
     """
     from rover_hil.recorder.logtools import recover
+    from rover_hil.recorder.reading import DamagedLogError
 
     rep = recover(log, out, replace_log=force)
-    console.print(rep)
+    kept = (f"{rep.messages_kept} messages in {rep.chunks_kept} chunks, {rep.metadata_kept} metadata, "
+            f"{rep.attachments_kept} attachments")
+    if rep.status == "empty":  # (expected outcome, but the command did not do what was asked)
+        raise DamagedLogError(f"nothing in {log} could be recovered ({rep.reason}); {out} is a valid "
+                              "log without messages", path=Path(log), offset=0, reason=rep.reason)
+    if rep.status == "complete":
+        console.print(f"{log} was complete: copied to {out} ({kept})", markup=False)
+    else:
+        console.print(f"recovered {out}: {kept}; the {rep.bytes_discarded} bytes after the last complete "
+                      f"record were discarded ({rep.reason})", markup=False)
 
 
 @log_group.command("export")

@@ -258,6 +258,9 @@ ROWS = [
     Bad("plot-lying-chunk-size", ["plot", "lying.mcap", "-o", "pl"], 1, LIES,
         prepare=write("lying.mcap", lying_chunk())),
     # item 5: no tracebacks: not an MCAP file, nothing to export, corrupt chunks, bad records
+    Bad("recover-nothing-recoverable", ["log", "recover", "head.mcap", "o.mcap"], 1,
+        r"^error: nothing in head\.mcap could be recovered \(truncated record .*\); o\.mcap is a valid log",
+        prepare=lambda tmp: (tmp / "head.mcap").write_bytes((LOGS / "tcp-regulation.mcap").read_bytes()[:100])),
     Bad("recover-not-mcap", ["log", "recover", "junk.mcap", "o.mcap"], 1, NOT_MCAP,
         prepare=write("junk.mcap", b"not an mcap file at all\n"), after=no_output("o.mcap")),
     Bad("export-csv-not-mcap", ["log", "export", "junk.mcap", "--csv", "o.csv"], 1, NOT_MCAP,
