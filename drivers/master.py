@@ -89,14 +89,20 @@ _NODE_FRAMES = frozenset({FrameKind.TPDO1, FrameKind.TPDO2, FrameKind.EMCY, Fram
 _MASTER_FRAMES = frozenset({FrameKind.NMT, FrameKind.SYNC, FrameKind.RPDO1, FrameKind.RPDO2, FrameKind.SDO_RX})
 
 
+_MASTER_COBS = frozenset(
+    cob for cob in range(0x800)
+    if codec.classify(cob)[0] in _MASTER_FRAMES
+    or codec.classify(cob) == (FrameKind.HEARTBEAT, codec.MASTER_NODE_ID))
+
+
 def master_frame(cob: int) -> str | None:
     """What a master sent, when ``cob`` is a frame only a master sends (SYNC, NMT, RPDOs, SDO
     requests, the master's heartbeat) -- e.g. ``"SYNC (0x080)"``; None for any other frame."""
-    kind, node = codec.classify(cob)
-    if kind in _MASTER_FRAMES or (kind is FrameKind.HEARTBEAT and node == codec.MASTER_NODE_ID):
-        name = "master heartbeat" if kind is FrameKind.HEARTBEAT else kind.value.upper().replace("_", " ")
-        return f"{name} (0x{cob:03X})"
-    return None
+    if cob not in _MASTER_COBS:
+        return None
+    kind = codec.classify(cob)[0]
+    name = "master heartbeat" if kind is FrameKind.HEARTBEAT else kind.value.upper().replace("_", " ")
+    return f"{name} (0x{cob:03X})"
 
 
 class RawFrame(NamedTuple):

@@ -42,12 +42,14 @@ class StartupError(RoverHilError):
     """Bringing the drives up failed (SDO read-back, enable sequence timeout...). Exit code 1."""
 
 
-class Interrupted(RoverHilError):
-    """A stop signal arrived before the command's work was done. Exit code
-    :data:`EXIT_INTERRUPTED`."""
+class Interrupted(BaseException):
+    """A stop signal (SIGTERM) arrived before the command's work was done; exit code
+    :data:`EXIT_INTERRUPTED`. Raised from the signal handler at any point, so it is *not* a
+    :class:`RoverHilError` (an ``Exception``): like ``KeyboardInterrupt``, no library
+    ``except Exception`` may swallow it."""
 
 
-class StartupInterrupted(StartupError, Interrupted):
+class StartupInterrupted(StartupError):
     """SIGTERM/SIGINT arrived before the first control cycle: start-up stopped at its next step,
     no cycle ran and every drive was left disabled (exit :data:`EXIT_INTERRUPTED`)."""
 

@@ -37,10 +37,11 @@ def atomic_open(path: str | Path, mode: str = "wb", **kwargs: Any) -> Iterator[I
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent or ".")
     try:
-        # mkstemp makes the file 0600; the result gets what ``open`` would give it (or keeps the
-        # mode of the file it replaces)
-        os.fchmod(fd, path.stat().st_mode & 0o7777 if path.is_file() else NEW_FILE_MODE)
         with os.fdopen(fd, mode, **kwargs) as f:
+            # mkstemp makes the file 0600; the result gets what ``open`` would give it (or keeps
+            # the mode of the file it replaces), where the file system keeps modes at all
+            with contextlib.suppress(OSError):
+                os.fchmod(f.fileno(), path.stat().st_mode & 0o7777 if path.is_file() else NEW_FILE_MODE)
             yield f
             f.flush()
             os.fsync(f.fileno())

@@ -189,7 +189,7 @@ class RoverModel:
         pos = np.zeros((N_WHEELS, 2))
         axle_depth = []
         for i, key in enumerate(WHEEL_KEYS):
-            X_BW = data_full.oMi[base_id].actInv(data_full.oMi[full.getJointId(f"wheel_{key}_joint")])
+            X_BW = data_full.oMi[base_id].actInv(data_full.oMi[full.getJointId(model_joint("wheel", key))])
             pos[i] = X_BW.translation[:2]
             axle_depth.append(-X_BW.translation[2])
         self.wheel_radius_m: float = radius

@@ -37,6 +37,7 @@ from rover_hil.errors import (
     ReplayError,
     RoverHilError,
     SafetyStop,
+    StartupInterrupted,
 )
 
 log = logging.getLogger(__name__)
@@ -44,7 +45,7 @@ log = logging.getLogger(__name__)
 
 def exit_code_of(err: BaseException) -> int:
     """The exit code :class:`BoundaryGroup` gives ``err`` (the table of the module docstring)."""
-    if isinstance(err, (KeyboardInterrupt, Interrupted)):
+    if isinstance(err, (KeyboardInterrupt, Interrupted, StartupInterrupted)):
         return EXIT_INTERRUPTED
     if isinstance(err, (ConfigError, ReplayError)):
         return EXIT_USAGE
@@ -65,7 +66,7 @@ def one_line(err: BaseException) -> str:
     text = " ".join(text.split())
     if isinstance(err, ConfigError):
         return f"config error: {text}"
-    if isinstance(err, (RoverHilError, OSError)):
+    if isinstance(err, (RoverHilError, OSError, Interrupted)):
         return f"error: {text}"
     return (f"internal error: {type(err).__name__}: {text} "
             "(a bug in rover_hil: run again with -vv for the traceback and report it)")
@@ -97,8 +98,8 @@ class BoundaryGroup(click.Group):
             return super().invoke(ctx)
         except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort):
             raise
-        except (Exception, KeyboardInterrupt) as err:  # noqa: BLE001 - this is the boundary
-            if not isinstance(err, (RoverHilError, OSError, KeyboardInterrupt)):
+        except (Exception, KeyboardInterrupt, Interrupted) as err:  # noqa: BLE001 - this is the boundary
+            if not isinstance(err, (RoverHilError, OSError, KeyboardInterrupt, Interrupted)):
                 log.debug("traceback of the internal error", exc_info=err)
             err_console.print(f"[bold red]{escape(one_line(err))}[/]")
             ctx.exit(exit_code_of(err))

@@ -185,9 +185,9 @@ class FeedbackReader:
                     bus_off.append(bus_name)
                     notes.append(Note("error", "bus", f"{bus_name}: bus off {ev.detail}"))
                 elif kind == "second_master":
-                    if not second_master:  # (one note per cycle: the other master sends many)
+                    if bus_name not in second_master:  # (one note per bus and cycle: it sends many)
                         notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))
-                    second_master.append(bus_name)
+                        second_master.append(bus_name)
                 elif kind == "hang":
                     peer_lost.append(f"{bus_name}: {ev.detail}")
                     notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))
@@ -201,7 +201,7 @@ class FeedbackReader:
         fb = Feedback(q_arm_rad=q_arm, dq_arm_rad_s=dq_arm, steer_rad=steer, wheel_omega_rad_s=wheel,
                       torque_nm=tau, drives=drives, complete=complete, finite=finite)
         facts = CycleFacts(stale_nodes=tuple(stale), fault_nodes=tuple(faults), emcy=tuple(emcy),
-                           bus_off=tuple(bus_off), second_master=tuple(sorted(set(second_master))),
+                           bus_off=tuple(bus_off), second_master=tuple(second_master),
                            non_finite_state=not finite,
                            overspeed=tuple(overspeed), not_enabled=tuple(not_enabled),
                            peer_lost=tuple(peer_lost))

@@ -51,7 +51,7 @@ class CycleFacts(NamedTuple):
     fault_nodes: tuple[str, ...] = ()
     emcy: tuple[str, ...] = ()
     bus_off: tuple[str, ...] = ()
-    #: ``bus: what the other master sent``: a frame only a master sends came from someone else
+    #: buses on which a frame only a master sends came from someone else (the event names it)
     second_master: tuple[str, ...] = ()
     qp_failed: bool = False
     consecutive_deadline_misses: int = 0

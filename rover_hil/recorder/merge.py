@@ -21,8 +21,6 @@ source), the exception propagates and ``dst`` is untouched.
 from __future__ import annotations
 
 import heapq
-import os
-import stat
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -140,13 +138,7 @@ def merge_logs(dst: str | Path, srcs: Sequence[str | Path], *,
     rewrite = rewrite or {}
     sources = [_Source(Path(s), i) for i, s in enumerate(srcs)]
     n = 0
-    try:  # the merged file replaces dst with dst's permissions (not the temporary file's 0600)
-        mode: int | None = stat.S_IMODE(os.stat(dst).st_mode)
-    except OSError:
-        mode = None
-    with atomic_open(dst, "wb") as fh:
-        if mode is not None:
-            os.fchmod(fh.fileno(), mode)
+    with atomic_open(dst, "wb") as fh:  # (it keeps dst's permissions)
         w = Writer(fh, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
         w.start("", "rover_hil")
         seen_meta: set[str] = set()

@@ -233,3 +233,17 @@ def test_a_second_daemon_on_a_taken_zenoh_port_says_so_in_one_line(netns, tmp_pa
     assert r.returncode == EXIT_FAILURE, r.stderr
     hits = [ln for ln in r.stderr.splitlines() if "telemetry.listen tcp/127.0.0.1:7447: the address is in use" in ln]
     assert len(hits) == 1, r.stderr
+
+
+def test_a_sigterm_is_not_swallowed_by_library_except_exception_blocks() -> None:
+    """SIGTERM's Interrupted is raised wherever the main thread is; a reader's or a parser's
+    ``except Exception`` (which turns errors into "damaged file" or "bad config") must let it
+    through to the boundary's exit 130."""
+    def library_code() -> None:
+        try:
+            raise Interrupted("interrupted by SIGTERM")
+        except Exception:  # noqa: BLE001 - what a tolerant reader does
+            raise AssertionError("swallowed") from None
+
+    with pytest.raises(Interrupted):
+        library_code()
