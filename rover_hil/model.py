@@ -38,8 +38,8 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg import lapack
 
+from rover_hil import lapack
 from rover_hil.config.rover import N_ARM, N_U, N_WHEELS, WHEEL_KEYS, RoverConfig
 from rover_hil.config.urdf import ARM_JOINTS, load_urdf_model, model_joint, wheel_radius_from_urdf
 from rover_hil.errors import ModelError
@@ -120,10 +120,7 @@ def null_space_basis(a_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     tol = _RANK_TOL * max(1.0, float(sv[0]) if sv.size else 1.0)
     r = int(np.sum(sv > tol))
     if r:
-        import scipy.linalg as sla  # construction-time only
-
-        _, _, piv = sla.qr(a_base.T, pivoting=True, mode="economic")
-        rows = np.sort(piv[:r])
+        rows = np.sort(lapack.pivoted_qr_order(a_base.T)[:r])
         a_red = a_base[rows].copy()
     else:
         a_red = np.zeros((0, a_base.shape[1]))

@@ -44,8 +44,8 @@ from typing import Any
 
 import numpy as np
 import pybullet as pb
-from scipy.linalg import lapack
 
+from rover_hil import lapack
 from rover_hil.config.scenario import Initial, TerrainSpec
 from sim_backend.errors import SimError
 

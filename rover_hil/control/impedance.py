@@ -19,7 +19,8 @@ import math
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg import lapack
+
+from rover_hil import lapack
 
 __all__ = ["DampingDesign", "SpdSqrt", "damping_factorization", "damping_weights", "rotation_error_W", "spd_inverse",
            "task_space_inertia"]
