@@ -190,15 +190,22 @@ def replay(log: Path) -> dict[str, Any]:
             shutil.rmtree(inp.workdir, ignore_errors=True)
         out[key] = max(speeds)  # best of 3: the loop, not the machine's other tenants
         out["log_s"] = inp.cycles * inp.cfg.period_s
+    # The whole command as a user's installation runs it: with Python's byte-code cache. An
+    # environment with PYTHONDONTWRITEBYTECODE (this sandbox sets it) would recompile every
+    # module of an editable install on each start (0.1-0.2 s here); the first, untimed run
+    # writes the cache, the three timed ones use it.
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    argv = [sys.executable, "-m", "rover_hil.cli", "replay", str(log), "--check"]
     walls = []
-    for _ in range(3):
+    for k in range(4):
         t0 = time.monotonic()
-        r = subprocess.run([sys.executable, "-m", "rover_hil.cli", "replay", str(log), "--check"],
-                           capture_output=True, text=True)
-        walls.append(time.monotonic() - t0)
+        r = subprocess.run(argv, capture_output=True, text=True, env=env)
+        if k:
+            walls.append(time.monotonic() - t0)
         if r.returncode != 0:
             raise LoopBenchError(f"replay --check {log.name} exited {r.returncode}: {r.stderr.strip()[-300:]}")
     out["whole_command_s"] = min(walls)
+    out["whole_command_runs_s"] = walls
     return out
 
 
