@@ -44,8 +44,9 @@ def _for_node(path: str, node_id: int, mtime_ns: int, size: int) -> canopen.Obje
         return template
     od = copy.deepcopy(template)
     for var in _variables(od):
-        if var.default_raw is not None and "$NODEID" in var.default_raw:
-            var.default = _relative_value(var.default_raw, node_id)
+        default_raw = getattr(var, "default_raw", None)  # (canopen sets it where the EDS has one)
+        if default_raw is not None and "$NODEID" in default_raw:
+            var.default = _relative_value(default_raw, node_id)
         value_raw = getattr(var, "value_raw", None)  # (set only where the EDS has a ParameterValue)
         if value_raw is not None and "$NODEID" in value_raw:
             var.value = _relative_value(value_raw, node_id)

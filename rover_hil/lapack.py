@@ -52,7 +52,7 @@ def _load_flapack() -> tuple[ModuleType, str]:
             except ImportError:
                 continue
             return mod, "direct"
-    from scipy.linalg import _flapack  # type: ignore[attr-defined]  # layout differs: the slow way
+    from scipy.linalg import _flapack  # layout differs: the slow way
 
     return _flapack, "scipy.linalg"
 

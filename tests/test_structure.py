@@ -74,16 +74,21 @@ def test_the_graph_was_read() -> None:
     assert "rover_hil.model" in GRAPH["rover_hil.daemon.loop"]
 
 
+#: leaves every layer may use: the error root and the LAPACK routines (pure numerics, no I/O)
+_LEAVES = ("rover_hil.errors", "rover_hil.lapack")
+
+
 @pytest.mark.parametrize(("importer", "allowed", "watched", "why"), [
     ("drivers", (), ("rover_hil", "sim_backend"), "the CAN layer stands alone"),
-    ("sim_backend", ("rover_hil.config", "rover_hil.errors"), ("rover_hil",),
-     "the emulator shares only the typed config (a leaf) with the product"),
+    ("sim_backend", ("rover_hil.config", *_LEAVES), ("rover_hil",),
+     "the emulator shares only the typed config and the leaves with the product"),
     ("rover_hil.config", ("rover_hil.config", "rover_hil.errors"), ("rover_hil", "sim_backend"),
      "the config is a leaf"),
-    ("rover_hil.model", ("rover_hil.config", "rover_hil.errors"), ("rover_hil", "sim_backend"),
+    ("rover_hil.model", ("rover_hil.config", *_LEAVES), ("rover_hil", "sim_backend"),
      "the maths has no I/O"),
-    ("rover_hil.control", ("rover_hil.config", "rover_hil.errors", "rover_hil.model", "rover_hil.control"),
+    ("rover_hil.control", ("rover_hil.config", *_LEAVES, "rover_hil.model", "rover_hil.control"),
      ("rover_hil", "sim_backend"), "the maths has no I/O"),
+    ("rover_hil.lapack", (), ("rover_hil", "sim_backend", "drivers"), "the LAPACK routines are a leaf"),
 ])
 def test_layering(importer: str, allowed: tuple[str, ...], watched: tuple[str, ...], why: str) -> None:
     assert _offenders(importer, allowed, watched) == [], why
