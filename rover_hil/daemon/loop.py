@@ -167,9 +167,13 @@ class Daemon:
     def start(self, check: Callable[[], None] | None = None) -> None:
         """Lifecycle init -> configured -> enabled: open buses, SDO configuration, enable sequence.
 
-        Raises :class:`StartupError` naming the bus/node when a step fails (no drive stays enabled).
-        ``check()`` runs between the steps and may raise (e.g. :class:`StartupInterrupted`); the
-        buses are then closed the same way.
+        Raises :class:`StartupError` naming the bus/node when a step fails. No drive stays
+        enabled: a start-up that fails part-way (say the enable sequence enabled 13 drives and
+        the 14th never answered) runs the orderly stop's steps on every bus that opened -- quick
+        stop, disable, NMT pre-operational, logged like any stop -- before it closes them, so an
+        enabled drive is stopped now, not by its master-heartbeat watchdog later. ``check()``
+        runs between the steps and may raise (e.g. :class:`StartupInterrupted`); the drives are
+        then stopped and the buses closed the same way.
         """
         try:
             self.drives.open_and_configure()
@@ -181,10 +185,22 @@ class Daemon:
             self.supervisor.advance(Mode.ENABLED)
             self._note(Note("info", "lifecycle", "enabled"))
         except Exception as err:
-            self.drives.close()
+            self._abandon_startup(err)
             if isinstance(err, StartupError):
                 raise
             raise StartupError(f"drive start-up failed: {err}") from err
+
+    def _abandon_startup(self, err: Exception) -> None:
+        """After a failed start-up: the orderly stop's steps on the buses that opened (best
+        effort: a bus that fails a step is logged, the others go on), then close them all."""
+        if self.drives.buses:
+            self._note(Note("warning", "lifecycle", f"start-up failed ({err}): stopping the drives"))
+            stop_log = StopLog(self.out, self.cycle_no, self._note)
+            try:
+                self.drives.stop_steps(stop_log.step, stop_log.exchanged, stop_log.frames)
+            except Exception as stop_err:  # noqa: BLE001 - the buses are closed all the same
+                log.warning("orderly stop after the failed start-up: %s", stop_err)
+        self.drives.close()
 
     def run(self, *, duration_s: float | None = None, max_cycles: int | None = None,
             should_stop: Callable[[], bool] | None = None,
