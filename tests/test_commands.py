@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import random
+import re
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,7 @@ from rover_hil.config.rover import CommandsConfig, TelemetryConfig
 from rover_hil.errors import ConfigError, RoverHilError
 from rover_hil.telemetry.commands import (
     SCHEMAS,
+    ZENOH_CONFIG_MAX_BYTES,
     CommandError,
     CommandValidator,
     EstopCommand,
@@ -563,9 +565,88 @@ def test_setpoint_issued_ahead_lives_at_most_ttl_max_after_receipt():
     assert r.expires_ns == NOW + round(v.ttl_max_s * 1e9)
 
 
-def test_schemas_document_every_command():
+def test_schemas_are_json_schemas_of_every_command():
     assert set(SCHEMAS) == {"setpoint", "estop", "fault_reset", "mode"}
-    assert set(SCHEMAS["setpoint"]["tcp"]) == {"pos_m", "quat_wxyz"}
+    kinds = {d["properties"]["kind"]["const"]: d for d in SCHEMAS["setpoint"]["$defs"].values()}
+    assert set(kinds["tcp"]["properties"]) == {"seq", "issued_ns", "ttl_s", "kind", "pos_m",
+                                               "quat_wxyz"}
+    assert set(kinds["platform"]["required"]) == {"seq", "issued_ns", "ttl_s", "kind", "xytheta"}
+    assert kinds["tcp"]["properties"]["quat_wxyz"]["minItems"] == 4
+    assert kinds["tcp"]["properties"]["quat_wxyz"]["maxItems"] == 4
+    assert SCHEMAS["estop"]["required"] == ["seq", "issued_ns"]
+    assert SCHEMAS["mode"]["properties"]["seq"]["maximum"] == 2**63 - 1
+    for d in (*kinds.values(), SCHEMAS["estop"], SCHEMAS["fault_reset"], SCHEMAS["mode"]):
+        assert d["additionalProperties"] is False
+    json.dumps(SCHEMAS["setpoint"])  # plain JSON, ready to publish
+
+
+def test_schemas_agree_with_the_validator_on_the_schema_part():
+    """What the validator accepts is valid under SCHEMAS; what it refuses for a schema reason
+    (unknown / missing field, wrong type or length, seq range) is not. (One difference: JSON
+    Schema counts ``1.0`` as an integer, the validator does not.)"""
+    jsonschema = pytest.importorskip("jsonschema")
+    good = {SP: tcp(), ESTOP: dict(seq=1, issued_ns=NOW, reason="op"),
+            RESET: dict(seq=1, issued_ns=NOW), MODE: dict(seq=1, issued_ns=NOW, mode="hold")}
+    for key, d in [*good.items(), (SP, platform())]:
+        assert not isinstance(make_validator().validate(key, enc(d), NOW), Rejected)
+        jsonschema.validate(d, SCHEMAS[key.rsplit("/", 1)[1]])
+    for mutation in ({"seq": True}, {"seq": -1}, {"kind": "arm"}, {"pos_m": [1.0, 2.0]},
+                     {"quat_wxyz": [1, 0, 0, 0, 0]}, {"extra": 1}, {"ttl_s": 0}):
+        d = {**tcp(), **mutation}
+        assert isinstance(make_validator().validate(SP, enc(d), NOW), Rejected)
+        assert not jsonschema.Draft202012Validator(SCHEMAS["setpoint"]).is_valid(d), mutation
+
+
+@pytest.mark.parametrize(
+    ("key", "mutation", "expected", "words"),
+    [
+        (SP, {"seq": True}, RejectReason.WRONG_TYPE, ("seq", "integer", "True")),
+        (SP, {"issued_ns": 1.5}, RejectReason.WRONG_TYPE, ("issued_ns", "integer")),
+        (SP, {"ttl_s": "0.2"}, RejectReason.WRONG_TYPE, ("ttl_s", "number")),
+        (SP, {"pos_m": [1.0, 2.0]}, RejectReason.WRONG_TYPE, ("pos_m", "at least 3")),
+        (SP, {"quat_wxyz": [1, 0, 0, 0, 0]}, RejectReason.WRONG_TYPE, ("quat_wxyz", "at most 4")),
+        (SP, {"pos_m": [0.5, 0.0, False]}, RejectReason.WRONG_TYPE, ("pos_m.2", "number")),
+        (SP, {"ttl_s": 10**400}, RejectReason.NON_FINITE, ("ttl_s", "overflows")),
+        (SP, {"seq": -1}, RejectReason.MALFORMED, ("seq", "greater than or equal to 0")),
+        (SP, {"ttl_s": 0.0}, RejectReason.MALFORMED, ("ttl_s", "greater than 0")),
+        (SP, {"extra": 1, "more": 2}, RejectReason.UNKNOWN_FIELD, ("extra", "more", "pos_m")),
+        (SP, {"kind": None}, RejectReason.WRONG_TYPE, ("kind", "tcp, platform")),
+        (ESTOP, {"reason": 3}, RejectReason.WRONG_TYPE, ("reason", "string")),
+        (ESTOP, {"reason": "x" * 257}, RejectReason.OVERSIZE, ("reason", "256")),
+        (MODE, {"mode": ["hold"]}, RejectReason.WRONG_TYPE, ("mode", "string")),
+        (RESET, {"mode": "hold"}, RejectReason.UNKNOWN_FIELD, ("mode", "seq, issued_ns")),
+    ],
+)
+def test_rejections_name_the_field_and_what_is_valid(key, mutation, expected, words):
+    base = {SP: tcp(), ESTOP: dict(seq=1, issued_ns=NOW), RESET: dict(seq=1, issued_ns=NOW),
+            MODE: dict(seq=1, issued_ns=NOW, mode="hold")}[key]
+    r = make_validator().validate(key, enc({**base, **mutation}), NOW)
+    assert reason(r) is expected
+    for w in words:
+        assert w in r.detail, (w, r.detail)
+
+
+def test_number_overflowing_a_double_is_non_finite_and_named():
+    r = make_validator().validate(SP, enc(tcp()).replace(b"[0.6, 0.1", b"[0.6, 1e400"), NOW)
+    assert reason(r) is RejectReason.NON_FINITE and r.detail.startswith("pos_m.1: ")
+    assert "finite" in r.detail
+
+
+def test_type_errors_are_reported_before_range_errors_and_in_field_order():
+    r = make_validator().validate(SP, enc(tcp(seq=-1, ttl_s="x", pos_m=(0.0, None, 0.0))), NOW)
+    assert reason(r) is RejectReason.WRONG_TYPE and r.detail.startswith("ttl_s:")
+    r = make_validator().validate(SP, enc({**tcp(seq=-1), "quat_wxyz": None}), NOW)
+    assert reason(r) is RejectReason.WRONG_TYPE and r.detail.startswith("quat_wxyz:")
+    r = make_validator().validate(SP, enc({**tcp(ttl_s="x"), "bogus": 1}), NOW)
+    assert reason(r) is RejectReason.UNKNOWN_FIELD
+
+
+def test_duplicate_field_and_nan_anywhere_in_the_payload_are_refused():
+    v = make_validator()
+    r = v.validate(SP, b'{"seq": 1, "issued_ns": 1, "seq": 2}', NOW)
+    assert reason(r) is RejectReason.MALFORMED and "duplicate key 'seq'" in r.detail
+    r = v.validate(ESTOP, b'{"seq": 1, "issued_ns": 1, "reason": "a", "x": {"y": NaN}}', NOW)
+    assert reason(r) is RejectReason.NON_FINITE
 
 
 # --- JSON5 and config loading ----------------------------------------------------------------
@@ -611,6 +692,30 @@ def test_parse_json5_extensions():
         parse_json5("{\n a: 1,\n b: @\n}")
 
 
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('{\n  mode: "peer",\n  mode: "client",\n}\n', "line 3: duplicate key 'mode'"),
+        ("{a: {enabled: true},\n b: {enabled: true, s: 'enabled: 1',\n 'enabled': false}}",
+         "line 3: duplicate key 'enabled'"),
+        ('{"x": 1, /* x: 2 */\n\n "x": 3}', "line 3: duplicate key 'x'"),
+        ("[{a: 1}, {a: 2, b: 1, b: 2}]", "line 1: duplicate key 'b'"),
+        ("{a: 1,\n a: 2,\n a: 3}", "duplicate key 'a'"),  # three times: no single line
+        ("{\n a: 1,\n b: 'open\n}", "line 3, column"),
+        ("{a: [[[[" + "[" * 5000 + "]}", "nested too deeply"),
+        ("", "not valid JSON5"),
+    ],
+)
+def test_parse_json5_refuses_with_the_line(text, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        parse_json5(text)
+
+
+def test_parse_json5_joins_escaped_surrogate_pairs():
+    assert parse_json5(r'{"\ud834\udd1e": ["\ud83d\ude00", "\udc00"]}') == {"𝄞": ["😀", "\udc00"]}
+    assert parse_json5("{a: NaN, b: -Infinity}")["b"] == -math.inf
+
+
 def test_load_zenoh_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_zenoh_config(tmp_path / "missing.json5")
@@ -623,6 +728,19 @@ def test_load_zenoh_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="zenoh rejects"):
         load_zenoh_config(unknown)
     assert load_zenoh_config(unknown, validate_with_zenoh=False)["not_a_zenoh_key"] == 1
+    dup = tmp_path / "dup.json5"
+    dup.write_text("{\n mode: 'peer',\n mode: 'client' }")
+    for zenoh_too in (True, False):
+        with pytest.raises(ConfigError, match=r"dup\.json5: line 3: duplicate key 'mode'"):
+            load_zenoh_config(dup, validate_with_zenoh=zenoh_too)
+    big = tmp_path / "big.json5"
+    big.write_text("{mode: 'peer', // " + "x" * (ZENOH_CONFIG_MAX_BYTES + 1) + "\n}")
+    with pytest.raises(ConfigError, match=r"big\.json5: .*larger than 128 KiB"):
+        load_zenoh_config(big)
+    top = tmp_path / "top.json5"
+    top.write_text("[1]")
+    with pytest.raises(ConfigError, match="object at the top level"):
+        load_zenoh_config(top)
 
 
 def test_shipped_zenoh_configs_load_and_match_zenohs_parser():

@@ -1,5 +1,5 @@
 """Strict reading of the text files a configuration is made of: YAML (rover configs, scenarios)
-and JSON (a zenoh config after its JSON5 conversion).
+and JSON (operator command payloads).
 
 Every problem is a :class:`rover_hil.errors.ConfigError` whose one-line message names the file
 and the line; nothing here can take long or much memory on a hostile file:
@@ -219,11 +219,21 @@ def _key_positions(s: str, start: int) -> list[tuple[str, int]]:
     return out
 
 
-def loads_json_strict(text: str) -> Any:
+def loads_json_strict(text: str, *, parse_constant: Any = None) -> Any:
     """``json.loads(text)``, but a key given twice in one object is a :class:`ConfigError`
     naming the key and its line (``json.loads`` keeps the last one silently). Other syntax
-    errors raise ``ValueError`` as ``json.loads`` does."""
-    decoder = json.JSONDecoder(object_pairs_hook=_unique_pairs)
+    errors raise ``ValueError`` as ``json.loads`` does (nesting deeper than the recursion limit
+    too). ``parse_constant`` (a callable of one str, or None) is ``json.loads``'s hook for
+    ``NaN``/``Infinity``/``-Infinity``; whatever it raises propagates. The C parser does the
+    work; only a text with a duplicate key is parsed again, by the pure-Python scanner, to find
+    the line."""
+    try:
+        return json.loads(text, object_pairs_hook=_unique_pairs, parse_constant=parse_constant)
+    except _DuplicateKey:
+        pass  # find its line below
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+    decoder = json.JSONDecoder(object_pairs_hook=_unique_pairs, parse_constant=parse_constant)
 
     def parse_object(s_and_end: tuple[str, int], *args: Any, **kwargs: Any) -> Any:
         s, end = s_and_end

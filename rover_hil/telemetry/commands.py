@@ -19,11 +19,14 @@ key                        returns                      effect in the daemon
 ``rover/<id>/cmd/mode``      :class:`ModeCommand`       switch between ``hold`` and ``track``
 =========================  ==========================  =======================================
 
-Payloads are UTF-8 JSON objects of at most ``max_payload_bytes`` bytes; the schema of each key is
-in :data:`SCHEMAS` and ``docs/commands.md``. Common fields: ``seq`` (int, 0 ≤ seq < 2**63,
-strictly increasing *per key*) and ``issued_ns`` (int, ns since the Unix epoch, the sender's
-``time.time_ns()``). Unknown fields, duplicate fields, wrong JSON types (``true`` is not a number),
-NaN/Infinity and numbers that overflow to infinity are rejected.
+Payloads are UTF-8 JSON objects of at most ``max_payload_bytes`` bytes. The schema of each key is
+a pydantic model (strict types, no extra fields, no NaN/Infinity, fixed array lengths); its JSON
+Schema is in :data:`SCHEMAS` and the fields are in ``docs/commands.md``. Common fields: ``seq``
+(int, 0 ≤ seq < 2**63, strictly increasing *per key*) and ``issued_ns`` (int, ns since the Unix
+epoch, the sender's ``time.time_ns()``). Unknown fields, duplicate fields, wrong JSON types
+(``true`` is not a number, ``1.0`` is not an integer), NaN/Infinity and numbers that overflow to
+infinity are rejected. The checks that are not schema (TTL bound, quaternion norm, workspace,
+mode, sequence and time rules) are the validator's own, after the model.
 
 Time handling: ``issued_ns`` and ``now_ns`` are wall-clock ns on the same epoch (``time.time_ns()``
 on both sides), so the two clocks must be synchronised (NTP/PTP) to well below the setpoint TTL.
@@ -44,14 +47,19 @@ from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from rover_hil.config.fields import short
+from rover_hil.config.yamlio import loads_json_strict
 from rover_hil.errors import ConfigError, RoverHilError
 
 __all__ = [
     "COMMAND_NAMES",
     "MODES",
     "SCHEMAS",
+    "ZENOH_CONFIG_MAX_BYTES",
     "Command",
     "CommandError",
     "CommandValidator",
@@ -178,27 +186,80 @@ class Rejected:
 Command = SetpointCommand | EstopCommand | FaultResetCommand | ModeCommand
 ValidationResult = Command | Rejected
 
-# field name -> JSON type tag; "int", "num", "str", "vecN" (array of N numbers)
-_COMMON = {"seq": "int", "issued_ns": "int"}
-SCHEMAS: Mapping[str, Mapping[str, Mapping[str, str]]] = MappingProxyType(
+# -- payload schema (pydantic) -------------------------------------------------------------------
+
+_STRICT = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
+_Seq = Annotated[int, Field(ge=0, le=MAX_SEQ)]
+_Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+_Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
+
+
+class _Payload(BaseModel):
+    """Fields of every command payload (JSON types strictly: ``true`` is not a number, ``1.0``
+    not an integer; no NaN/Infinity; no other fields)."""
+
+    model_config = _STRICT
+    seq: Annotated[_Seq, Field(description="0 <= seq < 2**63, strictly increasing per key "
+                                            "(E-stops excepted)")]
+    issued_ns: Annotated[_Seq, Field(description="issue time, ns since the Unix epoch (the "
+                                                  "sender's time.time_ns())")]
+
+
+class TcpSetpointPayload(_Payload):
+    """``setpoint`` with ``kind: "tcp"``: TCP target p_WT (m, world W) and R_WT (unit quaternion
+    w, x, y, z), valid ``ttl_s`` (s, > 0) after ``issued_ns``."""
+
+    ttl_s: Annotated[float, Field(gt=0, description="validity after issued_ns, s")]
+    kind: Literal["tcp"]
+    pos_m: Annotated[_Vec3, Field(description="TCP target position p_WT, m, world frame W")]
+    quat_wxyz: Annotated[_Vec4, Field(description="TCP target orientation R_WT, unit quaternion "
+                                                  "(w, x, y, z), norm 1 within 1e-3")]
+
+
+class PlatformSetpointPayload(_Payload):
+    """``setpoint`` with ``kind: "platform"``: planar base target ``xytheta`` (x m, y m, theta rad)
+    in W, valid ``ttl_s`` (s, > 0) after ``issued_ns``."""
+
+    ttl_s: Annotated[float, Field(gt=0, description="validity after issued_ns, s")]
+    kind: Literal["platform"]
+    xytheta: Annotated[_Vec3, Field(description="planar base target (x m, y m, theta rad) in W")]
+
+
+class EstopPayload(_Payload):
+    """``estop``; ``reason`` is optional free text of at most :data:`MAX_REASON_CHARS`."""
+
+    reason: Annotated[str, Field(max_length=MAX_REASON_CHARS)] = ""
+
+
+class FaultResetPayload(_Payload):
+    """``fault_reset``: the common fields only."""
+
+
+class ModePayload(_Payload):
+    """``mode``; ``mode`` is checked against the validator's modes (default :data:`MODES`)."""
+
+    mode: str
+
+
+_SETPOINT_MODELS: Mapping[str, type[TcpSetpointPayload | PlatformSetpointPayload]] = (
+    MappingProxyType({"tcp": TcpSetpointPayload, "platform": PlatformSetpointPayload})
+)
+_SETPOINT_FIELDS = frozenset(f for m in _SETPOINT_MODELS.values() for f in m.model_fields)
+_MODELS: Mapping[str, type[_Payload]] = MappingProxyType(
+    {"estop": EstopPayload, "fault_reset": FaultResetPayload, "mode": ModePayload}
+)
+
+SCHEMAS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
     {
-        "setpoint": MappingProxyType(
-            {
-                "required": MappingProxyType({**_COMMON, "ttl_s": "num", "kind": "str"}),
-                "tcp": MappingProxyType({"pos_m": "vec3", "quat_wxyz": "vec4"}),
-                "platform": MappingProxyType({"xytheta": "vec3"}),
-            }
-        ),
-        "estop": MappingProxyType(
-            {"required": MappingProxyType(_COMMON), "optional": MappingProxyType({"reason": "str"})}
-        ),
-        "fault_reset": MappingProxyType({"required": MappingProxyType(_COMMON)}),
-        "mode": MappingProxyType({"required": MappingProxyType({**_COMMON, "mode": "str"})}),
+        "setpoint": TypeAdapter(
+            Annotated[TcpSetpointPayload | PlatformSetpointPayload, Field(discriminator="kind")]
+        ).json_schema(),
+        **{name: model.model_json_schema() for name, model in _MODELS.items()},
     }
 )
-"""Payload schema per command name: ``required`` / ``optional`` fields and, for ``setpoint``, the
-extra required fields of each ``kind``. Type tags: ``int`` (JSON integer), ``num`` (JSON number),
-``str``, ``vecN`` (array of exactly N numbers)."""
+"""JSON Schema (draft 2020-12, generated from the payload models) of each command name's payload;
+``setpoint`` is a ``oneOf`` on ``kind``. The TTL bound, quaternion norm, workspace and the mode
+list are the validator's settings, not in the schema. Treat the dicts as read-only."""
 
 
 def command_key(rover_id: str, name: str) -> str:
@@ -219,96 +280,46 @@ def _no_constant(name: str) -> float:
     raise _Reject(RejectReason.NON_FINITE, f"non-finite JSON constant {name}")
 
 
-def _unique_object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in pairs:
-        if k in out:
-            raise _Reject(RejectReason.MALFORMED, f"duplicate field {k!r}")
-        out[k] = v
-    return out
+_P = TypeVar("_P", bound=BaseModel)
+_RANGE_ERRORS = frozenset({"greater_than", "greater_than_equal", "less_than", "less_than_equal"})
+
+
+def _check(model: type[_P], obj: dict[str, Any]) -> _P:
+    """``obj`` validated by ``model``, or the :class:`_Reject` of its first problem: unknown
+    fields, then missing ones, then (in field order) wrong types and non-finite numbers, then
+    value bounds (seq range, ``ttl_s > 0``, string length)."""
+    try:
+        return model.model_validate(obj)
+    except ValidationError as err:
+        errors = err.errors(include_url=False, include_context=False)
+    unknown = sorted(str(e["loc"][0]) for e in errors if e["type"] == "extra_forbidden")
+    if unknown:
+        raise _Reject(
+            RejectReason.UNKNOWN_FIELD,
+            f"unknown field(s) {unknown[:4]}; valid: {', '.join(model.model_fields)}",
+        )
+    missing = [str(e["loc"][0]) for e in errors if e["type"] == "missing"]
+    if missing:
+        raise _Reject(RejectReason.MISSING_FIELD, f"missing field(s) {missing}")
+    e = min(errors, key=lambda e: e["type"] in _RANGE_ERRORS or e["type"] == "string_too_long")
+    field = ".".join(str(x) for x in e["loc"])
+    got = e.get("input")
+    if e["type"] == "float_type" and isinstance(got, int) and not isinstance(got, bool):
+        # a strict float takes any int but one beyond the range of a double
+        raise _Reject(RejectReason.NON_FINITE, f"{field} overflows a double")
+    if e["type"] == "finite_number":
+        reason = RejectReason.NON_FINITE
+    elif e["type"] in _RANGE_ERRORS:
+        reason = RejectReason.MALFORMED
+    elif e["type"] == "string_too_long":
+        reason = RejectReason.OVERSIZE
+    else:  # int_type, float_type, string_type, list_type, too_short, too_long, literal_error ...
+        reason = RejectReason.WRONG_TYPE
+    raise _Reject(reason, f"{field}: {e['msg'][:1].lower()}{e['msg'][1:]}, got {short(got)}")
 
 
 def _is_number(v: object) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _check_type(name: str, tag: str, v: object) -> None:
-    if tag == "int":
-        ok = isinstance(v, int) and not isinstance(v, bool)
-    elif tag == "num":
-        ok = _is_number(v)
-    elif tag == "str":
-        ok = isinstance(v, str)
-    else:  # vecN
-        n = int(tag[3:])
-        ok = isinstance(v, list) and len(v) == n and all(_is_number(x) for x in v)
-        if ok:
-            for x in v:  # type: ignore[attr-defined]  # (a list: checked just above)
-                _finite(name, x)
-            return
-    if not ok:
-        raise _Reject(
-            RejectReason.WRONG_TYPE, f"{name} must be {_TYPE_WORDS.get(tag, tag)}, got {_jtype(v)}"
-        )
-    if tag == "num":
-        _finite(name, v)
-
-
-def _finite(name: str, v: Any) -> float:
-    """``float(v)``; a NaN/inf or an integer too large for a double is NON_FINITE."""
-    try:
-        f = float(v)
-    except OverflowError:
-        raise _Reject(RejectReason.NON_FINITE, f"{name} overflows a double") from None
-    if not math.isfinite(f):
-        raise _Reject(RejectReason.NON_FINITE, f"{name} is not finite")
-    return f
-
-
-_TYPE_WORDS = {
-    "int": "an integer",
-    "num": "a number",
-    "str": "a string",
-    "vec3": "an array of 3 numbers",
-    "vec4": "an array of 4 numbers",
-}
-
-
-def _jtype(v: object) -> str:
-    if v is None:
-        return "null"
-    if isinstance(v, bool):
-        return "boolean"
-    if isinstance(v, (int, float)):
-        return "number"
-    if isinstance(v, str):
-        return "string"
-    if isinstance(v, list):
-        return f"array of {len(v)}"
-    return "object"
-
-
-def _check_fields(
-    obj: dict[str, Any],
-    required: Mapping[str, str],
-    optional: Mapping[str, str],
-    *,
-    check_types: bool = True,
-) -> None:
-    unknown = sorted(set(obj) - set(required) - set(optional))
-    if unknown:
-        raise _Reject(
-            RejectReason.UNKNOWN_FIELD,
-            f"unknown field(s) {unknown[:4]}; valid: {', '.join([*required, *optional])}",
-        )
-    missing = [k for k in required if k not in obj]
-    if missing:
-        raise _Reject(RejectReason.MISSING_FIELD, f"missing field(s) {missing}")
-    if not check_types:
-        return
-    for k, tag in {**required, **optional}.items():
-        if k in obj:
-            _check_type(k, tag, obj[k])
 
 
 class CommandValidator:
@@ -454,42 +465,42 @@ class CommandValidator:
                 f"payload of {len(payload)} bytes > max_payload_bytes={self.max_payload_bytes}",
             )
         obj = _parse(bytes(payload))
-        schema = SCHEMAS[name]
+        cmd: Command
         if name == "setpoint":
-            cmd: Command = self._setpoint(obj, schema)
+            cmd = self._setpoint(obj)
         else:
-            _check_fields(obj, schema["required"], schema.get("optional", {}))
-            _check_seq_range(obj)
-            if name == "estop":
-                reason = obj.get("reason", "")
-                if len(reason) > MAX_REASON_CHARS:
-                    raise _Reject(
-                        RejectReason.OVERSIZE, f"reason longer than {MAX_REASON_CHARS} characters"
-                    )
-                cmd = EstopCommand(obj["seq"], obj["issued_ns"], reason)
-            elif name == "fault_reset":
-                cmd = FaultResetCommand(obj["seq"], obj["issued_ns"])
-            else:
-                if obj["mode"] not in self.modes:
+            m = _check(_MODELS[name], obj)
+            if isinstance(m, EstopPayload):
+                cmd = EstopCommand(m.seq, m.issued_ns, m.reason)
+            elif isinstance(m, ModePayload):
+                if m.mode not in self.modes:
                     raise _Reject(
                         RejectReason.UNKNOWN_MODE,
-                        f"unknown mode {obj['mode'][:40]!r}; valid: {', '.join(self.modes)}",
+                        f"unknown mode {m.mode[:40]!r}; valid: {', '.join(self.modes)}",
                     )
-                cmd = ModeCommand(obj["seq"], obj["issued_ns"], obj["mode"])
+                cmd = ModeCommand(m.seq, m.issued_ns, m.mode)
+            else:
+                cmd = FaultResetCommand(m.seq, m.issued_ns)
         self._check_seq(key, cmd.seq)
         self._check_time(cmd, now)
         return cmd
 
-    def _setpoint(self, obj: dict[str, Any], schema: Mapping[str, Mapping[str, str]]) -> Command:
+    def _setpoint(self, obj: dict[str, Any]) -> Command:
         kind = obj.get("kind")
         if not isinstance(kind, str):
             # unknown fields first (as for every key), then the missing / mistyped kind
-            allowed = {**schema["required"], **schema["tcp"], **schema["platform"]}
-            _check_fields(obj, {}, allowed, check_types=False)
+            unknown = sorted(set(obj) - _SETPOINT_FIELDS)
+            if unknown:
+                raise _Reject(
+                    RejectReason.UNKNOWN_FIELD,
+                    f"unknown field(s) {unknown[:4]}; valid: {', '.join(sorted(_SETPOINT_FIELDS))}",
+                )
             if "kind" not in obj:
                 raise _Reject(RejectReason.MISSING_FIELD, "missing field(s) ['kind']")
-            raise _Reject(RejectReason.WRONG_TYPE, f"kind must be a string, got {_jtype(kind)}")
-        if kind not in ("tcp", "platform"):
+            raise _Reject(RejectReason.WRONG_TYPE,
+                          f"kind must be a string (tcp, platform), got {short(kind)}")
+        model = _SETPOINT_MODELS.get(kind)
+        if model is None:
             raise _Reject(
                 RejectReason.MALFORMED, f"unknown kind {kind[:40]!r}; valid: tcp, platform"
             )
@@ -499,19 +510,16 @@ class CommandValidator:
                 f"a {kind} setpoint is not executed by this daemon (controller mode); valid: "
                 + ", ".join(self.setpoint_kinds),
             )
-        _check_fields(obj, {**schema["required"], **schema[kind]}, {})
-        _check_seq_range(obj)
-        ttl_s = float(obj["ttl_s"])
-        if ttl_s <= 0.0:
-            raise _Reject(RejectReason.MALFORMED, f"ttl_s must be > 0, got {ttl_s!r}")
+        sp = _check(model, obj)
+        ttl_s = sp.ttl_s  # (> 0: the model)
         if ttl_s > self.ttl_max_s:
             raise _Reject(
                 RejectReason.TTL_TOO_LONG, f"ttl_s={ttl_s!r} > ttl_max_s={self.ttl_max_s}"
             )
         cx, cy, _ = self.workspace_center_m
-        if kind == "tcp":
-            p = tuple(float(v) for v in obj["pos_m"])
-            q = tuple(float(v) for v in obj["quat_wxyz"])
+        if isinstance(sp, TcpSetpointPayload):
+            p = tuple(sp.pos_m)
+            q = tuple(sp.quat_wxyz)
             norm = math.hypot(*q)
             if not math.isfinite(norm) or abs(norm - 1.0) > QUAT_NORM_TOL:
                 raise _Reject(
@@ -525,9 +533,9 @@ class CommandValidator:
                     f"pos_m is {dist:.6g} m from the workspace centre, radius {self.workspace_radius_m} m",
                 )
             quat = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
-            return SetpointCommand(obj["seq"], obj["issued_ns"], ttl_s, "tcp", p, quat, None,  # type: ignore[arg-type]
-                                   self._expiry(obj["issued_ns"], ttl_s))
-        x, y, th = (float(v) for v in obj["xytheta"])
+            return SetpointCommand(sp.seq, sp.issued_ns, ttl_s, "tcp", p, quat, None,  # type: ignore[arg-type]
+                                   self._expiry(sp.issued_ns, ttl_s))
+        x, y, th = sp.xytheta
         dist = math.hypot(x - cx, y - cy)
         if not dist <= self.workspace_radius_m:
             raise _Reject(
@@ -535,8 +543,8 @@ class CommandValidator:
                 f"xytheta is {dist:.6g} m from the workspace centre, radius {self.workspace_radius_m} m",
             )
         return SetpointCommand(
-            obj["seq"], obj["issued_ns"], ttl_s, "platform", (x, y, 0.0), None, (x, y, th),
-            self._expiry(obj["issued_ns"], ttl_s),
+            sp.seq, sp.issued_ns, ttl_s, "platform", (x, y, 0.0), None, (x, y, th),
+            self._expiry(sp.issued_ns, ttl_s),
         )
 
     def _expiry(self, issued_ns: int, ttl_s: float) -> int:
@@ -589,27 +597,20 @@ def _as_ns(now_ns: object) -> int:
     return now_ns
 
 
-def _check_seq_range(obj: dict[str, Any]) -> None:
-    seq, issued = obj["seq"], obj["issued_ns"]
-    if not 0 <= seq <= MAX_SEQ:
-        raise _Reject(RejectReason.MALFORMED, f"seq must be in [0, 2**63), got {seq}")
-    if not 0 <= issued <= MAX_SEQ:
-        raise _Reject(RejectReason.MALFORMED, f"issued_ns must be in [0, 2**63), got {issued}")
-
-
 def _parse(payload: bytes) -> dict[str, Any]:
     try:
         text = payload.decode("utf-8")
     except UnicodeDecodeError as e:
         raise _Reject(RejectReason.MALFORMED, f"not UTF-8: {e.reason}") from None
     try:
-        obj = json.loads(text, parse_constant=_no_constant, object_pairs_hook=_unique_object)
-    except _Reject:
-        raise
-    except (ValueError, RecursionError) as e:  # JSONDecodeError, int digit limit, deep nesting
+        obj = loads_json_strict(text, parse_constant=_no_constant)
+    except ConfigError as e:  # a field given twice
+        raise _Reject(RejectReason.MALFORMED, str(e)) from None
+    except ValueError as e:  # JSONDecodeError, int digit limit, deep nesting
         raise _Reject(RejectReason.MALFORMED, f"not JSON: {str(e)[:80]}") from None
     if not isinstance(obj, dict):
-        raise _Reject(RejectReason.MALFORMED, f"payload must be a JSON object, got {_jtype(obj)}")
+        raise _Reject(RejectReason.MALFORMED,
+                      f"payload must be a JSON object {{...}}, got {type(obj).__name__}")
     return obj
 
 
@@ -764,128 +765,86 @@ def _example_passwords(path: Path) -> list[str]:
     return out
 
 
+ZENOH_CONFIG_MAX_BYTES = 128 * 1024
+"""Largest zenoh config file :func:`load_zenoh_config` reads (bytes). zenoh's own fully commented
+``DEFAULT_CONFIG.json5`` is a few tens of kB, the shipped ones 3 kB; the JSON5 parser (pure
+Python) takes about 15 ms per kB, so the bound keeps a hostile file to a couple of seconds."""
+
+_DUP_SEARCH_MAX_CHARS = 16 * 1024  # texts up to this size get the line of a duplicate key
+_DUP_SEARCH_MAX_TRIES = 8  # ... found by re-parsing at most this many times
+
+
 def parse_json5(text: str) -> Any:
-    """Parse the JSON5 subset zenoh config files use (pure).
+    """Parse JSON5 text (pure) with the ``json5`` package (the JSON5 reference grammar: comments,
+    unquoted keys, single-quoted strings, trailing commas, hexadecimal, ``+1``, ``.5``,
+    ``Infinity``/``NaN``).
 
-    Supported on top of JSON: ``//`` and ``/* */`` comments, unquoted identifier keys, single-quoted
-    strings, trailing commas, ``+`` signs, hexadecimal integers. Raises :class:`ConfigError` with
-    the line number on anything else.
+    A key given twice in one object is an error (zenoh refuses it too; JSON5 would keep the last).
+    Raises :class:`ConfigError` naming the line (and column) on invalid text.
     """
-    from rover_hil.config.yamlio import loads_json_strict  # (a key given twice is an error)
+    import json5  # local import: only check-config and a daemon with a zenoh config read JSON5
 
-    return loads_json_strict(_json5_to_json(text))
+    try:
+        value = json5.loads(text, allow_duplicate_keys=False)
+        # json5 (<= 0.17 at least) leaves an escaped surrogate pair "\ud83d\ude00" as two
+        # lone surrogates; JSON (and so JSON5) means the one character they encode
+        return _join_surrogates(value) if _SURROGATE_ESCAPE.search(text) else value
+    except RecursionError:
+        raise ConfigError("not valid JSON5: nested too deeply") from None
+    except ValueError as err:
+        msg = str(err)
+    m = re.fullmatch(r"<string>:(\d+) (.+) at column (\d+)", msg, flags=re.DOTALL)
+    if m:
+        what = m[2][:1].lower() + m[2][1:]
+        raise ConfigError(f"not valid JSON5: line {m[1]}, column {m[3]}: {what}")
+    m = re.fullmatch(r'Duplicate key "(.*)" found in object', msg, flags=re.DOTALL)
+    if m:
+        line = _duplicate_key_line(text, m[1])
+        where = f"line {line}: " if line is not None else ""
+        raise ConfigError(f"{where}duplicate key {short(m[1])}; each key may appear once in an "
+                          "object")
+    raise ConfigError(f"not valid JSON5: {msg[:200]}")
 
 
-_IDENT = re.compile(r"[A-Za-z_$][A-Za-z0-9_$]*")
-_NUMBER = re.compile(r"[+-]?(0[xX][0-9a-fA-F]+|(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|Infinity|NaN)")
+_SURROGATE_ESCAPE = re.compile(r"\\u[dD][89a-bA-B]")
 
 
-def _json5_to_json(text: str) -> str:
-    out: list[str] = []
-    i, n = 0, len(text)
-    line = 1
+def _join_surrogates(value: Any) -> Any:
+    """``value`` with every UTF-16 surrogate pair in its strings joined into its character."""
+    if isinstance(value, str):
+        return value.encode("utf-16-le", "surrogatepass").decode("utf-16-le", "surrogatepass")
+    if isinstance(value, list):
+        return [_join_surrogates(v) for v in value]
+    if isinstance(value, dict):
+        return {_join_surrogates(k): _join_surrogates(v) for k, v in value.items()}
+    return value
 
-    def err(msg: str) -> ConfigError:
-        return ConfigError(f"JSON5 line {line}: {msg}")
 
-    while i < n:
-        c = text[i]
-        if c == "\n":
-            line += 1
-            out.append(c)
-            i += 1
-        elif c in " \t\r":
-            out.append(c)
-            i += 1
-        elif text.startswith("//", i):
-            j = text.find("\n", i)
-            i = n if j < 0 else j
-        elif text.startswith("/*", i):
-            j = text.find("*/", i + 2)
-            if j < 0:
-                raise err("unterminated /* comment")
-            line += text.count("\n", i, j)
-            i = j + 2
-        elif c in "\"'":
-            j = i + 1
-            buf: list[str] = []
-            while True:
-                if j >= n:
-                    raise err("unterminated string")
-                d = text[j]
-                if d == "\\":
-                    if j + 1 < n and text[j + 1] == "\n":  # line continuation
-                        j += 2
-                        line += 1
-                        continue
-                    if j + 1 < n and text[j + 1] == "'":
-                        buf.append("'")
-                    else:
-                        buf.append(text[j : j + 2])
-                    j += 2
-                    continue
-                if d == c:
-                    break
-                if d == "\n":
-                    raise err("newline in string")
-                buf.append('\\"' if d == '"' else d)
-                j += 1
-            out.append('"' + "".join(buf) + '"')
-            i = j + 1
-        elif c == ",":
-            # drop trailing commas
-            j = i + 1
-            while j < n:
-                if text[j] in " \t\r\n":
-                    j += 1
-                elif text.startswith("//", j):
-                    k = text.find("\n", j)
-                    j = n if k < 0 else k
-                elif text.startswith("/*", j):
-                    k = text.find("*/", j + 2)
-                    j = n if k < 0 else k + 2
-                else:
-                    break
-            if j < n and text[j] in "]}":
-                i += 1
-            else:
-                out.append(c)
-                i += 1
-        elif c in "{}[]:":
-            out.append(c)
-            i += 1
-        else:
-            m = _NUMBER.match(text, i) if (c.isdigit() or c in "+-.") else None
-            if m:
-                tok = m.group(0).lstrip("+")
-                if tok.lower().lstrip("-").startswith("0x"):
-                    neg = tok.startswith("-")
-                    tok = str((-1 if neg else 1) * int(tok.lstrip("-"), 16))
-                elif tok.startswith("."):
-                    tok = "0" + tok
-                elif tok.startswith("-."):
-                    tok = "-0" + tok[1:]
-                if tok.endswith("."):
-                    tok += "0"
-                out.append(tok)
-                i = m.end()
-                continue
-            m = _IDENT.match(text, i)
-            if not m:
-                raise err(f"unexpected character {c!r}")
-            word = m.group(0)
-            # an identifier followed by ':' is a key; else a literal
-            j = m.end()
-            while j < n and text[j] in " \t\r\n":
-                j += 1
-            if j < n and text[j] == ":" and word not in ("true", "false", "null"):
-                out.append(json.dumps(word))
-            elif word in ("true", "false", "null", "Infinity", "NaN"):
-                out.append(word)
-            else:
-                raise err(f"unquoted value {word!r}")
-            i = m.end()
-    return "".join(out)
+def _duplicate_key_line(text: str, key: str) -> int | None:
+    """The line of the second ``key`` in the object of ``text`` that has it twice (``json5`` does
+    not say where): the one occurrence whose renaming makes the text parse, the later of the
+    pair. None when that does not single it out (the key twice in several objects, escapes in the
+    key's spelling) or the text is too large to re-parse a few times."""
+    import json5
+
+    if len(text) > _DUP_SEARCH_MAX_CHARS:
+        return None
+    q = re.escape(key)
+    spellings = [f'"{q}"', f"'{q}'"]
+    if re.fullmatch(r"[A-Za-z_$][A-Za-z0-9_$]*", key):
+        spellings.append(q)
+    pattern = re.compile(r"(?<![\w$])(?:" + "|".join(spellings) + r")\s*:")
+    found = None
+    for i, m in enumerate(pattern.finditer(text)):
+        if i == _DUP_SEARCH_MAX_TRIES:
+            return None
+        trial = f"{text[: m.start()]}{json.dumps(key + chr(0))}:{text[m.end() :]}"
+        try:
+            json5.loads(trial, allow_duplicate_keys=False)
+        except (ValueError, RecursionError):
+            continue  # still a duplicate, or the match was inside a string
+        found = text.count("\n", 0, m.start()) + 1
+    return found
 
 
 def load_zenoh_config(path: str | Path, *, validate_with_zenoh: bool = True) -> dict[str, Any]:
@@ -894,25 +853,27 @@ def load_zenoh_config(path: str | Path, *, validate_with_zenoh: bool = True) -> 
     With ``validate_with_zenoh`` the text is also handed to ``zenoh.Config.from_json5``, so unknown
     keys and wrongly typed values are caught the way zenoh itself would (certificate and
     dictionary files are not opened until a session starts). Raises :class:`ConfigError` naming
-    the file on a missing file, a syntax error or a config zenoh refuses.
+    the file on a missing file, one larger than :data:`ZENOH_CONFIG_MAX_BYTES`, a syntax error, a
+    key given twice in one object or a config zenoh refuses.
     """
     from rover_hil.config.yamlio import read_text_file
 
     p = Path(path)
     text = read_text_file(p, "zenoh config")  # (a regular UTF-8 file of bounded size)
+    if len(text.encode()) > ZENOH_CONFIG_MAX_BYTES:
+        raise ConfigError(f"cannot read zenoh config: larger than {ZENOH_CONFIG_MAX_BYTES // 1024} "
+                          "KiB; a zenoh config is a few kB of JSON5", source=str(p))
     try:
         data = parse_json5(text)
     except ConfigError as e:
         raise ConfigError(str(e), source=str(p)) from None
-    except ValueError as e:
-        raise ConfigError(f"invalid JSON5: {e}", source=str(p)) from None
     if not isinstance(data, dict):
         raise ConfigError("a zenoh config must be an object at the top level", source=str(p))
     if validate_with_zenoh:
         import zenoh  # local import: the pure functions above do not need zenoh
 
         try:
-            zenoh.Config.from_json5(json.dumps(data))
+            zenoh.Config.from_json5(text)
         except Exception as e:  # zenoh.ZError; zenoh raises its own type only  # noqa: BLE001
             raise ConfigError(f"zenoh rejects the config: {e}", source=str(p)) from None
     return data
