@@ -2,11 +2,23 @@
 
 Pure functions, no I/O. Used by both the master (:mod:`drivers.master`, to read the
 statusword) and the drive side (:mod:`drivers.drive`, to run the state machine).
+
+What comes from ``canopen.profiles.p402`` (issue 14): the statusword masks
+(``State402.SW_MASK``, which :func:`state_from_statusword` decodes with, through a table of the
+7 bits they look at) and the controlword command values (``State402.CW_*``). What it has not, and
+stays ours: p402 is the master-side profile (``BaseNode402`` drives a remote node through SDO
+and PDO, waits with ``time.sleep`` and wall-clock timeouts); its ``TRANSITIONTABLE`` says which
+controlword a master sends to go from one state to another, never which state a drive enters for
+a controlword it receives (masked command bits, the fault-reset edge, 0x605A quick-stop
+options), which is :func:`next_state`; and it has no statusword a drive reports per state
+(:data:`STATUSWORD_OF`: remote and voltage-enabled bits set as a drive sets them).
 """
 
 from __future__ import annotations
 
 from enum import Enum
+
+from canopen.profiles.p402 import State402
 
 
 class Cia402State(str, Enum):
@@ -23,13 +35,13 @@ class Cia402State(str, Enum):
     UNKNOWN = "unknown"
 
 
-# controlword commands (DESIGN.md §3 enable sequence)
-CW_DISABLE_VOLTAGE = 0x0000
-CW_QUICK_STOP = 0x0002
-CW_SHUTDOWN = 0x0006
-CW_SWITCH_ON = 0x0007
-CW_ENABLE_OPERATION = 0x000F
-CW_FAULT_RESET = 0x0080
+# controlword commands (DESIGN.md §3 enable sequence), canopen's p402 values
+CW_DISABLE_VOLTAGE: int = State402.CW_DISABLE_VOLTAGE  # 0x0000
+CW_QUICK_STOP: int = State402.CW_QUICK_STOP  # 0x0002
+CW_SHUTDOWN: int = State402.CW_SHUTDOWN  # 0x0006
+CW_SWITCH_ON: int = State402.CW_SWITCH_ON  # 0x0007
+CW_ENABLE_OPERATION: int = State402.CW_OPERATION_ENABLED  # 0x000F
+CW_FAULT_RESET: int = State402.CW_SWITCH_ON_DISABLED  # 0x0080 (p402 names it by its result)
 
 # statusword bits
 SW_VOLTAGE_ENABLED = 0x0010
@@ -50,27 +62,25 @@ STATUSWORD_OF: dict[Cia402State, int] = {
 }
 
 
+def _decode_table() -> tuple[Cia402State, ...]:
+    """The state of each value of the statusword bits 0..6 (those p402's masks look at, all
+    within 0x6F), from ``State402.SW_MASK``; UNKNOWN where no mask matches."""
+    by_name = {s.value.replace("_", " ").upper(): s for s in Cia402State}
+    table = []
+    for low in range(0x80):
+        hits = [by_name[name] for name, (mask, bits) in State402.SW_MASK.items()
+                if low & mask == bits]
+        table.append(hits[0] if len(hits) == 1 else Cia402State.UNKNOWN)
+    return tuple(table)
+
+
+_STATE_OF_LOW_BITS = _decode_table()
+
+
 def state_from_statusword(statusword: int) -> Cia402State:
-    """Decode the power state from a statusword (CiA 402 masks 0x4F / 0x6F)."""
-    s4f = statusword & 0x4F
-    s6f = statusword & 0x6F
-    if s4f == 0x00:
-        return Cia402State.NOT_READY_TO_SWITCH_ON
-    if s4f == 0x40:
-        return Cia402State.SWITCH_ON_DISABLED
-    if s6f == 0x21:
-        return Cia402State.READY_TO_SWITCH_ON
-    if s6f == 0x23:
-        return Cia402State.SWITCHED_ON
-    if s6f == 0x27:
-        return Cia402State.OPERATION_ENABLED
-    if s6f == 0x07:
-        return Cia402State.QUICK_STOP_ACTIVE
-    if s4f == 0x0F:
-        return Cia402State.FAULT_REACTION_ACTIVE
-    if s4f == 0x08:
-        return Cia402State.FAULT
-    return Cia402State.UNKNOWN
+    """Decode the power state from a statusword (CiA 402 masks 0x4F / 0x6F, canopen p402's
+    ``State402.SW_MASK``)."""
+    return _STATE_OF_LOW_BITS[statusword & 0x6F]
 
 
 #: 0x605A quick-stop option codes that stay in QUICK_STOP_ACTIVE after the ramp (CiA 402: 5..8).

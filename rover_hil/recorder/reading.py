@@ -3,14 +3,48 @@
 A log is untrusted input: a crash leaves it truncated, a disk flips a bit, anyone can craft one.
 So nothing here trusts a length, a size or an index read from the file:
 
-* records are parsed one after the other from the magic on; a record whose length runs past the
+* records are read one after the other from the magic on; a record whose length runs past the
   end of the file is a *truncation*, a record that does not parse is *corruption*;
 * a chunk's stated uncompressed size must be plausible, at most :func:`chunk_limit_bytes` of its
   compressed size (:data:`MAX_COMPRESSION_RATIO` times it, never more than
   :data:`MAX_CHUNK_BYTES`), decompression never produces more than that stated size, and the
   CRC of the decompressed bytes is checked. A chunk that lies is corruption;
+* the data section's CRC (DataEnd) is checked when the writer wrote one (mcap's
+  ``enable_data_crcs``): a changed byte outside any chunk is corruption at DataEnd;
 * the summary section (indexes, statistics) is never read: where the messages are is rebuilt
   from the data section itself, so a lying index cannot point anywhere.
+
+Who does what. The records are read by the official ``mcap`` package's
+:class:`mcap.stream_reader.StreamReader` (``emit_chunks=True``: chunks come unparsed;
+``validate_crcs``: the DataEnd CRC) and parsed by its record classes. Our own code is kept for
+exactly what the library cannot guarantee, each shown by a test in tests/test_reading_stream.py
+or tests/cli/test_bad_logs.py:
+
+* *Lengths* (:class:`_Framed`, the stream StreamReader reads from): StreamReader passes every
+  length from the file straight to ``read(n)``. CPython's buffered ``read(n)`` allocates ``n``
+  bytes before reading (``read(2**30)`` on a 5-byte file peaks at 1 GiB), a field may run on into
+  the next record, a Message record shorter than its header reads ``read(negative)`` (all that is
+  left), and a read cut short by the end of the file is accepted as is. ``_Framed`` checks each
+  record's length against the rest of the file (a truncation, with the record's opcode, length
+  and offset, before anything is allocated) and each field against its record (corruption).
+* *Chunks* (:func:`_chunk_records`): mcap's ``breakup_chunk`` decompresses what the frame says,
+  not what the chunk may hold (a zstd frame whose header says 64 MiB inflates to 64 MiB in a
+  chunk claiming 1000 bytes; lz4 has no bound at all) and then parses the records inside
+  without bounds (a message that runs past the chunk's end, or one of 10 bytes, is returned as
+  a message). So the size bound, the bounded decompression, the CRC and the loop over a chunk's
+  records (Schema and Channel parsed by mcap's classes; messages by one ``struct`` unpack, since
+  going through StreamReader field by field made reading a golden log 2.4 times slower) are ours.
+* *The footer* (:func:`has_footer`): only the file's last 37 bytes are looked at; StreamReader
+  would read the whole summary section to get there.
+* The index records after each chunk are skipped unparsed (:class:`_DataReader`, through
+  StreamReader's ``_read_record`` hook): parsing them cost about a fifth of the read time,
+  for nothing.
+
+Read speed (logs/tcp-regulation.mcap, 2419 messages, best of 9 in-process on the shared 2-core
+machine, the former hand-written reader / this one): ``open_log`` 12.0 / 9.8 ms (the index pass
+no longer copies message data), ``open_log`` and every message 24.1 / 21.5 ms,
+``scan_messages`` (what ``log info`` reads) 11.5 / 11.8 ms; the whole ``rover-hil log info``
+process 260 / 266 ms (fastest of 20), median 319 / 317 ms.
 
 API:
 
@@ -41,11 +75,22 @@ import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import IO, Any, BinaryIO, cast
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    Schema,
+)
+from mcap.stream_reader import CRCValidationError, StreamReader
 
 from rover_hil.errors import ConfigError
 from rover_hil.telemetry.schemas import TelemetryError
@@ -75,7 +120,6 @@ _log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length [bytes]
-_CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 #: ceiling of a chunk's uncompressed size [bytes] (the recorder closes chunks after <= 1 s of
@@ -205,46 +249,28 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
     return out
 
 
-def _chunk_payload(body: bytes) -> tuple[int, int, bytes]:
-    """(uncompressed size, crc, uncompressed bytes) of a chunk record's body, checked."""
-    if len(body) < _CHUNK_HEAD.size + 4:
-        raise _Corrupt("chunk header cut short")
-    _start, _end, size, crc = _CHUNK_HEAD.unpack_from(body)
-    pos = _CHUNK_HEAD.size
-    (n_comp,) = struct.unpack_from("<I", body, pos)
-    pos += 4
-    if n_comp > 64 or pos + n_comp + 8 > len(body):
-        raise _Corrupt("chunk compression name cut short")
-    try:
-        compression = body[pos:pos + n_comp].decode("ascii")
-    except UnicodeDecodeError:
-        raise _Corrupt("chunk compression name is not text") from None
-    pos += n_comp
-    (n_data,) = struct.unpack_from("<Q", body, pos)
-    pos += 8
-    if n_data != len(body) - pos:
-        raise _Corrupt(f"chunk data length {n_data} does not match its record ({len(body) - pos})")
-    data = body[pos:]
+def _chunk_records(chunk: Chunk, *, heads: bool = False) -> list[Any]:
+    """The schema, channel and message records of ``chunk`` (from :class:`StreamReader` with
+    ``emit_chunks``), after checking its claimed size (:func:`chunk_limit_bytes`), decompressing
+    at most that many bytes and checking the CRC. Raises :class:`_Corrupt` if the chunk lies.
+    With ``heads``, a message is only its ``(channel id, log time)`` (all an index needs)."""
+    compression, data, size = chunk.compression, chunk.data, chunk.uncompressed_size
+    if len(compression) > 64:
+        raise _Corrupt("chunk compression name longer than 64 characters")
     limit = len(data) if compression == "" else chunk_limit_bytes(len(data))
     if size > limit:
         raise _Corrupt(f"chunk claims {size} uncompressed bytes from {len(data)} compressed; "
                        f"at most {limit} is plausible")
     out = _decompress(compression, data, size)
-    if crc != 0 and zlib.crc32(out) != crc:
+    if chunk.uncompressed_crc != 0 and zlib.crc32(out) != chunk.uncompressed_crc:
         raise _Corrupt("chunk CRC mismatch")
-    return size, crc, out
+    return _chunk_content(out, heads)
 
 
-def _message(body: bytes | memoryview) -> Message:
-    if len(body) < _MESSAGE_HEAD.size:
-        raise _Corrupt(f"message record of {len(body)} bytes, shorter than its header")
-    channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body)
-    return Message(channel_id=channel_id, sequence=sequence, log_time=log_time,
-                   publish_time=publish_time, data=bytes(body[_MESSAGE_HEAD.size:]))
-
-
-def _chunk_records(data: bytes) -> list[Any]:
-    """The schema, channel and message records inside decompressed chunk ``data``."""
+def _chunk_content(data: bytes, heads: bool) -> list[Any]:
+    """The schema, channel and message records inside decompressed chunk ``data``: our own loop
+    (why, not StreamReader: the module docstring), each record bounded by the chunk; messages as
+    ``(channel id, log time)`` with ``heads``."""
     view = memoryview(data)
     records: list[Any] = []
     pos, n = 0, len(data)
@@ -255,40 +281,113 @@ def _chunk_records(data: bytes) -> list[Any]:
         pos += _RECORD_HEADER.size
         if length > n - pos or opcode == 0:
             raise _Corrupt(f"bad record (opcode 0x{opcode:02x}, {length} bytes) inside a chunk")
-        body = view[pos:pos + length]
-        pos += length
         if opcode == Opcode.MESSAGE:
-            records.append(_message(body))
-        elif opcode == Opcode.SCHEMA:
-            records.append(Schema.read(_stream(bytes(body))))
-        elif opcode == Opcode.CHANNEL:
-            records.append(Channel.read(_stream(bytes(body))))
+            if length < _MESSAGE_HEAD.size:
+                raise _Corrupt(f"message record of {length} bytes, shorter than its header")
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
+            if heads:
+                records.append((channel_id, log_time))
+            else:
+                records.append(Message(channel_id, log_time,  # (positional: the dataclass's order)
+                                   bytes(view[pos + _MESSAGE_HEAD.size:pos + length]),
+                                   publish_time, sequence))
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            body = io.BytesIO(view[pos:pos + length])
+            framed = _Framed(body, 0, length, inside_chunk=True)
+            framed._end = length  # one record's fields, without its header
+            rec = (Schema if opcode == Opcode.SCHEMA else Channel).read(ReadDataStream(
+                cast("IO[bytes]", framed)))
+            records.append(rec)
+        pos += length
     return records
 
 
-def _stream(body: bytes) -> ReadDataStream:
-    return ReadDataStream(io.BytesIO(body))
+# ----------------------------------------------------------------------------- record framing
+class _End(Exception):
+    """Internal: the stream ends at a record boundary (``_Framed.read`` of the next opcode)."""
 
 
-def _parse(opcode: int, body: bytes) -> tuple[str, Any]:
-    """(kind, payload) of one top-level record; kinds as in :func:`scan_records`."""
-    if opcode == Opcode.CHUNK:
-        return "chunk", _chunk_records(_chunk_payload(body)[2])
-    if opcode == Opcode.MESSAGE:
-        return "message", _message(body)
-    parsers: dict[int, tuple[str, Any]] = {
-        Opcode.HEADER: ("header", Header), Opcode.SCHEMA: ("schema", Schema),
-        Opcode.CHANNEL: ("channel", Channel), Opcode.METADATA: ("metadata", Metadata),
-        Opcode.ATTACHMENT: ("attachment", Attachment),
-    }
-    if opcode in parsers:
-        kind, cls = parsers[opcode]
-        return kind, cls.read(_stream(body))
-    if opcode in (Opcode.DATA_END, Opcode.FOOTER):
-        return "end", None
-    if opcode == 0:
-        raise _Corrupt("record with opcode 0x00")
-    return "", None  # indexes, statistics, summary offsets: never trusted, rebuilt from the data
+class _Truncated(Exception):
+    """Internal: the file ends inside a record (or its header); the text says where."""
+
+
+class _Framed:
+    """The byte stream :class:`StreamReader` reads, bounded by MCAP's record framing.
+
+    StreamReader reads a record's opcode (1 byte) and length (8 bytes) at a record boundary and
+    then its fields, each with a ``read(n)`` whose ``n`` comes from the file. That ``n`` is not
+    checked against anything: CPython's buffered ``read(n)`` allocates ``n`` bytes before it
+    reads, a field may run on into the next record, a Message shorter than its own header reads
+    ``read(negative)`` (everything that is left), and a read cut short by the end of the data is
+    silently accepted. So this object, not the library, checks every length against what is
+    there: a record's length against the rest of the data (beyond it: :class:`_Truncated` for a
+    file, :class:`_Corrupt` inside a chunk), each field against the end of its record
+    (:class:`_Corrupt`), opcode 0 (:class:`_Corrupt`); at the end of the data on a record
+    boundary it raises :class:`_End`. ``record_start`` / ``opcode``: the record being read
+    (after StreamReader yields a record: that record).
+    """
+
+    __slots__ = ("_end", "_f", "_head", "_inside", "_limit", "_pos", "opcode", "record_start")
+
+    def __init__(self, f: BinaryIO, pos: int, limit: int, *, inside_chunk: bool = False,
+                 magic: bool = False) -> None:
+        self._f, self._pos, self._limit, self._inside = f, pos, limit, inside_chunk
+        self._end = pos + len(MAGIC) if magic else pos  # end of the current record (or magic)
+        self._head = b""  # a record's length bytes, read with its opcode, handed out next
+        self.record_start, self.opcode = pos, -1
+
+    def read(self, n: int) -> bytes:
+        """``n`` bytes of the current record (see the class docstring for what is refused)."""
+        pos = self._pos
+        if 0 <= n and pos + n <= self._end and not self._head:  # inside a record: the usual case
+            data = self._f.read(n)
+            if len(data) != n:
+                raise _Truncated(f"the file got shorter while it was read (at offset {pos})")
+            self._pos = pos + n
+            return data
+        if self._head and n == len(self._head):  # the length of the record whose opcode was read
+            data, self._head = self._head, b""
+            self._pos = pos + n
+            return data
+        if pos == self._end and n == 1:
+            return self._record_header()
+        raise _Corrupt(f"a field of {n} bytes runs past the end of its record "
+                       f"(record of {self._end - self.record_start - 9} bytes)")
+
+    def _record_header(self) -> bytes:
+        pos, rest = self._pos, self._limit - self._pos
+        self.record_start, self.opcode = pos, -1
+        if rest <= 0:
+            raise _End
+        head = self._f.read(min(rest, _RECORD_HEADER.size))
+        if len(head) < _RECORD_HEADER.size:
+            if self._inside:
+                raise _Corrupt("record header cut short inside a chunk")
+            raise _Truncated(f"truncated record header at offset {pos}")
+        opcode, length = _RECORD_HEADER.unpack(head)
+        self.opcode = opcode
+        if length > rest - _RECORD_HEADER.size or opcode == 0:
+            if self._inside:
+                raise _Corrupt(f"bad record (opcode 0x{opcode:02x}, {length} bytes) inside a chunk")
+            if opcode == 0:
+                raise _Corrupt("record with opcode 0x00")
+            raise _Truncated(f"truncated record (opcode 0x{opcode:02x}, {length} bytes) "
+                             f"at offset {pos}")
+        self._end = pos + _RECORD_HEADER.size + length
+        self._head = head[1:]
+        self._pos = pos + 1
+        return head[:1]
+
+
+def _kind(rec: Any) -> str:
+    """The :func:`scan_records` kind of a top-level record; ``""`` for those never used
+    (indexes, statistics, summary offsets: rebuilt from the data, never trusted)."""
+    return _KINDS.get(type(rec), "")
+
+
+_KINDS: dict[type, str] = {Header: "header", Schema: "schema", Channel: "channel",
+                           Metadata: "metadata", Attachment: "attachment", Chunk: "chunk",
+                           Message: "message", DataEnd: "end", Footer: "end"}
 
 
 # ----------------------------------------------------------------------------- sequential scan
@@ -309,6 +408,35 @@ def _read_magic(f: BinaryIO, state: ScanState) -> bool:
                    "give the path of a .mcap log")
 
 
+class _DataReader(StreamReader):
+    """StreamReader that skips (reads past, unparsed) the records :func:`scan_records` never
+    uses: a log has a message index after every chunk, and parsing them would make a read 20 %
+    slower for nothing. Relies on StreamReader's ``_read_record(opcode, length)`` hook (mcap
+    1.x); without it (another version) everything is parsed as before, only slower."""
+
+    def _read_record(self, opcode: int, length: int) -> Any:
+        if opcode in _UNUSED:
+            self._stream.read(length)
+            return None
+        return super()._read_record(opcode, length)
+
+
+#: records never used (indexes, statistics, summary offsets: never trusted, rebuilt from the data)
+_UNUSED = frozenset({Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX,
+                     Opcode.METADATA_INDEX, Opcode.STATISTICS, Opcode.SUMMARY_OFFSET})
+
+
+def _records_at(f: BinaryIO, offset: int, limit: int) -> tuple[_Framed, Iterator[Any]]:
+    """A framed stream from ``offset`` (a record boundary, or 0: the magic) and StreamReader's
+    records of it (chunks unparsed; with CRCs: the data section's is checked at DataEnd when
+    reading from the magic)."""
+    f.seek(offset)
+    framed = _Framed(f, offset, limit, magic=offset == 0)
+    reader = _DataReader(cast("IO[bytes]", framed), skip_magic=offset != 0, emit_chunks=True,
+                          validate_crcs=offset == 0, record_size_limit=None)
+    return framed, reader.records
+
+
 def scan_records(f: BinaryIO, state: ScanState) -> Iterator[tuple[str, Any, int]]:
     """Yield ``(kind, payload, offset)`` for every complete record of an MCAP stream, stopping at
     the first incomplete or corrupt record (``state`` says which and where).
@@ -319,44 +447,56 @@ def scan_records(f: BinaryIO, state: ScanState) -> Iterator[tuple[str, Any, int]
     (DataEnd). ``offset`` [bytes]: where the record starts. Raises :class:`LogError` if the
     stream does not start with the MCAP magic.
     """
+    return _scan(f, state, heads=False)
+
+
+def _scan(f: BinaryIO, state: ScanState, *, heads: bool) -> Iterator[tuple[str, Any, int]]:
+    """:func:`scan_records`; with ``heads`` a chunk's messages are only ``(channel id, log time)``
+    (:func:`open_log_prefix`: skips copying every message's data in the index pass)."""
     f.seek(0, io.SEEK_END)
     state.file_size = size = f.tell()
     f.seek(0)
     if not _read_magic(f, state):
         return
-    pos = state.good_end_offset = len(MAGIC)
+    state.good_end_offset = len(MAGIC)
+    framed, records = _records_at(f, 0, size)
     while True:
-        head = f.read(_RECORD_HEADER.size)
-        if len(head) < _RECORD_HEADER.size:
-            if head:
-                state._stop(f"truncated record header at offset {pos}", pos, corrupt=False)
-            else:
-                state._stop(f"the file ends at offset {pos} without a DataEnd record", pos,
-                            corrupt=False)
-            return
-        opcode, length = _RECORD_HEADER.unpack(head)
-        if length > size - pos - _RECORD_HEADER.size:
-            state._stop(f"truncated record (opcode 0x{opcode:02x}, {length} bytes) at offset {pos}",
-                        pos, corrupt=False)
-            return
         try:
-            kind, payload = _parse(opcode, f.read(length))
-        except Exception as exc:  # noqa: BLE001 - any parse failure means a corrupt record
-            state._stop(f"corrupt record (opcode 0x{opcode:02x}) at offset {pos}: {_short(exc)}",
-                        pos, corrupt=True)
+            rec = next(records)
+            kind = _kind(rec)
+            payload = _chunk_records(rec, heads=heads) if kind == "chunk" else rec
+        except _End:
+            pos = framed.record_start
+            state._stop(f"the file ends at offset {pos} without a DataEnd record", pos,
+                        corrupt=False)
             return
+        except _Truncated as exc:
+            state._stop(str(exc), framed.record_start, corrupt=False)
+            return
+        except CRCValidationError as exc:  # (of DataEnd: the chunks' CRCs are ours)
+            pos = framed.record_start
+            state._stop(f"corrupt record (opcode 0x{framed.opcode:02x}) at offset {pos}: data "
+                        f"section CRC mismatch (expected {exc.expected:#010x}, the bytes before it "
+                        f"give {exc.actual:#010x}: a record before it was changed)", pos,
+                        corrupt=True)
+            return
+        except Exception as exc:  # noqa: BLE001 - any parse failure means a corrupt record
+            pos = framed.record_start
+            state._stop(f"corrupt record (opcode 0x{framed.opcode & 0xFF:02x}) at offset {pos}: "
+                        f"{_short(exc)}", pos, corrupt=True)
+            return
+        pos, end = framed.record_start, framed._end
         _note(state, kind, payload)
         if kind == "end":
             state.data_complete = True
             state.complete = _has_footer(f, size)
             state.stop_reason = "complete" if state.complete else "summary section truncated"
-            state.good_end_offset = size if state.complete else pos + _RECORD_HEADER.size + length
-            yield kind, payload, pos
+            state.good_end_offset = size if state.complete else end
+            yield kind, None, pos
             return
         if kind:
             yield kind, payload, pos
-        pos += _RECORD_HEADER.size + length
-        state.good_end_offset = pos
+        state.good_end_offset = end
 
 
 def _short(exc: BaseException) -> str:
@@ -509,7 +649,7 @@ def open_log_prefix(path: str | Path, *, attachments: bool = False) -> LogIndex:
     state = ScanState(path=p)
     index = LogIndex(path=p, state=state)
     with open(p, "rb") as f:
-        for kind, payload, offset in scan_records(f, state):
+        for kind, payload, offset in _scan(f, state, heads=True):
             _index_record(index, kind, payload, offset, keep_attachments=attachments)
     return index
 
@@ -525,29 +665,30 @@ def _index_record(index: LogIndex, kind: str, payload: Any, offset: int, *,
             index.attachments[payload.name] = bytes(payload.data)
             index.attachment_records.append(payload)
     elif kind in ("chunk", "message"):
-        msgs = [r for r in payload if isinstance(r, Message)] if kind == "chunk" else [payload]
+        # (a chunk's messages are (channel id, log time) here: _scan(heads=True))
+        msgs = ([r for r in payload if type(r) is tuple] if kind == "chunk"
+                else [(payload.channel_id, payload.log_time)])
         if msgs:
-            index.units.append(_Unit(first_log_time=min(m.log_time for m in msgs), offset=offset,
-                                     channel_ids=frozenset(m.channel_id for m in msgs)))
+            index.units.append(_Unit(first_log_time=min(t for _c, t in msgs), offset=offset,
+                                     channel_ids=frozenset(c for c, _t in msgs)))
 
 
 def _read_unit(f: BinaryIO, index: LogIndex, unit: _Unit) -> list[Message]:
     """The messages of ``unit``, read again (and checked again) from the file."""
-    f.seek(unit.offset)
-    head = f.read(_RECORD_HEADER.size)
+    size = f.seek(0, io.SEEK_END)
+    _framed, records = _records_at(f, unit.offset, size)
     try:
-        opcode, length = _RECORD_HEADER.unpack(head)
-        body = f.read(length)
-        if len(body) != length:
-            raise _Corrupt("record cut short (did the file change while it was read?)")
-        kind, payload = _parse(opcode, body)
-    except (struct.error, _Corrupt, ValueError) as err:
-        reason = f"record at offset {unit.offset} no longer reads: {_short(err)}"
+        rec = next(records)
+        if isinstance(rec, Message):
+            return [rec]
+        if not isinstance(rec, Chunk):
+            raise _Corrupt(f"a record of another kind ({type(rec).__name__}) is there now")
+        return [r for r in _chunk_records(rec) if isinstance(r, Message)]
+    except Exception as err:  # noqa: BLE001 - whatever no longer parses: the file changed
+        reason = (f"record at offset {unit.offset} no longer reads (did the file change while it "
+                  f"was read?): {_short(err)}")
         raise DamagedLogError(f"{index.path} is damaged: {reason}", path=index.path,
                               offset=unit.offset, reason=reason) from None
-    if kind == "message":
-        return [payload]
-    return [r for r in payload if isinstance(r, Message)]
 
 
 def iter_log_messages(index: LogIndex,

@@ -71,3 +71,17 @@ def test_never_enabled_without_enable_bits(state, cw, prev):
     out = next_state(state, cw, prev)
     if out is S.OPERATION_ENABLED:
         assert cw & 0x0F == 0x0F
+
+
+def test_decode_is_canopen_p402s_masks():
+    """Issue 14: the statusword is decoded with canopen's p402 table (``BaseNode402.state``)."""
+    from canopen.profiles.p402 import State402
+
+    def p402_state(sw: int) -> str:
+        for name, (mask, bits) in State402.SW_MASK.items():
+            if sw & mask == bits:
+                return name
+        return "UNKNOWN"
+
+    for sw in range(0x10000):
+        assert state_from_statusword(sw).value.replace("_", " ").upper() == p402_state(sw)

@@ -260,3 +260,48 @@ def test_quick_stop_ramps_to_rest_then_switch_on_disabled():
     assert times[k] >= 54 * MS  # not before the ramp (from 4 ms, 50 ms long) is over
     assert all(s is Cia402State.QUICK_STOP_ACTIVE for s in states[:k]) and set(holds[:k]) == {"ramp"}
     assert all(s is Cia402State.SWITCH_ON_DISABLED for s in states[k:]) and set(holds[k:]) == {"brake"}
+
+
+def test_sdo_server_is_canopens_and_answers_in_the_same_call_on_no_thread():
+    """Issue 14: canopen's SdoServer answers (no LocalNode: its NMT slave would start a
+    periodic heartbeat task on a 0x1017 write); the answer is returned by ``handle`` itself."""
+    import threading
+
+    import canopen.sdo
+
+    n = node()
+    assert isinstance(n.sdo, canopen.sdo.SdoServer)
+    threads = threading.active_count()
+    r = sdo(n, codec.encode_sdo_download_request(0x1017, 0, (7).to_bytes(2, "little")))
+    assert r.command == 0x60 and n.get(0x1017) == 7
+    assert threading.active_count() == threads
+
+
+def test_sdo_expedited_download_without_size_takes_the_objects_size():
+    """CiA 301 e=1, s=0: the size is the object's (canopen's SdoServer alone would take 4 bytes
+    and abort 0x06070010 for a 16-bit object)."""
+    n = node()
+    r = sdo(n, bytes([0x22, 0x17, 0x10, 0x00, 0x21, 0x00, 0xAA, 0xBB]))
+    assert r.command == 0x60 and n.get(0x1017) == 0x21
+
+
+@pytest.mark.parametrize("req", [
+    bytes([0x21, 0x17, 0x10, 0x00, 0x02, 0, 0, 0]),  # segmented download initiate
+    bytes([0x00, 0, 0, 0, 0, 0, 0, 0]),  # download segment, no transfer in progress
+    bytes([0x60, 0x00, 0x10, 0x00, 0, 0, 0, 0]),  # upload segment, no transfer in progress
+    bytes([0xE0, 0x00, 0x10, 0x00, 0, 0, 0, 0]),  # no such command
+])
+def test_sdo_requests_without_a_transfer_abort_with_their_own_multiplexer(req):
+    n = node()
+    sdo(n, codec.encode_sdo_upload_request(0x1018, 1))  # a previous transfer (SdoServer keeps it)
+    r = sdo(n, req)
+    assert r.command == 0x80 and (r.index, r.subindex) == (req[1] | req[2] << 8, req[3])
+    assert int.from_bytes(r.data, "little") in (codec.SDO_ABORT_UNSUPPORTED,
+                                                codec.SDO_ABORT_COMMAND)
+
+
+def test_sdo_short_and_empty_frames_are_counted_not_answered():
+    n = node()
+    for data in (b"", b"\x40", b"\x40\x00\x10\x00\x00\x00\x00"):
+        assert n.handle(msg(0x603, data), 0) == []
+    assert n.bad_frames == 3
