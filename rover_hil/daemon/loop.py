@@ -168,24 +168,30 @@ class Daemon:
         """Lifecycle init -> configured -> enabled: open buses, SDO configuration, enable sequence.
 
         Raises :class:`StartupError` naming the bus/node when a step fails. No drive stays
-        enabled: a start-up that fails part-way (say the enable sequence enabled 13 drives and
-        the 14th never answered) runs the orderly stop's steps on every bus that opened -- quick
-        stop, disable, NMT pre-operational, logged like any stop -- before it closes them, so an
-        enabled drive is stopped now, not by its master-heartbeat watchdog later. ``check()``
-        runs between the steps and may raise (e.g. :class:`StartupInterrupted`); the drives are
-        then stopped and the buses closed the same way.
+        enabled: an enable sequence that fails part-way (say it enabled 13 drives and the 14th
+        never answered) is followed by the orderly stop's steps on every bus -- quick stop,
+        disable, NMT pre-operational, logged like any stop -- before the buses close, so an
+        enabled drive is stopped now, not by its master-heartbeat watchdog later. A failure
+        before the enable sequence (no drive side yet, SDO configuration) only closes the buses:
+        no controlword was sent, and the caller may retry. ``check()`` runs between the steps
+        and may raise (e.g. :class:`StartupInterrupted`); the buses are then closed.
         """
+        enabling = False
         try:
             self.drives.open_and_configure()
             if check is not None:
                 check()
             self.supervisor.advance(Mode.CONFIGURED)
             self._note(Note("info", "lifecycle", "configured"))
+            enabling = True
             self.drives.enable()
             self.supervisor.advance(Mode.ENABLED)
             self._note(Note("info", "lifecycle", "enabled"))
         except Exception as err:
-            self._abandon_startup(err)
+            if enabling:
+                self._abandon_startup(err)
+            else:  # no controlword was sent yet: no drive can be enabled (a retry may follow)
+                self.drives.close()
             if isinstance(err, StartupError):
                 raise
             raise StartupError(f"drive start-up failed: {err}") from err
