@@ -413,7 +413,7 @@ def test_cycle_output_keeps_then_hands_over_one_record(cfg: Any) -> None:
     assert rec.messages == []  # kept, not yet written
     assert out.hand_over(sent_as_u) > 0 and calls == [{"arm": {}}]
     (topic, t_ns, m), = rec.messages
-    assert topic.endswith("/tlm/cycle") and t_ns == 7 * cfg.period_ns
+    assert topic.endswith("/tlm/cycle") and t_ns == out.t0_unix_ns + 7 * cfg.period_ns == out.log_time_ns(7)
     d = m.to_dict()
     assert d["cycle"] == 7 and d["u_sent"] == list(np.arange(10.0)) and d["withheld"] == {"arm_1": "not_armed"}
     assert d["compute_us"] == 100.0 and d["tcp_des_pos"] == [0.5, 0.0, 0.6]
@@ -436,7 +436,7 @@ def test_stop_log_numbers_the_stops_frames_on_from_the_last_cycle(cfg: Any) -> N
     stop.frames({bus: [RawFrame(0, "tx", 0x000, 2, bytes([0x80, 0]))]})
     assert [n.message for n in notes] == ["orderly stop: quick stop", "orderly stop: disable",
                                           "orderly stop: NMT pre-operational"]
-    cycles = [(m.cycle, t_ns // cfg.period_ns, m.frames[0].id) for _, t_ns, m in rec.messages]
+    cycles = [(m.cycle, (t_ns - out.t0_unix_ns) // cfg.period_ns, m.frames[0].id) for _, t_ns, m in rec.messages]
     assert cycles == [(42, 42, 0x080), (43, 43, 0x080), (44, 44, 0x080), (45, 45, 0x080), (46, 46, 0x000)]
 
 

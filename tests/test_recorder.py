@@ -66,7 +66,8 @@ def check_against_fields(rec: dict, fields: tuple) -> None:
 
 
 def register_all(r: Recorder) -> None:
-    topics = register_rover_topics(r, "lru", buses=["wheels"], truth=True, events=["safety"])
+    topics = register_rover_topics(r, "lru", buses=["wheels"], truth=True, events=["safety"],
+                                   robot_description=False)
     assert topics == {"cycle": CYCLE_TOPIC, "truth": TRUTH_TOPIC, "raw/wheels": RAW_TOPIC,
                       "evt/safety": EVT_TOPIC, "transforms": TF_TOPIC, "joint_states": JS_TOPIC}
 
@@ -99,7 +100,7 @@ def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
                 t, [("world", "base_link", [0.01 * i, 0.0, 0.0], [0.5, 0.5, -0.5, 0.5])]
             )
             assert r.record(TF_TOPIC, t, tf)
-            assert r.record(JS_TOPIC, t, S.joint_state_record(t, ["arm_1"], [0.1 * i]))
+            assert r.record(JS_TOPIC, t, S.joint_states_record(t, ["arm_joint_1"], [0.1 * i]))
     st_ = r.stats
     assert st_.dropped == 0 and st_.write_errors == 0
     assert st_.recorded == st_.written == n * 5 + 3
@@ -111,7 +112,7 @@ def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
         assert summary is not None
         assert {s.name for s in summary.schemas.values()} == {
             "rover_hil.Cycle", "rover_hil.RawCan", "rover_hil.Truth", "foxglove.Log",
-            "foxglove.FrameTransforms", "rover_hil.JointState",
+            "foxglove.FrameTransforms", "foxglove.JointStates",
         }
         assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
         for s in summary.schemas.values():
@@ -133,7 +134,7 @@ def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
         check_against_fields(truths[7], S.TRUTH_FIELDS)
         ev = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[EVT_TOPIC])]
         assert [e["message"] for e in ev] == ["event 0", "event 100", "event 200"]
-        assert ev[0]["level"] == 3 and set(ev[0]) == set(S.LOG_SCHEMA["properties"])
+        assert ev[0]["level"] == 3 and set(ev[0]) == {"timestamp", "level", "message", "name", "file", "line"}
         tfs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[TF_TOPIC])]
         tf0 = tfs[3]["transforms"][0]
         assert tf0["rotation"] == {"x": 0.5, "y": -0.5, "z": 0.5, "w": 0.5}  # (w,x,y,z) in
@@ -141,7 +142,7 @@ def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
         assert tf0["timestamp"] == {"sec": (t0 + 12_000_000) // 10**9,
                                     "nsec": (t0 + 12_000_000) % 10**9}
         js = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[JS_TOPIC])]
-        assert js[2]["name"] == ["arm_1"] and js[2]["position"] == [pytest.approx(0.2)]
+        assert js[2]["joints"] == [{"name": "arm_joint_1", "position": pytest.approx(0.2)}]
         atts = {a.name: a.data for a in reader.iter_attachments()}
         assert atts["lru.urdf"] == urdf and set(atts) == {"lru.yaml", "lru.urdf", "drive.eds"}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
@@ -166,6 +167,28 @@ def test_compressions_readable(tmp_path: Path, compression: str) -> None:
             assert {c.compression for c in make_reader(f).get_summary().chunk_indexes} == {
                 compression
             }
+
+
+def test_the_data_section_crc_is_written_and_holds(tmp_path: Path) -> None:
+    """The recorder writes DataEnd's data-section CRC (0 would mean "not written"): it is the CRC
+    of every byte before DataEnd, so a changed byte outside the chunks is found on reading."""
+    import zlib
+
+    from mcap.records import DataEnd
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "crc.mcap"
+    with Recorder(path, metadata={"m": {"k": "v"}}) as r:
+        r.register(CYCLE_TOPIC, "rover_hil.Cycle", S.CYCLE_SCHEMA)
+        for i in range(20):
+            r.record(CYCLE_TOPIC, i, cycle_record(i))
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        ends = [rec for rec in StreamReader(f, emit_chunks=True).records if isinstance(rec, DataEnd)]
+    assert len(ends) == 1 and ends[0].data_section_crc != 0
+    # DataEnd: opcode 0x0F, u64 length 4, u32 crc; the CRC covers everything before it
+    at = data.rindex(b"\x0f\x04\x00\x00\x00\x00\x00\x00\x00")
+    assert zlib.crc32(data[:at]) == ends[0].data_section_crc
 
 
 def test_tiny_queue_drops_are_counted_never_block(tmp_path: Path) -> None:
@@ -330,7 +353,7 @@ def test_record_helpers_reject_bad_shapes() -> None:
     with pytest.raises(S.TelemetryError, match=r"p\[3\] and quat\[4\]"):
         S.frame_transforms_record(0, [("a", "b", [0.0, 0.0], [1.0, 0.0, 0.0, 0.0])])
     with pytest.raises(S.TelemetryError, match="2 joint names"):
-        S.joint_state_record(0, ["a", "b"], [0.0])
+        S.joint_states_record(0, ["a", "b"], [0.0])
 
 
 def test_register_from_the_loop_needs_no_writer_lock(tmp_path: Path) -> None:

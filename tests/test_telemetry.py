@@ -190,27 +190,85 @@ def test_monitor_state_rate_and_fields() -> None:
         c = 10 * k
         rec = {"cycle": c, "mode": "running", "tcp_pos": [0.0, 0.0, 0.5],
                "tcp_des_pos": [0.03, 0.04, 0.5], "qp_status": "solved", "overruns": 2,
-               "drives": {"wheel_fl": {"state": "operation_enabled", "fresh": True},
-                          "arm_2": {"state": "fault", "fresh": False}}}
+               "drives": {"wheel_fl": {"state": "operation_enabled", "fresh": True, "age": 0},
+                          "arm_2": {"state": "fault", "fresh": False, "age": 7}}}
         state.update("rover/lru/tlm/cycle", json.dumps(rec).encode(), int(c * 4e6))
     state.update("rover/lru/evt/safety", json.dumps(S.log_record(0, "error", "boom")).encode(), 0)
     state.update("rover/lru/tlm/cycle", b"{not json", 0)
     assert state.rate_hz() == pytest.approx(250.0)
     assert state.tcp_error_m() == pytest.approx(0.05)
-    assert state.drives() == [("wheel_fl", "operation_enabled", "fresh"),
-                              ("arm_2", "fault", "STALE")]
+    assert state.drives() == [("wheel_fl", "operation_enabled", "fresh", "0"),
+                              ("arm_2", "fault", "STALE", "7")]
     assert state.bad_payloads == 1
     console = Console(file=io.StringIO(), width=120, color_system=None)
     console.print(render(state, "lru", int(990 * 4e6)))
     text = console.file.getvalue()
     for needle in ("running", "250.0", "0.0500", "solved", "STALE", "boom", "ERROR",
-                   "TCP error [m]", "last sample [s ago]", "evt/safety"):
+                   "TCP error [m]", "last sample [s ago]", "evt/safety", "age [cycles]",
+                   "TPDO1 answered"):
         assert needle in text, needle
+    assert "safe because" not in text  # (running: no reason row)
 
 
-def test_monitor_without_data_exits_1() -> None:
-    console = Console(file=io.StringIO(), width=100, color_system=None)
-    assert run_monitor("lru", [free_endpoint()], duration_s=0.3, console=console) == 1
+def test_monitor_drive_freshness_from_the_daemons_record_and_the_old_marker() -> None:
+    """The daemon sends ``{state, fresh, age}`` (rover_hil.daemon.output.cycle_record); an older
+    daemon's ``"state*"`` string reads as STALE with the marker stripped."""
+    state = MonitorState()
+    rec = {"cycle": 10, "mode": "running",
+           "drives": {"wheel_1": {"state": "operation_enabled", "fresh": True, "age": 0},
+                      "arm_3": {"state": "switch_on_disabled", "fresh": False, "age": 12},
+                      "arm_4": "switch_on_disabled*", "arm_5": {"state": "fault"}}}
+    state.update("rover/lru/tlm/cycle", json.dumps(rec).encode(), 1)
+    assert state.drives() == [("wheel_1", "operation_enabled", "fresh", "0"),
+                              ("arm_3", "switch_on_disabled", "STALE", "12"),
+                              ("arm_4", "switch_on_disabled", "STALE", "-"),
+                              ("arm_5", "fault", "?", "-")]
+    assert "?" not in {r.fresh for r in state.drives()[:3]}
+
+
+def test_monitor_takes_a_state_answer_mode_reasons_and_events() -> None:
+    """A late joiner's answer (``tlm/state``) alone shows the mode and why; its events are not
+    doubled by the same event arriving live, and a fault reset clears the reason."""
+    ev_safe = {**S.log_record(0, "error", "safe: estop: operator"), "cycle": 61}
+    ev_stop = {**S.log_record(0, "warning", "quick stop wheels:[1, 2, 3, 4]"), "cycle": 61}
+    ev_run = {**S.log_record(0, "info", "running"), "cycle": 0}
+    answer = {"rover_id": "lru", "stamp_ns": 1, "mode": "safe", "cycle": 70, "t": 0.28,
+              "lifecycle": "running", "safety": ev_stop, "reasons": ["safe: estop: operator"],
+              "events": {"lifecycle": [ev_run], "safety": [ev_safe, ev_stop]}, "config": {}}
+    state = MonitorState()
+    state.update("rover/lru/evt/safety", json.dumps(ev_stop).encode(), 5)  # live, before the answer
+    state.update("rover/lru/tlm/state", json.dumps(answer).encode(), 6, answer=True)
+    state.update("rover/lru/evt/safety", json.dumps(ev_stop).encode(), 7, answer=True)
+    assert state.mode() == "safe" and state.reasons == ["safe: estop: operator"]
+    assert [(n, e["message"]) for _t, n, e in state.events] == [
+        ("lifecycle", "running"), ("safety", "safe: estop: operator"),
+        ("safety", "quick stop wheels:[1, 2, 3, 4]")]
+    console = Console(file=io.StringIO(), width=160, color_system=None)
+    console.print(render(state, "lru", 10))
+    text = console.file.getvalue()
+    assert "safe because" in text and "safe: estop: operator" in text, text
+    # a live cycle record wins over the answer's mode; an answer's older cycle is not taken
+    state.update("rover/lru/tlm/cycle", json.dumps({"cycle": 80, "mode": "safe"}).encode(), 8)
+    state.update("rover/lru/tlm/cycle", json.dumps({"cycle": 70, "mode": "x"}).encode(), 9, answer=True)
+    assert state.last_cycle is not None and state.last_cycle["cycle"] == 80
+    state.update("rover/lru/evt/safety",
+                 json.dumps({**S.log_record(0, "info", "fault reset: running again"), "cycle": 90}).encode(), 10)
+    assert state.reasons == []
+
+
+def test_monitor_without_data_says_what_it_waits_for_and_exits_1() -> None:
+    out, err = io.StringIO(), io.StringIO()
+    ep = free_endpoint()
+    console = Console(file=out, width=60, color_system=None)
+    errc = Console(file=err, width=60, color_system=None)
+    assert run_monitor("lru", [ep], duration_s=None, wait_s=0.5, console=console,
+                       err_console=errc) == 1
+    lines = out.getvalue().splitlines()
+    assert lines == [f"monitor: waiting for rover/lru/** on {ep} (up to 0.5 s)"], lines
+    (line,) = err.getvalue().splitlines()  # one line, however narrow the console
+    assert ep in line and "rover/lru/**" in line and "--connect" in line and "--rover-id" in line
+    # --duration shorter than the wait: the same, after the duration
+    assert run_monitor("lru", [ep], duration_s=0.3, console=console, err_console=errc) == 1
 
 
 MONITOR = textwrap.dedent(

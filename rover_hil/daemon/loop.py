@@ -137,7 +137,7 @@ class Daemon:
         self.workspace_centre = WorkspaceCentre(shoulder_in_base(self.model), lambda: self.update.estimator.pose)
         self.out = CycleOutput(cfg.rover_id, cfg.period_ns, tuple(cfg.buses), recorder=recorder,
                                telemetry=telemetry, record_raw=record_raw,
-                               base_height_m=self.model.base_height_m)
+                               base_height_m=self.model.base_height_m, urdf_path=cfg.urdf_path)
         self.periods = PeriodMeter(clock, cfg.period_ns, period_source)
         if bus_factory is None:
             bus_factory = drive_bus_factory(bus_config or cfg, feedback=cfg.loop.realtime_feedback,

@@ -8,17 +8,25 @@ and schemas themselves are :mod:`rover_hil.telemetry.schemas`). Nothing here dec
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 import pinocchio as pin
 
+from rover_hil.config.rover import N_ARM, N_WHEELS, WHEEL_KEYS
 from rover_hil.daemon.feedback import Note
 from rover_hil.recorder.writer import register_rover_topics
-from rover_hil.telemetry import schemas
-from rover_hil.telemetry.records import CycleRecord, RawCanRecord
+from rover_hil.telemetry import schemas, tree
+from rover_hil.telemetry.records import (
+    CycleRecord,
+    FrameTransformsRecord,
+    JointStatesRecord,
+    RawCanRecord,
+)
 
 if TYPE_CHECKING:  # (the record only reads the step's fields)
     from rover_hil.daemon.update import ControlStep
@@ -27,6 +35,14 @@ log = logging.getLogger(__name__)
 
 #: The daemon's event topics (``/rover/<id>/evt/<name>``).
 EVENT_NAMES = ("lifecycle", "safety", "bus", "command")
+
+#: Transforms and joint states go out every this many cycles (25 Hz at 250 Hz), recorded and on zenoh.
+TREE_DECIMATION = 10
+
+#: The TCP setpoint's frame (a child of ``world``) in the transforms.
+TCP_SETPOINT_FRAME = "tcp_des"
+
+_NAN4 = (math.nan,) * N_WHEELS
 
 
 @runtime_checkable
@@ -51,8 +67,9 @@ class RecordSink(Protocol):
 class TelemetrySink(Protocol):
     """What the daemon uses of the zenoh link (:class:`rover_hil.telemetry.link.TelemetryPublisher`)."""
 
-    def publish(self, kind_and_name: str, record: dict[str, Any] | bytes) -> None:
-        """One message on ``rover/<id>/<kind>/<name>`` (never blocks)."""
+    def publish(self, kind_and_name: str, record: Any) -> None:
+        """One message on ``rover/<id>/<kind>/<name>`` (a dict, JSON bytes or a record with
+        ``to_json()``, which the sink encodes off the caller's thread; never blocks)."""
         ...
 
     def publish_cycle(self, cycle: int, record: Any) -> None:
@@ -76,20 +93,35 @@ class TelemetrySink(Protocol):
 class CycleOutput:
     """Recorder + telemetry sinks of one daemon (either may be None).
 
+    Every cycle ``TREE_DECIMATION``-th cycle also gives the TF tree (``tlm/transforms``: every URDF
+    link in its parent link, ``world -> base_link`` and ``world -> tcp_des``) and the joint
+    states of the 14 joints (``tlm/joint_states``), recorded and published on zenoh alike.
+
     Args:
         rover_id: the rover id of every key/topic.
-        period_ns: control period [ns] (log time of cycle k is ``k * period_ns``).
+        period_ns: control period [ns].
         buses: bus names (one raw-CAN topic each).
         recorder: ``register(topic, schema_name, schema)`` / ``record(topic, t_ns, msg)``, or None.
         telemetry: ``publish(key_part, rec)`` / ``publish_cycle(k, data)``, or None.
         record_raw: record the raw frames of every cycle (the input of replay regression).
         base_height_m: base origin above ground [m] (the world -> base_link transform).
+        urdf_path: the rover's URDF (the TF tree of every link, and ``tlm/robot_description``);
+            None: the transforms are ``world -> base_link`` and ``tcp_des`` alone.
+        t0_unix_ns: the log's time origin [ns, unix epoch]; default: now. The log time of cycle k
+            is ``t0_unix_ns + k * period_ns`` (:meth:`log_time_ns`), in lock-step and in real time.
     """
 
     def __init__(self, rover_id: str, period_ns: int, buses: tuple[str, ...], *, recorder: RecordSink | None,
-                 telemetry: TelemetrySink | None, record_raw: bool, base_height_m: float) -> None:
+                 telemetry: TelemetrySink | None, record_raw: bool, base_height_m: float,
+                 urdf_path: str | Path | None = None, t0_unix_ns: int | None = None) -> None:
         self.rover_id = rover_id
         self.period_ns = int(period_ns)
+        self.t0_unix_ns = time.time_ns() if t0_unix_ns is None else int(t0_unix_ns)
+        self.urdf_path = None if urdf_path is None else Path(urdf_path)
+        self._tree = None if urdf_path is None else tree.tree_model(urdf_path, base_height_m)
+        self._tree_data = None if self._tree is None else self._tree.create_data()
+        self._tf_topic = self._topic("tlm", "transforms")
+        self._js_topic = self._topic("tlm", "joint_states")
         self.buses = buses
         self.recorder = recorder
         self.telemetry = telemetry
@@ -104,17 +136,32 @@ class CycleOutput:
     def _topic(self, kind: str, *parts: str) -> str:
         return schemas.topic(self.rover_id, kind, *parts)
 
+    def log_time_ns(self, cycle: int) -> int:
+        """Log time of cycle ``cycle`` [ns, unix epoch]: ``t0_unix_ns + cycle * period_ns``."""
+        return self.t0_unix_ns + cycle * self.period_ns
+
     def register(self) -> None:
-        """Declare every topic of the daemon on the recorder (once)."""
+        """Declare every topic of the daemon on the recorder (once), write the log's time origin
+        (metadata :data:`rover_hil.telemetry.schemas.TIME_METADATA_NAME`) and the URDF on
+        ``tlm/robot_description`` (one message at cycle 0's log time)."""
         if self._registered or self.recorder is None:
             self._registered = True
             return
-        register_rover_topics(self.recorder, self.rover_id, buses=self.buses, events=EVENT_NAMES)
+        topics = register_rover_topics(self.recorder, self.rover_id, buses=self.buses, events=EVENT_NAMES,
+                                       robot_description=self.urdf_path is not None)
         self._registered = True
+        origin = {"t0_unix_ns": str(self.t0_unix_ns), "period_ns": str(self.period_ns),
+                  "log_time": "t0_unix_ns + cycle * period_ns [ns, unix epoch]; the records' t is control time"}
+        write = getattr(self.recorder, "write_metadata", None) or getattr(self.recorder, "add_metadata", None)
+        if write is not None:
+            write(schemas.TIME_METADATA_NAME, origin)
+        if self.urdf_path is not None:
+            urdf = self.urdf_path.read_text(encoding="utf-8")
+            self.recorder.record(topics["robot_description"], self.t0_unix_ns, {"data": urdf})
 
     def event(self, cycle: int, level: str, name: str, message: str) -> None:
         """One event on ``/rover/<id>/evt/<name>`` (foxglove.Log fields + ``cycle``)."""
-        t_ns = cycle * self.period_ns
+        t_ns = self.log_time_ns(cycle)
         rec = schemas.log_record(t_ns, level, message, name=f"rover_hil.{name}")
         rec["cycle"] = cycle
         self.events += 1
@@ -129,7 +176,7 @@ class CycleOutput:
         """Raw frames of cycle ``cycle`` per bus, wire order (the input of replay regression)."""
         if self.recorder is None or not self.record_raw:
             return
-        t_ns = cycle * self.period_ns
+        t_ns = self.log_time_ns(cycle)
         self.recorder.record_many((self._topic("raw", "can", name), t_ns, RawCanRecord(cycle, snap.frames))
                                   for name, snap in snaps.items())
 
@@ -137,7 +184,7 @@ class CycleOutput:
         """Frames sent outside an exchange (``bus -> [RawFrame]``, e.g. the NMT of the orderly stop)."""
         if self.recorder is None or not self.record_raw:
             return
-        t_ns = cycle * self.period_ns
+        t_ns = self.log_time_ns(cycle)
         self.recorder.record_many((self._raw_topics[name], t_ns, RawCanRecord(cycle, tuple(f)))
                                   for name, f in frames.items() if f)
 
@@ -163,38 +210,65 @@ class CycleOutput:
         t0 = time.monotonic_ns()
         (p, snaps), self._kept = self._kept, None
         u_sent, withheld = sent_as_u(p.pop("sent"))
-        self.cycle(cycle_record(**p, u_sent=u_sent, withheld=withheld), snaps, p["est"])
+        self.cycle(cycle_record(**p, u_sent=u_sent, withheld=withheld), snaps, p["est"], p.get("fb"))
         return time.monotonic_ns() - t0
 
-    def cycle(self, rec: CycleRecord, snaps: Mapping[str, Any], est: Any) -> None:
-        """The cycle record, its raw frames and every 10th cycle the transforms and joint
-        states: one batch to the recorder (encoded by its writer thread), the record to zenoh
-        (decimated and encoded by the telemetry's worker)."""
+    def cycle(self, rec: CycleRecord, snaps: Mapping[str, Any], est: Any, fb: Any = None) -> None:
+        """The cycle record, its raw frames and every ``TREE_DECIMATION``-th cycle the transforms
+        and joint states: one batch to the recorder (encoded by its writer thread); to zenoh the
+        record (decimated) and the transforms and joint states, all encoded by the telemetry's
+        worker thread (the loop hands plain numbers to both)."""
         k = int(rec.cycle)
-        t_ns = k * self.period_ns
+        t_ns = self.log_time_ns(k)
+        tree_recs = self.tree_records(t_ns, rec, est, fb) if k % TREE_DECIMATION == 0 else ()
         if self.recorder is not None:
             batch: list[tuple[str, int, Any]] = [(self._cycle_topic, t_ns, rec)]
             if self.record_raw:
                 batch += [(self._raw_topics[name], t_ns, RawCanRecord(k, snap.frames))
                           for name, snap in snaps.items()]
-            if k % 10 == 0:
-                batch += self._transforms(t_ns, est)
+            batch += [(topic, t_ns, r) for topic, r in tree_recs]
             self.recorder.record_many(batch)
         if self.telemetry is not None:
             self.telemetry.publish_cycle(k, rec)
+            for topic, r in tree_recs:
+                self.telemetry.publish(topic[len(f"/rover/{self.rover_id}/"):], r)  # (JSON: its worker)
 
-    def _transforms(self, t_ns: int, est: Any) -> list[tuple[str, int, Any]]:
-        sec, nsec = divmod(t_ns, 1_000_000_000)
-        x, y, th = (float(v) for v in est.base_xytheta)
-        q = pin.Quaternion(pin.rpy.rpyToMatrix(0.0, 0.0, th))
-        tf = {"transforms": [{
-            "timestamp": {"sec": sec, "nsec": nsec}, "parent_frame_id": "world", "child_frame_id": "base_link",
-            "translation": {"x": x, "y": y, "z": self._base_h},
-            "rotation": {"x": q.x, "y": q.y, "z": q.z, "w": q.w}}]}
-        names = [f"arm_joint_{i + 1}" for i in range(6)]
-        js = {"timestamp": {"sec": sec, "nsec": nsec}, "name": names,
-              "position": np.round(est.q_arm_rad, 6).tolist(), "velocity": np.round(est.dq_arm_rad_s, 6).tolist()}
-        return [(self._topic("tlm", "transforms"), t_ns, tf), (self._topic("tlm", "joint_states"), t_ns, js)]
+    def tree_records(self, t_ns: int, rec: CycleRecord, est: Any, fb: Any
+                     ) -> tuple[tuple[str, FrameTransformsRecord], tuple[str, JointStatesRecord]]:
+        """The transforms and joint states of one cycle (plain numbers, stamped ``t_ns``): the TF
+        tree from the estimate (base pose, arm), the measured steering and wheel angles; effort
+        is the measured drive torque (TPDO1) [Nm]; a value no drive reported is NaN (left out)."""
+        drives = getattr(fb, "drives", None) or {}
+        tau = getattr(fb, "torque_nm", None)
+        steer = getattr(fb, "steer_rad", None)
+        steer = _NAN4 if steer is None else steer
+
+        def per_drive(prefix: str, attr: str) -> list[float]:
+            out = []
+            for key in WHEEL_KEYS:
+                d = drives.get(f"{prefix}_{key}")
+                out.append(math.nan if d is None else float(getattr(d, attr)))
+            return out
+
+        wheel_angle = per_drive("wheel", "position_rad")
+        position = tree.joints_of(est.q_arm_rad, steer, wheel_angle)
+        velocity = tree.joints_of(est.dq_arm_rad_s, per_drive("steer", "velocity_rad_s"), est.wheel_omega_rad_s)
+        if tau is None:
+            tau = np.full(N_WHEELS + N_ARM, math.nan)
+        effort = tree.joints_of(tau[N_WHEELS:N_WHEELS + N_ARM], per_drive("steer", "torque_nm"), tau[:N_WHEELS])
+        js = JointStatesRecord(t_ns, tree.JOINT_NAMES, position, velocity, effort)
+        des = (*rec.tcp_des_pos, *rec.tcp_des_quat[1:], rec.tcp_des_quat[0])  # (x, y, z, qx, qy, qz, qw)
+        if self._tree is not None:
+            q = tree.joint_positions(self._tree, est.base_xytheta, np.nan_to_num(position))
+            poses = np.vstack((tree.frame_transforms(self._tree, self._tree_data, q), des))
+            tf = FrameTransformsRecord(t_ns, (*self._tree.parents, tree.WORLD_FRAME),
+                                       (*self._tree.children, TCP_SETPOINT_FRAME), poses)
+        else:
+            x, y, th = (float(v) for v in est.base_xytheta)
+            base = (x, y, self._base_h, 0.0, 0.0, math.sin(th / 2.0), math.cos(th / 2.0))
+            tf = FrameTransformsRecord(t_ns, (tree.WORLD_FRAME, tree.WORLD_FRAME), ("base_link", TCP_SETPOINT_FRAME),
+                                       np.array((base, des), dtype=float))
+        return (self._tf_topic, tf), (self._js_topic, js)
 
 
 _STOP_STEP_NAMES = {"quick_stop": "quick stop", "disable": "disable", "pre_operational": "NMT pre-operational"}

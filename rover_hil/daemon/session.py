@@ -111,9 +111,12 @@ def open_telemetry(cfg: RoverConfig) -> Any | None:
     from rover_hil.telemetry.link import TelemetryPublisher  # (zenoh: only when telemetry is on)
 
     t = cfg.telemetry
+    summary = {"config_hash": cfg.config_hash, "rate_hz": cfg.rate_hz, "controller_mode": cfg.controller.mode,
+               "buses": sorted(cfg.buses), "commands_enabled": cfg.telemetry.commands.enabled}
     return TelemetryPublisher(cfg.rover_id, mode=t.mode, listen=t.listen, connect=t.connect,
                               multicast_scouting=t.multicast_scouting, decimation=t.decimation,
-                              zenoh_config_path=str(cfg.resolve(t.zenoh_config)) if t.zenoh_config else None)
+                              zenoh_config_path=str(cfg.resolve(t.zenoh_config)) if t.zenoh_config else None,
+                              config_summary=summary)
 
 
 def make_validator(cfg: RoverConfig) -> Any | None:

@@ -1,7 +1,8 @@
 """Merge MCAP logs (the daemon's and the emulator's ground truth) into one indexed file.
 
-Messages are written in ``(log_time, source index, sequence)`` order of the sources, so ties in time
-are ordered deterministically, never by wall clock. Metadata and attachments of every source are kept
+Messages are written in ``(log_time, source index, sequence)`` order of the sources (log times
+after a rewrite: :func:`merge_logs`), so ties in time are ordered deterministically, never by wall
+clock. Metadata and attachments of every source are kept
 (first source wins on a name clash). Sources are read with :mod:`rover_hil.recorder.reading`, the
 project's one tolerant reader (no index trusted, chunk sizes bounded, CRCs checked).
 
@@ -25,7 +26,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 
 from rover_hil.fileio import atomic_open
@@ -37,12 +38,13 @@ from rover_hil.recorder.reading import (
     iter_log_messages,
     open_log_prefix,
 )
+from rover_hil.telemetry.schemas import TIME_METADATA_NAME
 
-__all__ = ["MergeReport", "Rewrite", "SourceRead", "is_complete", "merge_logs"]
+__all__ = ["MergeReport", "Rewrite", "SourceRead", "is_complete", "merge_logs", "time_origin_ns"]
 
 Rewrite = Callable[[int, bytes], "tuple[int, bytes] | None"]
 
-_Item = tuple[int, int, int, "Schema | None", Channel, Message]
+_Item = tuple[int, int, int, "Schema | None", Channel, bytes]
 
 
 @dataclass(frozen=True)
@@ -112,12 +114,20 @@ class _Source:
         else:
             self.reason = "truncated (the file ends inside a record or before its summary)"
 
-    def iter_messages(self) -> Iterator[_Item]:
-        """``(log_time, idx, sequence, schema, channel, message)`` in (log time, sequence) order."""
+    def iter_messages(self, rewrite: Mapping[str, Rewrite], t0_ns: int) -> Iterator[_Item]:
+        """``(log_time, idx, sequence, schema, channel, data)`` in (log time, sequence) order,
+        relabelled by ``rewrite`` (its control time plus ``t0_ns``; dropped ones left out)."""
         schema_of, idx = self.index.schema_of, self.idx
         for channel, msg in iter_log_messages(self.index):
             self.messages += 1
-            yield (msg.log_time, idx, msg.sequence, schema_of(channel), channel, msg)
+            log_time, data = msg.log_time, msg.data
+            fn = rewrite.get(channel.topic)
+            if fn is not None:
+                relabelled = fn(log_time, data)
+                if relabelled is None:
+                    continue
+                log_time, data = relabelled[0] + t0_ns, relabelled[1]
+            yield (log_time, idx, msg.sequence, schema_of(channel), channel, data)
 
     def read(self) -> SourceRead:
         """What was read (after :meth:`iter_messages` ran)."""
@@ -125,21 +135,35 @@ class _Source:
                           {m.name: dict(m.metadata) for m in self.metadata})
 
 
+def time_origin_ns(metadata: Mapping[str, Mapping[str, str]]) -> int:
+    """The log's time origin [ns, unix epoch] from its metadata by name (the daemon's
+    ``rover_hil.time`` record, ``t0_unix_ns``); 0 for a log without one (older logs, whose log
+    times are control time)."""
+    try:
+        return int(metadata.get(TIME_METADATA_NAME, {}).get("t0_unix_ns", 0))
+    except ValueError:
+        return 0
+
+
 def merge_logs(dst: str | Path, srcs: Sequence[str | Path], *,
                rewrite: Mapping[str, Rewrite] | None = None) -> MergeReport:
     """Write ``dst`` from ``srcs`` (``dst`` may be one of them); returns the :class:`MergeReport`.
 
-    ``rewrite[topic](log_time_ns, data)`` may relabel a message (new log time and payload) or drop
-    it (None), e.g. to put the emulator's truth on the daemon's cycle numbers. Raises ``OSError``
+    ``rewrite[topic](log_time_ns, data)`` may relabel a message (new payload and its *control*
+    time [ns since the run's start]) or drop it (None), e.g. to put the emulator's truth on the
+    daemon's cycle numbers; the merge adds the time origin of the first source that has one
+    (:func:`time_origin_ns`: the daemon's start), so a relabelled message gets the log time of
+    the daemon's messages of the same cycle. Raises ``OSError``
     (e.g. disk full), :class:`~rover_hil.recorder.reading.DamagedLogError` for a complete source
     that cannot be read to its end, or ``LogError`` for a missing or non-MCAP source; ``dst`` is
     then untouched.
     """
     rewrite = rewrite or {}
     sources = [_Source(Path(s), i) for i, s in enumerate(srcs)]
+    t0 = next((t for t in (time_origin_ns({m.name: m.metadata for m in src.metadata}) for src in sources) if t), 0)
     n = 0
     with atomic_open(dst, "wb") as fh:  # (it keeps dst's permissions)
-        w = Writer(fh, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
+        w = Writer(fh, compression=CompressionType.ZSTD, chunk_size=256 * 1024, enable_data_crcs=True)
         w.start("", "rover_hil")
         seen_meta: set[str] = set()
         seen_att: set[str] = set()
@@ -154,7 +178,7 @@ def merge_logs(dst: str | Path, srcs: Sequence[str | Path], *,
                     w.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
         schema_ids: dict[tuple[str, bytes], int] = {}
         channel_ids: dict[str, int] = {}
-        for _t, i, _s, schema, channel, msg in heapq.merge(*(s.iter_messages() for s in sources)):
+        for log_time, i, seq, schema, channel, data in heapq.merge(*(s.iter_messages(rewrite, t0) for s in sources)):
             key = (schema.name, schema.data) if schema is not None else ("", b"")
             if key not in schema_ids:
                 schema_ids[key] = (w.register_schema(schema.name, schema.encoding, schema.data)
@@ -162,14 +186,7 @@ def merge_logs(dst: str | Path, srcs: Sequence[str | Path], *,
             if channel.topic not in channel_ids:
                 channel_ids[channel.topic] = w.register_channel(
                     channel.topic, channel.message_encoding, schema_ids[key], dict(channel.metadata))
-            log_time, data = msg.log_time, msg.data
-            fn = rewrite.get(channel.topic)
-            if fn is not None:
-                relabelled = fn(log_time, data)
-                if relabelled is None:
-                    continue
-                log_time, data = relabelled
-            w.add_message(channel_ids[channel.topic], log_time, data, log_time, sequence=msg.sequence)
+            w.add_message(channel_ids[channel.topic], log_time, data, log_time, sequence=seq)
             sources[i].written += 1
             n += 1
         w.finish()

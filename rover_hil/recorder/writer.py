@@ -141,6 +141,7 @@ class Recorder:
         self._lock = threading.Lock()  # guards the mcap writer (writer thread vs register/close)
         self._topic_schema: dict[str, str] = {}  # caller side: topic -> schema name
         self._pending: collections.deque[tuple[str, str, bytes]] = collections.deque()
+        self._pending_metadata: collections.deque[tuple[str, dict[str, str]]] = collections.deque()
         self._channels: dict[str, int] = {}  # writer side: topic -> MCAP channel id
         self._count_lock = threading.Lock()  # record() may be called from several threads
         self._schemas: dict[str, int] = {}
@@ -172,6 +173,7 @@ class Recorder:
             chunk_size=1 << 62,
             compression=COMPRESSIONS[compression],
             enable_crcs=True,
+            enable_data_crcs=True,  # (the data-section CRC at DataEnd, checked by reading.py)
         )
         now_ns = time.time_ns()
         self._guarded(self._writer.start, PROFILE, "rover_hil")
@@ -269,6 +271,14 @@ class Recorder:
         """Registered topics."""
         return tuple(self._topic_schema)
 
+    def write_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """A metadata record written now, by the writer thread before the next messages (e.g.
+        the log's time origin, known at the start), so it survives a crash; never blocks."""
+        if self._closed:
+            raise RecorderError(f"write_metadata({name!r}): the recorder is closed")
+        with self._count_lock:
+            self._pending_metadata.append((str(name), {str(k): str(v) for k, v in data.items()}))
+
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """A metadata record written on :meth:`close` (e.g. the run's outcome, known only at the
         end); a later one of the same name replaces it."""
@@ -350,6 +360,8 @@ class Recorder:
                 self._maybe_close_chunk()
 
     def _apply_pending(self) -> None:
+        while self._pending_metadata:
+            self._guarded_locked(self._writer.add_metadata, *self._pending_metadata.popleft())
         while self._pending:
             topic, schema_name, data = self._pending.popleft()
             if schema_name not in self._schemas:
@@ -455,14 +467,17 @@ def register_rover_topics(
     events: Sequence[str] = ("safety",),
     transforms: bool = True,
     joint_states: bool = True,
+    robot_description: bool = True,
 ) -> dict[str, str]:
     """Register the DESIGN.md §6 topics of one rover on ``recorder`` (anything with
     ``register(topic, schema_name, schema)``: :class:`Recorder`, the in-memory recorder) and return
     them by role. The daemon's own registration is this function (``CycleOutput.register``).
 
     Roles: ``"cycle"``, ``"truth"`` (if ``truth``), ``"raw/<bus>"`` per bus, ``"evt/<name>"`` per
-    event name, ``"transforms"`` (``/rover/<id>/tlm/transforms``, foxglove.FrameTransforms) and
-    ``"joint_states"`` (``/rover/<id>/tlm/joint_states``, rover_hil.JointState).
+    event name, ``"transforms"`` (``/rover/<id>/tlm/transforms``, foxglove.FrameTransforms),
+    ``"joint_states"`` (``/rover/<id>/tlm/joint_states``, foxglove.JointStates) and
+    ``"robot_description"`` (``/rover/<id>/tlm/robot_description``, std_msgs/String: the URDF
+    for Foxglove's URDF layer).
     """
     topics: dict[str, str] = {"cycle": S.topic(rover_id, "tlm", "cycle")}
     recorder.register(topics["cycle"], "rover_hil.Cycle", S.CYCLE_SCHEMA)
@@ -481,5 +496,8 @@ def register_rover_topics(
                           S.FRAME_TRANSFORMS_SCHEMA)
     if joint_states:
         topics["joint_states"] = S.topic(rover_id, "tlm", "joint_states")
-        recorder.register(topics["joint_states"], "rover_hil.JointState", S.JOINT_STATE_SCHEMA)
+        recorder.register(topics["joint_states"], "foxglove.JointStates", S.JOINT_STATES_SCHEMA)
+    if robot_description:
+        topics["robot_description"] = S.topic(rover_id, "tlm", "robot_description")
+        recorder.register(topics["robot_description"], "std_msgs/String", S.ROBOT_DESCRIPTION_SCHEMA)
     return topics

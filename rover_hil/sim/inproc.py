@@ -78,7 +78,7 @@ def run_inprocess(cfg: RoverConfig, scenario: Any, *, duration_s: float | None =
             return
         truth.append(ours)
         if truth_sink is not None:
-            truth_sink(ours["cycle"], ours["cycle"] * cfg.period_ns, ours)
+            truth_sink(ours["cycle"], d.out.log_time_ns(ours["cycle"]), ours)
 
     daemon = (daemon_cls or Daemon)(cfg, scenario=scenario, clock="fast", bus_config=vcfg, recorder=recorder,
                                     **daemon_kwargs)

@@ -10,6 +10,14 @@ waits. Zenoh does not report such drops to the caller; ``stats`` counts what thi
 ``published``, ``decimated`` (cycles skipped by design), ``errors`` (``put`` raised) and the
 command inbox counters.
 
+Late joiners: the publisher declares a queryable on ``rover/<id>/**``. A ``get`` on
+``rover/<id>/tlm/state`` answers the current state (:data:`STATE_SCHEMA`: the latest lifecycle
+mode, the reasons ``safe`` is latched for, the last :data:`EVENT_HISTORY` events of every event
+topic and the config summary); a ``get`` on any key this link published answers its latest
+sample (so ``get rover/<id>/**`` returns the latest of each). The answer is built from immutable
+copies the publishing threads replace whole (the queryable runs on zenoh's thread and never takes
+a lock the loop holds, nor reads the loop's objects).
+
 Defaults: peer mode, listen on ``tcp/127.0.0.1:7447``, multicast scouting off (so nothing leaves
 the host unless endpoints say so). A zenoh JSON5 config file (``zenoh_config_path``) is the base
 (e.g. for TLS / access control, which DESIGN.md requires before commands are enabled); the keyword
@@ -25,15 +33,16 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from types import TracebackType
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
-from rover_hil.telemetry.schemas import KINDS, TelemetryError, key
+from rover_hil.telemetry.schemas import KINDS, LOG_LEVELS, TelemetryError, key
 
-__all__ = ["TelemetryPublisher", "CommandInbox", "open_session", "MODES", "Command"]
+__all__ = ["TelemetryPublisher", "CommandInbox", "open_session", "MODES", "Command",
+           "EVENT_HISTORY", "STATE_NAME", "STATE_SCHEMA", "key_root"]
 
 _log = logging.getLogger(__name__)
 
@@ -44,6 +53,56 @@ _JSON_SEPARATORS = (",", ":")
 
 #: One received command: (key, payload bytes, attachment bytes or None, receive time [ns, unix]).
 Command = tuple[str, bytes, "bytes | None", int, int]  # key, payload, attachment, recv ns, arrival
+
+
+#: Events kept per event topic for late joiners (the ``events`` of ``rover/<id>/tlm/state``).
+EVENT_HISTORY = 16
+
+#: The late joiners' key is ``rover/<id>/tlm/<STATE_NAME>`` (answered by a queryable, never put).
+STATE_NAME = "state"
+
+_LOG_EVENT = {"type": "object", "description": "an event record (foxglove.Log fields + cycle)"}
+
+#: JSON Schema of the answer on ``rover/<id>/tlm/state`` (title ``rover_hil.State``).
+STATE_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "rover_hil.State",
+    "description": "What a late joiner needs: the daemon's current mode, why it is safe, its recent "
+                   "events and its config summary (answered by the telemetry link's queryable).",
+    "type": "object",
+    "properties": {
+        "rover_id": {"type": "string", "description": "the <id> of the keys"},
+        "stamp_ns": {"type": "integer", "description": "when the answer was built [ns, unix epoch]"},
+        "mode": {"type": ["string", "null"],
+                 "description": "lifecycle / safety mode of the latest published cycle record "
+                                "(running, safe, ...); null before the first"},
+        "cycle": {"type": ["integer", "null"], "description": "that record's cycle counter"},
+        "t": {"type": ["number", "null"], "description": "that record's control time [s]"},
+        "lifecycle": {"type": ["string", "null"],
+                      "description": "message of the latest evt/lifecycle event"},
+        "safety": {"anyOf": [_LOG_EVENT, {"type": "null"}],
+                   "description": "the latest evt/safety event"},
+        "reasons": {"type": "array", "items": {"type": "string"},
+                    "description": "messages of the error / fatal evt/safety events since the "
+                                   "latest info-level one (a fault reset): why safe is latched"},
+        "events": {"type": "object", "additionalProperties": {"type": "array", "items": _LOG_EVENT},
+                   "description": "event name -> its last EVENT_HISTORY events, oldest first"},
+        "config": {"type": "object", "description": "config summary: the link's own settings "
+                                                     "and what the daemon gave it"},
+    },
+    "required": ["rover_id", "stamp_ns", "mode", "cycle", "t", "lifecycle", "safety", "reasons",
+                 "events", "config"],
+    "additionalProperties": True,
+}
+
+
+def key_root(rover_id: str) -> str:
+    """``rover/<id>/**``: every key of one rover (what the monitor waits for).
+
+    Raises:
+        TelemetryError: ``rover_id`` is not a valid key chunk.
+    """
+    return key(rover_id, "tlm").rpartition("/")[0] + "/**"
 
 
 def open_session(
@@ -217,6 +276,25 @@ def _undeclare(sub: Any, what: str) -> None:
         _log.debug("%s undeclare: %s", what, exc)
 
 
+class _Kept(NamedTuple):
+    """What the link published, for late joiners: immutable, replaced whole under the writers'
+    lock and read without any lock by the queryable."""
+
+    latest: Mapping[str, bytes]  # key -> the last JSON payload :meth:`TelemetryPublisher.publish` put
+    events: Mapping[str, tuple[bytes, ...]]  # event name -> its last payloads, oldest first
+    reasons: tuple[str, ...]  # error / fatal evt/safety messages since the latest info-level one
+
+
+def _loads(data: bytes | None) -> Any:
+    """JSON of ``data``, or None (no data, or not JSON)."""
+    if data is None:
+        return None
+    try:
+        return json.loads(data)
+    except ValueError:
+        return None
+
+
 class TelemetryPublisher:
     """Publish per-cycle records (decimated) and events to zenoh without ever blocking.
 
@@ -227,6 +305,10 @@ class TelemetryPublisher:
     :param multicast_scouting: zenoh multicast scouting (off by default; never on in tests).
     :param decimation: publish every ``decimation``-th cycle (``cycle % decimation == 0``), >= 1.
     :param zenoh_config_path: optional zenoh JSON5 config file (base for the options above).
+    :param config_summary: plain JSON values describing the run (e.g. config hash, rate) that
+        ``rover/<id>/tlm/state`` answers under ``config`` beside the link's own settings
+        (:meth:`set_config_summary` replaces it later).
+    :param event_history: events kept per event topic for late joiners, >= 1.
     """
 
     def __init__(
@@ -239,12 +321,24 @@ class TelemetryPublisher:
         multicast_scouting: bool = False,
         decimation: int = 10,
         zenoh_config_path: str | None = None,
+        config_summary: Mapping[str, Any] | None = None,
+        event_history: int = EVENT_HISTORY,
     ) -> None:
         if int(decimation) < 1:
             raise TelemetryError(f"decimation={decimation} is not valid: choose an int >= 1")
+        if int(event_history) < 1:
+            raise TelemetryError(f"event_history={event_history} is not valid: choose an int >= 1")
         self.rover_id = rover_id
         self.decimation = int(decimation)
         self._cycle_key = key(rover_id, "tlm", "cycle")
+        self._state_key = key(rover_id, "tlm", STATE_NAME)
+        self._event_history = int(event_history)
+        self._own_config: dict[str, Any] = {
+            "rover_id": rover_id, "zenoh_mode": mode, "listen": list(listen),
+            "connect": list(connect), "decimation": self.decimation,
+            "event_history": self._event_history}
+        self._config: Mapping[str, Any] = dict(self._own_config)
+        self.set_config_summary(config_summary or {})
         self._session = open_session(
             mode=mode,
             listen=listen,
@@ -261,13 +355,25 @@ class TelemetryPublisher:
         self._decimated = 0
         self._errors = 0
         self._superseded = 0
+        self._queries = 0
+        # late joiners: what was published, replaced whole (copy on write), never changed in place
+        self._kept = _Kept({}, {}, ())
+        self._kept_cycle: bytes | None = None  # the latest cycle record put (set by the worker)
+        self._kept_lock = threading.Lock()  # (between publishing threads only; readers take none)
         self._cycle_pub = self._publisher(self._cycle_key)
         # the latest cycle record waiting for the worker (encoding off the control loop's thread)
         self._latest: Any = None
+        self._pending: dict[str, tuple[str, str, Any]] = {}  # key -> (kind, name, record) for the worker
         self._latest_lock = threading.Lock()
         self._wake = threading.Event()
         self._worker = threading.Thread(target=self._serve_cycles, name="rover_hil-telemetry", daemon=True)
         self._worker.start()
+        self._queryable: Any = None
+        try:
+            self._queryable = self._session.declare_queryable(
+                key_root(rover_id), self._on_query, complete=False)
+        except zenoh.ZError as exc:  # (e.g. refused by the config's access control: no late joiners)
+            _log.warning("telemetry: no state queryable on %s: %s", key_root(rover_id), exc)
 
     @property
     def session(self) -> zenoh.Session:
@@ -288,12 +394,15 @@ class TelemetryPublisher:
                     self._publishers[key_str] = pub
         return pub
 
-    def _put(self, pub: zenoh.Publisher, record: dict[str, Any] | bytes) -> None:
-        data = (
-            record
-            if isinstance(record, bytes)
-            else json.dumps(record, separators=_JSON_SEPARATORS).encode()
-        )
+    @staticmethod
+    def _encode(record: Any) -> bytes:
+        if isinstance(record, bytes):
+            return record
+        if hasattr(record, "to_json"):
+            return bytes(record.to_json())
+        return json.dumps(record, separators=_JSON_SEPARATORS).encode()
+
+    def _put(self, pub: zenoh.Publisher, data: bytes) -> None:
         try:
             pub.put(data)
         except zenoh.ZError as exc:
@@ -330,14 +439,28 @@ class TelemetryPublisher:
             closing = self._closed  # read before taking the record: nothing published later
             with self._latest_lock:
                 rec, self._latest = self._latest, None
+                pending, self._pending = self._pending, {}
             if rec is not None:
-                self._put(self._cycle_pub, rec.to_json() if hasattr(rec, "to_json") else rec)
+                data = self._encode(rec)
+                self._kept_cycle = data  # (one reference replaced: the queryable reads it as is)
+                self._put(self._cycle_pub, data)
+            for key_str, (kind, name, record) in pending.items():
+                data = self._encode(record)
+                self._keep(kind, name, key_str, record, data)
+                self._put(self._publisher(key_str), data)
             if closing:
                 return
 
-    def publish(self, kind_and_name: str, record: dict[str, Any] | bytes) -> None:
+    def publish(self, kind_and_name: str, record: Any) -> None:
         """Publish one record on ``rover/<id>/<kind_and_name>`` (e.g. ``"evt/safety"``,
-        ``"tlm/status"``); ``kind`` is one of :data:`rover_hil.telemetry.schemas.KINDS`. Not decimated."""
+        ``"tlm/status"``); ``kind`` is one of :data:`rover_hil.telemetry.schemas.KINDS`. Not decimated.
+
+        ``record``: a dict of plain JSON values or JSON ``bytes`` (sent now, in order: events), or
+        a record with ``to_json()`` (:mod:`rover_hil.telemetry.records`: the transforms, the
+        joint states), which -- like the cycle record -- the worker thread encodes and sends, so
+        the control loop never builds its JSON; one not sent yet when the next one for the same
+        key came is replaced by it and counted as ``superseded``.
+        """
         if self._closed:
             raise TelemetryError("telemetry publisher is closed: publish before close()")
         kind, _, rest = kind_and_name.partition("/")
@@ -346,7 +469,86 @@ class TelemetryPublisher:
                 f"{kind_and_name!r} is not valid: use '<kind>/<name>' with kind one of "
                 f"{', '.join(KINDS)}, e.g. 'evt/safety'"
             )
-        self._put(self._publisher(key(self.rover_id, kind, *rest.split("/"))), record)
+        key_str = key(self.rover_id, kind, *rest.split("/"))
+        if hasattr(record, "to_json"):
+            with self._latest_lock:
+                if key_str in self._pending:
+                    self._superseded += 1
+                self._pending[key_str] = (kind, rest, record)
+            self._wake.set()
+            return
+        data = self._encode(record)
+        self._keep(kind, rest, key_str, record, data)
+        self._put(self._publisher(key_str), data)
+
+    def _keep(self, kind: str, name: str, key_str: str, record: Any, data: bytes) -> None:
+        """Remember a published record for late joiners (a new :class:`_Kept`, replaced whole)."""
+        level: Any = None
+        message = ""
+        if kind == "evt" and name == "safety":
+            rec = record if isinstance(record, dict) else _loads(data)
+            if isinstance(rec, dict):
+                level, message = rec.get("level"), str(rec.get("message", ""))
+        with self._kept_lock:
+            old = self._kept
+            events, reasons = old.events, old.reasons
+            if kind == "evt":
+                events = {**events, name: (*events.get(name, ()), data)[-self._event_history:]}
+            if isinstance(level, int) and level >= LOG_LEVELS["error"]:
+                reasons = (*reasons, message)[-self._event_history:]
+            elif level == LOG_LEVELS["info"]:  # a fault reset: safe is left
+                reasons = ()
+            self._kept = _Kept({**old.latest, key_str: data}, events, reasons)
+
+    def set_config_summary(self, summary: Mapping[str, Any]) -> None:
+        """Replace the run's part of the config summary late joiners get (plain JSON values;
+        the link's own settings stay).
+
+        Raises:
+            TelemetryError: a value is not plain JSON.
+        """
+        try:
+            json.dumps(dict(summary), allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise TelemetryError(f"config_summary is not valid: plain JSON values only ({exc})") from exc
+        self._config = {**self._own_config, **summary}
+
+    def state(self) -> dict[str, Any]:
+        """The answer on ``rover/<id>/tlm/state`` now (:data:`STATE_SCHEMA`; plain JSON values).
+
+        Built from the immutable copies only (safe from any thread, takes no lock).
+        """
+        kept, cycle = self._kept, self._kept_cycle
+        rec = _loads(cycle)
+        rec = rec if isinstance(rec, dict) else {}
+        events = {n: [e for e in map(_loads, bs) if isinstance(e, dict)] for n, bs in kept.events.items()}
+        safety, lifecycle = events.get("safety", []), events.get("lifecycle", [])
+        return {
+            "rover_id": self.rover_id, "stamp_ns": time.time_ns(), "mode": rec.get("mode"),
+            "cycle": rec.get("cycle"), "t": rec.get("t"),
+            "lifecycle": str(lifecycle[-1].get("message", "")) if lifecycle else None,
+            "safety": safety[-1] if safety else None, "reasons": list(kept.reasons),
+            "events": events, "config": dict(self._config),
+        }
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        """Answer a ``get`` on ``rover/<id>/**`` (zenoh's thread): the state, and the latest sample
+        of every published key the query's key expression intersects."""
+        try:
+            with query:
+                ke = query.key_expr
+                kept, cycle = self._kept, self._kept_cycle
+                answers: list[tuple[str, bytes]] = []
+                if ke.intersects(self._state_key):
+                    answers.append((self._state_key, self._encode(self.state())))
+                if cycle is not None and ke.intersects(self._cycle_key):
+                    answers.append((self._cycle_key, cycle))
+                answers += [(k, d) for k, d in kept.latest.items() if ke.intersects(k)]
+                for k, d in answers:
+                    query.reply(k, d, encoding=zenoh.Encoding.APPLICATION_JSON)
+                self._queries += 1
+        except zenoh.ZError as exc:  # (a querier gone meanwhile: nothing to answer)
+            _log.debug("telemetry query: %s", exc)
 
     def subscribe_estop(self) -> EstopLatch:
         """Subscribe to ``rover/<id>/cmd/estop`` on its own path (:class:`EstopLatch`)."""
@@ -377,9 +579,10 @@ class TelemetryPublisher:
     def stats(self) -> dict[str, int]:
         """Counters: ``published``, ``decimated``, ``superseded`` (cycle records replaced by a
         newer one before the worker sent them), ``errors``, ``commands_received``,
-        ``commands_dropped`` (inbox overflow)."""
+        ``commands_dropped`` (inbox overflow), ``queries_answered`` (late joiners' ``get``)."""
         return {
             "published": self._published,
+            "queries_answered": self._queries,
             "decimated": self._decimated,
             "superseded": self._superseded,
             "errors": self._errors,
@@ -396,6 +599,8 @@ class TelemetryPublisher:
         self._closed = True
         self._wake.set()
         self._worker.join(2.0)
+        qbl, self._queryable = self._queryable, None
+        _undeclare(qbl, "state queryable")
         for inbox in self._inboxes:
             inbox.close()
         for latch in self._latches:

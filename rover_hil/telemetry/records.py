@@ -250,3 +250,78 @@ class RawCanRecord:
 for _cls in (CycleRecord, TruthRecord):
     _cls._specs = field_specs(_cls)
     _cls._plan = _plan(_cls._specs)
+
+
+
+@dataclass(slots=True)
+class FrameTransformsRecord:
+    """The TF tree of one cycle, ``foxglove.FrameTransforms`` on ``/rover/<id>/tlm/transforms``.
+
+    ``stamp_ns`` [ns, unix epoch] stamps every transform; ``parents`` / ``children`` are frame
+    names, ``poses`` ``(n, 7)`` rows ``(x, y, z [m], qx, qy, qz, qw)``: the child frame in its
+    parent frame (:func:`rover_hil.telemetry.tree.frame_transforms` plus the TCP setpoint).
+    Translations and quaternions are written with 6 decimals."""
+
+    stamp_ns: int
+    parents: tuple[str, ...]
+    children: tuple[str, ...]
+    poses: Any
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record as plain JSON values (Foxglove's field names)."""
+        sec, nsec = divmod(int(self.stamp_ns), 1_000_000_000)
+        stamp = {"sec": sec, "nsec": nsec}
+        rows = np.round(np.asarray(self.poses, dtype=float), 6).tolist()
+        return {"transforms": [
+            {"timestamp": stamp, "parent_frame_id": p, "child_frame_id": c,
+             "translation": {"x": r[0], "y": r[1], "z": r[2]},
+             "rotation": {"x": r[3], "y": r[4], "z": r[5], "w": r[6]}}
+            for p, c, r in zip(self.parents, self.children, rows, strict=True)]}
+
+    def to_json(self) -> bytes:
+        """:meth:`to_dict` as compact JSON, formatted directly (the same bytes as ``json.dumps``
+        of it: frame names are plain ASCII, every number a finite float)."""
+        sec, nsec = divmod(int(self.stamp_ns), 1_000_000_000)
+        stamp = f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},'
+        rows = np.round(np.asarray(self.poses, dtype=float), 6).tolist()
+        body = ",".join(stamp + _TRANSFORM_JSON % (p, c, *r)
+                        for p, c, r in zip(self.parents, self.children, rows, strict=True))
+        return b'{"transforms":[%s]}' % body.encode()
+
+
+_TRANSFORM_JSON = ('"parent_frame_id":"%s","child_frame_id":"%s","translation":{"x":%r,"y":%r,"z":%r},'
+                   '"rotation":{"x":%r,"y":%r,"z":%r,"w":%r}}')
+
+
+@dataclass(slots=True)
+class JointStatesRecord:
+    """The joint states of one cycle, ``foxglove.JointStates`` on ``/rover/<id>/tlm/joint_states``.
+
+    ``stamp_ns`` [ns, unix epoch]; ``names`` URDF joint names; ``position`` [rad], ``velocity``
+    [rad/s], ``effort`` [Nm] as long as ``names`` (6 decimals). A value that is not finite (not
+    measured: e.g. a drive not heard of yet) is left out of its joint, as the schema allows."""
+
+    stamp_ns: int
+    names: tuple[str, ...]
+    position: Any
+    velocity: Any
+    effort: Any
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record as plain JSON values (Foxglove's field names)."""
+        sec, nsec = divmod(int(self.stamp_ns), 1_000_000_000)
+        cols = np.round(np.array([self.position, self.velocity, self.effort], dtype=float), 6)
+        finite = np.isfinite(cols).tolist()
+        vals = cols.tolist()
+        joints = []
+        for i, name in enumerate(self.names):
+            j: dict[str, Any] = {"name": name}
+            for row, key in enumerate(("position", "velocity", "effort")):
+                if finite[row][i]:
+                    j[key] = vals[row][i]
+            joints.append(j)
+        return {"timestamp": {"sec": sec, "nsec": nsec}, "joints": joints}
+
+    def to_json(self) -> bytes:
+        """:meth:`to_dict` as compact JSON bytes."""
+        return _dumps(self.to_dict()).encode()
