@@ -1,4 +1,5 @@
-"""Log tools: recover (truncation, corruption), candump / CSV export, info, read_messages."""
+"""Log tools: recover (truncation, corruption), CSV export, info, read_messages (raw CAN
+export: tests/test_can_export.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,6 @@ import tempfile
 from functools import cache
 from pathlib import Path
 
-import can
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -26,9 +26,7 @@ from rover_hil.recorder.logtools import (
     DamagedLogError,
     LogError,
     LogUsageError,
-    export_candump,
     export_csv,
-    format_candump_line,
     info,
     read_messages,
     recover,
@@ -187,68 +185,6 @@ def test_info_counts_gaps_and_truncation(tmp_path: Path) -> None:
     (tmp_path / "t2.mcap").write_bytes(blob[:200])  # inside the first chunk
     t2 = info(tmp_path / "t2.mcap")
     assert not t2.complete and t2.recorder_dropped is None and t2.message_count == 0
-
-
-frame_st = st.tuples(
-    st.integers(0, 0x7FF),
-    st.binary(min_size=0, max_size=8),
-    st.sampled_from(["rx", "tx"]),
-)
-
-
-@settings(max_examples=25, deadline=None)
-@given(
-    st.lists(st.lists(frame_st, max_size=6), min_size=1, max_size=15),
-    st.lists(st.lists(frame_st, max_size=6), min_size=1, max_size=15),
-)
-def test_candump_roundtrips_through_python_can(wheels: list, arm: list) -> None:
-    with tempfile.TemporaryDirectory() as d:
-        path = Path(d) / "can.mcap"
-        sent: dict[str, list[tuple[int, int, bytes]]] = {"wheels": [], "arm": []}
-        with Recorder(path, metadata={}) as r:
-            for bus, cycles in (("wheels", wheels), ("arm", arm)):
-                r.register(raw_topic(bus), "rover_hil.RawCan", S.RAW_CAN_SCHEMA)
-                for c, frames in enumerate(cycles):
-                    t_cycle = T0 + c * 4_000_000 + (1000 if bus == "arm" else 0)
-                    fr = []
-                    for j, (cid, payload, direction) in enumerate(frames):
-                        t_ns = t_cycle + j * 50_000 + 123  # sub-microsecond part is truncated
-                        fr.append({"t_ns": t_ns, "dir": direction, "id": cid,
-                                   "dlc": len(payload), "data": payload.hex()})
-                        sent[bus].append((t_ns, cid, payload))
-                    r.record(raw_topic(bus), t_cycle, {"cycle": c, "frames": fr})
-        # one file per bus, interface names mapped
-        outdir = Path(d) / "out"  # created by the export
-        files = export_candump(path, outdir, bus_to_iface={"wheels": "can0", "arm": "can1"})
-        assert sorted(f.name for f in files) == ["can_can0.log", "can_can1.log"]
-        for f, bus, iface in ((outdir / "can_can0.log", "wheels", "can0"),
-                              (outdir / "can_can1.log", "arm", "can1")):
-            got = list(can.CanutilsLogReader(f))
-            assert len(got) == len(sent[bus])
-            for msg, (t_ns, cid, payload) in zip(got, sent[bus], strict=True):
-                assert msg.arbitration_id == cid and not msg.is_extended_id
-                assert bytes(msg.data) == payload and msg.dlc == len(payload)
-                assert msg.channel == iface
-                assert round(msg.timestamp * 1e6) == t_ns // 1000
-        # one merged file, default interface names = bus names, time ordered
-        merged = export_candump(path, Path(d) / "all.log")
-        got = list(can.CanutilsLogReader(merged[0]))
-        assert len(got) == len(sent["wheels"]) + len(sent["arm"])
-        assert {m.channel for m in got} <= {"wheels", "arm"}
-        stamps = [m.timestamp for m in got]
-        assert stamps == sorted(stamps)
-
-
-def test_candump_line_format_and_errors(tmp_path: Path) -> None:
-    line = format_candump_line(1_699_999_999_123_456_789, "can0", 0x203, bytes.fromhex("0f00fa00"))
-    assert line == "(1699999999.123456) can0 203#0F00FA00"
-    assert format_candump_line(5_000, "can1", 0x80, b"") == "(0.000005) can1 080#"
-    path = tmp_path / "nocan.mcap"
-    with Recorder(path, metadata={}) as r:
-        r.register(CYCLE, "rover_hil.Cycle", S.CYCLE_SCHEMA)
-        r.record(CYCLE, 0, {"cycle": 0})
-    with pytest.raises(LogError, match="no raw CAN"):
-        export_candump(path, tmp_path / "x.log")
 
 
 def test_export_csv_flattens_arrays(tmp_path: Path) -> None:
@@ -415,13 +351,3 @@ def test_read_messages_rejects_non_json_and_non_objects(tmp_path: Path) -> None:
     bad.write_bytes(buf.getvalue())
     with pytest.raises(LogError, match=r"bad\.mcap: the message on /rover/lru/tlm/cycle at log time 5 ns is a JSON list"):
         list(read_messages(bad))
-
-
-def test_candump_refuses_malformed_frames(tmp_path: Path) -> None:
-    path = tmp_path / "f.mcap"
-    with Recorder(path, metadata={}) as r:
-        r.register(raw_topic("arm"), "rover_hil.RawCan", S.RAW_CAN_SCHEMA)
-        r.record(raw_topic("arm"), T0, {"cycle": 0, "frames": [{"t_ns": 1, "id": 5, "data": "zz"}]})
-    with pytest.raises(LogError, match=r"f\.mcap: a frame on /rover/lru/raw/can/arm at log time \d+ ns is malformed"):
-        export_candump(path, tmp_path / "out.log")
-    assert not (tmp_path / "out.log").exists()

@@ -100,25 +100,76 @@ def log_recover(log: str, out: str, force: bool) -> None:
                       f"record were discarded ({rep.reason})", markup=False)
 
 
+def _iface_pairs(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict[str, str]:
+    """``--iface BUS=IFACE`` (repeatable) as ``{bus: iface}``; a malformed or repeated one is a
+    usage error (exit 2). Whether the bus exists and the name is an interface name is checked
+    against the log (:func:`rover_hil.recorder.logtools.export_can`)."""
+    out: dict[str, str] = {}
+    for v in values:
+        bus, eq, iface = v.partition("=")
+        if not eq or not bus or not iface:
+            raise click.BadParameter(f"{v!r} is not BUS=IFACE; valid: e.g. wheels=can0", ctx, param)
+        if bus in out:
+            raise click.BadParameter(f"bus {bus!r} is given twice; valid: one --iface per bus", ctx, param)
+        out[bus] = iface
+    return out
+
+
 @log_group.command("export")
 @click.argument("log", type=click.Path(exists=True, dir_okay=False))
+@click.option("--can", "can_out", type=click.Path(), default=None,
+              help="Raw CAN: a folder for one file per bus (<log stem>_<bus>.<ext>, created if "
+                   "missing), or a .log/.asc/.blf file for all buses in time order.")
+@click.option("--format", "can_format", type=click.Choice(["candump", "asc", "blf"]), default=None,
+              help="Raw CAN format (python-can's writers): candump (candump -L text with R/T "
+                   "direction; canplayer, log2asc), asc (Vector ASC), blf (Vector BLF). "
+                   "Default: from the --can file's extension, else candump.")
 @click.option("--candump", "candump", type=click.Path(), default=None,
-              help="Directory for one candump -l file per bus (or a .log file for all buses).")
+              help="Same as --can PATH --format candump.")
+@click.option("--iface", "ifaces", multiple=True, metavar="BUS=IFACE", callback=_iface_pairs,
+              help="Interface name of a bus's frames (repeatable), e.g. --iface arm=vcan1. Default: "
+                   "the rover's SocketCAN names: the log's own socketcan channel, else the one of "
+                   "configs/lru.yaml (wheels=can0, arm=can1), whatever transport the log was on.")
 @click.option("--csv", "csv_path", type=OUT_FILE, default=None, help="CSV of the cycle topic.")
 @click.option("--topic", "topic", default=None,
               help="Topic of the CSV (default: the log's one /rover/<id>/tlm/cycle).")
-def log_export(log: str, candump: str | None, csv_path: str | None, topic: str | None) -> None:
-    """Export raw CAN (candump -l format, for canplayer) or the cycle topic (CSV).
+@click.pass_context
+def log_export(ctx: click.Context, log: str, can_out: str | None, can_format: str | None,
+               candump: str | None, ifaces: dict[str, str], csv_path: str | None,
+               topic: str | None) -> None:
+    """Export raw CAN (candump, ASC or BLF, with python-can's writers) or the cycle topic (CSV).
 
-    Outputs are written atomically, never over LOG or another MCAP log (exit 2).
+    CAN frames get the rover's SocketCAN interface names (--iface to change them), their R/T
+    direction and unix epoch times (docs/can.md, "Exports"). Outputs are written atomically,
+    never over LOG or another MCAP log (exit 2).
     """
-    from rover_hil.recorder.logtools import export_candump, export_csv
+    from rover_hil.cli.common import OUT_DIR
+    from rover_hil.recorder.logtools import can_output, export_can, export_csv
 
-    if not candump and not csv_path:
-        err_console.print("log export: give --candump DIR and/or --csv FILE", markup=False)
+    def usage(line: str) -> None:
+        err_console.print(f"log export: {line}", markup=False)
         sys.exit(EXIT_USAGE)
+
+    if can_out and candump:
+        usage("give --can OUT or --candump OUT, not both (--candump OUT is --can OUT --format candump)")
     if candump:
-        for p in export_candump(log, candump):
-            console.print(f"wrote {p}", markup=False)
+        if can_format not in (None, "candump"):
+            usage(f"--candump writes candump; for --format {can_format} give --can OUT")
+        can_out, can_format = candump, "candump"
+    if not can_out and not csv_path:
+        usage("give --can OUT (or --candump OUT) and/or --csv FILE")
+    if not can_out and (can_format or ifaces):
+        usage(f"{'--format' if can_format else '--iface'} applies to the raw CAN export: give --can OUT")
+    if can_out:
+        option = "--candump" if candump else "--can"
+        fmt, single = can_output(can_out, can_format)
+        param = next(p for p in ctx.command.params if p.name == ("candump" if candump else "can_out"))
+        (OUT_FILE if single else OUT_DIR).convert(can_out, param, ctx)
+        rep = export_can(log, can_out, fmt=fmt, bus_to_iface=ifaces)
+        for p in rep.files:
+            console.print(f"wrote {p}", markup=False, soft_wrap=True)
+        console.print(f"{option} ({rep.fmt}): interfaces "
+                      f"{', '.join(f'{b}={i}' for b, i in rep.ifaces.items())}; times: {rep.times}",
+                      markup=False, soft_wrap=True)
     if csv_path:
         console.print(f"wrote {export_csv(log, csv_path, topic=topic)}", markup=False)

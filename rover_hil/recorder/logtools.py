@@ -1,4 +1,4 @@
-"""Log tools behind ``rover-hil log ...``: info, recover, export (candump, CSV), read.
+"""Log tools behind ``rover-hil log ...``: info, recover, export (candump / ASC / BLF, CSV), read.
 
 No click here: the CLI calls these functions and prints their results. Every byte of a log is
 read through :mod:`rover_hil.recorder.reading` (bounded, checked; a lying chunk is a damaged file).
@@ -9,8 +9,9 @@ read through :mod:`rover_hil.recorder.reading` (bounded, checked; a lying chunk 
 * :func:`recover` copies every complete record of a (possibly truncated) MCAP file - header,
   metadata, attachments, schemas, channels and every message of every complete, CRC-valid chunk -
   into a new complete, indexed file (one output chunk per input chunk).
-* :func:`export_candump` writes the raw CAN topics ``/rover/<id>/raw/can/<bus>`` in the
-  ``candump -l`` text format that can-utils' ``canplayer`` replays.
+* :func:`export_can` writes the raw CAN topics ``/rover/<id>/raw/can/<bus>`` with python-can's
+  own writers: candump (``candump -L`` with R/T direction, for can-utils' ``canplayer`` and
+  ``log2asc``), Vector ASC or BLF; SocketCAN interface names, unix epoch times.
 * :func:`export_csv` writes the cycle topic as CSV with arrays flattened (``u_0..u_9``).
 * :func:`read_messages` yields decoded JSON messages of a log in log-time order.
 
@@ -24,12 +25,15 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import functools
+import heapq
 import json
 import logging
 import os
 import re
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import IO, Any
 
@@ -63,10 +67,15 @@ __all__ = [
     "RecoverReport",
     "info",
     "recover",
-    "export_candump",
+    "CanExport",
+    "CAN_FORMATS",
+    "EPOCH_MIN_NS",
+    "can_output",
+    "export_can",
+    "frame_epoch_ns",
+    "log_start_unix_ns",
     "export_csv",
     "read_messages",
-    "format_candump_line",
     "RAW_CAN_TOPIC_RE",
     "CYCLE_TOPIC_RE",
 ]
@@ -356,7 +365,7 @@ def recover(src: str | Path, dst: str | Path, *, replace_log: bool = True) -> Re
                   hint="remove it, give another output path, or pass --force to replace it")
     state = ScanState(path=s)
     with open(s, "rb") as fin, atomic_open(d, "wb") as fout:
-        copier = _Copier(Writer(fout, chunk_size=1 << 62, compression=CompressionType.ZSTD), state)
+        copier = _Copier(Writer(fout, chunk_size=1 << 62, compression=CompressionType.ZSTD, enable_data_crcs=True), state)
         for kind, payload, _offset in scan_records(fin, state):
             copier.record(kind, payload)
         copier.start(state.header)
@@ -415,109 +424,344 @@ def _decode(path: Path, topic: str, msg: Message) -> dict[str, Any]:
     return value
 
 
-# ----------------------------------------------------------------------------- candump
-def format_candump_line(t_ns: int, iface: str, can_id: int, data: bytes, *,
-                        extended: bool | None = None) -> str:
-    """One ``candump -l`` line, e.g. ``(1699999999.123456) can0 203#0F00FA00``.
+# ----------------------------------------------------------------------------- raw CAN export
+#: ``--format`` of a raw CAN export -> its file extension (the one python-can reads it by)
+CAN_FORMATS: dict[str, str] = {"candump": ".log", "asc": ".asc", "blf": ".blf"}
+#: a raw frame time [ns] at or above this (2001-09-09) is unix epoch; below it, a monotonic clock
+EPOCH_MIN_NS = 10**18
+#: the shipped config whose bus channels are the rover's SocketCAN interface names (can0, can1)
+ROVER_CONFIG = "lru.yaml"
 
-    ``t_ns`` [ns, unix epoch] is truncated to microseconds; 11-bit ids print as 3 hex digits,
-    29-bit ids (or ``extended=True``) as 8.
+
+def frame_epoch_ns(t_ns: int, first_t_ns: int, start_unix_ns: int | None) -> int:
+    """A raw frame's time ``t_ns`` [ns] as unix epoch ns, in a log whose first raw frame is at
+    ``first_t_ns`` [ns] and whose recording started at ``start_unix_ns`` [ns, unix epoch] (see
+    :func:`log_start_unix_ns`). Pure.
+
+    A time that already is epoch (``>= EPOCH_MIN_NS``) is returned as is. In a log of monotonic
+    frame times (older logs: ``first_t_ns < EPOCH_MIN_NS``) it is shifted so that the first frame
+    falls on the recording's start; without a start it stays as it is (no date is made up).
     """
-    sec, usec = divmod(int(t_ns) // 1000, 1_000_000)
-    ext = can_id > 0x7FF if extended is None else extended
-    ident = f"{can_id:08X}" if ext else f"{can_id:03X}"
-    return f"({sec}.{usec:06d}) {iface} {ident}#{data.hex().upper()}"
+    if t_ns >= EPOCH_MIN_NS or first_t_ns >= EPOCH_MIN_NS or start_unix_ns is None:
+        return t_ns
+    return t_ns - first_t_ns + start_unix_ns
 
 
-def export_candump(
+def log_start_unix_ns(index: LogIndex) -> tuple[int | None, str]:
+    """The recording's start [ns, unix epoch] and where it comes from, the first of: a metadata
+    ``t0_unix_ns`` (any record), the earliest attachment time (the recorder stamps its
+    attachments with the wall clock when it opens the file), the first message's log time if it
+    is epoch. ``(None, reason)`` if the log has none. ``index``: opened with ``attachments=True``."""
+    for name, md in sorted(index.metadata.items()):
+        with contextlib.suppress(KeyError, ValueError):
+            t0 = int(md["t0_unix_ns"])
+            if t0 >= EPOCH_MIN_NS:
+                return t0, f"metadata {name}.t0_unix_ns"
+    stamps = [t for a in index.attachment_records for t in (a.log_time, a.create_time)
+              if t >= EPOCH_MIN_NS]
+    if stamps:
+        return min(stamps), "the time of the log's attachments (the recorder's start)"
+    for _channel, msg in iter_log_messages(index):
+        if msg.log_time >= EPOCH_MIN_NS:
+            return msg.log_time, "the first message's log time"
+        break
+    return None, "no wall-clock time anywhere in the log"
+
+
+@dataclass(frozen=True)
+class CanExport:
+    """What :func:`export_can` wrote: ``files``, in the format ``fmt``, with the interface name
+    ``ifaces[bus]`` on each bus's frames; ``times`` says how the frame times became unix epoch."""
+
+    files: list[Path]
+    fmt: str
+    ifaces: dict[str, str]
+    times: str
+
+
+def can_output(out: str | Path, fmt: str | None = None) -> tuple[str, bool]:
+    """``(format, one file?)`` of a raw CAN export to ``out``.
+
+    ``fmt`` (a key of :data:`CAN_FORMATS`) defaults to the one of ``out``'s extension, else
+    ``candump``. ``out`` is one file for all buses if it ends in the format's extension or is an
+    existing file (and is no folder), else a folder for one file per bus. :class:`LogUsageError`
+    for an unknown format, or an extension of another format than ``fmt``.
+    """
+    p = Path(out)
+    by_suffix = {ext: name for name, ext in CAN_FORMATS.items()}.get(p.suffix.lower())
+    fmt = fmt if fmt is not None else (by_suffix or "candump")
+    if fmt not in CAN_FORMATS:
+        raise LogUsageError(f"export: unknown CAN log format {fmt!r}; valid: {', '.join(CAN_FORMATS)}")
+    if by_suffix is not None and by_suffix != fmt:
+        raise LogUsageError(f"export --format {fmt}: the output {p} ends in {p.suffix}, the extension "
+                            f"of --format {by_suffix}; valid: a {CAN_FORMATS[fmt]} file or a folder")
+    return fmt, not p.is_dir() and (p.suffix.lower() == CAN_FORMATS[fmt] or p.is_file())
+
+
+def export_can(
     path: str | Path,
-    out_dir_or_file: str | Path,
+    out: str | Path,
     *,
+    fmt: str | None = None,
     bus_to_iface: Mapping[str, str] | None = None,
-) -> list[Path]:
-    """Export the raw CAN topics ``/rover/<id>/raw/can/<bus>`` in ``candump -l`` format.
+) -> CanExport:
+    """Export the raw CAN topics ``/rover/<id>/raw/can/<bus>`` with python-can's own writers.
 
-    ``out_dir_or_file`` is a directory (created if missing) unless it ends in ``.log`` or is an
-    existing file: in a directory one file per bus is written, named ``<log stem>_<iface>.log``;
-    a ``.log`` file gets all buses in time order (canplayer replays multi-interface logs). The
-    interface name of a bus is ``bus_to_iface[bus]`` or the bus name. Every file is written
-    atomically, never over the log itself or another MCAP log. Returns the files written.
+    ``fmt``: ``candump`` (``candump -L`` text with R/T direction, :class:`can.CanutilsLogWriter`;
+    can-utils' ``canplayer`` and ``log2asc`` read it), ``asc`` (Vector ASC, :class:`can.ASCWriter`)
+    or ``blf`` (Vector BLF, :class:`can.BLFWriter`); default as :func:`can_output`. ``out`` is one
+    file of all buses in time order (equal times in bus-name order), or a folder (created if
+    missing) with one file per bus, ``<log stem>_<bus>.<ext>``, each in wire order. A bus's
+    interface name is ``bus_to_iface[bus]``, else the rover's SocketCAN name (the log's own
+    socketcan channel, else the bus's channel in ``configs/lru.yaml``: ``can0``/``can1``), else
+    the bus name; in .asc/.blf it becomes a channel number as python-can numbers it (``can0`` -> 1,
+    ``can1`` -> 2). Frame times are unix epoch seconds (:func:`frame_epoch_ns`); python-can's
+    writers never write a time before the previous one of a file (a backward step repeats it).
+    Every file is written atomically, all or none, never over the log itself or another MCAP log.
+
+    Raises :class:`LogError` (no raw CAN topic, a malformed frame, a damaged log) or
+    :class:`LogUsageError` (an unknown bus or a bad interface in ``bus_to_iface``, an output that
+    is a log, two buses on one channel number of a single .asc/.blf file).
     """
-    index = open_log(path)
+    index = open_log(path, attachments=True)
     p = index.path
-    mapping = dict(bus_to_iface or {})
-    buses = _raw_can_buses(index, mapping)
-    out = Path(out_dir_or_file)
-    per_bus = out.is_dir() or not (out.suffix.lower() == ".log" or out.is_file())
-    targets = ({bus: out / f"{p.stem}_{mapping.get(bus, bus)}.log" for bus in set(buses.values())}
-               if per_bus else {bus: out for bus in set(buses.values())})
+    fmt, single = can_output(out, fmt)
+    buses = _raw_can_buses(index)
+    ifaces = _bus_ifaces(index, sorted(set(buses.values())), bus_to_iface or {})
+    if single and fmt != "candump":
+        _check_channel_numbers(ifaces, fmt)
+    out_p = Path(out)
+    ext = CAN_FORMATS[fmt]
+    targets = {bus: out_p if single else out_p / f"{p.stem}_{bus}{ext}" for bus in ifaces}
     for fp in set(targets.values()):
-        _check_output(p, fp, "export --candump")
-    files: dict[str, IO[str]] = {}
-    written: list[Path] = []
+        _check_output(p, fp, f"export --format {fmt}")
+    start_ns, source = log_start_unix_ns(index)
+    first_ns = _first_frame_ns(index, buses)
+    sinks: dict[Path, _CanSink] = {}
     with contextlib.ExitStack() as stack:  # every file written atomically: all of them or none
-        if per_bus:
-            out.mkdir(parents=True, exist_ok=True)
+        if not single:
+            out_p.mkdir(parents=True, exist_ok=True)
         for fp in sorted(set(targets.values())):
-            handle = stack.enter_context(atomic_open(fp, "w", encoding="ascii"))
-            written.append(fp)
-            for bus, target in targets.items():
-                if target == fp:
-                    files[bus] = handle
-        lines: Iterable[tuple[int, int, str, str]] = _candump_lines(index, buses, mapping)
-        if not per_bus:
-            lines = sorted(lines, key=lambda r: (r[0], r[1]))
-        for _t_ns, _order, bus, line in lines:
-            files[bus].write(line + "\n")
-    return written
+            handle = stack.enter_context(atomic_open(fp, "wb" if fmt == "blf" else "w",
+                                                     **({} if fmt == "blf" else {"encoding": "ascii"})))
+            sinks[fp] = _CanSink(handle, fmt)
+        # one file: the buses' streams (each in wire order) merged by time, ties in bus order
+        frames = (heapq.merge(*(_can_messages(index, {t: b}, ifaces, first_ns, start_ns)
+                                for t, b in sorted(buses.items(), key=lambda tb: tb[1])),
+                              key=lambda r: r[0])
+                  if single else _can_messages(index, buses, ifaces, first_ns, start_ns))
+        for _t_ns, bus, msg in frames:
+            sinks[targets[bus]].write(msg)
+        for sink in sinks.values():
+            sink.finish((start_ns if start_ns is not None else first_ns) / 1e9)
+    times = ("unix epoch, as recorded" if first_ns >= EPOCH_MIN_NS else
+             f"monotonic in the log, kept as they are ({source})" if start_ns is None else
+             f"monotonic in the log, the first frame put at the recording's start: {source}")
+    return CanExport(files=sorted(sinks), fmt=fmt, ifaces=ifaces, times=times)
 
 
-def _raw_can_buses(index: LogIndex, mapping: Mapping[str, str]) -> dict[str, str]:
-    """Raw CAN topic -> bus name of the log, checked: at least one, mapping and names plain."""
+def _raw_can_buses(index: LogIndex) -> dict[str, str]:
+    """Raw CAN topic -> bus name of the log, checked: at least one, names plain (a bus name
+    becomes part of a file name)."""
     p = index.path
     raw = sorted({t for t in index.topics if RAW_CAN_TOPIC_RE.match(t)})
     if not raw:
         raise LogError(f"{p} has no raw CAN topics (/rover/ID/raw/can/BUS), nothing to export; "
                        f"its topics: {', '.join(sorted(set(index.topics))) or 'none'}")
     buses = {t: RAW_CAN_TOPIC_RE.match(t).group(2) for t in raw}  # type: ignore[union-attr]
-    unknown = set(mapping) - set(buses.values())
-    if unknown:
-        raise LogError(
-            f"bus_to_iface names unknown buses {sorted(unknown)}: the log has "
-            f"{', '.join(sorted(set(buses.values())))}"
-        )
-    for bus in set(buses.values()):  # a name from the log becomes part of a file name: only a plain one
-        if not _PLAIN_NAME.fullmatch(mapping.get(bus, bus)):
-            raise LogError(f"export: bus name {mapping.get(bus, bus)[:40]!r} in {p.name} is not a plain "
-                           "name (letters, digits, '_', '-'); pass bus_to_iface to rename it")
+    for bus in set(buses.values()):
+        if not _PLAIN_NAME.fullmatch(bus):
+            raise LogError(f"export: bus name {bus[:40]!r} in {p.name} is not a plain name (letters, "
+                           "digits, '_', '-'); it cannot name an export file")
     return buses
 
 
-def _candump_lines(index: LogIndex, buses: Mapping[str, str],
-                   mapping: Mapping[str, str]) -> Iterator[tuple[int, int, str, str]]:
-    """``(t_ns, order, bus, line)`` of every recorded frame, in log order."""
-    order = 0
+def _bus_ifaces(index: LogIndex, buses: list[str], mapping: Mapping[str, str]) -> dict[str, str]:
+    """Bus -> the SocketCAN interface name its frames get, by the first rule that gives a valid
+    interface name: ``mapping`` (``--iface``); the bus's channel in the log's own config if it was
+    recorded on ``socketcan``; the bus's channel in the shipped ``configs/lru.yaml`` (the rover's
+    ``can0``/``can1``, whatever transport the log was recorded on); the bus name itself.
+    :class:`LogUsageError` for an unknown bus or a bad name in ``mapping``, or two buses on one
+    interface."""
+    from rover_hil.config.addresses import check_can_channel
+
+    unknown = sorted(set(mapping) - set(buses))
+    if unknown:
+        raise LogUsageError(f"export --iface: unknown bus {unknown[0]!r}; valid: the log's buses "
+                            f"{', '.join(buses)}")
+    for bus, iface in mapping.items():
+        try:
+            check_can_channel("socketcan", iface)
+        except ValueError as err:
+            raise LogUsageError(f"export --iface {bus}={iface[:40]}: {err}") from None
+    recorded, rover = _socketcan_channels(index), _rover_channels()
+    out: dict[str, str] = {}
+    for bus in buses:
+        for cand in (mapping.get(bus), recorded.get(bus), rover.get(bus), bus):
+            with contextlib.suppress(ValueError):
+                if cand is not None:
+                    out[bus] = check_can_channel("socketcan", cand)
+                    break
+        else:
+            raise LogUsageError(f"export: bus {bus!r} has no interface name (none configured, and the "
+                                "bus name is no interface name); give one: --iface BUS=can0")
+    taken: dict[str, str] = {}
+    for bus, iface in out.items():
+        if iface in taken:
+            raise LogUsageError(f"export --iface: buses {taken[iface]!r} and {bus!r} would both be "
+                                f"{iface}; valid: one interface per bus")
+        taken[iface] = bus
+    return out
+
+
+def _socketcan_channels(index: LogIndex) -> dict[str, str]:
+    """Bus -> channel of the buses the log's own config (metadata ``config.resolved_json``) put
+    on ``socketcan``; empty if it has none or is unreadable."""
+    try:
+        cfg = json.loads(index.metadata.get("config", {}).get("resolved_json", "{}"))
+        return {str(b): str(spec["channel"]) for b, spec in dict(cfg.get("buses") or {}).items()
+                if spec.get("interface") == "socketcan"}
+    except (ValueError, TypeError, AttributeError, KeyError, RecursionError):
+        return {}
+
+
+def _rover_channels() -> dict[str, str]:
+    """Bus -> channel of the rover's own config (``configs/lru.yaml``), empty if it is missing."""
+    from rover_hil.config.rover import default_config_path, load_config
+    from rover_hil.errors import RoverHilError
+
+    try:
+        cfg = load_config(default_config_path(ROVER_CONFIG))
+    except RoverHilError as err:
+        _log.warning("export: the rover's interface names are unknown (%s)", err)
+        return {}
+    return {name: bus.channel for name, bus in cfg.buses.items()}
+
+
+def _check_channel_numbers(ifaces: Mapping[str, str], fmt: str) -> None:
+    """In one .asc/.blf file each bus needs its own channel number: python-can's, from the
+    interface name's trailing digits (``can0`` -> 1; none -> 1)."""
+    from can.util import channel2int
+
+    seen: dict[int, str] = {}
+    for bus, iface in sorted(ifaces.items()):
+        n = channel2int(iface)
+        number = 1 if n is None else n + 1
+        if number in seen:
+            raise LogUsageError(
+                f"export --format {fmt}: buses {seen[number]!r} ({ifaces[seen[number]]}) and {bus!r} "
+                f"({iface}) would share channel {number} of one {CAN_FORMATS[fmt]} file (the number "
+                "comes from the interface name's trailing digits, can0 -> 1); valid: interfaces "
+                "ending in distinct numbers (--iface BUS=canN), or a folder for one file per bus")
+        seen[number] = bus
+
+
+def _first_frame_ns(index: LogIndex, buses: Mapping[str, str]) -> int:
+    """``t_ns`` [ns] of the log's first raw frame (log order); :data:`EPOCH_MIN_NS` if there is
+    none or it is malformed (the export's pass reports that frame)."""
+    for _t, _lt, msg in read_messages(index, topics=list(buses)):
+        frames = msg.get("frames")
+        if isinstance(frames, list) and frames:
+            try:
+                return int(frames[0]["t_ns"])
+            except (KeyError, TypeError, ValueError):
+                break
+    return EPOCH_MIN_NS
+
+
+def _can_messages(index: LogIndex, buses: Mapping[str, str], ifaces: Mapping[str, str],
+                  first_ns: int, start_ns: int | None) -> Iterator[tuple[int, str, Any]]:
+    """``(epoch t_ns, bus, can.Message)`` of every frame of the topics ``buses`` (topic -> bus),
+    in log order; times as :func:`frame_epoch_ns`."""
     for t, log_time, msg in read_messages(index, topics=list(buses)):
         bus = buses[t]
-        iface = mapping.get(bus, bus)
         frames = msg.get("frames", ())
         for fr in frames if isinstance(frames, list) else ():
             try:
-                t_ns, line = _frame_line(fr, iface)
+                t_ns, message = _can_message(fr, ifaces[bus])
             except (KeyError, TypeError, ValueError, OverflowError) as err:
                 raise LogError(f"{index.path}: a frame on {t} at log time {log_time} ns is "
-                               f"malformed ({type(err).__name__}: {err}); valid: "
-                               "{'t_ns': int, 'id': int, 'data': hex}") from None
-            yield t_ns, order, bus, line
-            order += 1
+                               f"malformed ({type(err).__name__}: {err}); valid: {{'t_ns': int, "
+                               "'dir': 'rx'|'tx', 'id': int, 'data': hex}") from None
+            t_ns = frame_epoch_ns(t_ns, first_ns, start_ns)
+            message.timestamp = t_ns / 1e9
+            yield t_ns, bus, message
 
 
-def _frame_line(fr: Any, iface: str) -> tuple[int, str]:
-    t_ns, can_id = int(fr["t_ns"]), int(fr["id"])
+def _can_message(fr: Any, iface: str) -> tuple[int, Any]:
+    """``(t_ns as recorded, can.Message)`` of one recorded frame (``fr``: a RawCan frame)."""
+    import can
+
+    t_ns, can_id, direction = int(fr["t_ns"]), int(fr["id"]), fr["dir"]
     data = bytes.fromhex(str(fr.get("data", "")))
     if not (0 <= can_id < 2**29 and 0 <= t_ns < 2**63 and len(data) <= 64):
         raise ValueError(f"id {can_id}, t_ns {t_ns} or {len(data)} data bytes out of range")
-    return t_ns, format_candump_line(t_ns, iface, can_id, data)
+    if direction not in ("rx", "tx"):
+        raise ValueError(f"dir {str(direction)[:20]!r} is not 'rx' or 'tx'")
+    return t_ns, can.Message(timestamp=t_ns / 1e9, arbitration_id=can_id, is_extended_id=can_id > 0x7FF,
+                             data=data, is_fd=len(data) > 8, is_rx=direction == "rx", channel=iface)
+
+
+class _KeepOpen:
+    """A file as python-can's writers see it, whose ``close`` only flushes: the atomic file
+    (:func:`rover_hil.fileio.atomic_open`) is synced and moved into place by its own block."""
+
+    def __init__(self, file: IO[Any]) -> None:
+        self._file = file
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._file, name)
+
+    def close(self) -> None:
+        self._file.flush()
+
+
+class _CanSink:
+    """One export file: python-can's writer for ``fmt``, made at the file's first frame (an
+    .asc header's date is that frame's time) and stopped by :meth:`finish`."""
+
+    def __init__(self, handle: IO[Any], fmt: str) -> None:
+        self.handle, self.fmt = _KeepOpen(handle), fmt
+        self.writer: Any = None
+
+    def write(self, msg: Any) -> None:
+        if self.writer is None:
+            self.writer = _can_writer(self.fmt, self.handle, msg.timestamp)
+        self.writer.on_message_received(msg)
+
+    def finish(self, start_s: float) -> None:
+        if self.writer is None:  # (a bus without frames: an empty log of its format)
+            self.writer = _can_writer(self.fmt, self.handle, start_s)
+        self.writer.stop()
+
+
+def _can_writer(fmt: str, handle: Any, start_s: float) -> Any:
+    """python-can's writer of ``fmt`` on ``handle``; ``start_s`` [s, unix epoch] dates an .asc."""
+    import can
+
+    if fmt == "candump":
+        return can.CanutilsLogWriter(handle)
+    if fmt == "blf":
+        return can.BLFWriter(handle)
+    return _asc_writer_class()(handle, start_s=start_s)
+
+
+@functools.cache
+def _asc_writer_class() -> type:
+    """:class:`can.ASCWriter` whose ``date`` header is the log's (``start_s``), not the export's
+    wall clock (python-can dates it with ``datetime.now()``)."""
+    import can
+
+    class _AscWriter(can.ASCWriter):
+        def __init__(self, file: Any, *, start_s: float) -> None:
+            self._start = datetime.fromtimestamp(start_s)
+            super().__init__(file)
+
+        def _format_header_datetime(self, dt: datetime) -> str:
+            header_written = getattr(self, "header_written", None)
+            return super()._format_header_datetime(self._start if header_written is None else dt)
+
+    return _AscWriter
 
 
 # ----------------------------------------------------------------------------- CSV
