@@ -8,6 +8,8 @@ of the metric maths and the plain baseline's allocation.
 from __future__ import annotations
 
 import math
+import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,16 +22,21 @@ from rover_hil.config.scenario import Waypoint, load_scenario
 from rover_hil.experiments.baseline import clipped_allocation
 from rover_hil.experiments.plots import load_run
 from rover_hil.experiments.run import (
+    BASELINE_SCENARIOS,
+    EXPERIMENTS,
     PUSH_TCP_TOL_M,
+    RunProgress,
     energy_j,
     evaluate_tcp_regulation,
     evaluate_torque_limit,
     limit_metrics,
     movement_windows,
+    planned_runs,
     power_norm_w2,
     push_metrics,
     qr_metrics,
     results_markdown,
+    run_all,
     run_scenario,
     settle_time_s,
     slip_stats,
@@ -207,5 +214,76 @@ def test_cli_experiments_writes_results_and_figures(tmp_path: Path) -> None:
     figs = sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
     assert figs == ["tcp-regulation_tcp.png", "tcp-regulation_torques.png", "tcp-regulation_wheels.png"]
     assert (tmp_path / "logs" / "tcp-regulation.mcap").stat().st_size > 10_000
+    assert "running tcp-regulation (qp) [1/1]" in res.stderr  # no terminal: a line per run, no bar
+    assert "cycles" not in res.output
     bad = CliRunner().invoke(main, ["experiments", "--out", str(tmp_path), "--only", "nope"])
     assert bad.exit_code == 2 and "valid" in bad.output
+
+
+def test_planned_runs_are_the_runs_run_all_makes_each_once() -> None:
+    every = planned_runs(list(EXPERIMENTS), True)
+    keys = [(v or sc, c) for sc, c, v in every]
+    assert len(keys) == len(set(keys)) == 13
+    assert {(sc, c) for sc, c, v in every if v is None and c == "plain"} == {(b, "plain") for b in BASELINE_SCENARIOS}
+    assert [r for r in every if r[2] is not None] == [("torque-limit", "qp", "torque-limit-qn-base")]
+    assert all(c == "qp" for _, c, _ in planned_runs(list(EXPERIMENTS), False))
+    assert planned_runs(["qr-sweep"], True) == [(sc, "qp", None) for sc in EXPERIMENTS["qr-sweep"]]
+
+
+def test_run_all_tells_its_progress_run_by_run_and_cycle_by_cycle(tmp_path: Path) -> None:
+    """What the progress bar is drawn from: the plan (runs, cycles in all), each run as it
+    starts, each of its cycles; a reused log is said as such and runs no cycle."""
+    seen: list[tuple] = []
+
+    class Record(RunProgress):
+        def planned(self, runs: int, cycles: int) -> None:
+            seen.append(("planned", runs, cycles))
+
+        def run_started(self, label: str, index: int, cycles: int, *, reused: bool) -> None:
+            seen.append(("run", label, index, cycles, reused))
+
+        def cycle(self, k: int) -> None:
+            seen.append(("cycle", k))
+
+    run_all(tmp_path, only=["tcp-regulation"], duration_scale=0.1, baseline=False, progress=Record())
+    n = int(round(load_scenario("tcp-regulation").duration_s * 0.1 * 250))
+    assert seen[:2] == [("planned", 1, n), ("run", "tcp-regulation (qp)", 1, n, False)]
+    assert [e[1] for e in seen[2:]] == list(range(1, n + 1))  # every cycle, once, in order
+    seen.clear()
+    run_all(tmp_path, only=["tcp-regulation"], duration_scale=0.1, baseline=False, progress=Record(),
+            reuse_logs=True)
+    assert seen == [("planned", 1, n), ("run", "tcp-regulation (qp)", 1, n, True)]
+
+
+def test_experiments_bar_on_a_terminal_prints_run_lines_above_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a terminal: a bar over all cycles; each run's line (and a log message) printed through the
+    bar's console, so above the bar and never over it."""
+    import io
+    import logging
+
+    from rich.console import Console
+
+    import rover_hil.cli.experiments as cli_exp
+
+    buf, own = io.StringIO(), io.StringIO()
+    monkeypatch.setattr(cli_exp, "console", Console(file=buf, force_terminal=True, width=100))
+    handler = logging.StreamHandler(own)
+    logging.getLogger().addHandler(handler)
+    try:
+        with cli_exp.experiments_progress() as p:
+            assert type(p).__name__ == "Bar"
+            p.planned(2, 100)
+            p.run_started("a (qp)", 1, 50, reused=False)
+            assert handler.stream is sys.stderr  # (the bar's stderr, printed above the bar)
+            logging.getLogger("rover_hil.test").warning("a warning during the bar")
+            for k in range(1, 51):
+                p.cycle(k)
+            p.run_started("b (plain)", 2, 50, reused=True)
+            bar = p.bar.tasks[0]
+            assert (bar.completed, bar.total) == (100, 100)
+        assert handler.stream is own  # given back
+    finally:
+        logging.getLogger().removeHandler(handler)
+    out = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", buf.getvalue())  # (no colours)
+    assert "running a (qp) [1/2]" in out and "reusing the log of b (plain) [2/2]" in out
+    assert "a warning during the bar" in out and "cycles" in out  # the line, and the bar drawn

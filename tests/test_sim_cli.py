@@ -127,3 +127,37 @@ def test_sim_runs_a_scenario_file_given_by_a_relative_path(tmp_path: Path) -> No
     first = cycles[0]
     assert first["q_arm"][0] == pytest.approx(0.3, abs=1e-3)
     assert first["tcp_pos"] == pytest.approx(truth[1]["tcp_pos"], abs=2e-3)
+
+
+@requires_netns
+def test_sim_without_log_writes_to_runs_and_ends_with_the_next_commands(tmp_path: Path) -> None:
+    """The first run as a user makes it: no --log. The log lands in runs/ of the working directory
+    (created), the path is printed, the summary ends with the commands to look at it, and the
+    emulator's pybullet banner is nowhere in the output (it printed over the progress bar)."""
+    r = netns_shell(f"cd {tmp_path} && $PYTHON -m rover_hil.cli sim --no-isolate --fast --duration 1",
+                    timeout_s=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    logs = sorted((tmp_path / "runs").glob("*.mcap"))
+    assert len(logs) == 1 and logs[0].name.startswith("rover-hil-tcp-regulation-")
+    assert not list(tmp_path.glob("*.mcap"))  # nothing in the working directory itself
+    rel = f"runs/{logs[0].name}"
+    assert f"log: {rel}" in r.stdout
+    tail = r.stdout[r.stdout.index("next"):].splitlines()
+    assert tail[1].strip() == f"rover-hil log info {rel}"
+    assert tail[2].strip() == f"rover-hil plot {rel} -o runs/{logs[0].stem}-plots"
+    assert "Foxglove" in tail[3] and rel in tail[3]
+    assert "pybullet build time" not in r.stdout + r.stderr
+    assert "ev_late_frame" not in r.stdout  # lock-step: none (the window closes on TIME)
+
+
+def test_late_frame_note_says_what_the_count_means() -> None:
+    from rover_hil.cli.sim import late_frame_note
+
+    assert late_frame_note({"ev_late_frame": 0, "events": 3}, realtime=True, receive_timeout_ms=3.0,
+                           drive_side="the emulator") == ""
+    rt = late_frame_note({"ev_late_frame": 109}, realtime=True, receive_timeout_ms=3.0,
+                         drive_side="the emulator", hint="Lock-step (--fast, the default) has none.")
+    assert rt.startswith("ev_late_frame=109: ") and "3 ms receive window" in rt and "stale_node_cycles" in rt
+    assert rt.endswith("has none.") and "\n" not in rt
+    ls = late_frame_note({"ev_late_frame": 2}, realtime=False, receive_timeout_ms=3.0, drive_side="the emulator")
+    assert "none is expected in lock-step" in ls and "hung" in ls

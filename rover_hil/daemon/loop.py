@@ -372,7 +372,11 @@ class Daemon:
         self.stop()
 
 
-def default_log_path(scenario: str | None) -> Path:
-    """``rover-hil-<scenario or run>-<local time YYYYmmdd-HHMMSS>.mcap``, relative to the cwd."""
+def default_log_path(scenario: str | None, folder: str | Path = "runs") -> Path:
+    """``<folder>/rover-hil-<scenario or run>-<local time YYYYmmdd-HHMMSS>.mcap``: the log of a
+    ``sim`` / ``run`` given no ``--log``. ``folder`` (default ``runs``, relative to the cwd; the
+    checkout's ``.gitignore`` lists ``/runs/``) is created if missing (an OSError if it cannot be)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path(f"rover-hil-{scenario or 'run'}-{stamp}.mcap")
+    d = Path(folder)
+    d.mkdir(parents=True, exist_ok=True)
+    return d / f"rover-hil-{scenario or 'run'}-{stamp}.mcap"

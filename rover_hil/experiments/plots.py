@@ -60,7 +60,8 @@ class RunData:
     emulator ground truth aligned to the cycles (W frame; wheel_slip m/s, wheel_force N,
     wheel_torque Nm, wheel_omega rad/s, ext_wrench [N; Nm]), or empty. ``period_s``: control
     period, s. ``meta``: the log's ``rover_hil`` metadata. ``final_mode``: the safety mode of
-    the last cycle record ("running", "safe", ...).
+    the last cycle record ("running", "safe", ...). ``wheel_radius_m``: the wheel radius of the
+    URDF attached to the log (m), or None without one.
     """
 
     cycle: dict[str, np.ndarray]
@@ -72,6 +73,7 @@ class RunData:
     meta: dict[str, str] = field(default_factory=dict)
     scenario: str = ""
     final_mode: str = ""
+    wheel_radius_m: float | None = None
 
     @property
     def t(self) -> np.ndarray:
@@ -111,7 +113,7 @@ def load_run(path: str | Path, rover_id: str | None = None) -> RunData:
     p = Path(path)
     if not p.is_file():
         raise PlotError(f"log {p} does not exist")
-    index = open_log(p)
+    index = open_log(p, attachments=True)
     meta = dict(index.metadata.get("rover_hil", {}))
     topics = sorted(set(index.topics))
     rid = rover_id or meta.get("rover_id") or "lru"
@@ -127,10 +129,31 @@ def load_run(path: str | Path, rover_id: str | None = None) -> RunData:
         raise PlotError(f"log {p} has no messages on {t_cycle}; topics in the log: "
                         f"{topics or 'none found'}")
     try:
-        return _run_data(cyc, tru, meta)
+        d = _run_data(cyc, tru, meta)
     except (KeyError, TypeError, ValueError, IndexError, OverflowError) as err:
         raise LogError(f"{p}: the records on {t_cycle} or {t_truth} are malformed "
                        f"({type(err).__name__}: {str(err)[:80]}); is this a rover_hil log?") from None
+    d.wheel_radius_m = _wheel_radius_m(index.attachments)
+    return d
+
+
+def _wheel_radius_m(attachments: dict[str, bytes]) -> float | None:
+    """The wheel radius (m) of the URDF attached to a log, None without a readable one."""
+    import tempfile
+
+    from rover_hil.config.urdf import wheel_radius_from_urdf
+    from rover_hil.errors import ConfigError
+    from rover_hil.fileio import write_bytes_atomic
+
+    urdf = next((blob for name, blob in sorted(attachments.items()) if name.endswith(".urdf")), None)
+    if urdf is None:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:  # (the URDF reader takes a file)
+        try:
+            return wheel_radius_from_urdf(write_bytes_atomic(Path(tmp) / "attached.urdf", urdf))
+        except ConfigError as err:
+            log.warning("the log's URDF gives no wheel radius (%s); wheel power plotted without it", err)
+            return None
 
 
 def _run_data(cyc: list[dict[str, Any]], tru: list[dict[str, Any]],
@@ -159,31 +182,48 @@ def _run_data(cyc: list[dict[str, Any]], tru: list[dict[str, Any]],
 
 
 # ------------------------------------------------------------------------------------ plotting
+#: figure width (in), panel height (in), resolution (dots per in): 1000 px wide PNGs
+FIG_WIDTH_IN, PANEL_HEIGHT_IN, FIG_DPI = 10.0, 2.2, 100
+#: font sizes (pt): title, axis labels, ticks, legends
+TITLE_PT, LABEL_PT, TICK_PT, LEGEND_PT = 12, 10, 9, 8
+
+
 def _figure(nrows: int, title: str) -> tuple[Any, Any]:
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(nrows, 1, figsize=(8.0, 1.9 * nrows + 0.6), sharex=True,
-                             squeeze=False)
-    fig.suptitle(title, fontsize=10)
+    fig, axes = plt.subplots(nrows, 1, figsize=(FIG_WIDTH_IN, PANEL_HEIGHT_IN * nrows + 0.7),
+                             sharex=True, squeeze=False, layout="constrained")
+    fig.suptitle(title, fontsize=TITLE_PT)
     return fig, axes[:, 0]
 
 
 def _save(fig: Any, path: Path) -> Path:
+    """Grid, font sizes and legends of every panel, then the PNG. Each legend sits outside its
+    panel, to the right (it never covers data); a panel with a twin y axis (``_twin``) has one
+    legend for both, right of the twin's axis label."""
     import matplotlib.pyplot as plt
 
+    twins = {id(getattr(ax, "_twin", None)) for ax in fig.axes}
     for ax in fig.axes:
+        ax.tick_params(labelsize=TICK_PT)
+        ax.yaxis.label.set_size(LABEL_PT)
+        if id(ax) in twins:
+            continue
         ax.grid(True, linewidth=0.3)
-        ax.tick_params(labelsize=7)
-        ax.yaxis.label.set_size(8)
-        ax.xaxis.label.set_size(8)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6, loc="best", ncol=4, framealpha=0.6)
-    fig.axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
+        handles, labels = ax.get_legend_handles_labels()
+        twin = getattr(ax, "_twin", None)
+        if twin is not None:
+            h2, l2 = twin.get_legend_handles_labels()
+            handles, labels = handles + h2, labels + l2
+        if handles:
+            ax.legend(handles, labels, fontsize=LEGEND_PT, loc="upper left", ncol=1 if len(handles) <= 7 else 2,
+                      bbox_to_anchor=(1.09 if twin is not None else 1.01, 1.0), borderaxespad=0.0,
+                      framealpha=0.9)
+    [ax for ax in fig.axes if id(ax) not in twins][-1].set_xlabel("t [s]", fontsize=LABEL_PT)
+    fig.savefig(path, dpi=FIG_DPI)
     plt.close(fig)
     return path
 
@@ -199,13 +239,21 @@ def _wheel_panels(d: RunData, out: Path, stem: str, title: str) -> Path:
     ax[1].plot(t, d.cycle["u_min"][:, 0], "k--", lw=0.5)
     ax[0].set_ylabel("wheel speed [rad/s]")
     ax[1].set_ylabel("wheel force u [N]")
-    if d.has_truth:  # power-based norm ½ fᵀ diag(v²) f = ½ Σ (f_i v_i)² = ½ Σ (τ_i ω_i)²
-        p = d.truth["wheel_torque"] * d.truth["wheel_omega"]
-        ax[2].plot(t, 0.5 * np.sum(p * p, axis=1), lw=0.8, color="k", label="truth τω")
+    # the power-based norm ½ fᵀ diag(v²) f = ½ Σ (f_i v_i)² of the power-optimal Q_u: f_i v_i is
+    # wheel i's power [W], so the norm is in W² (power_norm_w2, as in results.md)
+    from rover_hil.experiments.run import power_norm_w2
+
+    if d.has_truth:  # f_i v_i = τ_i ω_i: the drives' true torque and speed
+        ax[2].plot(t, power_norm_w2(d.truth["wheel_torque"], d.truth["wheel_omega"]), lw=0.8,
+                   color="k", label="½ Σ (τ_i ω_i)², truth")
         ax[2].set_ylabel("½ fᵀ diag(v²) f [W²]")
-    else:  # commanded force and measured wheel speed (rim speed = r ω: scaled by r²)
-        q = d.cycle["u"][:, :4] * d.cycle["wheel_vel"]
-        ax[2].plot(t, 0.5 * np.sum(q * q, axis=1), lw=0.8, color="k", label="u ω")
+    elif d.wheel_radius_m is not None:  # commanded force u_i [N] at the rim speed r ω_i [m/s]
+        ax[2].plot(t, power_norm_w2(d.cycle["u"][:, :4], d.wheel_radius_m * d.cycle["wheel_vel"]),
+                   lw=0.8, color="k", label="½ Σ (u_i r ω_i)², commanded u")
+        ax[2].set_ylabel("½ fᵀ diag(v²) f [W²]")
+    else:  # no wheel radius in the log: rim speed unknown, per rad/s of wheel speed instead
+        ax[2].plot(t, power_norm_w2(d.cycle["u"][:, :4], d.cycle["wheel_vel"]), lw=0.8, color="k",
+                   label="½ Σ (u_i ω_i)², commanded u")
         ax[2].set_ylabel("½ Σ (u_i ω_i)² [N² rad²/s²]")
     if d.has_truth:
         for i, w in enumerate(WHEELS):
@@ -245,18 +293,18 @@ def _tcp_panels(d: RunData, out: Path, stem: str, title: str) -> Path:
         ax[1].plot(t, np.linalg.norm(d.truth["tcp_pos"] - pd, axis=1) * 1e3, lw=0.8, ls=":",
                    label="(truth)")
     ax[1].set_ylabel("TCP error [mm]")
-    ax[2].plot(t, d.cycle["base_xytheta"][:, 0], lw=0.9, label="base x (estimate)")
+    ax[2].plot(t, d.cycle["base_xytheta"][:, 0] * 1e3, lw=0.9, label="base x (estimate)")
     if d.has_truth:
-        ax[2].plot(t, d.truth["base_xytheta"][:, 0], lw=0.8, ls=":", label="base x (truth)")
-    ax[2].set_ylabel("base x [m]")
+        ax[2].plot(t, d.truth["base_xytheta"][:, 0] * 1e3, lw=0.8, ls=":", label="base x (truth)")
+    ax[2].set_ylabel("base x [mm]")
     for i in range(6):
         ax[3].plot(t, d.cycle["dq_arm"][:, i], lw=0.7, label=f"q̇{i + 1}")
     ax[3].set_ylabel("arm joint speed [rad/s]")
     if d.has_truth and np.any(d.truth["ext_wrench"]):
         ax2 = ax[2].twinx()
-        ax2.plot(t, d.truth["ext_wrench"][:, 0], color="grey", lw=0.6)
-        ax2.set_ylabel("ext. F_x [N]", fontsize=7)
-        ax2.tick_params(labelsize=6)
+        ax2.plot(t, d.truth["ext_wrench"][:, 0], color="grey", lw=0.6, label="ext. F_x (truth, right)")
+        ax2.set_ylabel("ext. F_x [N]")
+        ax[2]._twin = ax2  # (one legend for both: _save)
     return _save(fig, out / f"{stem}_tcp.png")
 
 
@@ -276,8 +324,9 @@ def _torque_panels(d: RunData, out: Path, stem: str, title: str) -> Path:
     ax[1].set_ylabel("range-space τ_R [Nm]")
     for j in range(n - 6, n):
         line = ax[2].plot(t, d.cycle["tau_N"][:, j], lw=0.7, label=f"τ_N,{j - n + 7}")[0]
-        ax[2].plot(t, d.cycle["tau_N_des"][:, j], lw=0.4, ls=":", color=line.get_color())
-    ax[2].set_ylabel("null-space τ_N (: desired) [Nm]")
+        ax[2].plot(t, d.cycle["tau_N_des"][:, j], lw=0.9, ls=":", color=line.get_color(),
+                   label="τ_N,des (dotted)" if j == n - 6 else None)
+    ax[2].set_ylabel("null-space τ_N [Nm]")
     ax[3].plot(t, np.sqrt(np.maximum(d.cycle["J_R"], 0.0)), lw=0.9, label="√J_R")
     ax[3].plot(t, np.sqrt(np.maximum(d.cycle["J_N"], 0.0)), lw=0.9, label="√J_N")
     ax[3].set_ylabel("√J [√(Q) N, √(Q) Nm]")

@@ -42,7 +42,7 @@ __all__ = [
     "evaluate_qr_sweep", "evaluate_tcp_regulation", "evaluate_torque_limit",
     "evaluate_wheel_distribution", "limit_metrics", "movement_windows", "power_norm_w2",
     "push_metrics", "qr_metrics", "results_markdown", "tcp_metrics", "wheel_metrics",
-    "run_all", "run_scenario", "settle_time_s", "slip_stats",
+    "RunProgress", "planned_runs", "run_all", "run_scenario", "settle_time_s", "slip_stats",
 ]
 
 log = logging.getLogger(__name__)
@@ -511,12 +511,14 @@ def _plain(qp_controller: Any) -> Any:
 
 def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
                  duration_s: float | None = None, scenario: Any | None = None,
-                 config_path: str | Path | None = None) -> Any:
+                 config_path: str | Path | None = None,
+                 progress: Callable[[int], None] | None = None) -> Any:
     """Run one scenario in-process (lock-step) into ``log_path`` (MCAP with the ground truth).
 
     ``controller``: 'qp' (the daemon's own) or 'plain' (:mod:`rover_hil.experiments.baseline`);
     ``scenario``: a :class:`rover_hil.config.scenario.Scenario` to use instead of loading ``name``
-    (e.g. a shortened copy). Returns the daemon's run summary. The emulated drives' master-
+    (e.g. a shortened copy); ``progress(k)``: called after every control cycle ``k`` (from 1; a
+    start-up retried from scratch counts from 1 again). Returns the daemon's run summary. The emulated drives' master-
     heartbeat watchdog is off: the run is lock-step (physics only advances on SYNC), so a wall-clock
     stall of a loaded machine must not end an experiment in a quick stop. For the same reason
     the daemon waits up to 1 s for a cycle's TPDOs and 2 s for drive heartbeats
@@ -544,7 +546,7 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
 
             run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec, truth_sink=record_truth,
                                 controller_factory=_plain if controller == "plain" else None,
-                                watchdog="off")
+                                watchdog="off", progress=progress)
             break
         except StartupError as err:  # the enable sequence is bounded in wall time; a loaded
             if attempt == STARTUP_ATTEMPTS:  # machine can miss it: start the run afresh
@@ -590,15 +592,54 @@ def results_markdown(results: Sequence[ExperimentResult], *, figures_rel: Path |
     return "\n".join(out)
 
 
+class RunProgress:
+    """What :func:`run_all` says while it works (the CLI draws its progress bar from it); every
+    method does nothing here, a subclass overrides what it shows."""
+
+    def planned(self, runs: int, cycles: int) -> None:
+        """Before the first run: ``runs`` runs of ``cycles`` control cycles in all."""
+
+    def run_started(self, label: str, index: int, cycles: int, *, reused: bool) -> None:
+        """Run ``index`` (from 1) ``label`` of ``cycles`` cycles starts; ``reused``: its log is
+        evaluated as it is (``reuse_logs``), it does not run."""
+
+    def cycle(self, k: int) -> None:
+        """Cycle ``k`` (from 1) of the current run is done."""
+
+
+#: one run of :func:`run_all`: (scenario, controller, variant of :data:`VARIANTS` or None)
+PlannedRun = tuple[str, str, str | None]
+
+
+def planned_runs(names: Sequence[str], baseline: bool) -> list[PlannedRun]:
+    """The runs :func:`run_all` makes for the experiments ``names``, in its order, each once."""
+    plan: list[PlannedRun] = []
+    for name in names:
+        if name == "wheel-distribution":
+            plan += [("wheel-distribution-power", "qp", None), ("wheel-distribution-force", "qp", None)]
+            plan += [("wheel-distribution-power", "plain", None)] if baseline else []
+        elif name == "qr-sweep":
+            plan += [(sc, "qp", None) for sc in EXPERIMENTS[name]]
+        elif name in VARIANTS:
+            plan.append((VARIANTS[name][0], "qp", name))
+        else:
+            plan += [(name, "qp", None)] + ([(name, "plain", None)] if baseline else [])
+    once: dict[tuple[str, str], PlannedRun] = {}
+    for r in plan:
+        once.setdefault((r[2] or r[0], r[1]), r)  # (the key run_all caches a run under)
+    return list(once.values())
+
+
 def run_all(out_dir: str | Path, *, duration_scale: float = 1.0, baseline: bool = True,
             logs_dir: str | Path | None = None, only: Sequence[str] | None = None,
-            progress: Callable[[str], None] | None = None,
+            progress: RunProgress | None = None,
             reuse_logs: bool = False) -> list[ExperimentResult]:
     """Run every experiment (or ``only`` those names), write logs, figures and ``results.md``.
 
     Layout: ``out_dir/results.md``, ``out_dir/figures/*.png``, logs in ``logs_dir``
     (default ``out_dir/logs``). ``duration_scale`` multiplies each scenario's duration.
     ``reuse_logs``: evaluate logs already in ``logs_dir`` instead of running them again.
+    ``progress``: told the plan (:func:`planned_runs`), each run and each cycle.
     """
     if duration_scale <= 0:
         raise PlotError(f"duration_scale must be > 0, got {duration_scale}")
@@ -613,21 +654,36 @@ def run_all(out_dir: str | Path, *, duration_scale: float = 1.0, baseline: bool 
     runs: dict[tuple[str, str], RunData] = {}
     modes: dict[tuple[str, str], str] = {}
     log_paths: dict[tuple[str, str], Path] = {}
+    hooks = progress if progress is not None else RunProgress()
+    base_rate_hz = load_config(default_config_path("sim.yaml")).rate_hz
+    started = [0]
+
+    def scenario_of(sc_name: str, variant: str | None) -> Any:
+        sc = load_scenario(sc_name)
+        if variant is not None:
+            ov = dict(sc.config_overrides)
+            ov.update(VARIANTS[variant][1])
+            sc = sc.model_copy(update={"config_overrides": ov})
+        return sc
+
+    def cycles_of(sc: Any) -> int:
+        rate = float(sc.config_overrides.get("rate_hz", base_rate_hz))
+        return int(round(sc.duration_s * duration_scale * rate))
+
+    plan = planned_runs(names, baseline)
+    hooks.planned(len(plan), sum(cycles_of(scenario_of(sc, v)) for sc, _c, v in plan))
 
     def go(sc_name: str, ctrl: str, variant: str | None = None) -> RunData:
         key = (variant or sc_name, ctrl)
         if key not in runs:
-            sc = load_scenario(sc_name)
-            if variant is not None:
-                ov = dict(sc.config_overrides)
-                ov.update(VARIANTS[variant][1])
-                sc = sc.model_copy(update={"config_overrides": ov})
+            sc = scenario_of(sc_name, variant)
             p = logs / f"{key[0]}{'' if ctrl == 'qp' else '-plain'}.mcap"
-            if not (reuse_logs and p.is_file()):
-                if progress is not None:
-                    progress(f"running {key[0]} ({ctrl})")
+            reused = reuse_logs and p.is_file()
+            started[0] += 1
+            hooks.run_started(f"{key[0]} ({ctrl})", started[0], cycles_of(sc), reused=reused)
+            if not reused:
                 run_scenario(sc_name, p, controller=ctrl, duration_s=sc.duration_s * duration_scale,
-                             scenario=sc)
+                             scenario=sc, progress=hooks.cycle)
             runs[key] = load_run(p)
             modes[key] = runs[key].final_mode
             log_paths[key] = p
@@ -644,6 +700,8 @@ def run_all(out_dir: str | Path, *, duration_scale: float = 1.0, baseline: bool 
                 r.notes.append(f"Note: the {k[0]} run ({k[1]}) ended in mode `{modes.get(k)}` "
                                "(see the log's /evt/safety topic).")
 
+    for sc_name, ctrl, variant in plan:  # (all runs first, in plan order; the loop below reads them)
+        go(sc_name, ctrl, variant)
     results: list[ExperimentResult] = []
     for name in names:
         plain = baseline

@@ -40,6 +40,36 @@ log = logging.getLogger(__name__)
 
 #: truth records handed to the recorder's thread at once (0.1 s of control time at 250 Hz)
 TRUTH_BATCH = 25
+#: the line pybullet's C module prints to stderr when it is imported
+PYBULLET_BANNER = "pybullet build time:"
+
+
+def import_pybullet_quietly() -> None:
+    """Import pybullet without its build-time banner (idempotent).
+
+    pybullet's C module writes ``pybullet build time: ...`` to file descriptor 2 when it is
+    imported, where it lands in the middle of ``sim``'s progress bar. During the import, fd 2
+    goes to a temporary file; afterwards everything written there except the banner is passed
+    on to stderr (a real message of the import stays visible), and an import error raises as
+    usual.
+    """
+    if "pybullet" in sys.modules:
+        return
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as captured:
+        saved = os.dup(2)
+        os.dup2(captured.fileno(), 2)
+        try:
+            import pybullet  # noqa: F401  (the module: cached in sys.modules for the emulator)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            rest = [line for line in captured.read().decode(errors="replace").splitlines(keepends=True)
+                    if not line.startswith(PYBULLET_BANNER)]
+            if rest:
+                sys.stderr.write("".join(rest))
+                sys.stderr.flush()
 
 
 class TruthLog:
@@ -110,6 +140,7 @@ def run_emulator_process(config_path: str, scenario_name: str, *, truth_log: str
     ``cpu``: pin the process to this CPU where permitted. Its buses are marked as in use
     (:func:`claim_endpoints`) while it runs.
     """
+    import_pybullet_quietly()  # (its banner would print over sim's progress bar)
     from sim_backend.emulator import Emulator  # (pybullet: not in the daemon's process)
 
     cfg = load_config(config_path)
