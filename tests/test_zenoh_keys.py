@@ -30,11 +30,11 @@ from rich.console import Console
 
 from rover_hil.telemetry import schemas as S
 from rover_hil.telemetry.commands import CommandValidator
-from rover_hil.telemetry.link import STATE_SCHEMA, TelemetryPublisher, open_session
+from rover_hil.telemetry.link import SCHEMAS_SCHEMA, STATE_SCHEMA, TelemetryPublisher, open_session
 from rover_hil.telemetry.monitor import MonitorState, render, run_monitor
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "telemetry.md"
-SCHEMAS = {**S.SCHEMA_NAMES, "rover_hil.State": STATE_SCHEMA}
+SCHEMAS = {**S.SCHEMA_NAMES, "rover_hil.State": STATE_SCHEMA, "rover_hil.Schemas": SCHEMAS_SCHEMA}
 ESTOP_CYCLE = 60
 
 
@@ -70,9 +70,12 @@ def served() -> Iterator[dict[str, Any]]:
     got_lock = threading.Lock()
     st: dict[str, Any] = {}
 
+    encodings: dict[str, set[str]] = {}
+
     def on_sample(sample: zenoh.Sample) -> None:
         with got_lock:
             got.setdefault(str(sample.key_expr), []).append(sample.payload.to_bytes())
+            encodings.setdefault(str(sample.key_expr), set()).add(str(sample.encoding))
 
     def hook(d: Any) -> None:
         pub = TelemetryPublisher("lru", listen=[ep], decimation=10, config_summary={"test": "zenoh_keys"})
@@ -99,7 +102,7 @@ def served() -> Iterator[dict[str, Any]]:
     faults = [{"kind": "drive_fault", "bus": "wheels", "node": 1, "t_s": 0.5, "error_code": 0x2310}]
     try:
         res, _rec = run(scenario(faults=faults), 0.7, daemon_hook=hook, progress=progress)
-        yield {"ep": ep, "got": got, "lock": got_lock, "res": res, "pub": st["pub"]}
+        yield {"ep": ep, "got": got, "enc": encodings, "lock": got_lock, "res": res, "pub": st["pub"]}
     finally:
         if "subscriber" in st:
             st["subscriber"].undeclare()
@@ -111,7 +114,7 @@ def served() -> Iterator[dict[str, Any]]:
 
 def test_the_doc_lists_the_keys_the_daemon_uses() -> None:
     keys = {k for k, _how, _schema in documented_keys()}
-    for name in ("tlm/cycle", "tlm/transforms", "tlm/joint_states", "tlm/state", "evt/lifecycle",
+    for name in ("tlm/cycle", "tlm/transforms", "tlm/joint_states", "tlm/state", "tlm/schemas", "evt/lifecycle",
                  "evt/safety", "evt/bus", "evt/command"):
         assert f"rover/lru/{name}" in keys, name
     assert all(schema in SCHEMAS for _k, _how, schema in documented_keys())
@@ -128,11 +131,18 @@ def test_every_documented_key_is_served(served: dict[str, Any]) -> None:
     wait_until(lambda: {k for k, _ in put} <= arrived(), 10.0, 0.05)  # (stragglers after the run)
     missing = sorted({k for k, _ in put} - arrived())
     assert not missing, f"documented in docs/telemetry.md but never published: {missing}"
-    for k, schema in put:  # every sample of every key is what the doc says
+    with open_session(mode="peer", listen=(), connect=[served["ep"]], multicast_scouting=False) as s:
+        # a client without the source: the schemas come from the rover itself
+        answer = _get(s, "rover/lru/tlm/schemas")["rover/lru/tlm/schemas"]
+    jsonschema.validate(answer, SCHEMAS_SCHEMA)
+    assert answer["schemas"] == {n: SCHEMAS[n] for n in answer["schemas"]}  # (the very ones of the source)
+    assert {"setpoint", "estop", "fault_reset", "mode"} <= set(answer["commands"])
+    for k, schema in put:  # every sample of every key is what the doc says, and says so itself
         with served["lock"]:
-            payloads = list(served["got"][k])
+            payloads, encodings = list(served["got"][k]), set(served["enc"][k])
+        assert encodings == {f"application/json;{schema}"}, (k, encodings)
         for p in payloads:
-            jsonschema.validate(json.loads(p), SCHEMAS[schema])
+            jsonschema.validate(json.loads(p), answer["schemas"][schema])
     with open_session(mode="peer", listen=(), connect=[served["ep"]], multicast_scouting=False) as s:
         for k, how, schema in rows:
             if how == "get":

@@ -39,10 +39,11 @@ from typing import Any, NamedTuple
 
 import zenoh
 
-from rover_hil.telemetry.schemas import KINDS, LOG_LEVELS, TelemetryError, key
+from rover_hil.telemetry.schemas import KINDS, LOG_LEVELS, SCHEMA_NAMES, TelemetryError, key
 
 __all__ = ["TelemetryPublisher", "CommandInbox", "open_session", "MODES", "Command",
-           "EVENT_HISTORY", "STATE_NAME", "STATE_SCHEMA", "key_root"]
+           "EVENT_HISTORY", "STATE_NAME", "STATE_SCHEMA", "SCHEMAS_NAME", "SCHEMAS_SCHEMA", "KEY_SCHEMAS",
+           "all_schemas", "key_root", "schema_of"]
 
 _log = logging.getLogger(__name__)
 
@@ -94,6 +95,67 @@ STATE_SCHEMA: dict[str, Any] = {
                  "events", "config"],
     "additionalProperties": True,
 }
+
+
+#: The key that answers every JSON Schema the link's payloads follow: ``rover/<id>/tlm/<SCHEMAS_NAME>``.
+SCHEMAS_NAME = "schemas"
+
+#: The schema name of each key the link serves (the part after ``rover/<id>/``; ``evt/*``: every
+#: event topic). Every sample and reply carries it in its encoding, ``application/json;<name>``;
+#: ``rover/<id>/tlm/schemas`` answers the schemas themselves (:data:`SCHEMAS_SCHEMA`).
+KEY_SCHEMAS: dict[str, str] = {
+    "tlm/cycle": "rover_hil.Cycle",
+    "tlm/transforms": "foxglove.FrameTransforms",
+    "tlm/joint_states": "foxglove.JointStates",
+    f"tlm/{STATE_NAME}": "rover_hil.State",
+    f"tlm/{SCHEMAS_NAME}": "rover_hil.Schemas",
+    "evt/*": "foxglove.Log",
+}
+
+#: JSON Schema of the answer on ``rover/<id>/tlm/schemas`` (title ``rover_hil.Schemas``).
+SCHEMAS_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "rover_hil.Schemas",
+    "description": "Every JSON Schema of the rover's zenoh payloads, so a client needs no source "
+                   "checkout: which schema each key follows, the schemas by name, and the operator "
+                   "commands' payload schemas.",
+    "type": "object",
+    "properties": {
+        "keys": {"type": "object", "additionalProperties": {"type": "string"},
+                 "description": "key (rover/<id>/..., evt/* for every event topic) -> schema name"},
+        "schemas": {"type": "object", "additionalProperties": {"type": "object"},
+                    "description": "schema name -> JSON Schema"},
+        "commands": {"type": "object", "additionalProperties": {"type": "object"},
+                     "description": "command name (rover/<id>/cmd/<name>) -> its payload's JSON Schema"},
+    },
+    "required": ["keys", "schemas", "commands"],
+}
+
+
+def schema_of(part: str) -> str | None:
+    """The schema name of the key ``rover/<id>/<part>`` (:data:`KEY_SCHEMAS`), or None."""
+    name = KEY_SCHEMAS.get(part)
+    if name is None and part.startswith("evt/"):
+        name = KEY_SCHEMAS["evt/*"]
+    return name
+
+
+def _encoding(part: str) -> zenoh.Encoding:
+    """``application/json;<schema name>`` of the key ``rover/<id>/<part>`` (plain JSON if none)."""
+    name = schema_of(part)
+    return zenoh.Encoding.APPLICATION_JSON if name is None else zenoh.Encoding.APPLICATION_JSON.with_schema(name)
+
+
+def all_schemas() -> dict[str, Any]:
+    """The answer on ``rover/<id>/tlm/schemas`` (:data:`SCHEMAS_SCHEMA`): plain JSON values."""
+    # (the command models need pydantic: imported on the first request only)
+    from rover_hil.telemetry.commands import SCHEMAS as COMMAND_SCHEMAS
+
+    named = {**SCHEMA_NAMES, "rover_hil.State": STATE_SCHEMA, "rover_hil.Schemas": SCHEMAS_SCHEMA}
+    used = set(KEY_SCHEMAS.values())
+    return {"keys": {f"rover/<id>/{k}": v for k, v in KEY_SCHEMAS.items()},
+            "schemas": {n: named[n] for n in sorted(used)},
+            "commands": {n: dict(sc) for n, sc in COMMAND_SCHEMAS.items()}}
 
 
 def key_root(rover_id: str) -> str:
@@ -332,6 +394,9 @@ class TelemetryPublisher:
         self.decimation = int(decimation)
         self._cycle_key = key(rover_id, "tlm", "cycle")
         self._state_key = key(rover_id, "tlm", STATE_NAME)
+        self._schemas_key = key(rover_id, "tlm", SCHEMAS_NAME)
+        self._prefix = key_root(rover_id)[:-2]  # "rover/<id>/"
+        self._schemas_answer: bytes | None = None  # built on the first query (constant)
         self._event_history = int(event_history)
         self._own_config: dict[str, Any] = {
             "rover_id": rover_id, "zenoh_mode": mode, "listen": list(listen),
@@ -388,11 +453,15 @@ class TelemetryPublisher:
                 if pub is None:
                     pub = self._session.declare_publisher(
                         key_str,
-                        encoding=zenoh.Encoding.APPLICATION_JSON,
+                        encoding=_encoding(self._part(key_str)),
                         congestion_control=zenoh.CongestionControl.DROP,
                     )
                     self._publishers[key_str] = pub
         return pub
+
+    def _part(self, key_str: str) -> str:
+        """``tlm/cycle`` of ``rover/<id>/tlm/cycle``."""
+        return key_str[len(self._prefix):]
 
     @staticmethod
     def _encode(record: Any) -> bytes:
@@ -541,11 +610,15 @@ class TelemetryPublisher:
                 answers: list[tuple[str, bytes]] = []
                 if ke.intersects(self._state_key):
                     answers.append((self._state_key, self._encode(self.state())))
+                if ke.intersects(self._schemas_key):
+                    if self._schemas_answer is None:
+                        self._schemas_answer = self._encode(all_schemas())
+                    answers.append((self._schemas_key, self._schemas_answer))
                 if cycle is not None and ke.intersects(self._cycle_key):
                     answers.append((self._cycle_key, cycle))
                 answers += [(k, d) for k, d in kept.latest.items() if ke.intersects(k)]
                 for k, d in answers:
-                    query.reply(k, d, encoding=zenoh.Encoding.APPLICATION_JSON)
+                    query.reply(k, d, encoding=_encoding(self._part(k)))
                 self._queries += 1
         except zenoh.ZError as exc:  # (a querier gone meanwhile: nothing to answer)
             _log.debug("telemetry query: %s", exc)
