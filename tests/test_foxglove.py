@@ -5,9 +5,11 @@ for Foxglove's URDF layer, the shipped layout, and the merge putting truth on th
 
 The official JSON Schemas come from the npm package ``@foxglove/schemas``: the product ships them
 generated (``rover_hil/telemetry/foxglove_schemas.json``, by ``scripts/update-foxglove-schemas``);
-the ``foxglove`` fixture reads the package itself with Node (``.ci/run`` installs it into
-``build/node``; the fixture does when it is missing: the one network use, the npm registry) and
-the first test holds the shipped file equal to it.
+the ``foxglove`` fixture reads the package itself with Node (tests/node/package.json pins it and
+Foxglove's TypeScript MCAP reader ``@mcap/core``; ``.ci/run`` installs them, the fixture does when
+they are missing: the one network use, the npm registry) and the first test holds the shipped
+file equal to it. A log is also read by ``@mcap/core`` (tests/node/read_mcap.mjs), as Foxglove
+reads it.
 """
 
 from __future__ import annotations
@@ -43,10 +45,25 @@ RID = "lru"
 FOXGLOVE_TOPICS = {"foxglove.Log", "foxglove.FrameTransforms", "foxglove.JointStates"}
 
 
+NODE_TOOLS = ROOT / "tests" / "node"  # package.json: Foxglove's own packages, pinned (and the lock)
+
+
 def _package_dir() -> Path | None:
-    """An installed ``@foxglove/schemas`` (``.ci/run`` installs it into build/node), or None."""
-    d = ROOT / "build" / "node" / "node_modules" / "@foxglove" / "schemas"
+    """The installed ``@foxglove/schemas`` (``.ci/run`` installs tests/node's packages), or None."""
+    d = NODE_TOOLS / "node_modules" / "@foxglove" / "schemas"
     return d if (d / "dist" / "jsonschema" / "index.js").is_file() else None
+
+
+def _node_tools() -> Path:
+    """tests/node with its packages installed (``npm ci`` from its lock if missing); skips
+    without node/npm."""
+    if not (NODE_TOOLS / "node_modules" / "@mcap" / "core").is_dir() or _package_dir() is None:
+        npm = shutil.which("npm")
+        if npm is None or shutil.which("node") is None:
+            pytest.skip("node/npm not installed: cannot run Foxglove's own tools (.ci/run installs them)")
+        subprocess.run([npm, "ci", "--prefix", str(NODE_TOOLS), "--no-audit", "--no-fund", "--silent"],
+                       check=True, capture_output=True, timeout=300)
+    return NODE_TOOLS
 
 
 def _update_script() -> Any:
@@ -61,14 +78,8 @@ def _update_script() -> Any:
 @pytest.fixture(scope="module")
 def foxglove() -> dict[str, dict[str, Any]]:
     """The official Foxglove JSON Schemas by name, read by Node from the npm package itself
-    (installed into build/node if missing)."""
-    if _package_dir() is None:
-        npm = shutil.which("npm")
-        if npm is None or shutil.which("node") is None:
-            pytest.skip("node/npm not installed: cannot get @foxglove/schemas (.ci/run installs them)")
-        subprocess.run([npm, "install", "--prefix", str(ROOT / "build" / "node"), "--no-audit", "--no-fund",
-                        f"{S.FOXGLOVE_SCHEMAS_PACKAGE}@{S.FOXGLOVE_SCHEMAS_VERSION}"],
-                       check=True, capture_output=True, timeout=300)
+    (tests/node's pinned packages, installed if missing)."""
+    _node_tools()
     folder = _package_dir()
     assert folder is not None
     content = _update_script().extract(folder)
@@ -205,6 +216,26 @@ def test_log_times_are_wall_clock_from_the_runs_start(log: dict[str, Any]) -> No
         assert lt == t0 + m["cycle"] * period == m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"]
     for _lt, m in log["msgs"][f"/rover/{RID}/raw/can/arm"]:
         assert all(lo - 10**9 <= f["t_ns"] <= hi for f in m["frames"])  # unix epoch, not monotonic
+
+
+def test_foxglove_s_own_reader_reads_the_log(log: dict[str, Any]) -> None:
+    """Foxglove's TypeScript reader (``@mcap/core``'s indexed reader, zstd by Foxglove's wasm
+    decompressor, CRCs checked by the library; tests/node/read_mcap.mjs) opens the log: the same
+    channels, schema names and message counts as the Python reader, every JSON payload parses,
+    the attachments and metadata are indexed, and the times are the log's wall-clock ones."""
+    tools = _node_tools()
+    out = subprocess.run(["node", str(tools / "read_mcap.mjs"), str(log["path"])], capture_output=True,
+                         check=True, timeout=120, text=True).stdout
+    got = json.loads(out)
+    assert got["bad_json"] == 0 and got["library"] == "rover_hil"
+    assert {c["topic"] for c in got["channels"]} == log["channels"]  # (with the silent ones)
+    theirs = {c["topic"]: (c["schema"], c["count"]) for c in got["channels"] if c["count"]}
+    ours = {t: (log["schemas"][t].name, len(items)) for t, items in log["msgs"].items()}
+    assert theirs == ours
+    assert {"lru.urdf", "config.yaml"} <= set(got["attachments"])
+    assert {"rover_hil", "config", S.TIME_METADATA_NAME} <= set(got["metadata"])
+    t0 = min(t for items in log["msgs"].values() for t, _m in items)
+    assert int(got["first_log_time_ns"]) == t0 > 1_700_000_000 * 10**9
 
 
 def test_transforms_cover_every_link_and_compose_to_the_recorded_tcp(log: dict[str, Any]) -> None:
