@@ -4,11 +4,11 @@ the full TF tree checked against pinocchio and the cycle record, wall-clock log 
 for Foxglove's URDF layer, the shipped layout, and the merge putting truth on the daemon's times.
 
 The official JSON Schemas come from the npm package ``@foxglove/schemas``: the product ships them
-generated (``rover_hil/telemetry/foxglove_schemas.json``, by ``scripts/update-foxglove-schemas``);
+generated (``rover_hil/telemetry/foxglove_schemas.py``, by ``scripts/update-foxglove-schemas``);
 the ``foxglove`` fixture reads the package itself with Node (tests/node/package.json pins it and
-Foxglove's TypeScript MCAP reader ``@mcap/core``; ``.ci/run`` installs them, the fixture does when
-they are missing: the one network use, the npm registry) and the first test holds the shipped
-file equal to it. A log is also read by ``@mcap/core`` (tests/node/read_mcap.mjs), as Foxglove
+Foxglove's TypeScript MCAP reader ``@mcap/core``; ``.ci/run`` installs them from the npm registry,
+and the tests that need them skip, saying so, where they are not installed) and the first test
+holds the shipped module equal to it. A log is also read by ``@mcap/core`` (tests/node/read_mcap.mjs), as Foxglove
 reads it.
 """
 
@@ -55,14 +55,12 @@ def _package_dir() -> Path | None:
 
 
 def _node_tools() -> Path:
-    """tests/node with its packages installed (``npm ci`` from its lock if missing); skips
-    without node/npm."""
+    """tests/node with its packages installed (by ``.ci/run``: ``npm ci --prefix tests/node``);
+    skips, saying so, where they are not (no node/npm, or no registry)."""
+    if shutil.which("node") is None:
+        pytest.skip("node not installed: cannot run Foxglove's own tools")
     if not (NODE_TOOLS / "node_modules" / "@mcap" / "core").is_dir() or _package_dir() is None:
-        npm = shutil.which("npm")
-        if npm is None or shutil.which("node") is None:
-            pytest.skip("node/npm not installed: cannot run Foxglove's own tools (.ci/run installs them)")
-        subprocess.run([npm, "ci", "--prefix", str(NODE_TOOLS), "--no-audit", "--no-fund", "--silent"],
-                       check=True, capture_output=True, timeout=300)
+        pytest.skip("Foxglove's tools not installed: npm ci --prefix tests/node (.ci/run does)")
     return NODE_TOOLS
 
 
@@ -87,10 +85,10 @@ def foxglove() -> dict[str, dict[str, Any]]:
 
 
 def test_the_shipped_schemas_are_the_packages_generated_file(foxglove: dict[str, Any]) -> None:
-    """rover_hil/telemetry/foxglove_schemas.json is exactly what scripts/update-foxglove-schemas
+    """rover_hil/telemetry/foxglove_schemas.py is exactly what scripts/update-foxglove-schemas
     makes from the pinned package (nothing edited by hand), and the schemas in use are its."""
-    shipped = json.loads((ROOT / "rover_hil" / "telemetry" / "foxglove_schemas.json").read_text())
-    assert shipped == foxglove["content"]
+    shipped = (ROOT / "rover_hil" / "telemetry" / "foxglove_schemas.py").read_text(encoding="utf-8")
+    assert shipped == _update_script().render(foxglove["content"])
     assert S.SCHEMA_NAMES["foxglove.Log"] == foxglove["foxglove.Log"]
     assert S.SCHEMA_NAMES["foxglove.FrameTransforms"] == foxglove["foxglove.FrameTransforms"]
     assert S.SCHEMA_NAMES["foxglove.JointStates"] == foxglove["foxglove.JointStates"]
@@ -359,6 +357,13 @@ def test_record_json_is_what_json_dumps_writes() -> None:
     poses = np.array([[0.1, -2.0, 1e-7, 0.0, 0.0, 0.7071067811, 0.7071067812], [1, 2, 3, 0, 0, 0, 1.0]])
     tf = FrameTransformsRecord(1_797_000_000_123_456_789, ("world", "base_link"), ("base_link", "tcp"), poses)
     assert tf.to_json() == json.dumps(tf.to_dict(), separators=(",", ":")).encode()
+    # a diverged pose (NaN) is left out, the rest stays strict JSON; names are escaped
+    bad = FrameTransformsRecord(7, ("world", 'a"b'), ("base_link", "x\\y"), np.vstack((poses[:1], [np.nan] * 7)))
+    strict = json.loads(bad.to_json(), parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert [t["child_frame_id"] for t in strict["transforms"]] == ["base_link"]
+    ok = FrameTransformsRecord(7, ('a"b',), ("x\\y",), poses[:1])
+    assert json.loads(ok.to_json())["transforms"][0]["parent_frame_id"] == 'a"b'
+    assert ok.to_json() == json.dumps(ok.to_dict(), separators=(",", ":")).encode()
     js = JointStatesRecord(5, ("a", "b"), [0.5, float("nan")], [1.0, 2.0], [float("nan"), 3.0])
     assert js.to_dict()["joints"] == [{"name": "a", "position": 0.5, "velocity": 1.0},
                                       {"name": "b", "velocity": 2.0, "effort": 3.0}]

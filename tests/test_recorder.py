@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 from rover_hil.recorder.logtools import info, recover
 from rover_hil.recorder.writer import Recorder, RecorderError, register_rover_topics
 from rover_hil.telemetry import schemas as S
+from rover_hil.telemetry.records import FrameTransformsRecord, JointStatesRecord
 
 CYCLE_TOPIC = S.topic("lru", "tlm", "cycle")
 RAW_TOPIC = S.topic("lru", "raw", "can", "wheels")
@@ -96,11 +97,10 @@ def test_roundtrip_through_official_reader(tmp_path: Path) -> None:
             assert r.record(RAW_TOPIC, t, json.dumps({"cycle": i, "frames": frames}).encode())
             if i % 100 == 0:
                 assert r.record(EVT_TOPIC, t, S.log_record(t, "warning", f"event {i}"))
-            tf = S.frame_transforms_record(
-                t, [("world", "base_link", [0.01 * i, 0.0, 0.0], [0.5, 0.5, -0.5, 0.5])]
-            )
+            tf = FrameTransformsRecord(t, ("world",), ("base_link",), [[0.01 * i, 0.0, 0.0, 0.5, -0.5, 0.5, 0.5]])
             assert r.record(TF_TOPIC, t, tf)
-            assert r.record(JS_TOPIC, t, S.joint_states_record(t, ["arm_joint_1"], [0.1 * i]))
+            nan = float("nan")  # (not measured: left out of the joint)
+            assert r.record(JS_TOPIC, t, JointStatesRecord(t, ("arm_joint_1",), [0.1 * i], [nan], [nan]))
     st_ = r.stats
     assert st_.dropped == 0 and st_.write_errors == 0
     assert st_.recorded == st_.written == n * 5 + 3
@@ -347,13 +347,6 @@ def test_sigkilled_writer_recovers_losing_at_most_one_second(tmp_path: Path) -> 
     assert atts == ["lru.yaml"]
     inf = info(out)
     assert inf.complete and inf.cycle_gaps == [] and inf.recorder_dropped is None
-
-
-def test_record_helpers_reject_bad_shapes() -> None:
-    with pytest.raises(S.TelemetryError, match=r"p\[3\] and quat\[4\]"):
-        S.frame_transforms_record(0, [("a", "b", [0.0, 0.0], [1.0, 0.0, 0.0, 0.0])])
-    with pytest.raises(S.TelemetryError, match="2 joint names"):
-        S.joint_states_record(0, ["a", "b"], [0.0])
 
 
 def test_register_from_the_loop_needs_no_writer_lock(tmp_path: Path) -> None:

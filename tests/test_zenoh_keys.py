@@ -174,7 +174,7 @@ def test_late_joiner_gets_safe_and_the_reason(served: dict[str, Any]) -> None:
     assert re.search(r"mode\s+│ safe", text) and "safe because" in text and "safe: estop" in text, text
     # and the monitor itself, started late (nothing is put any more: all it has is the answer)
     out = io.StringIO()
-    code = run_monitor("lru", [served["ep"]], duration_s=1.0, wait_s=10.0,
+    code = run_monitor("lru", [served["ep"]], duration_s=5.0, wait_s=10.0,  # (it asks every second)
                        console=Console(file=out, width=200, color_system=None))
     text = out.getvalue()
     assert code == 0, text

@@ -7,9 +7,7 @@ import sys
 import click
 
 from rover_hil.cli.common import SECONDS, console, err_console
-
-#: (the default of --wait; rover_hil.telemetry.monitor.WAIT_S, not imported here: zenoh is heavy)
-_WAIT_S = 10.0
+from rover_hil.telemetry import MONITOR_WAIT_S
 
 
 @click.command()
@@ -18,7 +16,7 @@ _WAIT_S = 10.0
 @click.option("--connect", multiple=True, default=("tcp/127.0.0.1:7447",), show_default=True,
               help="zenoh endpoint(s) of the daemon (its telemetry.listen); repeatable.")
 @click.option("--duration", type=SECONDS, default=None, help="Exit after this many seconds.")
-@click.option("--wait", "wait_s", type=SECONDS, default=_WAIT_S, show_default=True,
+@click.option("--wait", "wait_s", type=SECONDS, default=MONITOR_WAIT_S, show_default=True,
               help="Give up (exit 1) if nothing arrives from rover/<id>/** within this many seconds.")
 def monitor(rover_id: str, connect: tuple[str, ...], duration: float | None, wait_s: float) -> None:
     """Live telemetry table from zenoh (another process or machine).

@@ -479,25 +479,25 @@ def register_rover_topics(
     ``"robot_description"`` (``/rover/<id>/tlm/robot_description``, std_msgs/String: the URDF
     for Foxglove's URDF layer).
     """
-    topics: dict[str, str] = {"cycle": S.topic(rover_id, "tlm", "cycle")}
-    recorder.register(topics["cycle"], "rover_hil.Cycle", S.CYCLE_SCHEMA)
+    def reg(role: str, part: str) -> None:
+        name = S.schema_name_of(part)
+        if name is None:  # pragma: no cover - every part below is in the table
+            raise RecorderError(f"no schema for rover topic part {part!r}")
+        topics[role] = S.topic(rover_id, *part.split("/"))
+        recorder.register(topics[role], name, S.SCHEMA_NAMES[name])
+
+    topics: dict[str, str] = {}
+    reg("cycle", "tlm/cycle")
     if truth:
-        topics["truth"] = S.topic(rover_id, "sim", "truth")
-        recorder.register(topics["truth"], "rover_hil.Truth", S.TRUTH_SCHEMA)
+        reg("truth", "sim/truth")
     for bus in buses:
-        t = topics[f"raw/{bus}"] = S.topic(rover_id, "raw", "can", bus)
-        recorder.register(t, "rover_hil.RawCan", S.RAW_CAN_SCHEMA)
+        reg(f"raw/{bus}", f"raw/can/{bus}")
     for name in events:
-        t = topics[f"evt/{name}"] = S.topic(rover_id, "evt", name)
-        recorder.register(t, "foxglove.Log", S.LOG_SCHEMA)
+        reg(f"evt/{name}", f"evt/{name}")
     if transforms:
-        topics["transforms"] = S.topic(rover_id, "tlm", "transforms")
-        recorder.register(topics["transforms"], "foxglove.FrameTransforms",
-                          S.FRAME_TRANSFORMS_SCHEMA)
+        reg("transforms", "tlm/transforms")
     if joint_states:
-        topics["joint_states"] = S.topic(rover_id, "tlm", "joint_states")
-        recorder.register(topics["joint_states"], "foxglove.JointStates", S.JOINT_STATES_SCHEMA)
+        reg("joint_states", "tlm/joint_states")
     if robot_description:
-        topics["robot_description"] = S.topic(rover_id, "tlm", "robot_description")
-        recorder.register(topics["robot_description"], "std_msgs/String", S.ROBOT_DESCRIPTION_SCHEMA)
+        reg("robot_description", "tlm/robot_description")
     return topics

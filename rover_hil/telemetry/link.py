@@ -39,7 +39,15 @@ from typing import Any, NamedTuple
 
 import zenoh
 
-from rover_hil.telemetry.schemas import KINDS, LOG_LEVELS, SCHEMA_NAMES, TelemetryError, key
+from rover_hil.telemetry.schemas import (
+    KINDS,
+    LOG_LEVELS,
+    SCHEMA_NAMES,
+    TOPIC_SCHEMAS,
+    TelemetryError,
+    key,
+    schema_name_of,
+)
 
 __all__ = ["TelemetryPublisher", "CommandInbox", "open_session", "MODES", "Command",
            "EVENT_HISTORY", "STATE_NAME", "STATE_SCHEMA", "SCHEMAS_NAME", "SCHEMAS_SCHEMA", "KEY_SCHEMAS",
@@ -104,12 +112,9 @@ SCHEMAS_NAME = "schemas"
 #: event topic). Every sample and reply carries it in its encoding, ``application/json;<name>``;
 #: ``rover/<id>/tlm/schemas`` answers the schemas themselves (:data:`SCHEMAS_SCHEMA`).
 KEY_SCHEMAS: dict[str, str] = {
-    "tlm/cycle": "rover_hil.Cycle",
-    "tlm/transforms": "foxglove.FrameTransforms",
-    "tlm/joint_states": "foxglove.JointStates",
+    **{k: TOPIC_SCHEMAS[k] for k in ("tlm/cycle", "tlm/transforms", "tlm/joint_states", "evt/*")},
     f"tlm/{STATE_NAME}": "rover_hil.State",
     f"tlm/{SCHEMAS_NAME}": "rover_hil.Schemas",
-    "evt/*": "foxglove.Log",
 }
 
 #: JSON Schema of the answer on ``rover/<id>/tlm/schemas`` (title ``rover_hil.Schemas``).
@@ -134,10 +139,7 @@ SCHEMAS_SCHEMA: dict[str, Any] = {
 
 def schema_of(part: str) -> str | None:
     """The schema name of the key ``rover/<id>/<part>`` (:data:`KEY_SCHEMAS`), or None."""
-    name = KEY_SCHEMAS.get(part)
-    if name is None and part.startswith("evt/"):
-        name = KEY_SCHEMAS["evt/*"]
-    return name
+    return schema_name_of(part, KEY_SCHEMAS)
 
 
 def _encoding(part: str) -> zenoh.Encoding:
@@ -396,7 +398,6 @@ class TelemetryPublisher:
         self._state_key = key(rover_id, "tlm", STATE_NAME)
         self._schemas_key = key(rover_id, "tlm", SCHEMAS_NAME)
         self._prefix = key_root(rover_id)[:-2]  # "rover/<id>/"
-        self._schemas_answer: bytes | None = None  # built on the first query (constant)
         self._event_history = int(event_history)
         self._own_config: dict[str, Any] = {
             "rover_id": rover_id, "zenoh_mode": mode, "listen": list(listen),
@@ -429,10 +430,14 @@ class TelemetryPublisher:
         # the latest cycle record waiting for the worker (encoding off the control loop's thread)
         self._latest: Any = None
         self._pending: dict[str, tuple[str, str, Any]] = {}  # key -> (kind, name, record) for the worker
+        self._events: list[tuple[str, str, str, Any]] = []  # (key, kind, name, dict or bytes), in order
         self._latest_lock = threading.Lock()
         self._wake = threading.Event()
         self._worker = threading.Thread(target=self._serve_cycles, name="rover_hil-telemetry", daemon=True)
         self._worker.start()
+        # the schemas' answer is constant: built now, before any loop runs (the command models
+        # need pydantic; building them in a query would stall a running loop for ~0.15 s)
+        self._schemas_answer = self._encode(all_schemas())
         self._queryable: Any = None
         try:
             self._queryable = self._session.declare_queryable(
@@ -509,6 +514,11 @@ class TelemetryPublisher:
             with self._latest_lock:
                 rec, self._latest = self._latest, None
                 pending, self._pending = self._pending, {}
+                events, self._events = self._events, []
+            for key_str, kind, name, record in events:  # (in the order they were published)
+                data = self._encode(record)
+                self._keep(kind, name, key_str, record, data)
+                self._put(self._publisher(key_str), data)
             if rec is not None:
                 data = self._encode(rec)
                 self._kept_cycle = data  # (one reference replaced: the queryable reads it as is)
@@ -524,11 +534,11 @@ class TelemetryPublisher:
         """Publish one record on ``rover/<id>/<kind_and_name>`` (e.g. ``"evt/safety"``,
         ``"tlm/status"``); ``kind`` is one of :data:`rover_hil.telemetry.schemas.KINDS`. Not decimated.
 
-        ``record``: a dict of plain JSON values or JSON ``bytes`` (sent now, in order: events), or
-        a record with ``to_json()`` (:mod:`rover_hil.telemetry.records`: the transforms, the
-        joint states), which -- like the cycle record -- the worker thread encodes and sends, so
-        the control loop never builds its JSON; one not sent yet when the next one for the same
-        key came is replaced by it and counted as ``superseded``.
+        The worker thread encodes and sends it, like the cycle record, so the control loop never
+        builds JSON: ``record`` is a dict of plain JSON values or JSON ``bytes`` (events: all of
+        them, in the order published), or a record with ``to_json()``
+        (:mod:`rover_hil.telemetry.records`: the transforms, the joint states), of which one not
+        sent yet when the next one for the same key came is replaced by it (``superseded``).
         """
         if self._closed:
             raise TelemetryError("telemetry publisher is closed: publish before close()")
@@ -539,16 +549,14 @@ class TelemetryPublisher:
                 f"{', '.join(KINDS)}, e.g. 'evt/safety'"
             )
         key_str = key(self.rover_id, kind, *rest.split("/"))
-        if hasattr(record, "to_json"):
-            with self._latest_lock:
+        with self._latest_lock:
+            if hasattr(record, "to_json"):
                 if key_str in self._pending:
                     self._superseded += 1
                 self._pending[key_str] = (kind, rest, record)
-            self._wake.set()
-            return
-        data = self._encode(record)
-        self._keep(kind, rest, key_str, record, data)
-        self._put(self._publisher(key_str), data)
+            else:
+                self._events.append((key_str, kind, rest, record))
+        self._wake.set()
 
     def _keep(self, kind: str, name: str, key_str: str, record: Any, data: bytes) -> None:
         """Remember a published record for late joiners (a new :class:`_Kept`, replaced whole)."""
@@ -611,8 +619,6 @@ class TelemetryPublisher:
                 if ke.intersects(self._state_key):
                     answers.append((self._state_key, self._encode(self.state())))
                 if ke.intersects(self._schemas_key):
-                    if self._schemas_answer is None:
-                        self._schemas_answer = self._encode(all_schemas())
                     answers.append((self._schemas_key, self._schemas_answer))
                 if cycle is not None and ke.intersects(self._cycle_key):
                     answers.append((self._cycle_key, cycle))

@@ -30,6 +30,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
+from rover_hil.telemetry import MONITOR_WAIT_S
 from rover_hil.telemetry.link import STATE_NAME, key_root, open_session
 from rover_hil.telemetry.schemas import LOG_LEVELS, TelemetryError, key
 
@@ -43,7 +44,7 @@ EXIT_NO_DATA = 1  # runtime failure: nothing arrived from the rover within the w
 EXIT_USAGE = 2  # bad usage (bad endpoint, session cannot open)
 
 #: Default wait [s] for the first sample or state answer before giving up (exit 1).
-WAIT_S = 10.0
+WAIT_S = MONITOR_WAIT_S
 #: Period [s] of the state query while nothing has answered it yet.
 _QUERY_PERIOD_S = 1.0
 #: Timeout [s] of one state query.

@@ -260,36 +260,40 @@ class FrameTransformsRecord:
     ``stamp_ns`` [ns, unix epoch] stamps every transform; ``parents`` / ``children`` are frame
     names, ``poses`` ``(n, 7)`` rows ``(x, y, z [m], qx, qy, qz, qw)``: the child frame in its
     parent frame (:func:`rover_hil.telemetry.tree.frame_transforms` plus the TCP setpoint).
-    Translations and quaternions are written with 6 decimals."""
+    Translations and quaternions are written with 6 decimals. A transform with a non-finite
+    number (a diverged estimate) is left out: JSON has no NaN, and no viewer can place it."""
 
     stamp_ns: int
     parents: tuple[str, ...]
     children: tuple[str, ...]
     poses: Any
 
+    def _rows(self) -> list[tuple[str, str, list[float]]]:
+        poses = np.round(np.asarray(self.poses, dtype=float), 6)
+        keep = [bool(k) for k in np.isfinite(poses).all(axis=1).reshape(-1)]
+        return [(p, c, r) for p, c, r, k in zip(self.parents, self.children, poses.tolist(), keep, strict=True) if k]
+
     def to_dict(self) -> dict[str, Any]:
         """The record as plain JSON values (Foxglove's field names)."""
         sec, nsec = divmod(int(self.stamp_ns), 1_000_000_000)
         stamp = {"sec": sec, "nsec": nsec}
-        rows = np.round(np.asarray(self.poses, dtype=float), 6).tolist()
         return {"transforms": [
             {"timestamp": stamp, "parent_frame_id": p, "child_frame_id": c,
              "translation": {"x": r[0], "y": r[1], "z": r[2]},
              "rotation": {"x": r[3], "y": r[4], "z": r[5], "w": r[6]}}
-            for p, c, r in zip(self.parents, self.children, rows, strict=True)]}
+            for p, c, r in self._rows()]}
 
     def to_json(self) -> bytes:
         """:meth:`to_dict` as compact JSON, formatted directly (the same bytes as ``json.dumps``
-        of it: frame names are plain ASCII, every number a finite float)."""
+        of it: names JSON-escaped, every number a finite float)."""
         sec, nsec = divmod(int(self.stamp_ns), 1_000_000_000)
         stamp = f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},'
-        rows = np.round(np.asarray(self.poses, dtype=float), 6).tolist()
-        body = ",".join(stamp + _TRANSFORM_JSON % (p, c, *r)
-                        for p, c, r in zip(self.parents, self.children, rows, strict=True))
+        esc = json.encoder.encode_basestring_ascii
+        body = ",".join(stamp + _TRANSFORM_JSON % (esc(p), esc(c), *r) for p, c, r in self._rows())
         return b'{"transforms":[%s]}' % body.encode()
 
 
-_TRANSFORM_JSON = ('"parent_frame_id":"%s","child_frame_id":"%s","translation":{"x":%r,"y":%r,"z":%r},'
+_TRANSFORM_JSON = ('"parent_frame_id":%s,"child_frame_id":%s,"translation":{"x":%r,"y":%r,"z":%r},'
                    '"rotation":{"x":%r,"y":%r,"z":%r,"w":%r}}')
 
 
