@@ -54,7 +54,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, NamedTuple, cast
+from typing import Any, Literal, NamedTuple, cast
 
 import can
 import canopen
@@ -162,6 +162,7 @@ class DriveNode:
         self.od = object_dictionary(eds_path, spec.node_id)
         self.object_dictionary = self.od  # (what canopen's SdoServer reads of its node)
         self._wire = _SdoWire()
+        self._sdo_bug: Exception | None = None  # an exception of ours inside SdoServer's hooks
         self.sdo = canopen.sdo.SdoServer(codec.cob_id(FrameKind.SDO_RX, self.node_id),
                                          codec.cob_id(FrameKind.SDO_TX, self.node_id), self)
         self.sdo.network = cast("canopen.Network", self._wire)
@@ -460,9 +461,24 @@ class DriveNode:
             var = self.od.get_variable(req.index, req.subindex)  # the object's own size, which
             if var is not None and 1 <= len(var) // 8 <= 4:  # SdoServer would take as 4 bytes
                 request[0] = (req.command & 0xF0) | ((4 - len(var) // 8) << 2) | 0x03
+        self._sdo_bug = None
         self.sdo.on_request(self.sdo.rx_cobid, request, 0.0)  # answers into _wire, now
         out, self._wire.frames = self._wire.frames, []
+        bug, self._sdo_bug = self._sdo_bug, None
+        if bug is not None:  # (SdoServer turns any exception into an abort: ours are bugs, raised)
+            raise bug
         return out
+
+    def _hook(self, fn: Callable[[], Any]) -> Any:
+        """Run one of SdoServer's read/write hooks: its abort as is; anything else is a bug of
+        ours, kept to be raised once ``on_request`` returned (canopen would only log it)."""
+        try:
+            return fn()
+        except canopen.SdoAbortedError:
+            raise
+        except Exception as exc:
+            self._sdo_bug = exc
+            raise canopen.SdoAbortedError(codec.SDO_ABORT_GENERAL) from exc
 
     def _variable(self, index: int, subindex: int, *, read: bool = False,
                   write: bool = False) -> canopen.objectdictionary.ODVariable:
@@ -479,6 +495,9 @@ class DriveNode:
     def get_data(self, index: int, subindex: int, check_readable: bool = False) -> bytes:
         """The SDO server's read of an object (canopen's ``LocalNode.get_data`` interface):
         its raw bytes; :class:`canopen.SdoAbortedError` with the abort code otherwise."""
+        return self._hook(lambda: self._get_data(index, subindex, check_readable))
+
+    def _get_data(self, index: int, subindex: int, check_readable: bool) -> bytes:
         var = self._variable(index, subindex, read=check_readable)
         return var.encode_raw(self._store[(index, subindex)])
 
@@ -487,6 +506,9 @@ class DriveNode:
         """The SDO server's write of an object (canopen's ``LocalNode.set_data`` interface):
         ``data`` must be the object's size, an integer, and for 0x6060 the drive's own mode;
         :class:`canopen.SdoAbortedError` with the abort code otherwise."""
+        self._hook(lambda: self._set_data(index, subindex, data, check_writable))
+
+    def _set_data(self, index: int, subindex: int, data: bytes, check_writable: bool) -> None:
         var = self._variable(index, subindex, write=check_writable)
         if 8 * len(data) != len(var):
             raise canopen.SdoAbortedError(codec.SDO_ABORT_LENGTH)

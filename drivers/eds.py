@@ -44,12 +44,15 @@ def _for_node(path: str, node_id: int, mtime_ns: int, size: int) -> canopen.Obje
         return template
     od = copy.deepcopy(template)
     for var in _variables(od):
-        default_raw = getattr(var, "default_raw", None)  # (canopen sets it where the EDS has one)
-        if default_raw is not None and "$NODEID" in default_raw:
-            var.default = _relative_value(default_raw, node_id)
-        value_raw = getattr(var, "value_raw", None)  # (set only where the EDS has a ParameterValue)
-        if value_raw is not None and "$NODEID" in value_raw:
-            var.value = _relative_value(value_raw, node_id)
+        for raw_name, name in (("default_raw", "default"), ("value_raw", "value")):
+            raw = getattr(var, raw_name, None)  # (canopen sets them where the EDS has the entry)
+            # relative and read as an integer in the template (canopen leaves an entry it
+            # could not read as it was, and so does this)
+            if isinstance(raw, str) and "$NODEID" in raw and isinstance(getattr(var, name, None), int):
+                try:
+                    setattr(var, name, _relative_value(raw, node_id))
+                except ValueError:
+                    pass
     return od
 
 

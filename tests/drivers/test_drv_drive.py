@@ -305,3 +305,27 @@ def test_sdo_short_and_empty_frames_are_counted_not_answered():
     for data in (b"", b"\x40", b"\x40\x00\x10\x00\x00\x00\x00"):
         assert n.handle(msg(0x603, data), 0) == []
     assert n.bad_frames == 3
+
+
+def test_a_bug_inside_the_sdo_hooks_is_raised_not_turned_into_an_abort() -> None:
+    """canopen's SdoServer answers any exception of a read/write hook with an abort and only logs
+    it; a bug of ours there (here: the status update after a write) must fail loudly instead."""
+    import can
+    import pytest
+
+    n = node()
+    n.boot(0)
+    rx = codec.cob_id(codec.FrameKind.SDO_RX, n.node_id)
+
+    def sdo(payload: bytes) -> list[can.Message]:
+        return n.handle(can.Message(arbitration_id=rx, data=payload, is_extended_id=False), 0)
+
+    def broken() -> None:
+        raise ZeroDivisionError("a bug in the state machine")
+
+    n._update_status = broken  # type: ignore[method-assign]
+    with pytest.raises(ZeroDivisionError, match="a bug in the state machine"):
+        sdo(codec.encode_sdo_download_request(0x6040, 0, (0x0006).to_bytes(2, "little")))
+    # a plain SDO error is still an abort on the wire, not an exception
+    frames = sdo(codec.encode_sdo_upload_request(0x7777, 0))
+    assert len(frames) == 1 and codec.decode_sdo(bytes(frames[0].data)).command == 0x80
