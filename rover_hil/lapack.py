@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from rover_hil.errors import ModelError
+
 __all__ = ["dgesv", "dposv", "dpotrf", "dpotrs", "dsyevd", "pivoted_qr_order", "source"]
 
 
@@ -74,5 +76,6 @@ def pivoted_qr_order(a: np.ndarray) -> np.ndarray:
     lwork = max(1, int(query[3][0].real))
     _qr, jpvt, _tau, _work, info = _flapack.dgeqp3(a, lwork=lwork)
     if info != 0:
-        raise ValueError(f"dgeqp3 failed (info {info})")
+        raise ModelError(f"column-pivoted QR (LAPACK dgeqp3) of a {a.shape[0]}x{a.shape[1]} matrix "
+                         f"failed: info {info}")
     return np.asarray(jpvt, dtype=np.intp) - 1

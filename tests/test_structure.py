@@ -88,7 +88,8 @@ _LEAVES = ("rover_hil.errors", "rover_hil.lapack")
      "the maths has no I/O"),
     ("rover_hil.control", ("rover_hil.config", *_LEAVES, "rover_hil.model", "rover_hil.control"),
      ("rover_hil", "sim_backend"), "the maths has no I/O"),
-    ("rover_hil.lapack", (), ("rover_hil", "sim_backend", "drivers"), "the LAPACK routines are a leaf"),
+    ("rover_hil.lapack", ("rover_hil.errors",), ("rover_hil", "sim_backend", "drivers"),
+     "the LAPACK routines are a leaf"),
 ])
 def test_layering(importer: str, allowed: tuple[str, ...], watched: tuple[str, ...], why: str) -> None:
     assert _offenders(importer, allowed, watched) == [], why

@@ -15,6 +15,7 @@ emulator's wheel speeds (they are the same numbers up to encoder quantisation).
 
 from __future__ import annotations
 
+import io
 import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from rover_hil.errors import RoverHilError
+from rover_hil.fileio import write_bytes_atomic
 from rover_hil.recorder.logtools import read_messages
 from rover_hil.recorder.reading import LogError, open_log
 from rover_hil.telemetry.schemas import TelemetryError, topic
@@ -143,7 +145,6 @@ def _wheel_radius_m(attachments: dict[str, bytes]) -> float | None:
 
     from rover_hil.config.urdf import wheel_radius_from_urdf
     from rover_hil.errors import ConfigError
-    from rover_hil.fileio import write_bytes_atomic
 
     urdf = next((blob for name, blob in sorted(attachments.items()) if name.endswith(".urdf")), None)
     if urdf is None:
@@ -223,8 +224,10 @@ def _save(fig: Any, path: Path) -> Path:
                       bbox_to_anchor=(1.09 if twin is not None else 1.01, 1.0), borderaxespad=0.0,
                       framealpha=0.9)
     [ax for ax in fig.axes if id(ax) not in twins][-1].set_xlabel("t [s]", fontsize=LABEL_PT)
-    fig.savefig(path, dpi=FIG_DPI)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=FIG_DPI, format="png")
     plt.close(fig)
+    write_bytes_atomic(path, buf.getvalue())
     return path
 
 

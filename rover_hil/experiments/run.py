@@ -673,8 +673,13 @@ def run_all(out_dir: str | Path, *, duration_scale: float = 1.0, baseline: bool 
     plan = planned_runs(names, baseline)
     hooks.planned(len(plan), sum(cycles_of(scenario_of(sc, v)) for sc, _c, v in plan))
 
+    planned = {(v or sc, c) for sc, c, v in plan}
+
     def go(sc_name: str, ctrl: str, variant: str | None = None) -> RunData:
         key = (variant or sc_name, ctrl)
+        if key not in planned:  # (the evaluation below and planned_runs must name the same runs)
+            raise PlotError(f"run {key} is not in planned_runs(): add it there (the progress totals "
+                            "are made from that plan)")
         if key not in runs:
             sc = scenario_of(sc_name, variant)
             p = logs / f"{key[0]}{'' if ctrl == 'qp' else '-plain'}.mcap"

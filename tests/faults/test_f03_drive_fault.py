@@ -11,7 +11,7 @@ import threading
 import time
 from typing import Any
 
-from daemonkit import FakeRun, Peer, first_safe, run, scenario
+from daemonkit import FakeRun, Peer, first_safe, run, scenario, wait_until
 
 from drivers import codec
 from drivers.cia402 import Cia402State, state_from_statusword
@@ -155,50 +155,41 @@ def test_drive_in_fault_with_a_late_first_tpdo_is_still_reset() -> None:
 
 def test_a_start_up_that_fails_half_way_leaves_no_drive_enabled() -> None:
     """Arm drive 6 never takes "enable operation" (it stays switched on) while the other 13 drives
-    are enabled: start-up fails, and at once -- not 500 ms later by the master-heartbeat watchdog --
-    every drive side is out of operation enabled (its own state machine is the judge), the stop
-    walked quick stop -> disable on the wire, and the log says why."""
+    are enabled: start-up fails, and when ``start()`` returns -- not 500 ms later by the
+    master-heartbeat watchdog -- every drive side is out of operation enabled (its own state
+    machine is the judge), the stop walked quick stop -> disable on the wire, and the log says why."""
     import pytest
 
     from rover_hil.errors import StartupError
 
     with FakeRun() as fr:
-        stubborn = fr.node("arm", 6)
-        original = stubborn._apply_latched
+        enabled: set[tuple[str, int]] = set()  # every drive the enable sequence really enabled
 
-        def refuse_enable_operation(now_ns: int) -> None:
-            if stubborn._pending is not None and stubborn._pending[0] & 0x000F == 0x000F:
-                stubborn._pending = (0x0007, stubborn._pending[1])  # keeps "switch on", drops "enable"
-            original(now_ns)
+        def record(bus: str, node: Any, original: Any) -> Any:
+            def apply(now_ns: int) -> None:
+                if node.node_id == 6 and bus == "arm" and node._pending is not None \
+                        and node._pending[0] & 0x000F == 0x000F:
+                    node._pending = (0x0007, node._pending[1])  # keeps "switch on", drops "enable"
+                original(now_ns)
+                if node.state is Cia402State.OPERATION_ENABLED:
+                    enabled.add((bus, node.node_id))
+            return apply
 
-        stubborn._apply_latched = refuse_enable_operation  # type: ignore[method-assign]
+        for bus, fake in fr.fakes.items():
+            for node in fake.server.nodes.values():
+                node._apply_latched = record(bus, node, node._apply_latched)
         fr.start_drives()
-        time.sleep(0.2)
-        seen_enabled: set[tuple[str, int]] = set()
-
-        def watch() -> None:  # which drives the enable sequence really enabled (drive-side truth)
-            while not done.is_set():
-                for bus, fake in fr.fakes.items():
-                    for n, node in fake.server.nodes.items():
-                        if node.state is Cia402State.OPERATION_ENABLED:
-                            seen_enabled.add((bus, n))
-                time.sleep(0.001)
-
-        done = threading.Event()
-        th = threading.Thread(target=watch, daemon=True)
-        th.start()
         with pytest.raises(StartupError, match=r"node\(s\) \[6\] did not reach operation_enabled"):
             fr.daemon.start()
-        t_failed = time.monotonic()
         states = {(bus, n): node.state for bus, fake in fr.fakes.items() for n, node in fake.server.nodes.items()}
-        done.set()
-        th.join(2)
-        assert len(seen_enabled) == 13 and ("arm", 6) not in seen_enabled  # the half-way point was real
-        assert time.monotonic() - t_failed < 0.5
+        assert len(enabled) == 13 and ("arm", 6) not in enabled  # the half-way point was real
         assert all(s is not Cia402State.OPERATION_ENABLED for s in states.values()), states
-        cws = {n: _dedup([codec.decode_rpdo1_cst(d).controlword for _, i, d, _ in list(fr.peers["arm"].frames)
-                          if i == codec.COB_RPDO1 + n and len(d) == 4]) for n in (1, 6)}
-        assert cws[1][-3:] == [0x000F, 0x0002, 0x0006], cws  # enabled, then quick stop, then disable (shutdown)
+        def cws() -> dict[int, list[int]]:  # (the sniffer reads the bus in its own thread)
+            return {n: _dedup([codec.decode_rpdo1_cst(d).controlword for _, i, d, _ in list(fr.peers["arm"].frames)
+                               if i == codec.COB_RPDO1 + n and len(d) == 4]) for n in (1, 6)}
+
+        wait_until(lambda: cws()[1][-3:] == [0x000F, 0x0002, 0x0006], 10.0)
+        assert cws()[1][-3:] == [0x000F, 0x0002, 0x0006], cws()  # enabled, quick stop, disable (shutdown)
         msgs = fr.rec.events("lifecycle")
         assert any("start-up failed" in m and "stopping the drives" in m for m in msgs), msgs
         assert any("orderly stop: disable" in m for m in msgs), msgs
