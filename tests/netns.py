@@ -19,8 +19,8 @@ API (import as ``from netns import ...``; ``tests/conftest.py`` puts ``tests/`` 
   namespace; start several background processes with ``&`` and ``wait`` for them.
 * :func:`popen_in_netns` (argv) -> ``subprocess.Popen`` for a long-running process tree.
 * :func:`requires_netns`: test decorator (``netns`` marker + skip with a reason if unavailable).
-* :func:`vcan_available` / :data:`requires_vcan`: SocketCAN vcan is missing on kernels like
-  this one; such tests skip with a reason.
+* :func:`vcan_available`: SocketCAN vcan is missing on kernels like this one (the SocketCAN
+  tests live in ``tests/vcan``, run in a VM by ``scripts/vcan-vm``).
 * fixture ``netns`` (in ``tests/conftest.py``): skips if unavailable, else gives this module.
 
 Example::
@@ -129,6 +129,3 @@ def requires_netns(fn):
     """Decorator: mark ``netns`` and skip with a reason where namespaces are unavailable."""
     return pytest.mark.netns(_skip_no_netns(fn))
 
-
-requires_vcan = pytest.mark.skipif(
-    not vcan_available(), reason="needs SocketCAN vcan0; this kernel has no SocketCAN/vcan")

@@ -14,6 +14,7 @@ from rover_hil.cli.common import (
     SECONDS,
     console,
     cycle_progress,
+    err_console,
     load_config_option,
     print_summary,
     scenario_option,
@@ -34,7 +35,8 @@ FOXGLOVE_LAYOUT = "foxglove-layout.json"
               help="MCAP log path (default: runs/rover-hil-SCENARIO-YYYYmmdd-HHMMSS.mcap, the folder "
                    "runs/ of the current directory created if missing).")
 @click.option("--isolate/--no-isolate", default=True, show_default=True,
-              help="Run inside a loopback-only network namespace when the machine allows it.")
+              help="Run inside a loopback-only network namespace when the machine allows it (not for "
+                   "a config with SocketCAN buses, whose interfaces are the host's).")
 def sim(config: str | None, scenario: str, duration: float | None, realtime: bool, log_path: str | None,
         isolate: bool) -> None:
     """Emulator (child process) + daemon over the emulated buses: the embedded default, no argument needed.
@@ -45,12 +47,17 @@ def sim(config: str | None, scenario: str, duration: float | None, realtime: boo
     """
     from rover_hil.sim import netns
 
-    if isolate and not netns.inside() and netns.available():
+    cfg, cfg_path = load_config_option(config)
+    # SocketCAN interfaces (vcan0, can0) live in the host's network namespace: a new one has none
+    socketcan = sorted(n for n, b in cfg.buses.items() if b.interface == "socketcan")
+    if isolate and socketcan and not netns.inside():
+        err_console.print(f"sim: not isolated: buses {', '.join(socketcan)} are on SocketCAN, whose "
+                          "interfaces a new network namespace would not have", markup=False)
+    elif isolate and not netns.inside() and netns.available():
         argv = [sys.executable, "-m", "rover_hil.cli", *sys.argv[1:]]
         os.execvpe("unshare", netns.wrap(argv), netns.env())
     from rover_hil.sim.launch import run_sim
 
-    cfg, cfg_path = load_config_option(config)
     sc, run_cfg = scenario_option(scenario, cfg)
     dur = duration if duration is not None else sc.duration_s
     from rover_hil.daemon.loop import default_log_path

@@ -171,10 +171,13 @@ class StopFlag:
 def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration_s: float | None,
                log_path: Path | None, base_yaml: str, bus_factory: Callable[[str], Any] | None = None,
                progress: Callable[[int], None] | None = None, startup_wait_s: float = 20.0,
-               telemetry: bool = True, cpu: int | None = None) -> RunResult:
+               telemetry: bool = True, cpu: int | None = None,
+               drive_side_alive: Callable[[], bool] | None = None) -> RunResult:
     """Start the daemon, run it, stop it in order. Never leaves a drive enabled on error.
 
-    ``cpu``: pin the daemon to this CPU (default ``loop.cpu``)."""
+    ``cpu``: pin the daemon to this CPU (default ``loop.cpu``). Start-up is retried for
+    ``startup_wait_s`` while the drives do not answer yet; ``drive_side_alive()`` false (e.g. the
+    emulator process exited) ends the waiting at once."""
     from rover_hil.config.preflight import preflight  # what check-config checks, before any bus
 
     preflight(cfg, warn=log.warning)
@@ -191,12 +194,14 @@ def run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration
             log.warning(w)
         return _run_daemon(cfg, scenario=scenario, clock=clock, duration_s=duration_s, log_path=log_path,
                            base_yaml=base_yaml, bus_factory=bus_factory, progress=progress,
-                           startup_wait_s=startup_wait_s, telemetry=telemetry)
+                           startup_wait_s=startup_wait_s, telemetry=telemetry,
+                           drive_side_alive=drive_side_alive)
 
 
 def _run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duration_s: float | None,
                 log_path: Path | None, base_yaml: str, bus_factory: Callable[[str], Any] | None,
-                progress: Callable[[int], None] | None, startup_wait_s: float, telemetry: bool) -> RunResult:
+                progress: Callable[[int], None] | None, startup_wait_s: float, telemetry: bool,
+                drive_side_alive: Callable[[], bool] | None = None) -> RunResult:
 
     recorder = open_recorder(cfg, log_path, scenario, clock, base_yaml) if (log_path and cfg.recorder.enabled) else None
     tel = open_telemetry(cfg) if telemetry else None
@@ -218,6 +223,8 @@ def _run_daemon(cfg: RoverConfig, *, scenario: Any | None, clock: Clock, duratio
                 stop.check_startup()
                 if time.monotonic() > deadline:
                     raise
+                if drive_side_alive is not None and not drive_side_alive():
+                    raise StartupError(f"{err} (and the drive side exited: nothing left to wait for)") from err
                 log.info("drives not ready yet (%s); retrying", err)
                 daemon.supervisor.mode = Mode.INIT
                 stop.event.wait(0.5)

@@ -40,6 +40,9 @@ from rover_hil.telemetry.schemas import topic
 
 log = logging.getLogger(__name__)
 
+#: How long ``sim`` waits for its emulator to answer the daemon's start-up [s] (while it runs).
+EMULATOR_STARTUP_WAIT_S = 120.0
+
 
 def truth_part_path(log_path: Path) -> Path:
     """The emulator's ground-truth side file of the log ``log_path`` (``LOG.truth.part``)."""
@@ -69,8 +72,11 @@ def run_sim(config_path: Path, scenario_name: str, *, duration_s: float, clock: 
         emu = spawn_emulator(Path(config_path), scenario_reference(scenario_name), truth, watchdog=watchdog,
                              clock="sync" if clock == "fast" else "wall", cpu=emu_cpu)
         try:
+            # the emulator's start (pybullet, the URDF) takes seconds, minutes in a slow VM: wait
+            # for it generously while it lives, and not at all once it exited
             res = run_daemon(cfg, scenario=sc, clock=clock, duration_s=duration_s, log_path=log_path,
-                             base_yaml=base.source_yaml, telemetry=telemetry, cpu=daemon_cpu, progress=progress)
+                             base_yaml=base.source_yaml, telemetry=telemetry, cpu=daemon_cpu, progress=progress,
+                             startup_wait_s=EMULATOR_STARTUP_WAIT_S, drive_side_alive=lambda: emu.poll() is None)
         finally:
             with _stop_signals(interrupt=False) as noted:  # (stopping the emulator runs to its end)
                 early = emu.poll()  # the emulator ended before we stopped it: killed, crashed or idle

@@ -8,7 +8,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from netns import requires_netns, requires_vcan, run_in_netns, vcan_available
+from netns import requires_netns, run_in_netns, vcan_available
 
 from drivers.bus import open_bus
 from drivers.errors import BusOpenError
@@ -119,12 +119,3 @@ def test_socketcan_without_kernel_support_is_a_typed_error():
         pytest.skip("this kernel has vcan0; the missing-SocketCAN path cannot be exercised")
     with pytest.raises(BusOpenError, match="socketcan"):
         open_bus(BusSpec("wheels", "socketcan", "vcan0"))
-
-
-@requires_vcan
-def test_socketcan_vcan_roundtrip():
-    with open_bus(BusSpec("a", "socketcan", "vcan0")) as a, \
-            open_bus(BusSpec("b", "socketcan", "vcan0")) as b:
-        assert a.send_frame(0x203, bytes.fromhex("0F00FA00"))
-        m = b.recv(1.0)
-        assert m is not None and bytes(m.data) == bytes.fromhex("0F00FA00")
