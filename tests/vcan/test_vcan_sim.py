@@ -1,13 +1,17 @@
-"""The daemon and the emulator of `rover-hil sim` on SocketCAN vcan0/vcan1 (marker ``vcan``).
+"""`rover-hil sim` on SocketCAN vcan0/vcan1 (marker ``vcan``).
 
-``rover-hil emulator`` and then ``rover-hil run --fast`` (what ``sim`` starts, in turn), the rover
-of configs/lru.yaml on vcan0 (wheels) and vcan1 (arm) (configs/vcan.yaml), 250 lock-step cycles
-of ``tcp-regulation``. While it runs, ``candump -L vcan0`` records the
-wheels bus as the kernel carries it. Checked:
+``rover-hil sim --config configs/vcan.yaml --fast --duration 1``: the emulator child and the
+daemon, the rover of configs/lru.yaml on vcan0 (wheels) and vcan1 (arm), 250 lock-step cycles of
+``tcp-regulation``. While it runs, ``candump -L vcan0`` records the wheels bus as the kernel
+carries it. Checked:
 
 * the daemon and all 14 drives talk: every cycle an RPDO1 to each node and a TPDO1 from each;
-* the log's raw frames are the wire's: in the order candump saw them, the running phase as one
-  unbroken stretch of the wire (nothing on vcan0 that the log does not hold);
+* the log's raw frames are the wire's, side by side: the master's frames (``tx``) in the order
+  candump saw the master's COB-IDs, the drives' (``rx``) in the order it saw theirs, the running
+  phase of each as one unbroken stretch of the wire (nothing on vcan0 that the log does not hold).
+  How the two sides interleave the log cannot know: the master writes its burst (RPDOs, SYNC,
+  heartbeat) frame by frame, and a drive's answer to the SYNC may reach the wire before the
+  heartbeat that follows it (seen in CI);
 * the same frames as on the emulated buses: per cycle, the daemon's frames and the drives'
   answers equal those of the golden log ``logs/tcp-regulation.mcap`` (recorded over
   ``virtual`` buses), and so does the TCP, cycle by cycle.
@@ -25,8 +29,6 @@ from pathlib import Path
 import pytest
 from vcankit import REPO, VCAN_CONFIG, cli_env, rover_hil_argv, tool
 
-from drivers.bus import open_bus
-from drivers.spec import BusSpec
 from rover_hil.recorder.logtools import read_messages
 
 pytestmark = pytest.mark.vcan
@@ -50,8 +52,14 @@ def raw_rows(log: Path, bus: str) -> list[dict]:
     return rows
 
 
-def frames(rows: list[dict]) -> list[tuple[int, str]]:
-    return [(f["id"], f["data"].upper()) for m in rows for f in m["frames"]]
+def side_frames(rows: list[dict], side: str) -> list[tuple[int, str]]:
+    """(COB-ID, data) of the ``side`` ("tx": the master's, "rx": the drives') frames, log order."""
+    return [(f["id"], f["data"].upper()) for m in rows for f in m["frames"] if f["dir"] == side]
+
+
+def is_master_cob(cob: int) -> bool:
+    """A COB-ID only the master sends: NMT, SYNC, RPDO1/2, SDO request, its heartbeat (0x77F)."""
+    return cob in (0x000, 0x080, 0x77F) or 0x200 <= cob < 0x280 or 0x300 <= cob < 0x380 or 0x600 <= cob < 0x680
 
 
 def by_cycle(rows: list[dict]) -> dict[int, tuple[list, list]]:
@@ -120,48 +128,15 @@ def run_cli(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
                           env=cli_env(), cwd=tmp_path, stdin=subprocess.DEVNULL, check=False)
 
 
-def wait_until_drives_answer(emu: subprocess.Popen) -> None:
-    """Until node 1 of each bus answers an SDO read of 0x1000 (the emulator's buses are open).
-
-    Why not ``rover-hil sim`` itself: its daemon gives the emulator child 20 s of wall clock to
-    come up, and in the VM the emulator's Python start-up alone can take longer (docs/vcan.md).
-    ``sim`` is the emulator child plus the daemon of ``run``; here the two are started in turn."""
-    deadline = time.monotonic() + 600
-    for channel in ("vcan0", "vcan1"):
-        with open_bus(BusSpec("probe", "socketcan", channel)) as bus:
-            while True:
-                assert emu.poll() is None, f"the emulator ended (exit {emu.returncode})"
-                assert time.monotonic() < deadline, f"no drive answered on {channel} within 600 s"
-                assert bus.send_frame(0x601, bytes([0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0]))
-                m = bus.recv(2.0)
-                while m is not None and m.arbitration_id != 0x581:
-                    m = bus.recv(2.0)
-                if m is not None:
-                    break
-
-
-def test_daemon_and_emulator_over_vcan_the_wire_equals_the_log_and_the_golden_run(tmp_path: Path) -> None:
+def test_sim_over_vcan_the_wire_equals_the_log_and_the_golden_run(tmp_path: Path) -> None:
     log, dump = tmp_path / "vcan.mcap", tmp_path / "vcan0.candump"
     cd = start_candump(dump)
-    emu_log = tmp_path / "emulator.out"
-    with emu_log.open("w") as out:
-        emu = subprocess.Popen(rover_hil_argv("emulator", "--config", str(VCAN_CONFIG), "--scenario",
-                                              "tcp-regulation", "--clock", "sync", "--idle-timeout", "900"),
-                               env=cli_env(), cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=out,
-                               stderr=subprocess.STDOUT)
     try:
-        wait_until_drives_answer(emu)
-        r = run_cli(tmp_path, "run", "--config", str(VCAN_CONFIG), "--scenario", "tcp-regulation",
+        r = run_cli(tmp_path, "sim", "--config", str(VCAN_CONFIG), "--scenario", "tcp-regulation",
                     "--fast", "--duration", "1", "--log", str(log))
     finally:
-        emu.terminate()
-        try:
-            emu.wait(120)
-        except subprocess.TimeoutExpired:
-            emu.kill()
-            emu.wait(30)
         stop(cd)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:] + "\nemulator:\n" + emu_log.read_text()[-2000:]
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
 
     # the daemon and all 14 drives talk, every cycle of the run
     for bus, nodes in NODES.items():
@@ -173,14 +148,16 @@ def test_daemon_and_emulator_over_vcan_the_wire_equals_the_log_and_the_golden_ru
             assert {0x200 + n for n in nodes} | {0x080, 0x77F} <= tx_ids, (bus, c, "RPDO1/SYNC/heartbeat")
             assert {0x180 + n for n in nodes} <= rx_ids, (bus, c, "TPDO1 of every node")
 
-    # the log's raw frames are the wire's (vcan0: the wheels bus)
+    # the log's raw frames are the wire's (vcan0: the wheels bus), each side in its own order
     wire = read_dump(dump)
     rows = raw_rows(log, "wheels")
-    logged = frames(rows)
-    assert is_subsequence(logged, wire), "the log holds frames candump did not see (or in another order)"
-    running = frames([m for m in rows if 1 <= m["cycle"] <= CYCLES])
-    at = find_slice(wire, running)
-    assert at >= 0, "cycles 1-250: the wire carried frames the log does not hold, or another order"
+    for side in ("tx", "rx"):
+        on_wire = [f for f in wire if is_master_cob(f[0]) == (side == "tx")]
+        logged = side_frames(rows, side)
+        assert is_subsequence(logged, on_wire), f"{side}: the log holds frames candump did not see (or in another order)"
+        running = side_frames([m for m in rows if 1 <= m["cycle"] <= CYCLES], side)
+        assert find_slice(on_wire, running) >= 0, \
+            f"{side}, cycles 1-250: the wire carried frames the log does not hold, or another order"
 
     # the same frames as on the emulated buses (golden log over `virtual` buses), the same TCP
     for bus in NODES:
