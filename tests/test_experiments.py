@@ -230,9 +230,12 @@ def test_planned_runs_are_the_runs_run_all_makes_each_once() -> None:
     assert planned_runs(["qr-sweep"], True) == [(sc, "qp", None) for sc in EXPERIMENTS["qr-sweep"]]
 
 
-def test_run_all_tells_its_progress_run_by_run_and_cycle_by_cycle(tmp_path: Path) -> None:
+def test_run_all_tells_its_progress_run_by_run_and_cycle_by_cycle(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     """What the progress bar is drawn from: the plan (runs, cycles in all), each run as it
-    starts, each of its cycles; a reused log is said as such and runs no cycle."""
+    starts, each of its cycles; a reused log is said as such and runs no cycle. (Figures are
+    not drawn here: test_cli_experiments_writes_results_and_figures draws them.)"""
+    monkeypatch.setattr("rover_hil.experiments.run.plot_run", lambda *a, **k: [])
     seen: list[tuple] = []
 
     class Record(RunProgress):
