@@ -125,7 +125,11 @@ def test_link_cut_ttl_stops_motion_and_no_stale_command_after_reconnect(tmp_path
     # 3. the telemetry publisher never blocked the loop: it kept cycling through the partition
     part = [k for k, t in st["cycles_at"].items() if st["t_cut"] <= t <= st["t_cut"] + 2.0]
     rec_stage = res.summary.timing["stages"].get("record", {})
-    assert len(part) >= 200, len(part)  # 500 at 250 Hz; generous for the shared machine
+    # (how many of the 500 periods a loaded machine gives the loop is not the test: a publisher
+    # that blocked would stop the loop for zenoh's timeouts, seconds; no gap comes near that)
+    times = sorted(t for t in st["cycles_at"].values() if st["t_cut"] <= t <= st["t_cut"] + 2.0)
+    gap_s = max(b - a for a, b in zip(times, times[1:], strict=False))
+    assert len(part) >= 20 and gap_s < 0.5, (len(part), gap_s)
     assert rec_stage.get("max_us", 0) < 100_000, rec_stage
     tlm = res.summary.telemetry
     figures("7", {
@@ -134,7 +138,8 @@ def test_link_cut_ttl_stops_motion_and_no_stale_command_after_reconnect(tmp_path
                     f"seq {st['replay'][0]} (issued {(time.time_ns() - last_ns) / 1e9:.1f} s before the end) and streams "
                     f"{len(sent2) - 1} fresh ones",
         "daemon": f"safe ({res.summary.safety_reasons[0][0]}) {dt_safe * 1000:.0f} ms after the cut (TTL {TTL_S * 1000:.0f} ms); "
-                  f"replay rejected; safe stayed latched; {len(part)} cycles ran during the 2 s partition; "
+                  f"replay rejected; safe stayed latched; {len(part)} cycles ran during the 2 s partition "
+                  f"(longest gap {gap_s * 1000:.0f} ms); "
                   f"record+publish stage max {rec_stage.get('max_us', 0) / 1000:.1f} ms; telemetry published "
                   f"{tlm.get('published', 0)}, errors {tlm.get('errors', 0)}",
         "lost": "the motion stopped by design; no stale command executed",
