@@ -267,6 +267,20 @@ class Scenario(_Frozen):
         rot = [w.rot_rad or (0.0, 0.0, 0.0) for w in self.setpoint.waypoints]
         return _interp(ts, pos, t_s), _interp(ts, rot, t_s)
 
+    def setpoint_rate(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Time derivative of :meth:`setpoint_offset` at ``t_s`` [s]: ``(vel_m_s (3,), rate_rad_s
+        (3,))``, the slope of the waypoint segment that holds ``t_s`` (the one starting at a knot
+        that ``t_s`` falls on; zero before the first and from the last knot on). The offsets are
+        piecewise linear, so this is piecewise constant and the acceleration is zero inside every
+        segment (a knot's velocity step is not fed forward)."""
+        if self.setpoint.kind != "tcp":
+            raise ConfigError(f"scenario '{self.name}': setpoint_rate needs setpoint.kind 'tcp', "
+                              f"it is '{self.setpoint.kind}'")
+        ts = [w.t_s for w in self.setpoint.waypoints]
+        pos = [w.pos_m or (0.0, 0.0, 0.0) for w in self.setpoint.waypoints]
+        rot = [w.rot_rad or (0.0, 0.0, 0.0) for w in self.setpoint.waypoints]
+        return _slope(ts, pos, t_s), _slope(ts, rot, t_s)
+
     def platform_setpoint(self, t_s: float) -> np.ndarray:
         """Absolute planar base setpoint ``(x_m, y_m, theta_rad)`` in W at ``t_s`` [s], shape (3,)."""
         if self.setpoint.kind != "platform":
@@ -323,6 +337,15 @@ def _interp(ts: Sequence[float], values: Sequence[Sequence[float]], t_s: float) 
     t0, dt = ts[j], ts[j + 1] - ts[j]
     return np.array([(b - a) / dt * (t_s - t0) + a
                      for a, b in zip(values[j], values[j + 1], strict=True)], dtype=float)
+
+
+def _slope(ts: Sequence[float], values: Sequence[Sequence[float]], t_s: float) -> np.ndarray:
+    """The derivative of :func:`_interp` at ``t_s`` (right-hand at a knot), shape (m,)."""
+    j = bisect.bisect_right(ts, t_s) - 1
+    if j < 0 or j >= len(ts) - 1:
+        return np.zeros(len(values[0]))
+    dt = ts[j + 1] - ts[j]
+    return np.array([(b - a) / dt for a, b in zip(values[j], values[j + 1], strict=True)], dtype=float)
 
 
 # --- loading ------------------------------------------------------------------------------

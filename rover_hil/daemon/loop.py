@@ -130,7 +130,8 @@ class Daemon:
         self.supervisor = SafetySupervisor(deadline_miss_limit=cfg.safety.deadline_miss_limit)
         self.withheld = WithheldCounter(self.table, cfg.safety.withheld_cycles_max)
         self.timing = LoopTiming(cfg.period_ns, cfg.loop.timing_window)
-        self.setpoints = SetpointSource(scenario, cfg.controller.mode)
+        self.setpoints = SetpointSource(scenario, cfg.controller.mode,
+                                        feedforward=cfg.controller.impedance.feedforward)
         base0 = np.zeros(3) if scenario is None else np.asarray(scenario.initial.base_xytheta, dtype=float)
         self.update = ControlUpdate(self.model, cfg, self.setpoints, base0, controller_factory)
         self.operator = OperatorLink.from_telemetry(telemetry, cfg.telemetry.commands.enabled, command_validator)

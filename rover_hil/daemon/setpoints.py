@@ -15,6 +15,8 @@ import pinocchio as pin
 from rover_hil.control.types import PlatformSetpoint, TcpSetpoint
 from rover_hil.errors import ControlError
 
+_RATE_STEP_S = 1e-4  # [s] central-difference step of the trajectory's angular acceleration
+
 
 class SetpointSource:
     """The controller's setpoint at control time ``t_s``.
@@ -27,9 +29,10 @@ class SetpointSource:
     the anchor (hold where the first cycle found the rover).
     """
 
-    def __init__(self, scenario: Any | None, mode: str) -> None:
+    def __init__(self, scenario: Any | None, mode: str, *, feedforward: bool = False) -> None:
         self.scenario = scenario
         self.mode = mode
+        self.feedforward = feedforward  # the scenario's TCP trajectory carries vel_W / acc_W
         self.anchor_pos: np.ndarray | None = None
         self.anchor_R: np.ndarray | None = None
         self.anchor_base: np.ndarray | None = None
@@ -121,6 +124,28 @@ class SetpointSource:
         if last is not None and last[2] == offset and all(a is b for a, b in zip(last[0], refs, strict=True)):
             return last[1]
         pos, R = self._tcp(t_s, offset_arrays)  # (the offset is computed once per cycle)
-        sp = TcpSetpoint(pos_W=pos, R_WD=R)
+        if self.feedforward and offset_arrays is not None:
+            vel, acc = self._trajectory_rates(t_s, np.asarray(offset_arrays[1], dtype=float))
+            sp = TcpSetpoint(pos_W=pos, R_WD=R, vel_W=vel, acc_W=acc)
+        else:
+            sp = TcpSetpoint(pos_W=pos, R_WD=R)
         self._last_tcp = (refs, sp, offset)
         return sp
+
+    def _trajectory_rates(self, t_s: float, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ẋ_des (6,) [v m/s; ω rad/s] and ẍ_des (6,) [m/s²; rad/s²] in W of the scenario's TCP
+        trajectory at ``t_s``, for the feed-forward (13)-(14). The position offset is piecewise
+        linear (v its segment's slope, a = 0); R_WD = exp(r) R_anchor with r piecewise linear, so
+        ω = J_l(r) ṙ (J_l the left Jacobian of SO(3): exp(r) · Jexp3(r)) and α = (d/dt J_l(r)) ṙ,
+        here by a central difference along the segment (J_l is smooth)."""
+        v, rdot = self.scenario.setpoint_rate(t_s)  # type: ignore[union-attr]
+        vel, acc = np.zeros(6), np.zeros(6)
+        vel[:3] = v
+        if float(np.dot(rdot, rdot)) > 0.0:
+            def omega(rr: np.ndarray) -> np.ndarray:
+                return pin.exp3(rr) @ pin.Jexp3(rr) @ rdot
+
+            h = _RATE_STEP_S
+            vel[3:] = omega(r)
+            acc[3:] = (omega(r + h * rdot) - omega(r - h * rdot)) / (2.0 * h)
+        return vel, acc
