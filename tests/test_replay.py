@@ -14,6 +14,7 @@ import struct
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
@@ -21,29 +22,111 @@ from hypothesis import strategies as st
 from netns import requires_netns, run_in_netns
 
 from rover_hil.cli.app import main
-from rover_hil.config.scenario import list_scenarios
+from rover_hil.config.scenario import list_scenarios, load_scenario
 from rover_hil.errors import ReplayError
 from rover_hil.recorder.memory import MemoryRecorder, as_dict
 from rover_hil.replay.compare import ReplayRun, ReplayStatus, compare, rpdo_stream
+from rover_hil.replay.golden import MAX_LOG_BYTES
 from rover_hil.replay.input import load_replay_input
 from rover_hil.replay.run import replay_log, run_replay
 
 ROOT = Path(__file__).resolve().parent.parent
 LOGS = ROOT / "logs"
 GOLDEN = sorted(LOGS.glob("*.mcap"))
-SHORT_LOG = LOGS / "qr-sweep-1.mcap"  # 2 s, 500 cycles
+SHORT_LOG = LOGS / "slope-hold.mcap"  # the shortest golden log: 3 s, 750 cycles
+SHORT_CYCLES = 750
+#: |TCP estimate - truth| bound [m] for the TCP relative to the base, in the base frame: forward
+#: kinematics of the measured arm joints against pybullet's TCP (0.018 mm in the runs that
+#: converge; 0.11 mm on two cycles of torque-limit-paper-weights at 5.3 s, where its diverging
+#: arm moves at 2 rad/s: the odometry's heading is 9e-5 rad off the truth there, and the estimate
+#: takes the base's height and attitude as constant). In
+#: W the estimate also carries the wheel odometry's drift (slip: up to 60 mm in the qr-sweep logs,
+#: the sidecars' max_tcp_estimate_minus_truth_m).
+TCP_IN_BASE_TOL_M = 2e-4
+#: |measured - true wheel speed| bound [rad/s] with the right alignment (largest: 8e-6 rad/s, the
+#: drives' velocity resolution and the truth's 1e-6 rounding; a cycle off: 2.6e-5 to 3 rad/s)
+WHEEL_SPEED_TOL_RAD_S = 1e-4
 
 
 def test_every_shipped_scenario_has_a_golden_log_and_sidecar() -> None:
     names = {p.stem for p in GOLDEN}
     assert names == set(list_scenarios())
     for p in GOLDEN:
-        assert p.stat().st_size < 2 * 1024 * 1024, p
+        assert p.stat().st_size < MAX_LOG_BYTES, p
         side = json.loads(p.with_suffix(".json").read_text())
         assert side["scenario"] == p.stem
-        assert 2.0 <= side["duration_s"] <= 5.0
+        # the whole scenario: every experiment's decisive phase is in its log
+        assert side["duration_s"] == load_scenario(p.stem).duration_s == side["scenario_duration_s"]
         assert side["cycles"] == round(side["duration_s"] * side["rate_hz"])
+        assert side["size_bytes"] == p.stat().st_size
+        tr = side["truth"]
+        assert tr["topic"] == "/rover/lru/sim/truth" and tr["every_n_cycles"] >= 1
+        assert tr["rate_hz"] == side["rate_hz"] / tr["every_n_cycles"]
         assert "rover-hil golden" in side["regenerate"]
+
+
+def _official_read(log: Path) -> tuple[dict[str, dict[str, str]], dict[str, list[dict]], dict[str, str]]:
+    """The log read with the official mcap reader: metadata, decoded JSON messages per topic and
+    the schema name of every topic."""
+    from mcap.reader import make_reader
+
+    msgs: dict[str, list[dict]] = {}
+    schemas: dict[str, str] = {}
+    with log.open("rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        for schema, channel, message in reader.iter_messages(
+                topics=["/rover/lru/tlm/cycle", "/rover/lru/sim/truth"]):
+            assert channel.message_encoding == "json" and schema is not None
+            assert schema.encoding == "jsonschema"
+            schemas[channel.topic] = schema.name
+            msgs.setdefault(channel.topic, []).append(json.loads(message.data))
+    return meta, msgs, schemas
+
+
+@pytest.mark.parametrize("log", GOLDEN, ids=[p.stem for p in GOLDEN])
+def test_golden_log_ground_truth_is_consistent_with_its_cycle_records(log: Path) -> None:
+    """The truth (read with the official mcap reader) is there at the documented rate, on the
+    daemon's cycle numbers, and agrees with what the daemon measured: cycle record k saw the
+    state of truth record k - 1 (wheel speeds to their resolution; the TCP relative to the base,
+    forward kinematics of the measured joints, to 0.1 mm), and no other alignment fits better."""
+    side = json.loads(log.with_suffix(".json").read_text())
+    meta, msgs, schemas = _official_read(log)
+    assert schemas["/rover/lru/sim/truth"] == "rover_hil.Truth"
+    every = side["truth"]["every_n_cycles"]
+    assert meta["rover_hil.truth"]["every_n_cycles"] == str(every)
+    assert float(meta["rover_hil.truth"]["rate_hz"]) == side["truth"]["rate_hz"]
+    assert meta["rover_hil.truth"]["digits"] == str(side["truth"]["digits"])
+    cyc = {int(m["cycle"]): m for m in msgs["/rover/lru/tlm/cycle"]}
+    truth = {int(m["cycle"]): m for m in msgs["/rover/lru/sim/truth"]}
+    n = side["cycles"]
+    assert sorted(cyc) == list(range(1, n + 1))
+    assert all(k % every == 0 for k in truth)
+    assert set(range(0, n, every)) <= set(truth)  # the whole run, at the documented rate
+    period = 1.0 / side["rate_hz"]
+    assert all(abs(truth[k]["t"] - k * period) < 1e-9 for k in truth)
+
+    def in_base(tcp: list[float], base: list[float]) -> np.ndarray:
+        """TCP position [m] relative to the base origin's ground point, base-frame axes."""
+        c, s = np.cos(base[2]), np.sin(base[2])
+        d = np.subtract(tcp, [base[0], base[1], 0.0])
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
+
+    def mismatch(lag: int) -> tuple[float, float, float]:
+        pairs = [(cyc[k], truth[k + lag]) for k in cyc if k + lag in truth]
+        w = max(float(np.max(np.abs(np.subtract(c["wheel_vel"], t["wheel_omega"])))) for c, t in pairs)
+        p = max(float(np.linalg.norm(np.subtract(c["tcp_pos"], t["tcp_pos"]))) for c, t in pairs)
+        r = max(float(np.linalg.norm(in_base(c["tcp_pos"], c["base_xytheta"])
+                                     - in_base(t["tcp_pos"], t["base_xytheta"]))) for c, t in pairs)
+        return w, p, r
+
+    w1, p1, r1 = mismatch(-1)
+    assert w1 <= WHEEL_SPEED_TOL_RAD_S, w1
+    assert r1 <= TCP_IN_BASE_TOL_M, r1
+    if every == 1:  # the sidecar's figure is this one
+        assert p1 == pytest.approx(side["measured"]["max_tcp_estimate_minus_truth_m"], abs=1e-5)
+    for lag in (0, -2):  # a cycle off: worse (or, on a still rover, no better)
+        assert mismatch(lag)[0] >= w1
 
 
 @pytest.mark.parametrize("log", GOLDEN, ids=[p.stem for p in GOLDEN])
@@ -80,7 +163,7 @@ def _changed_config(tmp_path: Path, old: str, new: str) -> Path:
 
 
 def test_changed_gain_fails_check_and_names_first_divergent_cycle(tmp_path: Path) -> None:
-    log = LOGS / "torque-limit.mcap"  # its scenario does not override the TCP stiffness
+    log = LOGS / "joint-range.mcap"  # its scenario does not override the TCP stiffness
     cfg = _changed_config(tmp_path, "stiffness_trans_n_m: 450.0", "stiffness_trans_n_m: 600.0")
     report_path = tmp_path / "report.json"
     res = CliRunner().invoke(main, ["replay", str(log), "--check", "--config", str(cfg),
@@ -91,7 +174,7 @@ def test_changed_gain_fails_check_and_names_first_divergent_cycle(tmp_path: Path
     fd = rep["first_divergence"]
     assert fd["kind"] == "rpdo" and fd["bus"] == "arm" and fd["field"] == "torque_permille"
     assert abs(fd["recorded"] - fd["replayed"]) > 1
-    assert 1 <= fd["cycle"] <= 750
+    assert 1 <= fd["cycle"] <= 1000
     flat = " ".join(res.output.split())
     assert f"first divergence: cycle {fd['cycle']}: arm:{fd['node']}" in flat
     # channels that diverged are summarised with their max deviation
@@ -111,7 +194,7 @@ def test_unchanged_copied_config_passes(tmp_path: Path) -> None:
     from rover_hil.recorder.logtools import info
 
     li = info(out)
-    assert li.complete and li.cycles == 500 and li.cycles_missing == 0
+    assert li.complete and li.cycles == SHORT_CYCLES and li.cycles_missing == 0
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +218,7 @@ def test_two_replays_give_byte_identical_rpdo_streams(short_replay: tuple[object
     inp, run1 = short_replay
     run2 = run_replay(inp)  # type: ignore[arg-type]
     s1, s2 = rpdo_stream(run1), rpdo_stream(run2)
-    assert len(s1) > 500 * 14 * 8
+    assert len(s1) > SHORT_CYCLES * 14 * 8
     assert s1 == s2
     # and (same code, same inputs) byte-identical to what the recording daemon sent
     assert s1 == _recorded_stream(inp)

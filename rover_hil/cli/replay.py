@@ -77,10 +77,11 @@ def _run_replay_with_progress(log: str, inp: Any, transport: str, out_path: str 
 @click.option("--out", "out_dir", type=OUT_DIR, default="logs", show_default=True,
               help="Folder of the golden logs.")
 @click.option("--duration", type=SECONDS, default=None,
-              help="Seconds of control time for every scenario (default: per scenario, 2-3 s).")
+              help="Seconds of control time for every scenario (default: each scenario's whole duration_s).")
 @click.option("--scenario", "scenarios", multiple=True, help="Only these scenarios (repeatable; default: all shipped).")
 def golden(out_dir: str, duration: float | None, scenarios: tuple[str, ...]) -> None:
-    """Regenerate the golden logs (one short lock-step run per shipped scenario) and their sidecars."""
+    """Regenerate the golden logs (one lock-step run of each shipped scenario, with its ground
+    truth) and their sidecars."""
     from rover_hil.replay.golden import MAX_LOG_BYTES, regenerate
 
     results = regenerate(out_dir, duration, scenarios=scenarios or None,

@@ -1,15 +1,25 @@
-"""Golden logs: one short lock-step run of every shipped scenario, committed in ``logs/``.
+"""Golden logs: one lock-step run of every shipped scenario, committed in ``logs/``.
 
-:func:`regenerate` runs each scenario with :func:`rover_hil.sim.inproc.run_inprocess` (daemon and
-pybullet emulator in one process over python-can ``virtual`` buses, ``fast`` clock: deterministic
-and independent of wall-clock speed), records it with the normal recorder (zstd chunks, config /
-URDF / EDS stored in the file) to ``<out>/<scenario>.mcap`` and writes a readable sidecar
-``<out>/<scenario>.json``: scenario, config hash, cycles, duration, what the run shows (the
-scenario's description and a few measured numbers) and the command that regenerates it.
+:func:`regenerate` runs each scenario for its whole ``duration_s`` (so every experiment's decisive
+phase is in its log) with :func:`rover_hil.sim.inproc.run_inprocess` (daemon and pybullet emulator in
+one process over python-can ``virtual`` buses, ``fast`` clock: deterministic and independent of
+wall-clock speed), with the drives' master-heartbeat watchdog off as in ``rover-hil experiments``
+(a wall-clock stall of a loaded machine must not quick-stop a lock-step run). The config is the
+one replay rebuilds from the log (``configs/sim.yaml`` + the scenario's overrides; the
+experiments add only wall-clock timeouts, which do not enter the commands, so the cycle records
+are the experiments' own and their evaluation functions can be run on a golden log). It records
+it with the normal recorder (zstd chunks, config / URDF / EDS stored in the file) plus the emulator's ground
+truth on ``/rover/<id>/sim/truth`` (:func:`rover_hil.replay.truth_record.truth_sink`: every cycle,
+floats to :data:`TRUTH_DIGITS` decimals; decimated only if a log would not fit in
+:data:`MAX_LOG_BYTES`) to ``<out>/<scenario>.mcap`` and writes a readable sidecar
+``<out>/<scenario>.json``: scenario, config hash, cycles, duration, the truth channel's rate,
+what the run shows (the scenario's description and a few measured numbers) and the command that
+regenerates it.
 
-CI (``tests/test_replay.py``) replays every golden log with ``rover-hil replay --check``. Run
-``rover-hil golden`` when a change of the controller or of a scenario is intended, and commit the
-new logs together with that change.
+CI (``tests/test_replay.py``) replays every golden log with ``rover-hil replay --check`` (replay
+reads only the raw CAN, cycle and event topics; the truth is there for a reader to re-check the
+physics). Run ``rover-hil golden`` when a change of the controller or of a scenario is intended,
+and commit the new logs together with that change.
 """
 
 from __future__ import annotations
@@ -31,20 +41,18 @@ from rover_hil.errors import ConfigError
 from rover_hil.fileio import write_text_atomic
 from rover_hil.provenance import source_revision
 from rover_hil.recorder.logtools import read_messages
+from rover_hil.replay.truth_record import truth_rate_hz, truth_sink, truth_topic
 from rover_hil.sim.inproc import run_inprocess
 from rover_hil.telemetry.schemas import topic
 
 log = logging.getLogger(__name__)
 
-#: Control time of each golden run [s]; scenarios not listed use :data:`DEFAULT_DURATION_S`.
-#: The longer scenarios are cut where they have shown their effect (see each sidecar).
-DEFAULT_DURATION_S = 3.0
-DURATIONS_S: dict[str, float] = {
-    "qr-sweep-0.1": 2.0,  # the first steep step at 1.0-1.15 s and its settling
-    "qr-sweep-1": 2.0,
-    "qr-sweep-1000": 2.0,
-}
 MAX_LOG_BYTES = 2 * 1024 * 1024  # every golden log must stay below this (compressed) [bytes]
+#: decimals of the truth's floats (1e-6 m, rad, N, Nm, m/s, rad/s): full-precision floats do not
+#: compress (a 10 s log: 0.63 MB of truth at full precision, 0.19 MB at 6 decimals)
+TRUTH_DIGITS = 6
+#: truth decimations tried in order (keep every n-th cycle) until the log fits in MAX_LOG_BYTES
+TRUTH_EVERY = (1, 2, 5, 10)
 
 
 @dataclass(frozen=True)
@@ -58,16 +66,23 @@ class GoldenResult:
     sidecar: dict[str, Any]
 
 
-def golden_duration_s(scenario: str, duration_s: float | None = None) -> float:
-    """The control time [s] of the golden run of ``scenario`` (``duration_s`` overrides)."""
-    if duration_s is not None:
-        return float(duration_s)
-    return DURATIONS_S.get(scenario, DEFAULT_DURATION_S)
+def golden_duration_s(scenario: Any, duration_s: float | None = None) -> float:
+    """The control time [s] of the golden run of ``scenario`` (a
+    :class:`rover_hil.config.scenario.Scenario`): its whole ``duration_s``, unless ``duration_s``
+    overrides it."""
+    return float(scenario.duration_s if duration_s is None else duration_s)
 
 
 def _measure(log_path: Path, rover_id: str) -> dict[str, Any]:
-    """A few numbers from the cycle topic of a finished log (what the run shows)."""
-    recs = [m for _t, _lt, m in read_messages(log_path, [topic(rover_id, "tlm", "cycle")])]
+    """A few numbers from the cycle and truth topics of a finished log (what the run shows)."""
+    cyc_t, tru_t = topic(rover_id, "tlm", "cycle"), truth_topic(rover_id)
+    recs: list[dict[str, Any]] = []
+    truth: dict[int, dict[str, Any]] = {}
+    for name, _lt, m in read_messages(log_path, [cyc_t, tru_t]):
+        if name == cyc_t:
+            recs.append(m)
+        else:
+            truth[int(m["cycle"])] = m
     recs.sort(key=lambda r: int(r["cycle"]))
     if not recs:
         return {"cycles": 0}
@@ -96,7 +111,28 @@ def _measure(log_path: Path, rover_id: str) -> dict[str, Any]:
         bdes = np.array([r["base_des_xytheta"] for r in recs], dtype=float)
         out["final_base_error_x_m"] = round(float(bdes[-1, 0] - base[-1, 0]), 5)
         out["max_abs_base_error_x_m"] = round(float(np.max(np.abs(bdes[:, 0] - base[:, 0]))), 5)
+    # cycle record k measured the state of truth record k - 1 (rover_hil.replay.truth_record)
+    both = [(r, truth[int(r["cycle"]) - 1]) for r in recs if int(r["cycle"]) - 1 in truth]
+    if both:  # the estimate (forward kinematics of the measured joints, odometry) vs the truth
+        d_tcp = [float(np.linalg.norm(np.subtract(r["tcp_pos"], tr["tcp_pos"]))) for r, tr in both]
+        d_x = [abs(float(r["base_xytheta"][0]) - float(tr["base_xytheta"][0])) for r, tr in both]
+        out["truth_records_on_cycles"] = len(both)
+        out["max_tcp_estimate_minus_truth_m"] = round(max(d_tcp), 5)
+        out["max_base_x_odometry_minus_truth_m"] = round(max(d_x), 5)
+        out["truth_base_travel_x_m"] = round(float(both[-1][1]["base_xytheta"][0])
+                                             - float(both[0][1]["base_xytheta"][0]), 4)
     return out
+
+
+def _record_run(cfg: Any, sc: Any, base_yaml: str, path: Path, dur: float, every: int) -> Any:
+    """One lock-step run of ``sc`` recorded to ``path`` with its truth (every ``every``-th cycle)."""
+    path.unlink(missing_ok=True)
+    rec = open_recorder(cfg, path, sc, "fast", base_yaml)
+    try:
+        sink = truth_sink(rec, cfg.rover_id, cfg.rate_hz, every=every, digits=TRUTH_DIGITS)
+        return run_inprocess(cfg, sc, duration_s=dur, recorder=rec, truth_sink=sink, watchdog="off")
+    finally:
+        rec.close()
 
 
 def regenerate_one(scenario: str, out_dir: str | Path, *, duration_s: float | None = None,
@@ -106,28 +142,31 @@ def regenerate_one(scenario: str, out_dir: str | Path, *, duration_s: float | No
     Args:
         scenario: a shipped scenario name (``rover_hil.config.scenario.list_scenarios()``).
         out_dir: folder of the golden logs (created if missing).
-        duration_s: control time [s]; default :func:`golden_duration_s`.
+        duration_s: control time [s]; default the scenario's whole ``duration_s``.
         config_path: base config; default the shipped ``configs/sim.yaml``.
+
+    The truth is kept on every cycle; if the log is then :data:`MAX_LOG_BYTES` or more, the run is
+    repeated with the next decimation of :data:`TRUTH_EVERY` (the sidecar and the log's
+    ``rover_hil.truth`` metadata say which).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     base = load_config(config_path or default_config_path("sim.yaml"))
     sc = load_scenario(scenario)
     sc.check_against(base)
-    cfg = sc.apply(base)
-    dur = golden_duration_s(sc.name, duration_s)
+    cfg = sc.apply(base)  # what replay rebuilds from the log (its stored base config + scenario)
+    dur = golden_duration_s(sc, duration_s)
     log_path = out / f"{sc.name}.mcap"
     tmp = out / f".{sc.name}.mcap.part"
-    tmp.unlink(missing_ok=True)
-    rec = open_recorder(cfg, tmp, sc, "fast", base.source_yaml)
-    try:
-        run = run_inprocess(cfg, sc, duration_s=dur, recorder=rec)
-    finally:
-        rec.close()
+    every, size = TRUTH_EVERY[0], 0
+    for every in TRUTH_EVERY:
+        run = _record_run(cfg, sc, base.source_yaml, tmp, dur, every)
+        size = tmp.stat().st_size
+        if size < MAX_LOG_BYTES:
+            break
+        log.warning("golden log %s is %d bytes (limit %d) with truth on every %d. cycle",
+                    log_path, size, MAX_LOG_BYTES, every)
     tmp.replace(log_path)
-    size = log_path.stat().st_size
-    if size >= MAX_LOG_BYTES:
-        log.warning("golden log %s is %d bytes (limit %d)", log_path, size, MAX_LOG_BYTES)
     measured = _measure(log_path, cfg.rover_id)
     sidecar = {
         "scenario": sc.name,
@@ -137,8 +176,13 @@ def regenerate_one(scenario: str, out_dir: str | Path, *, duration_s: float | No
         "clock": "fast",
         "rate_hz": cfg.rate_hz,
         "duration_s": dur,
+        "scenario_duration_s": sc.duration_s,
         "cycles": measured.get("cycles", 0),
         "size_bytes": size,
+        "truth": {"topic": truth_topic(cfg.rover_id), "every_n_cycles": every,
+                  "rate_hz": truth_rate_hz(cfg.rate_hz, every), "digits": TRUTH_DIGITS,
+                  "numbering": "the daemon's cycles from 0, every every_n_cycles-th; cycle record "
+                               "k measured the state of truth record k - 1"},
         "rover_hil_version": __version__,
         "git_revision": source_revision(),
         "shows": " ".join(sc.description.split()),
@@ -161,7 +205,7 @@ def regenerate(out_dir: str | Path = "logs", duration_s: float | None = None, *,
                progress: Callable[[str], None] | None = None) -> list[GoldenResult]:
     """Regenerate the golden logs of ``scenarios`` (default: every shipped scenario) in ``out_dir``.
 
-    ``duration_s`` [s] overrides the per-scenario duration of :func:`golden_duration_s`;
+    ``duration_s`` [s] overrides every scenario's own duration (:func:`golden_duration_s`);
     ``progress(name)`` is called before each run.
     """
     names = list(scenarios) if scenarios else list_scenarios()
