@@ -20,7 +20,7 @@ from hypothesis.extra.numpy import arrays
 
 from rover_hil.config.scenario import Waypoint, load_scenario
 from rover_hil.experiments.baseline import clipped_allocation
-from rover_hil.experiments.plots import load_run
+from rover_hil.experiments.plots import load_run, plot_run, whole_body_torques
 from rover_hil.experiments.run import (
     BASELINE_SCENARIOS,
     EXPERIMENTS,
@@ -29,7 +29,9 @@ from rover_hil.experiments.run import (
     energy_j,
     evaluate_tcp_regulation,
     evaluate_torque_limit,
+    interaction_phases,
     limit_metrics,
+    limit_phase_metrics,
     movement_windows,
     planned_runs,
     power_norm_w2,
@@ -89,6 +91,10 @@ def test_energy_falls_with_q_r_and_the_goal_is_reached(tmp_path: Path) -> None:
     assert m["0.1"]["energy_per_move"] < m["1000"]["energy_per_move"]
     assert m["0.1"]["force_err_max"] > m["1000"]["force_err_max"]  # the price: force error
     assert all(not math.isnan(x["t_goal_max"]) for x in m.values())  # goal reached (odometry)
+    # the force error is the QP's closed form 1/(1 + Q_R Σ 1/v²)-like trade-off at the logged
+    # wheel speeds (platform_force_error), wherever no wheel bound is active
+    assert all(x["closed_form_dev"] < 2.0 for x in m.values())
+    assert m["0.1"]["force_err_max"] > 10.0  # (so the identity is not 0 = 0)
 
 
 # ------------------------------------------------------------------------------ whole body
@@ -118,6 +124,28 @@ def test_torque_limit_bound_holds_and_is_active(torque_runs: dict) -> None:
     assert m["active_cycles"] > 0  # the push drives it into the bound
     r = evaluate_torque_limit(d)
     assert r.relations[0].passed and r.relations[1].passed
+
+
+def test_recomputed_jacobian_is_the_controllers_and_phases_come_from_the_truth(
+        torque_runs: dict, tmp_path: Path) -> None:
+    """whole_body_torques rebuilds J and N from the logged state: Jᵀ F of the logged F equals the
+    logged τ_R = Jᵀ F of the controller (up to the record's rounding), and while no bound is
+    active the QP's τ_N equals the recomputed N τ_N,des (J_N ≈ 0). The phases are the signs of
+    the true external force."""
+    d = torque_runs["qp"]
+    wb = whole_body_torques(d)
+    scale = float(np.abs(d.cycle["tau_R"]).max())
+    assert scale > 1.0
+    np.testing.assert_allclose(wb["tau_R_check"], d.cycle["tau_R"], atol=1e-3 * scale)
+    phases = interaction_phases(d)
+    assert [p[0] for p in phases] == ["push"]  # the 3.1 s run ends inside the push (1-4 s)
+    assert phases[0][1] == pytest.approx(1.0, abs=0.01)
+    before = limit_phase_metrics(d, 0.0, 1.0)
+    assert before["active_s"] == 0.0 and before["null_dev"] < 0.05  # free: τ_N = N τ_N,des
+    push = limit_phase_metrics(d, phases[0][1], phases[0][2])
+    assert push["active_s"] > 0.2 and push["tau_imp_max_active"] > 5.0  # the bound is met
+    names = [p.name for p in plot_run(d, tmp_path, stem="tl")]
+    assert "tl_limit.png" in names  # the paper's Fig. 8 layout is drawn for the limited joint
 
 
 def test_plain_baseline_clips_at_the_bound(torque_runs: dict) -> None:
@@ -223,9 +251,10 @@ def test_cli_experiments_writes_results_and_figures(tmp_path: Path) -> None:
 def test_planned_runs_are_the_runs_run_all_makes_each_once() -> None:
     every = planned_runs(list(EXPERIMENTS), True)
     keys = [(v or sc, c) for sc, c, v in every]
-    assert len(keys) == len(set(keys)) == 13
+    assert len(keys) == len(set(keys)) == 18
     assert {(sc, c) for sc, c, v in every if v is None and c == "plain"} == {(b, "plain") for b in BASELINE_SCENARIOS}
-    assert [r for r in every if r[2] is not None] == [("torque-limit", "qp", "torque-limit-qn-base")]
+    assert [r for r in every if r[2] is not None] == []  # every run is a shipped scenario
+    assert ("torque-limit-paper-weights", "qp", None) in every
     assert all(c == "qp" for _, c, _ in planned_runs(list(EXPERIMENTS), False))
     assert planned_runs(["qr-sweep"], True) == [(sc, "qp", None) for sc in EXPERIMENTS["qr-sweep"]]
 

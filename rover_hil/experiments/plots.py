@@ -16,6 +16,7 @@ emulator's wheel speeds (they are the same numbers up to encoder quantisation).
 from __future__ import annotations
 
 import io
+import json
 import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -30,15 +31,16 @@ from rover_hil.recorder.logtools import read_messages
 from rover_hil.recorder.reading import LogError, open_log
 from rover_hil.telemetry.schemas import TelemetryError, topic
 
-__all__ = ["PlotError", "RunData", "load_run", "plot_log", "plot_run", "truth_offset"]
+__all__ = ["PlotError", "RunData", "limited_arm_joint", "load_run", "log_model", "plot_log", "plot_run",
+           "truth_offset", "whole_body_torques"]
 
 log = logging.getLogger(__name__)
 
 #: cycle-record fields loaded as float arrays (name -> width).
 CYCLE_FIELDS: dict[str, int] = {
-    "t": 1, "q_arm": 6, "dq_arm": 6, "wheel_vel": 4, "base_xytheta": 3, "tcp_pos": 3,
-    "tcp_des_pos": 3, "F_imp": 6, "F": 6, "tau_N": 7, "tau_R": 7, "tau_N_des": 7, "u": 10,
-    "u_min": 10, "u_max": 10, "J_u": 1, "J_R": 1, "J_N": 1,
+    "t": 1, "q_arm": 6, "dq_arm": 6, "steer": 4, "wheel_vel": 4, "base_xytheta": 3, "tcp_pos": 3,
+    "tcp_quat": 4, "tcp_des_pos": 3, "tcp_des_quat": 4, "F_imp": 6, "F": 6, "tau_N": 7,
+    "tau_R": 7, "tau_N_des": 7, "u": 10, "u_min": 10, "u_max": 10, "J_u": 1, "J_R": 1, "J_N": 1,
 }
 TRUTH_FIELDS: dict[str, int] = {
     "base_xytheta": 3, "tcp_pos": 3, "wheel_omega": 4, "wheel_torque": 4, "wheel_force": 4,
@@ -63,7 +65,10 @@ class RunData:
     wheel_torque Nm, wheel_omega rad/s, ext_wrench [N; Nm]), or empty. ``period_s``: control
     period, s. ``meta``: the log's ``rover_hil`` metadata. ``final_mode``: the safety mode of
     the last cycle record ("running", "safe", ...). ``wheel_radius_m``: the wheel radius of the
-    URDF attached to the log (m), or None without one.
+    URDF attached to the log (m), or None without one. ``config``: the run's resolved config
+    (the log's ``config`` metadata, parsed JSON; empty without one); ``urdf``: the URDF attached
+    to the log (bytes) or None. ``derived``: terms computed from the run once and kept
+    (:func:`whole_body_torques`).
     """
 
     cycle: dict[str, np.ndarray]
@@ -76,6 +81,9 @@ class RunData:
     scenario: str = ""
     final_mode: str = ""
     wheel_radius_m: float | None = None
+    config: dict[str, Any] = field(default_factory=dict)
+    urdf: bytes | None = None
+    derived: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def t(self) -> np.ndarray:
@@ -136,7 +144,17 @@ def load_run(path: str | Path, rover_id: str | None = None) -> RunData:
         raise LogError(f"{p}: the records on {t_cycle} or {t_truth} are malformed "
                        f"({type(err).__name__}: {str(err)[:80]}); is this a rover_hil log?") from None
     d.wheel_radius_m = _wheel_radius_m(index.attachments)
+    d.urdf = _attached_urdf(index.attachments)
+    try:
+        d.config = json.loads(index.metadata.get("config", {}).get("resolved_json", "{}"))
+    except ValueError:
+        log.warning("%s: its config metadata is no JSON; whole-body torques not recomputable", p)
     return d
+
+
+def _attached_urdf(attachments: dict[str, bytes]) -> bytes | None:
+    """The first URDF attached to a log (by name), None without one."""
+    return next((blob for name, blob in sorted(attachments.items()) if name.endswith(".urdf")), None)
 
 
 def _wheel_radius_m(attachments: dict[str, bytes]) -> float | None:
@@ -146,7 +164,7 @@ def _wheel_radius_m(attachments: dict[str, bytes]) -> float | None:
     from rover_hil.config.urdf import wheel_radius_from_urdf
     from rover_hil.errors import ConfigError
 
-    urdf = next((blob for name, blob in sorted(attachments.items()) if name.endswith(".urdf")), None)
+    urdf = _attached_urdf(attachments)
     if urdf is None:
         return None
     with tempfile.TemporaryDirectory() as tmp:  # (the URDF reader takes a file)
@@ -180,6 +198,89 @@ def _run_data(cyc: list[dict[str, Any]], tru: list[dict[str, Any]],
     return RunData(cycle=cycle, mode=mode, period_s=period, base_des=base_des, truth=truth,
                    truth_offset=off, meta=meta, scenario=meta.get("scenario", ""),
                    final_mode=str(cyc[-1].get("mode", "")))
+
+
+def log_model(d: RunData) -> Any:
+    """The :class:`rover_hil.model.RoverModel` of a run, from the URDF attached to its log and its
+    config's ``controller.tcp_frame`` / ``steering_rad``. Raises :class:`PlotError` if the log has
+    no URDF or config metadata, or the URDF gives no model."""
+    import tempfile
+
+    from rover_hil.errors import ModelError
+    from rover_hil.model import RoverModel
+
+    ctrl = d.config.get("controller")
+    if d.urdf is None or not isinstance(ctrl, dict):
+        raise PlotError(f"the log of {d.scenario or 'this run'} has no URDF attachment or config "
+                        "metadata: its model cannot be rebuilt")
+    with tempfile.TemporaryDirectory() as tmp:  # (the URDF reader takes a file)
+        try:
+            return RoverModel(write_bytes_atomic(Path(tmp) / "attached.urdf", d.urdf),
+                              tcp_frame=str(ctrl.get("tcp_frame", "tcp")),
+                              steering_rad=tuple(ctrl.get("steering_rad", (0.0,) * 4)))
+        except ModelError as err:
+            raise PlotError(f"the log's URDF gives no model ({err})") from None
+
+
+def whole_body_torques(d: RunData) -> dict[str, np.ndarray]:
+    """Whole-body terms the cycle record does not carry, recomputed from the logged state.
+
+    Per cycle (K cycles), with the log's own URDF and config (eqs. (10)-(12), (20)-(21)):
+
+    - ``tau_imp`` (K, n): Jᵀ F_imp, the projected impedance torque (what a classical impedance
+      controller would command, paper Fig. 8), reduced coordinates [base N; arm Nm];
+    - ``N_tau_des`` (K, n): N τ_N,des, the null-space reference of (18);
+    - ``tau_R_check`` (K, n): Jᵀ F of the logged F (equals the logged τ_R up to its rounding:
+      the check that the recomputed J is the controller's);
+    - ``g_u`` (K, 10): gravity compensation (the bound on u is [u_min − g_u, u_max − g_u] for the
+      task torque B x = τ_R + τ_N);
+    - ``twist`` (K, 6): TCP twist J v in W [m/s; rad/s], v from the logged estimate (odometry of
+      the measured wheel speeds, arm joint speeds).
+
+    The base twist is the least-squares odometry of the logged wheel speeds (as the daemon's
+    estimator). Computed once per :class:`RunData` (kept in ``d.derived``). Raises
+    :class:`PlotError` if the log has no URDF or config, or is platform mode.
+    """
+    if "tau_imp" in d.derived:
+        return d.derived
+    from rover_hil.control.nullspace import nullspace_projector
+    from rover_hil.model import feasible_base_twist, update_model
+
+    if d.mode != "whole_body":
+        raise PlotError(f"whole-body torques of a {d.mode!r} run: only whole_body runs have them")
+    model = log_model(d)
+    ctrl = d.config["controller"]
+    dynamic = ctrl.get("nullspace", {}).get("weighting", "dynamic") == "dynamic"
+    st = model.create_state()
+    c = d.cycle
+    K = len(d.t)
+    out = {"tau_imp": np.zeros((K, 0)), "N_tau_des": np.zeros((K, 0)),
+           "tau_R_check": np.zeros((K, 0)), "g_u": np.zeros((K, 10)), "twist": np.zeros((K, 6))}
+    for k in range(K):
+        steer = c["steer"][k] if np.isfinite(c["steer"][k]).all() else np.zeros(4)
+        twist_b = feasible_base_twist(model, steer, c["wheel_vel"][k] * model.wheel_radius_m)
+        tm = update_model(model, st, base_xytheta=c["base_xytheta"][k], twist_base_b=twist_b,
+                          q_arm=c["q_arm"][k], dq_arm=c["dq_arm"][k], steering_rad=steer)
+        n = tm.n
+        if out["tau_imp"].shape[1] != n:
+            for key in ("tau_imp", "N_tau_des", "tau_R_check"):
+                out[key] = np.full((K, n), np.nan)
+        N = nullspace_projector(tm.J, tm.M_inv if dynamic else np.eye(n))
+        out["tau_imp"][k] = tm.J.T @ c["F_imp"][k]
+        out["tau_R_check"][k] = tm.J.T @ c["F"][k]
+        out["N_tau_des"][k] = N @ c["tau_N_des"][k][-n:] if c["tau_N_des"].shape[1] >= n else np.nan
+        out["g_u"][k] = tm.g_u
+        out["twist"][k] = tm.tcp_twist_W
+    d.derived.update(out)
+    return d.derived
+
+
+def limited_arm_joint(d: RunData) -> int | None:
+    """The arm joint (0-based) whose bound was active in the most cycles, None if none was."""
+    u, lo, hi = d.cycle["u"][:, 4:], d.cycle["u_min"][:, 4:], d.cycle["u_max"][:, 4:]
+    tol = 1e-6 * (1.0 + np.abs(hi - lo))
+    counts = np.sum((u <= lo + tol) | (u >= hi - tol), axis=0)
+    return int(np.argmax(counts)) if counts.max() > 0 else None
 
 
 # ------------------------------------------------------------------------------------ plotting
@@ -336,12 +437,63 @@ def _torque_panels(d: RunData, out: Path, stem: str, title: str) -> Path:
     return _save(fig, out / f"{stem}_torques.png")
 
 
+def _joint_torque_panel(ax: Any, d: RunData, wb: dict[str, np.ndarray], j: int, label: str) -> None:
+    """One joint's torques in the layout of the paper's Fig. 8 (arm joint ``j``, 0-based)."""
+    t = d.t
+    n = wb["tau_imp"].shape[1]
+    r = n - 6 + j  # reduced coordinate of arm joint j
+    tau_R, tau_N = d.cycle["tau_R"][:, r], d.cycle["tau_N"][:, r]
+    lo = d.cycle["u_min"][:, 4 + j] - wb["g_u"][:, 4 + j]
+    hi = d.cycle["u_max"][:, 4 + j] - wb["g_u"][:, 4 + j]
+    ax.fill_between(t, lo, hi, color="0.9", lw=0, label="admissible (u bound − gravity)")
+    ax.plot(t, wb["tau_imp"][:, r], color="tab:blue", ls="-.", lw=0.9, label="Jᵀ F_imp (projected)")
+    ax.plot(t, wb["N_tau_des"][:, r], color="tab:green", ls="-.", lw=0.9, label="N τ_N,des (reference)")
+    ax.plot(t, tau_R, color="tab:blue", lw=0.9, label="τ_R (range space)")
+    ax.plot(t, tau_N, color="tab:green", lw=0.9, label="τ_N (null space)")
+    ax.plot(t, tau_R + tau_N, color="magenta", lw=1.0, label="τ_R + τ_N (command)")
+    span = np.concatenate([wb["tau_imp"][:, r], tau_R + tau_N, tau_R, tau_N])
+    span = span[np.isfinite(span)]
+    if span.size:  # (the band can be wide: keep the torques readable)
+        pad = 0.15 * (float(span.max() - span.min()) + 1.0)
+        ax.set_ylim(float(span.min()) - pad, float(span.max()) + pad)
+    ax.set_ylabel(f"{label} [Nm]")
+
+
+def _limit_panels(d: RunData, out: Path, stem: str, title: str, joint: int) -> Path:
+    """The paper's Fig. 8 layout: TCP x (commanded, measured), the torques of the limited joint and
+    of its neighbour (projected impedance torque, null-space reference, range/null-space parts,
+    their sum, the admissible band), √J_R and √J_N. ``joint``: the limited arm joint, 0-based."""
+    wb = whole_body_torques(d)
+    other = joint + 1 if joint + 1 < 6 else joint - 1
+    t = d.t
+    fig, ax = _figure(4, f"{title}: torque limit (paper Fig. 8 layout)")
+    ax[0].plot(t, d.cycle["tcp_des_pos"][:, 0], "k--", lw=0.8, label="x_des")
+    ax[0].plot(t, d.cycle["tcp_pos"][:, 0], lw=0.9, label="x (estimate)")
+    if d.has_truth:
+        ax[0].plot(t, d.truth["tcp_pos"][:, 0], lw=0.8, ls=":", label="x (truth)")
+        fx = d.truth["ext_wrench"][:, 0]
+        for sel, color, what in ((fx > 1e-9, "orange", "push (F_ext,x > 0)"),
+                                 (fx < -1e-9, "tab:purple", "pull (F_ext,x < 0)")):
+            if sel.any():
+                ax[0].fill_between(t, 0, 1, where=sel, color=color, alpha=0.15, lw=0,
+                                   transform=ax[0].get_xaxis_transform(), label=what)
+    ax[0].set_ylabel("TCP x [m]")
+    _joint_torque_panel(ax[1], d, wb, joint, f"joint {joint + 1} (limited)")
+    _joint_torque_panel(ax[2], d, wb, other, f"joint {other + 1}")
+    ax[3].plot(t, np.sqrt(np.maximum(d.cycle["J_R"], 0.0)), lw=0.9, label="√J_R")
+    ax[3].plot(t, np.sqrt(np.maximum(d.cycle["J_N"], 0.0)), lw=0.9, label="√J_N")
+    ax[3].set_ylabel("√J [√(Q) N, √(Q) Nm]")
+    return _save(fig, out / f"{stem}_limit.png")
+
+
 def plot_run(d: RunData, out_dir: str | Path, *, stem: str | None = None,
              title: str | None = None) -> list[Path]:
     """Write the PNGs of one run into ``out_dir`` (created); returns their paths.
 
     Platform mode: ``<stem>_platform.png`` and ``<stem>_wheels.png``; whole-body mode:
-    ``<stem>_tcp.png``, ``<stem>_torques.png`` and ``<stem>_wheels.png``.
+    ``<stem>_tcp.png``, ``<stem>_torques.png``, ``<stem>_wheels.png`` and, when an arm joint's
+    bound was active and the log carries its URDF and config, ``<stem>_limit.png`` (the paper's
+    Fig. 8 layout for the joint limited most often).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -353,6 +505,9 @@ def plot_run(d: RunData, out_dir: str | Path, *, stem: str | None = None,
         paths = [_platform_panels(d, out, stem, title)]
     elif d.mode == "whole_body":
         paths = [_tcp_panels(d, out, stem, title), _torque_panels(d, out, stem, title)]
+        joint = limited_arm_joint(d)
+        if joint is not None and d.urdf is not None and d.config:
+            paths.append(_limit_panels(d, out, stem, title, joint))
     else:
         raise PlotError(f"controller mode {d.mode!r} unknown; valid: ['platform', 'whole_body']")
     paths.append(_wheel_panels(d, out, stem, title))

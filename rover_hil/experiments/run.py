@@ -32,15 +32,22 @@ from rover_hil.config.scenario import load_scenario
 from rover_hil.daemon.session import open_recorder
 from rover_hil.errors import ControlError, StartupError
 from rover_hil.experiments.baseline import make_plain_controller
-from rover_hil.experiments.plots import PlotError, RunData, load_run, plot_run
+from rover_hil.experiments.plots import (
+    PlotError,
+    RunData,
+    load_run,
+    plot_run,
+    whole_body_torques,
+)
 from rover_hil.fileio import write_text_atomic
+from rover_hil.replay.truth_record import truth_sink
 from rover_hil.sim.inproc import run_inprocess
-from rover_hil.telemetry import schemas
 
 __all__ = [
     "CONTROLLERS", "EXPERIMENTS", "ExperimentResult", "Relation", "energy_j", "evaluate_platform_push",
     "evaluate_qr_sweep", "evaluate_tcp_regulation", "evaluate_torque_limit",
-    "evaluate_wheel_distribution", "limit_metrics", "movement_windows", "power_norm_w2",
+    "evaluate_wheel_distribution", "interaction_phases", "platform_force_error", "limit_metrics", "limit_phase_metrics",
+    "movement_windows", "power_norm_w2",
     "push_metrics", "qr_metrics", "results_markdown", "tcp_metrics", "wheel_metrics",
     "RunProgress", "planned_runs", "run_all", "run_scenario", "settle_time_s", "slip_stats",
 ]
@@ -53,16 +60,19 @@ CONTROLLERS = ("qp", "plain")
 EXPERIMENTS: dict[str, tuple[str, ...]] = {
     "wheel-distribution": ("wheel-distribution-power", "wheel-distribution-force"),
     "qr-sweep": ("qr-sweep-0.1", "qr-sweep-1", "qr-sweep-1000"),
+    "qr-sweep-gentle": ("qr-sweep-gentle-0.1", "qr-sweep-gentle-1", "qr-sweep-gentle-1000"),
     "tcp-regulation": ("tcp-regulation",),
     "platform-push": ("platform-push",),
-    "torque-limit": ("torque-limit",),
-    "torque-limit-qn-base": ("torque-limit",),
+    "torque-limit": ("torque-limit", "torque-limit-paper-weights"),
+    "steering": ("steer-icr-side", "steer-diagonal"),  # (rover_hil.experiments.steering)
 }
-#: diagnostic variants: experiment -> (scenario, extra config overrides). Not a shipped scenario:
-#: torque-limit with the base entry of Q_N at 0.1 instead of 0 (see docs/experiments.md).
-VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
-    "torque-limit-qn-base": ("torque-limit", {"controller.allocation.q_n": [0.1] * 7}),
-}
+#: diagnostic variants: experiment -> (scenario, extra config overrides), runs that are no
+#: shipped scenario (none at present: every number of results.md is from a scenario with a golden
+#: log in logs/).
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {}
+#: Q_R sweeps: experiment -> Q_R,x of each of its scenarios (same order as EXPERIMENTS).
+QR_SWEEPS: dict[str, tuple[float, ...]] = {"qr-sweep": (0.1, 1.0, 1000.0),
+                                           "qr-sweep-gentle": (0.1, 1.0, 1000.0)}
 #: scenarios also run with the plain baseline.
 BASELINE_SCENARIOS = ("wheel-distribution-power", "tcp-regulation", "platform-push", "torque-limit")
 
@@ -76,6 +86,7 @@ LOCKSTEP_OVERRIDES: dict[str, Any] = {"loop.receive_timeout_ms": 1000.0,
                                       "safety.heartbeat_timeout_ms": 2000}
 STARTUP_ATTEMPTS = 3  # run_scenario: fresh starts when the enable sequence times out
 LIMIT_TOL_NM = 1e-6  # torque-limit: |u_2| <= 5 Nm + this
+DIVERGED_TCP_M = 0.1  # torque-limit: the TCP error (truth) past which a run is reported as run away, m
 
 
 # ------------------------------------------------------------------------------ value types
@@ -305,22 +316,66 @@ def qr_metrics(d: RunData) -> dict[str, Any]:
         t_goal.append(float(t[mm][ok[0]] - b) if ok.size else math.nan)
     dF = d.cycle["F_imp"][:, 0] - d.cycle["F"][:, 0]
     peak, rms = slip_stats(tr["wheel_slip"])
-    return {"force_err_max": float(np.max(np.abs(dF))), "energy": energy_j(tr["wheel_torque"], tr["wheel_omega"], dt),
+    s_pred = platform_force_error(d)
+    free = ~np.any(np.stack([_active(d, j) for j in range(4)], axis=1), axis=1)
+    k = int(np.argmax(np.abs(dF)))
+    rim = d.cycle["wheel_vel"] * (d.wheel_radius_m or math.nan)
+    return {"force_err_max": float(np.max(np.abs(dF))),
+            "F_imp_max": float(np.max(np.abs(d.cycle["F_imp"][:, 0]))),
+            "rim_speed_max": float(np.max(np.abs(rim))),
+            "F_imp_at_err_max": float(d.cycle["F_imp"][k, 0]),
+            "err_frac_at_max": float(dF[k] / d.cycle["F_imp"][k, 0]) if d.cycle["F_imp"][k, 0] else math.nan,
+            "closed_form_dev": float(np.max(np.abs(dF + s_pred[:, 0])[free])) if free.any() else math.nan, "energy": energy_j(tr["wheel_torque"], tr["wheel_omega"], dt),
             "energy_per_move": float(np.mean(e_mov)) if e_mov else math.nan, "moves": len(wins),
             "t_goal_max": float(np.max(t_goal)) if t_goal else math.nan, "t_goal": t_goal,
             "slip_peak": peak, "slip_rms": rms, "final_err": float(abs(err[-1])),
             "final_err_true": float(abs(err_true[-1]))}
 
 
-def evaluate_qr_sweep(runs: dict[float, RunData]) -> ExperimentResult:
-    """Figs. 4-5: power-optimal Q_u, Q_R(x) swept. ``runs``: Q_R,x -> run."""
+def platform_force_error(d: RunData) -> np.ndarray:
+    """The force error s = B̃ f* − F̃_imp (K, 3) [N, N, Nm] the unbounded QP (26)-(27) gives at
+    each logged cycle: f* = (Q̃_u + B̃ᵀQ̃_R B̃)⁻¹ B̃ᵀ Q̃_R F̃_imp with Q̃_u = diag(v_i² + ε) from the
+    logged wheel speeds (v_i = r ω_i, m/s) and Q̃_R, ε from the log's config; B̃ (3, 4) the base
+    rows of B̄ at the logged steering of the first cycle (static steering, the paper's assumption).
+    Equal to the logged F_imp − F on every cycle where no wheel bound is active; per wheel and
+    axis it scales as 1/(1 + Q_R Σ 1/v_i²): slow wheels make force errors expensive."""
+    from rover_hil.experiments.plots import log_model
+    from rover_hil.model import update_model
+
+    model = log_model(d)
+    alloc = d.config["controller"]["allocation"]
+    q_r = np.asarray(alloc["q_r_platform"], dtype=float)
+    eps = float(alloc.get("power_eps", 0.0)) if alloc.get("q_u") == "power" else math.nan
+    c = d.cycle
+    steer = c["steer"][0] if np.isfinite(c["steer"][0]).all() else np.zeros(4)
+    tm = update_model(model, model.create_state(), base_xytheta=np.zeros(3), twist_base_b=np.zeros(3),
+                      q_arm=c["q_arm"][0], dq_arm=np.zeros(6), steering_rad=steer)
+    B = np.array(tm.B_bar[:3, :4])
+    F_t = c["F_imp"][:, [0, 1, 5]]
+    v = c["wheel_vel"] * model.wheel_radius_m
+    q_u = v * v + eps if not math.isnan(eps) else np.ones_like(v)
+    out = np.zeros((len(d.t), 3))
+    for k in range(len(d.t)):
+        P = np.diag(q_u[k]) + B.T @ (q_r[:, None] * B)
+        f = np.linalg.solve(P, B.T @ (q_r * F_t[k]))
+        out[k] = B @ f - F_t[k]
+    return out
+
+
+def evaluate_qr_sweep(runs: dict[float, RunData], name: str = "qr-sweep") -> ExperimentResult:
+    """Figs. 4-5: power-optimal Q_u, Q_R(x) swept. ``runs``: Q_R,x -> run; ``name``: the
+    experiment ('qr-sweep': 0.3 m steps in 0.15 s; 'qr-sweep-gentle': in 0.4 s)."""
     qs = sorted(runs)
     ms = {q: qr_metrics(runs[q]) for q in qs}
-    header = ["Q_R,x", "max F_imp,x − F_x [N]", "energy per rapid movement [J]", "total energy [J]",
+    header = ["Q_R,x", "max F_imp,x − F_x [N]", "F_imp,x there [N]", "max |F_imp,x| [N]",
+              "max rim speed [m/s]", "max |s − s_closed form|, no bound active [N]",
+              "energy per rapid movement [J]", "total energy [J]",
               "time to goal (odometry, max over movements) [s]", "final error, truth [m]",
               "slip peak [m/s]", "slip RMS [m/s]"]
-    rows = [[f"{q:g}", _f(m["force_err_max"], 1), _f(m["energy_per_move"], 2), _f(m["energy"], 1),
-             _f(m["t_goal_max"], 2), _f(m["final_err_true"], 3), _f(m["slip_peak"]), _f(m["slip_rms"], 3)] for q, m in ms.items()]
+    rows = [[f"{q:g}", _f(m["force_err_max"], 1), _f(m["F_imp_at_err_max"], 1), _f(m["F_imp_max"], 1),
+             _f(m["rim_speed_max"]), _f(m["closed_form_dev"], 2), _f(m["energy_per_move"], 2),
+             _f(m["energy"], 1), _f(m["t_goal_max"], 2), _f(m["final_err_true"], 3),
+             _f(m["slip_peak"]), _f(m["slip_rms"], 3)] for q, m in ms.items()]
     e = [ms[q]["energy_per_move"] for q in qs]
     rel = [Relation("energy per rapid movement falls as Q_R falls",
                     all(e[i] < e[i + 1] for i in range(len(e) - 1)),
@@ -337,7 +392,14 @@ def evaluate_qr_sweep(runs: dict[float, RunData]) -> ExperimentResult:
                         "after every movement)",
                         all(not math.isnan(ms[q]["t_goal_max"]) for q in qs),
                         ", ".join(f"{q:g}: {ms[q]['t_goal_max']:.2f} s" for q in qs)))
-    return ExperimentResult("qr-sweep", "Q_R sweep, power-optimal (paper Figs. 4–5)", header, rows, rel)
+    rel.append(Relation("the force error is the QP's own trade-off (26)-(27): s = B̃f* − F̃_imp of "
+                        "the unbounded QP at the logged wheel speeds, within 2 N where no wheel "
+                        "bound is active",
+                        all(ms[q]["closed_form_dev"] <= 2.0 for q in qs),
+                        ", ".join(f"{q:g}: {ms[q]['closed_form_dev']:.2f} N" for q in qs)))
+    title = ("Q_R sweep, power-optimal (paper Figs. 4–5)" if name == "qr-sweep" else
+             "Q_R sweep, gentle steps (0.3 m in 0.4 s), power-optimal (paper Figs. 4–5)")
+    return ExperimentResult(name, title, header, rows, rel)
 
 
 def _arm(a: np.ndarray) -> np.ndarray:
@@ -444,7 +506,8 @@ def evaluate_platform_push(d: RunData, plain: RunData | None = None) -> Experime
 
 
 def limit_metrics(d: RunData, joint_u: int = 5) -> dict[str, float]:
-    """torque-limit numbers: bound on u[joint_u], J_R/J_N while it is active, convergence."""
+    """torque-limit numbers over the whole run: bound on u[joint_u], J_R/J_N while it is active,
+    convergence (TCP error from the truth where present)."""
     t = d.t
     act = _active(d, joint_u)
     u = d.cycle["u"][:, joint_u]
@@ -455,6 +518,7 @@ def limit_metrics(d: RunData, joint_u: int = 5) -> dict[str, float]:
     err = np.linalg.norm(p - d.cycle["tcp_des_pos"], axis=1)
     last = t >= t[-1] - 0.5
     dtn = _arm(d.cycle["tau_N"]) - _arm(d.cycle["tau_N_des"])
+    over = np.nonzero(err > DIVERGED_TCP_M)[0]
     return {"u2_max": float(np.max(np.abs(u))), "bound": bound, "active_cycles": int(act.sum()),
             "active_s": float(act.sum() * d.period_s),
             "sqrtJR_active": float(np.max(sjr[act])) if act.any() else math.nan,
@@ -462,44 +526,170 @@ def limit_metrics(d: RunData, joint_u: int = 5) -> dict[str, float]:
             "sqrtJR_max": float(np.max(sjr)), "tau_N_dev_max": float(np.max(np.abs(dtn))),
             "F_imp_max": float(np.max(np.linalg.norm(d.cycle["F_imp"][:, :3], axis=1))),
             "tcp_err_max": float(np.max(err)), "tcp_err_final": float(np.mean(err[last])),
+            "t_diverged": float(t[over[0]]) if over.size else math.nan,
             "safe_cycles": int(np.sum(~np.isfinite(d.cycle["J_R"])))}
 
 
+def interaction_phases(d: RunData) -> list[tuple[str, float, float]]:
+    """The phases of the paper's Fig. 8 from the truth's external force at the TCP (W x): 'push'
+    (F_ext,x > 0), 'pull' (F_ext,x < 0) and 'after' (from the end of the last one to the end of
+    the run), each (name, start s, end s); a phase the run does not have is left out."""
+    _need_truth(d, "torque-limit phases")
+    t, fx = d.t, d.truth["ext_wrench"][:, 0]
+    out: list[tuple[str, float, float]] = []
+    for name, sel in (("push", fx > 1e-9), ("pull", fx < -1e-9)):
+        idx = np.nonzero(sel)[0]
+        if idx.size:
+            out.append((name, float(t[idx[0]]), float(t[min(idx[-1] + 1, len(t) - 1)])))
+    end = max((b for _n, _a, b in out), default=float(t[0]))
+    if end < t[-1]:
+        out.append(("after", end, float(t[-1]) + d.period_s))
+    return out
+
+
+def _intervals(sel: np.ndarray) -> int:
+    """Number of separate runs of True in ``sel`` (K,)."""
+    s = np.asarray(sel, dtype=bool).astype(int)
+    return int(np.sum(np.diff(np.concatenate([[0], s])) == 1))
+
+
+def _rot_err_rad(q_wxyz: np.ndarray, qd_wxyz: np.ndarray) -> np.ndarray:
+    """Angle (K,) rad between two orientations given as unit quaternions (K, 4) (w, x, y, z)."""
+    dot = np.abs(np.sum(q_wxyz * qd_wxyz, axis=1))
+    n = np.linalg.norm(q_wxyz, axis=1) * np.linalg.norm(qd_wxyz, axis=1)
+    return 2.0 * np.arccos(np.clip(dot / np.where(n > 0, n, 1.0), 0.0, 1.0))
+
+
+#: names of the actuator entries of u (for the tables)
+_U_NAMES = ("f_fl", "f_fr", "f_rl", "f_rr", "u_1", "u_2", "u_3", "u_4", "u_5", "u_6")
+
+
+def limit_phase_metrics(d: RunData, t0: float, t1: float, joint: int = 1) -> dict[str, Any]:
+    """Fig. 8 numbers of one interaction phase [t0, t1) s.
+
+    For the limited arm joint ``joint`` (0-based; u index 4 + joint) and its neighbour
+    ``joint + 1`` (unconstrained), torques in Nm (reduced coordinates,
+    :func:`rover_hil.experiments.plots.whole_body_torques`):
+
+    bound active time (s) and number of separate intervals; max |J_jᵀF_imp| (the projected
+    impedance torque); while active, max |τ_R,j − J_jᵀF_imp| (how far the range-space torque is
+    from its reference) and the wrench error max ‖δf‖ (N), ‖δm‖ (Nm) with δF = F − F_imp; over
+    the phase, the other bounds that were active (``other_active``: "u_5 0.93 s; ..."),
+    max |τ_N − N τ_N,des| of both joints (the null space giving way), max √J_R, √J_N,
+    the energy the wrench error fed in, ∫ẋᵀδf dt and ∫ωᵀδm dt (J, TCP twist from the logged
+    estimate), the max TCP position error (truth, m), orientation error (rad) and base
+    displacement (truth, m).
+    """
+    wb = whole_body_torques(d)
+    t, c = d.t, d.cycle
+    sel = _mask(t, t0, t1)
+    n = wb["tau_imp"].shape[1]
+    r, r3 = n - 6 + joint, n - 6 + min(joint + 1, 5)
+    act = _active(d, 4 + joint) & sel
+    dF = c["F"] - c["F_imp"]
+    tw = wb["twist"]
+    dev_R = np.abs(c["tau_R"][:, r] - wb["tau_imp"][:, r])
+    dev_N = np.abs(c["tau_N"] - wb["N_tau_des"])
+    sjr = np.sqrt(np.maximum(c["J_R"], 0.0))
+    sjn = np.sqrt(np.maximum(c["J_N"], 0.0))
+    p = d.truth["tcp_pos"]
+    err = np.linalg.norm(p - c["tcp_des_pos"], axis=1)
+    rot = _rot_err_rad(c["tcp_quat"], c["tcp_des_quat"])
+    base = np.abs(d.truth["base_xytheta"][:, 0] - d.truth["base_xytheta"][0, 0])
+
+    def mx(a: np.ndarray, m: np.ndarray) -> float:
+        return float(np.nanmax(a[m])) if m.any() else math.nan
+
+    others = {j: float(np.sum(_active(d, j) & sel) * d.period_s) for j in range(10) if j != 4 + joint}
+    return {
+        "other_active": "; ".join(f"{_U_NAMES[j]} {v:.2f} s" for j, v in others.items() if v > 0)
+        or "none",
+        "t0": t0, "t1": t1, "active_s": float(act.sum() * d.period_s), "active_n": _intervals(act),
+        "tau_imp_max": mx(np.abs(wb["tau_imp"][:, r]), sel),
+        "tau_imp_max_active": mx(np.abs(wb["tau_imp"][:, r]), act),
+        "range_dev_active": mx(dev_R, act),
+        "null_dev": mx(dev_N[:, r], sel), "null_dev_next": mx(dev_N[:, r3], sel),
+        "tau_imp_next_max": mx(np.abs(wb["tau_imp"][:, r3]), sel),
+        "df_active": mx(np.linalg.norm(dF[:, :3], axis=1), act),
+        "dm_active": mx(np.linalg.norm(dF[:, 3:], axis=1), act),
+        "sqrtJR_max": mx(sjr, sel), "sqrtJN_max": mx(sjn, sel),
+        "E_trans": float(np.sum(np.sum(tw[:, :3] * dF[:, :3], axis=1)[sel]) * d.period_s),
+        "E_rot": float(np.sum(np.sum(tw[:, 3:] * dF[:, 3:], axis=1)[sel]) * d.period_s),
+        "tcp_err_max": mx(err, sel), "rot_err_max": mx(rot, sel), "base_max": mx(base, sel),
+    }
+
+
 def evaluate_torque_limit(d: RunData, plain: RunData | None = None,
-                          final_mode: str | None = None) -> ExperimentResult:
-    """Fig. 8: joint 2 bounded to 5 Nm while a user pushes and pulls the TCP."""
-    m = limit_metrics(d)
-    header = ["run", "max |u_2| [Nm]", "bound [Nm]", "time bound active [s]",
-              "max √J_R while active", "max √J_N while active", "max |τ_N − τ_N,des| arm [Nm]",
-              "max TCP error [mm]", "TCP error, last 0.5 s [mm]"]
+                          final_mode: str | None = None, *, paper: RunData | None = None,
+                          paper_final_mode: str | None = None) -> ExperimentResult:
+    """Fig. 8: joint 2 bounded to 5 Nm while a user pushes (phase 1) and pulls (phase 2) the TCP.
 
-    def row(name: str, m: dict[str, float]) -> list[str]:
-        return [name, _f(m["u2_max"], 3), _f(m["bound"], 2), _f(m["active_s"], 2),
-                _f(m["sqrtJR_active"], 2), _f(m["sqrtJN_active"], 2), _f(m["tau_N_dev_max"], 2),
-                _f(m["tcp_err_max"] * 1e3, 1), _f(m["tcp_err_final"] * 1e3, 1)]
-
-    rows = [row("QP", m)]
-    rel = [
-        Relation("|u_2| ≤ 5 Nm throughout", m["u2_max"] <= m["bound"] + LIMIT_TOL_NM,
-                 f"{m['u2_max']:.4f} Nm ≤ {m['bound']:.2f} Nm"),
-        Relation("the bound becomes active during the push", m["active_cycles"] > 0,
-                 f"{m['active_s']:.2f} s"),
-        Relation("the range-space wrench is kept while the bound is active (the null space gives "
-                 "way): √(2J_R) ≤ 20 % of max |F_imp|",
-                 bool(math.sqrt(2) * m["sqrtJR_active"] <= 0.2 * m["F_imp_max"])
-                 if m["active_cycles"] else False,
-                 f"√(2J_R) {math.sqrt(2) * m['sqrtJR_active']:.2f} N, max |F_imp| "
-                 f"{m['F_imp_max']:.1f} N; √J_N {m['sqrtJN_active']:.2f}"),
-        Relation("convergence after the interaction: TCP error < 10 mm in the last 0.5 s",
-                 m["tcp_err_final"] < 0.01, f"{m['tcp_err_final'] * 1e3:.1f} mm"
-                 + (f", run ended in mode {final_mode}" if final_mode else "")),
-    ]
+    ``d``: the scenario ``torque-limit`` (Q_R = diag(1, 1, 1, 36, 36, 36), the stiffness-
+    consistent weights); ``paper``: ``torque-limit-paper-weights`` (the paper's Q_R = I), both
+    evaluated phase by phase as the paper describes them; ``plain``: the clipped baseline.
+    """
+    runs = [("QP, Q_R = diag(1,1,1,36,36,36)", d, final_mode)]
+    if paper is not None:
+        runs.append(("QP, paper's Q_R = I", paper, paper_final_mode))
+    header = ["run", "phase", "window [s]", "bound active [s] (intervals)", "max |J₂ᵀF_imp| [Nm]",
+              "max |τ_R,2 − J₂ᵀF_imp|, active [Nm]", "max |τ_N,2 − (Nτ_N,des)₂| [Nm]",
+              "max |τ_N,3 − (Nτ_N,des)₃| [Nm]", "max ‖δf‖, active [N]", "max ‖δm‖, active [Nm]",
+              "max √J_R", "max √J_N", "∫ẋᵀδf dt [J]", "∫ωᵀδm dt [J]", "max TCP error, truth [mm]",
+              "max TCP rotation error [rad]", "max base displacement, truth [m]",
+              "other bounds active"]
+    rows: list[list[str]] = []
+    rel: list[Relation] = []
+    for label, run, mode in runs:
+        m = limit_metrics(run)
+        ph = {name: limit_phase_metrics(run, a, b) for name, a, b in interaction_phases(run)}
+        for name, pm in ph.items():
+            rows.append([label, name, f"{pm['t0']:.2f}–{pm['t1']:.2f}",
+                         f"{pm['active_s']:.2f} ({pm['active_n']})", _f(pm["tau_imp_max"], 2),
+                         _f(pm["range_dev_active"], 2), _f(pm["null_dev"], 3),
+                         _f(pm["null_dev_next"], 3), _f(pm["df_active"], 1), _f(pm["dm_active"], 2),
+                         _f(pm["sqrtJR_max"], 2), _f(pm["sqrtJN_max"], 2), _f(pm["E_trans"], 2),
+                         _f(pm["E_rot"], 2), _f(pm["tcp_err_max"] * 1e3, 1), _f(pm["rot_err_max"], 2),
+                         _f(pm["base_max"], 3), str(pm["other_active"])])
+        p1, p2 = ph.get("push"), ph.get("pull")
+        tag = f"[{label}] "
+        rel.append(Relation(tag + "|u_2| ≤ 5 Nm throughout", m["u2_max"] <= m["bound"] + LIMIT_TOL_NM,
+                            f"{m['u2_max']:.4f} Nm ≤ {m['bound']:.2f} Nm"))
+        if p1 is not None:
+            rel.append(Relation(tag + "phase 1 (push): the bound becomes active", p1["active_s"] > 0,
+                                f"{p1['active_s']:.2f} s in {p1['active_n']} interval(s)"))
+            kept = p1["active_s"] > 0 and p1["range_dev_active"] <= 0.2 * p1["tau_imp_max_active"]
+            rel.append(Relation(
+                tag + "phase 1: the null space gives way and the range-space torque stays close to "
+                "its reference: max |τ_R,2 − J₂ᵀF_imp| ≤ 20 % of max |J₂ᵀF_imp| while active",
+                bool(kept), f"{_f(p1['range_dev_active'])} Nm of {_f(p1['tau_imp_max_active'])} Nm; "
+                f"null-space deviation of joint 2 {_f(p1['null_dev'], 3)} Nm"))
+            rel.append(Relation(
+                tag + "phase 1: joint 3 (unconstrained) shows a null-space deviation: max |τ_N,3 − "
+                "(Nτ_N,des)₃| ≥ 10 % of max |J₃ᵀF_imp|",
+                bool(p1["null_dev_next"] >= 0.1 * p1["tau_imp_next_max"]),
+                f"{_f(p1['null_dev_next'], 3)} Nm vs {_f(p1['tau_imp_next_max'])} Nm"))
+        if p2 is not None:
+            rel.append(Relation(tag + "phase 2 (pull): the bound becomes active (paper: twice)",
+                                p2["active_s"] > 0,
+                                f"{p2['active_s']:.2f} s in {p2['active_n']} interval(s)"))
+            rel.append(Relation(
+                tag + "phase 2: the range-space error rises (max √J_R in the pull > 1; ≈ 0 while no "
+                "bound is active)", bool(p2["sqrtJR_max"] > 1.0),
+                f"{_f(p2['sqrtJR_max'])}; other bounds active: {p2['other_active']}"))
+        rel.append(Relation(
+            tag + "stays stable and converges after the interaction: TCP error (truth) < 10 mm in "
+            "the last 0.5 s", m["tcp_err_final"] < 0.01,
+            f"{m['tcp_err_final'] * 1e3:.1f} mm; TCP error first > {DIVERGED_TCP_M * 1e3:.0f} mm: "
+            + (f"{m['t_diverged']:.2f} s" if not math.isnan(m["t_diverged"]) else "never")
+            + (f"; run ended in mode {mode}" if mode else "")))
     if plain is not None:
-        mb = limit_metrics(plain)
-        rows.append(row("plain Jᵀ, clipped", mb))
+        mq, mb = limit_metrics(d), limit_metrics(plain)
         rel.append(Relation("what the QP buys: with plain clipping the range-space wrench error "
-                            "while limited is larger", bool(mb["sqrtJR_active"] > m["sqrtJR_active"]),
-                            f"max √J_R plain {mb['sqrtJR_active']:.2f} vs QP {m['sqrtJR_active']:.2f}"))
+                            "while limited is larger", bool(mb["sqrtJR_active"] > mq["sqrtJR_active"]),
+                            f"max √J_R plain {mb['sqrtJR_active']:.2f} vs QP {mq['sqrtJR_active']:.2f}"))
+        rows.append(["plain Jᵀ, clipped", "whole run", f"{plain.t[0]:.2f}–{plain.t[-1]:.2f}",
+                     f"{mb['active_s']:.2f}", "", "", "", "", "", "", _f(mb["sqrtJR_max"], 2), "",
+                     "", "", _f(mb["tcp_err_max"] * 1e3, 1), "", "", ""])
     return ExperimentResult("torque-limit", "Torque limit on joint 2 (paper Fig. 8)", header, rows, rel)
 
 
@@ -536,14 +726,10 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
     p.parent.mkdir(parents=True, exist_ok=True)
     if p.exists():
         p.unlink()
-    truth_topic = schemas.topic(cfg.rover_id, "sim", "truth")
     for attempt in range(1, STARTUP_ATTEMPTS + 1):
         rec = open_recorder(cfg, p, sc, "fast", base.source_yaml)
-        rec.register(truth_topic, "rover_hil.Truth", schemas.TRUTH_SCHEMA)
+        record_truth = truth_sink(rec, cfg.rover_id, cfg.rate_hz)
         try:
-            def record_truth(_cycle: int, t_ns: int, d: dict, r: Any = rec) -> None:
-                r.record(truth_topic, t_ns, d)
-
             run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec, truth_sink=record_truth,
                                 controller_factory=_plain if controller == "plain" else None,
                                 watchdog="off", progress=progress)
@@ -618,8 +804,11 @@ def planned_runs(names: Sequence[str], baseline: bool) -> list[PlannedRun]:
         if name == "wheel-distribution":
             plan += [("wheel-distribution-power", "qp", None), ("wheel-distribution-force", "qp", None)]
             plan += [("wheel-distribution-power", "plain", None)] if baseline else []
-        elif name == "qr-sweep":
+        elif name in QR_SWEEPS or name == "steering":
             plan += [(sc, "qp", None) for sc in EXPERIMENTS[name]]
+        elif name == "torque-limit":
+            plan += [(sc, "qp", None) for sc in EXPERIMENTS[name]]
+            plan += [(name, "plain", None)] if baseline else []
         elif name in VARIANTS:
             plan.append((VARIANTS[name][0], "qp", name))
         else:
@@ -716,28 +905,35 @@ def run_all(out_dir: str | Path, *, duration_scale: float = 1.0, baseline: bool 
             r = evaluate_wheel_distribution(p, f, b)
             keys = [("wheel-distribution-power", "qp"), ("wheel-distribution-force", "qp")]
             keys += [("wheel-distribution-power", "plain")] if plain else []
-        elif name == "qr-sweep":
-            qr = {0.1: go("qr-sweep-0.1", "qp"), 1.0: go("qr-sweep-1", "qp"),
-                  1000.0: go("qr-sweep-1000", "qp")}
-            r = evaluate_qr_sweep(qr)
-            keys = [("qr-sweep-0.1", "qp"), ("qr-sweep-1", "qp"), ("qr-sweep-1000", "qp")]
+        elif name in QR_SWEEPS:
+            qr = {q: go(sc, "qp") for q, sc in zip(QR_SWEEPS[name], EXPERIMENTS[name], strict=True)}
+            r = evaluate_qr_sweep(qr, name=name)
+            keys = [(sc, "qp") for sc in EXPERIMENTS[name]]
+        elif name == "steering":
+            from rover_hil.experiments.steering import evaluate_steering  # (it imports this module)
+            r = evaluate_steering({sc: go(sc, "qp") for sc in EXPERIMENTS[name]})
+            keys = [(sc, "qp") for sc in EXPERIMENTS[name]]
         elif name in VARIANTS:
             d = go(VARIANTS[name][0], "qp", name)
             keys = [(name, "qp")]
             r = evaluate_torque_limit(d, None, final_mode=modes[(name, "qp")])
             r.name = name
-            r.title = ("Diagnosis: torque-limit with the base entry of Q_N = 0.1 (not the paper's "
-                       "default 0)")
+            r.title = f"Diagnosis: {VARIANTS[name][0]} with {VARIANTS[name][1]}"
+        elif name == "torque-limit":
+            d, pw = go(name, "qp"), go("torque-limit-paper-weights", "qp")
+            b = go(name, "plain") if plain else None
+            keys = [(name, "qp"), ("torque-limit-paper-weights", "qp")]
+            keys += [(name, "plain")] if plain else []
+            r = evaluate_torque_limit(d, b, final_mode=modes[(name, "qp")], paper=pw,
+                                      paper_final_mode=modes[("torque-limit-paper-weights", "qp")])
         else:
             d = go(name, "qp")
             b = go(name, "plain") if plain else None
             keys = [(name, "qp")] + ([(name, "plain")] if plain else [])
             if name == "tcp-regulation":
                 r = evaluate_tcp_regulation(d, b)
-            elif name == "platform-push":
-                r = evaluate_platform_push(d, b)
             else:
-                r = evaluate_torque_limit(d, b, final_mode=modes[(name, "qp")])
+                r = evaluate_platform_push(d, b)
         for k in keys:
             fig(r, k, f"{k[0]} ({'QP' if k[1] == 'qp' else 'plain baseline'})")
         mode_note(r, keys)
