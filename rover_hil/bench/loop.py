@@ -55,12 +55,16 @@ from rover_hil.daemon.timing import LATE_FRACTION, Clock
 from rover_hil.errors import RoverHilError
 from rover_hil.fileio import write_text_atomic
 from rover_hil.recorder.logtools import read_messages
+from rover_hil.replay.golden import regenerate_one
 from rover_hil.replay.input import load_replay_input
 from rover_hil.replay.run import run_replay
 from rover_hil.sim.launch import cpu_split, run_sim
 
 __all__ = ["LoopBenchError", "run_loop_bench", "render_markdown", "machine"]
 
+#: control time [s] of the log the replay figures are measured on (issue 11: "a 3 s golden log"),
+#: made for the bench with ``rover-hil golden``'s own run (the shipped goldens are 3-10 s)
+REPLAY_LOG_S = 3.0
 
 
 class LoopBenchError(RoverHilError):
@@ -341,10 +345,14 @@ def run_loop_bench(cfg_path: Path, *, scenario: str = "tcp-regulation", lockstep
     say = progress or (lambda _p: None)
     cfg = load_config(cfg_path)
     load_scenario(scenario)  # a bad name fails before anything runs
-    golden = golden_log or Path(__file__).resolve().parents[2] / "logs" / f"{scenario}.mcap"
     out: dict[str, Any] = {"machine": machine(), "config": str(cfg_path)}
     with tempfile.TemporaryDirectory(prefix="rover-hil-bench-") as d:
         tmp = Path(d)
+        if golden_log is None:  # the issue's figure is of a 3 s log; the shipped goldens are longer
+            say(f"a {REPLAY_LOG_S:g} s golden log of {scenario}")
+            golden = regenerate_one(scenario, tmp / "golden", duration_s=REPLAY_LOG_S).log_path
+        else:
+            golden = golden_log
         say("in-loop compute")
         out["in_loop_compute"] = in_loop_compute(cfg, compute_cycles)
         say("lock-step")
