@@ -20,6 +20,8 @@ from __future__ import annotations
 import json
 import math
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -29,10 +31,11 @@ import pytest
 import yaml
 from daemonkit import first_safe, open_command_channel, reasons, run, scenario
 from mcap.reader import make_reader
-from netns import netns_shell, requires_netns
+from netns import popen_in_netns, requires_netns
 
 from drivers import codec
 from rover_hil.recorder.logtools import read_messages
+from rover_hil.recorder.reading import LogError, open_log_prefix
 from rover_hil.telemetry.commands import CommandValidator
 from rover_hil.telemetry.link import TelemetryPublisher
 
@@ -309,8 +312,7 @@ def _rt_config(tmp_path: Path) -> Path:
 def _moving_scenario(tmp_path: Path) -> Path:
     """tcp-regulation whose TCP setpoint circles in the x-z plane from the first cycle to 60 s
     (radius 0.06 m, one turn per 2 s: 0.19 m/s, the speed of the shipped step's steepest part;
-    the paper's gains): wherever a signal lands (start-up takes 1-3 s of the "3 s in" on a
-    loaded machine), the arm is moving, against gravity or with it."""
+    the paper's gains): wherever a signal lands, the arm is moving, against gravity or with it."""
     data = yaml.safe_load((REPO / "configs" / "scenarios" / "tcp-regulation.yaml").read_text())
     data["name"] = "tcp-circle"
     data["duration_s"] = 60.0
@@ -343,6 +345,19 @@ def tcp_motion_after(truth: list[dict], t0_s: float) -> float:
     return max(float(np.linalg.norm(np.subtract(p, later[0]))) for p in later)
 
 
+RUNNING_BEFORE_SIGNAL_S = 1.0  # control time the loop runs (the TCP circling) before the signal
+
+
+def _running_for(log: Path, seconds: float) -> bool:
+    """Whether the growing daemon log ``log`` already holds a ``running`` cycle at control time
+    ``seconds`` or later (what its complete chunks show; False while there is no file)."""
+    try:  # (a chunk being written is no record yet; a read racing the writer may see it torn)
+        return any(m["mode"] == "running" and m["t"] >= seconds
+                   for _, _, m in read_messages(open_log_prefix(log), topics=["/rover/lru/tlm/cycle"]))
+    except LogError:
+        return False
+
+
 def _truth_of(path: Path) -> list[dict]:
     with path.open("rb") as f:
         return [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic.endswith("/sim/truth")]
@@ -354,8 +369,8 @@ def _truth_of(path: Path) -> list[dict]:
 def test_stopped_or_killed_process_ends_still(tmp_path: Path, victim: str, signal_: str, pause_s: float,
                                               figures: Any) -> None:
     """`rover-hil sim --realtime` (daemon and emulator in their own processes) in a loopback-only
-    namespace, the TCP circling (:func:`_moving_scenario`); 3 s in, the victim gets SIGSTOP (then
-    SIGCONT) or SIGKILL. A stopped or dead daemon: every drive's watchdog quick-stops it after
+    namespace, the TCP circling (:func:`_moving_scenario`); once the log shows the loop running
+    for 1 s, the victim gets SIGSTOP (then SIGCONT) or SIGKILL. A stopped or dead daemon: every drive's watchdog quick-stops it after
     ``safety.master_heartbeat_ms`` (the world runs on meanwhile, the drives on their last torque);
     a stopped emulator: the daemon's feedback goes stale and it quick-stops everything."""
     log = tmp_path / "run.mcap"
@@ -363,20 +378,34 @@ def test_stopped_or_killed_process_ends_still(tmp_path: Path, victim: str, signa
     scen = _moving_scenario(tmp_path)
     pid = "$PID" if victim == "daemon" else "$EMU"  # the emulator is the sim process's child
     after = f"sleep {pause_s}; kill -CONT {pid}" if signal_ == "STOP" else "sleep 3"
+    go = tmp_path / "go"
     script = f"""
         $PYTHON -m rover_hil.cli sim --no-isolate --config {cfg} --scenario {scen} --realtime --duration 60 --log {log} &
         PID=$!
-        for i in $(seq 1 300); do [ -e {log} ] && break; sleep 0.1; done
-        sleep 3
+        for i in $(seq 1 3000); do [ -e {go} ] && break; kill -0 $PID 2>/dev/null || break; sleep 0.05; done
         EMU=$(pgrep -P $PID | head -1)
         kill -{signal_} {pid}; {after}
         sleep 2
         kill -TERM $PID 2>/dev/null; wait $PID
-        [ -n "$EMU" ] && kill -TERM $EMU 2>/dev/null; sleep 1
+        [ -n "$EMU" ] && kill -TERM $EMU 2>/dev/null
+        for i in $(seq 1 100); do kill -0 $EMU 2>/dev/null || break; sleep 0.1; done
+        [ -n "$EMU" ] && kill -KILL $EMU 2>/dev/null
         echo done
     """
-    r = netns_shell(script, timeout_s=240)
-    out = r.stdout + r.stderr
+    proc = popen_in_netns(["bash", "-c", script], env={"PYTHON": sys.executable},
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        # the signal lands once the log shows the loop running for RUNNING_BEFORE_SIGNAL_S (the
+        # circle under way), however long a loaded machine takes to start (no fixed sleep)
+        t_end = time.monotonic() + 150.0
+        while time.monotonic() < t_end and proc.poll() is None and not _running_for(log, RUNNING_BEFORE_SIGNAL_S):
+            time.sleep(0.1)
+        go.touch()
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
     assert "done" in out, out[-3000:]
     truth_path = log if log.exists() and signal_ != "KILL" else log.with_name(log.name + ".truth.part")
     truth = _truth_of(truth_path)
@@ -390,7 +419,7 @@ def test_stopped_or_killed_process_ends_still(tmp_path: Path, victim: str, signa
         assert freerun > 100  # the world ran on without the master ...
         coast, t_trig = speed * COAST_S, next(t["t"] for t in truth if t["cycle"] == k0 and not t.get("free_run"))
         _row(figures, "SIGKILL of the daemon (sim process)", k0, drop, travel, ["drives' watchdog"],
-             f"kill -KILL 3 s in, TCP at {speed:.2f} m/s; the emulator ran {freerun} periods on its own", coast)
+             f"kill -KILL after {RUNNING_BEFORE_SIGNAL_S:.0f} s running, TCP at {speed:.2f} m/s; the emulator ran {freerun} periods on its own", coast)
     else:
         cycles = [m for _, _, m in read_messages(log, topics=["/rover/lru/tlm/cycle"])]
         k0 = first_safe(cycles)
@@ -405,7 +434,7 @@ def test_stopped_or_killed_process_ends_still(tmp_path: Path, victim: str, signa
         t_trig = next(t["t"] for t in truth if t["cycle"] >= k_trig and not t.get("free_run"))
         _row(figures, f"SIG{signal_} of the {victim} for {pause_s} s", k0, drop, travel,
              [w.split(":")[1].strip() for w in why],
-             f"kill -{signal_} 3 s in, TCP at {speed:.2f} m/s, SIGCONT after {pause_s} s", coast)
+             f"kill -{signal_} after {RUNNING_BEFORE_SIGNAL_S:.0f} s running, TCP at {speed:.2f} m/s, SIGCONT after {pause_s} s", coast)
     assert speed >= 0.05, speed  # the arm was moving when the signal came
     assert drop <= TCP_DROP_MAX_M + coast and travel <= BASE_TRAVEL_MAX_M, (drop, coast, travel, speed)
     held = tcp_motion_after(truth, t_trig + HELD_AFTER_S)
