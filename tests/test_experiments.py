@@ -1,12 +1,16 @@
-"""The paper's headline relations on short runs through the real chain (daemon ↔ CAN ↔ pybullet).
+"""The paper's headline relations on runs through the real chain (daemon ↔ CAN ↔ pybullet).
 
-Each test runs shortened scenarios in-process (lock-step), reads the MCAP log back and checks the
-relation the paper reports, so a regression in physics or control fails CI. Plus property tests
-of the metric maths and the plain baseline's allocation.
+The QP runs are the committed golden logs (``logs/``: each a whole scenario run with the
+emulator's ground truth): ``tests/test_replay.py`` holds the current code to reproducing every
+golden's commands cycle for cycle, so a relation shown by a golden is shown by the code, and a
+regression in control fails there. The plain baseline (no golden) and the experiments' own
+runner (``run_scenario``, ``run_all``) run here, shortened. Plus property tests of the metric
+maths and the plain baseline's allocation.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import sys
@@ -18,7 +22,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from rover_hil.config.scenario import Waypoint, load_scenario
+from rover_hil.config.scenario import load_scenario
 from rover_hil.experiments.baseline import clipped_allocation
 from rover_hil.experiments.plots import load_run, plot_run, whole_body_torques
 from rover_hil.experiments.run import (
@@ -46,12 +50,13 @@ from rover_hil.experiments.run import (
     wheel_metrics,
 )
 
+LOGS = Path(__file__).resolve().parent.parent / "logs"
 
-def _shortened_platform(name: str, waypoints: list[tuple[float, float]], duration_s: float):
-    sc = load_scenario(name)
-    wps = tuple(Waypoint(t_s=t, xytheta=(x, 0.0, 0.0)) for t, x in waypoints)
-    return sc.model_copy(update={"setpoint": sc.setpoint.model_copy(update={"waypoints": wps}),
-                                 "duration_s": duration_s})
+
+def _golden(name: str):
+    """The golden log of scenario ``name`` (RunData) and the final mode its sidecar records."""
+    side = json.loads((LOGS / f"{name}.json").read_text())
+    return load_run(LOGS / f"{name}.mcap"), side["measured"]["final_mode"]
 
 
 def _run(name: str, tmp: Path, *, duration_s: float | None = None, scenario=None,
@@ -62,17 +67,13 @@ def _run(name: str, tmp: Path, *, duration_s: float | None = None, scenario=None
 
 
 # ------------------------------------------------------------------------------ wheel distribution
-STEEP = [(0.0, 0.0), (0.3, 0.0), (0.45, 0.2), (1.3, 0.2), (1.45, 0.0)]  # the 5-10 s part, moved
-
-
-def test_power_optimal_uses_less_energy_and_slips_less(tmp_path: Path) -> None:
+def test_power_optimal_uses_less_energy_and_slips_less() -> None:
     runs = {}
     for q in ("power", "force"):
-        name = f"wheel-distribution-{q}"
-        sc = _shortened_platform(name, STEEP, 2.2)
-        runs[q], s = _run(name, tmp_path, scenario=sc)
-        assert s.final_mode == "running"
-    mp, mf = wheel_metrics(runs["power"], 0.3), wheel_metrics(runs["force"], 0.3)
+        runs[q], mode = _golden(f"wheel-distribution-{q}")
+        assert mode == "running"
+    steep = 5.0  # the steep trapezoid, 5-10 s
+    mp, mf = wheel_metrics(runs["power"], steep), wheel_metrics(runs["force"], steep)
     assert mf["rear_slip_peak"] > 0.5  # the rear wheels spin with the force-optimal split
     assert mp["energy"] < mf["energy"]
     assert mp["rear_slip_peak"] < mf["rear_slip_peak"]
@@ -81,13 +82,8 @@ def test_power_optimal_uses_less_energy_and_slips_less(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------ qr sweep
-def test_energy_falls_with_q_r_and_the_goal_is_reached(tmp_path: Path) -> None:
-    wps = [(0.0, 0.0), (0.3, 0.0), (0.45, 0.3)]
-    m = {}
-    for q in ("0.1", "1000"):
-        name = f"qr-sweep-{q}"
-        d, _ = _run(name, tmp_path, scenario=_shortened_platform(name, wps, 1.8))
-        m[q] = qr_metrics(d)
+def test_energy_falls_with_q_r_and_the_goal_is_reached() -> None:
+    m = {q: qr_metrics(_golden(f"qr-sweep-{q}")[0]) for q in ("0.1", "1000")}
     assert m["0.1"]["energy_per_move"] < m["1000"]["energy_per_move"]
     assert m["0.1"]["force_err_max"] > m["1000"]["force_err_max"]  # the price: force error
     assert all(not math.isnan(x["t_goal_max"]) for x in m.values())  # goal reached (odometry)
@@ -98,9 +94,9 @@ def test_energy_falls_with_q_r_and_the_goal_is_reached(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------ whole body
-def test_tcp_regulation_converges_with_zero_costs(tmp_path: Path) -> None:
-    d, s = _run("tcp-regulation", tmp_path, duration_s=2.6)
-    assert s.final_mode == "running"
+def test_tcp_regulation_converges_with_zero_costs() -> None:
+    d, mode = _golden("tcp-regulation")
+    assert mode == "running"
     m = tcp_metrics(d)
     assert m["limited_cycles"] == 0
     assert not math.isnan(m["settle_5mm"])  # settles to 5 mm after the ramp
@@ -113,7 +109,8 @@ def test_tcp_regulation_converges_with_zero_costs(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def torque_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     tmp = tmp_path_factory.mktemp("torque")
-    return {c: _run("torque-limit", tmp, duration_s=3.1, controller=c)[0] for c in ("qp", "plain")}
+    return {"qp": _golden("torque-limit")[0],
+            "plain": _run("torque-limit", tmp, duration_s=3.1, controller="plain")[0]}
 
 
 def test_torque_limit_bound_holds_and_is_active(torque_runs: dict) -> None:
@@ -138,7 +135,7 @@ def test_recomputed_jacobian_is_the_controllers_and_phases_come_from_the_truth(
     assert scale > 1.0
     np.testing.assert_allclose(wb["tau_R_check"], d.cycle["tau_R"], atol=1e-3 * scale)
     phases = interaction_phases(d)
-    assert [p[0] for p in phases] == ["push"]  # the 3.1 s run ends inside the push (1-4 s)
+    assert [p[0] for p in phases] == ["push", "pull", "after"]  # push 1-4 s, pull 4-6 s
     assert phases[0][1] == pytest.approx(1.0, abs=0.01)
     before = limit_phase_metrics(d, 0.0, 1.0)
     assert before["active_s"] == 0.0 and before["null_dev"] < 0.05  # free: τ_N = N τ_N,des
@@ -160,9 +157,8 @@ def test_qp_keeps_the_wrench_better_than_clipping(torque_runs: dict) -> None:
     assert mb["tcp_err_max"] > 2 * mq["tcp_err_max"]
 
 
-def test_platform_push_keeps_the_tcp(tmp_path: Path) -> None:
-    # the push phase only (1-3 s), to keep the test short
-    d, _ = _run("platform-push", tmp_path, duration_s=3.0)
+def test_platform_push_keeps_the_tcp() -> None:
+    d, _ = _golden("platform-push")
     m = push_metrics(d)
     assert m["base_max"] > 0.2  # the base is pushed away ...
     assert m["tcp_dev_max"] < PUSH_TCP_TOL_M  # ... while the TCP stays
