@@ -22,7 +22,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from rover_hil.config.scenario import load_scenario
+from rover_hil.config.scenario import Waypoint, load_scenario
 from rover_hil.experiments.baseline import clipped_allocation
 from rover_hil.experiments.plots import load_run, plot_run, whole_body_torques
 from rover_hil.experiments.run import (
@@ -59,6 +59,13 @@ def _golden(name: str):
     return load_run(LOGS / f"{name}.mcap"), side["measured"]["final_mode"]
 
 
+def _shortened_platform(name: str, waypoints: list[tuple[float, float]], duration_s: float):
+    sc = load_scenario(name)
+    wps = tuple(Waypoint(t_s=t, xytheta=(x, 0.0, 0.0)) for t, x in waypoints)
+    return sc.model_copy(update={"setpoint": sc.setpoint.model_copy(update={"waypoints": wps}),
+                                 "duration_s": duration_s})
+
+
 def _run(name: str, tmp: Path, *, duration_s: float | None = None, scenario=None,
          controller: str = "qp"):
     p = tmp / f"{name}-{controller}.mcap"
@@ -79,6 +86,21 @@ def test_power_optimal_uses_less_energy_and_slips_less() -> None:
     assert mp["rear_slip_peak"] < mf["rear_slip_peak"]
     assert mp["front_share"] > mf["front_share"]  # force moved to the front wheels
     assert mp["force_err_rms"] < 5.0  # and the resultant is kept (Q_R = 1000)
+
+
+def test_power_optimal_slips_less_through_the_chain_now(tmp_path: Path) -> None:
+    """The same relation on fresh runs of the emulator (test_replay replays only the daemon: a
+    change of the emulator's wheel-ground physics shows here): the steep step moved to 0.3 s."""
+    steep = [(0.0, 0.0), (0.3, 0.0), (0.45, 0.2), (1.3, 0.2), (1.45, 0.0)]
+    m = {}
+    for q in ("power", "force"):
+        name = f"wheel-distribution-{q}"
+        d, s = _run(name, tmp_path, scenario=_shortened_platform(name, steep, 2.2))
+        assert s.final_mode == "running"
+        m[q] = wheel_metrics(d, 0.3)
+    assert m["force"]["rear_slip_peak"] > 0.5  # the rear wheels spin with the force-optimal split
+    assert m["power"]["rear_slip_peak"] < m["force"]["rear_slip_peak"]
+    assert m["power"]["energy"] < m["force"]["energy"]
 
 
 # ------------------------------------------------------------------------------ qr sweep

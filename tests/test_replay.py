@@ -89,7 +89,7 @@ def test_golden_log_ground_truth_is_consistent_with_its_cycle_records(log: Path)
     """The truth (read with the official mcap reader) is there at the documented rate, on the
     daemon's cycle numbers, and agrees with what the daemon measured: cycle record k saw the
     state of truth record k - 1 (wheel speeds to their resolution; the TCP relative to the base,
-    forward kinematics of the measured joints, to 0.1 mm), and no other alignment fits better."""
+    forward kinematics of the measured joints, to TCP_IN_BASE_TOL_M), and no other alignment fits better."""
     side = json.loads(log.with_suffix(".json").read_text())
     meta, msgs, schemas = _official_read(log)
     assert schemas["/rover/lru/sim/truth"] == "rover_hil.Truth"

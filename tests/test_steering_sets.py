@@ -82,10 +82,9 @@ def test_model_reduced_system_is_7d_along_the_icr_or_the_diagonal(name: str) -> 
     # the rigid base moving with S: no lateral contact velocity, rim speeds = G
     assert m["lateral_max"] <= 1e-12 and m["rim_dev"] <= 1e-12
     # B = SᵀB̄ does the wheels' and joints' power; the reduced dynamics (5) are the constrained
-    # ones (1)-(2) with the multipliers eliminated; the null-space torque (W = M) leaves the TCP
+    # ones (1)-(2) with the multipliers eliminated
     assert m["power_dev"] <= 1e-9
     assert m["kkt_dev"] <= 1e-9
-    assert m["tcp_acc_null"] <= 1e-9
     # odometry inverts the rolling map: rim speeds of a feasible twist give the twist back
     G, s_base = rolling_basis(model.wheel_positions_m, phi)
     for alpha in (0.3, -0.7):

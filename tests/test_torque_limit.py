@@ -253,8 +253,12 @@ def test_active_bound_with_raw_q_r_commands_a_non_conservative_spring(
         K_spr, act_spr = _commanded_stiffness(spring, tm, q, dq, vb)
         if k == free:
             assert not act_raw and not act_spr
-            for K in (K_raw, K_spr):  # the bound inactive: F = F_imp, K_eff = K
-                np.testing.assert_allclose(K, np.diag(K_PAPER), atol=0.05 * 450)
+            for K in (K_raw, K_spr):  # the bound inactive: F = F_imp, K_eff = K, block by block
+                ref = np.diag(K_PAPER)
+                np.testing.assert_allclose(K[:3, :3], ref[:3, :3], atol=0.05 * ref[0, 0])
+                np.testing.assert_allclose(K[3:, 3:], ref[3:, 3:], atol=0.05 * ref[3, 3])
+                np.testing.assert_allclose(K[:3, 3:], 0.0, atol=0.05 * ref[3, 3])  # (N/rad)
+                np.testing.assert_allclose(K[3:, :3], 0.0, atol=0.05 * ref[3, 3])  # (Nm/m)
             continue
         assert act_raw and act_spr  # the bound is active for both at these states
         assert _skew_ratio(K_raw) > 0.05  # circulatory: no potential

@@ -4,11 +4,11 @@ description: >-
   whole-body impedance with the paper's gains; the TCP setpoint follows
   x_des(t) = 0.05 m (1 - cos(2 pi (t - 0.5 s) / 2 s)) in x (0.1 m peak to peak, 2 s period,
   two periods from 0.5 s to 4.5 s, peak acceleration 0.49 m/s^2), sampled every 0.1 s by the
-  waypoints (piecewise-linear in between), then held to 5.5 s. The daemon's setpoint source
-  gives the controller no desired velocity or acceleration (TcpSetpoint vel_W = acc_W = 0), so
-  in the daemon the feed-forward terms are zero and the damping acts on the TCP velocity alone;
-  tests/test_feedforward_joint_range.py runs this trajectory with its exact derivatives through
-  the controller in a closed loop (docs/control.md).
+  waypoints (piecewise-linear in between), then held to 5.5 s. With the feed-forward on, the
+  daemon's setpoint carries the waypoint segment's velocity (its acceleration is zero inside a
+  segment), the damping acts on the velocity error and (13)-(14) add M_c a_des + C_c v_des;
+  tests/test_feedforward_joint_range.py compares it with the same run without the feed-forward,
+  and runs the exact trajectory on a perfect model (docs/control.md).
 duration_s: 5.5
 config_overrides:
   controller.mode: whole_body

@@ -6,8 +6,8 @@ description: >-
   [1, 1, 1, 36, 36, 36] at 450 N/m and 12.5 Nm/rad). With the raw Q_R = I the QP meets the active
   bound by dropping the TCP moment, the orientation goes limp and the run diverges (docs/control.md).
   A user pushes the TCP (+x, half-sine 20 N peak, 1-4 s: the joint-2 bound is active for about
-  1.7 s) and then pulls it (-x, half-sine 30 N peak, 4-6 s: the bound is not reached; a pull
-  strong enough to reach the +5 Nm side still diverges, see docs/control.md). The arm pose keeps
+  1.7 s) and then pulls it (-x, half-sine 30 N peak, 4-6 s: the joint-2 bound is not reached,
+  joint 5 meets its 6.8 Nm bound instead; docs/control.md). The arm pose keeps
   the joint-2 gravity torque at about -1.5 Nm, well inside the bound (the bound applies to the
   total command). The run converges after the interaction.
 duration_s: 8.0

@@ -119,6 +119,9 @@ class SetpointSource:
             offset_arrays = self.scenario.setpoint_offset(t_s)
             dp, drot = offset_arrays
             offset = (*np.asarray(dp, dtype=float).tolist(), *np.asarray(drot, dtype=float).tolist())
+            if self.feedforward:  # (a hold that turns into a ramp at a knot: same pose, new rate)
+                v, w = self.scenario.setpoint_rate(t_s)
+                offset += (*np.asarray(v, dtype=float).tolist(), *np.asarray(w, dtype=float).tolist())
         refs = (self.anchor_pos, self.anchor_R, self.hold, self.command)
         last = self._last_tcp
         if last is not None and last[2] == offset and all(a is b for a, b in zip(last[0], refs, strict=True)):

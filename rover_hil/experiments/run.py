@@ -339,13 +339,14 @@ def platform_force_error(d: RunData) -> np.ndarray:
     rows of B̄ at the logged steering of the first cycle (static steering, the paper's assumption).
     Equal to the logged F_imp − F on every cycle where no wheel bound is active; per wheel and
     axis it scales as 1/(1 + Q_R Σ 1/v_i²): slow wheels make force errors expensive."""
+    from rover_hil.config.rover import AllocationConfig
+    from rover_hil.control.allocator import input_weights
     from rover_hil.experiments.plots import log_model
     from rover_hil.model import update_model
 
     model = log_model(d)
-    alloc = d.config["controller"]["allocation"]
-    q_r = np.asarray(alloc["q_r_platform"], dtype=float)
-    eps = float(alloc.get("power_eps", 0.0)) if alloc.get("q_u") == "power" else math.nan
+    alloc = AllocationConfig.model_validate(d.config["controller"]["allocation"])
+    q_r = np.asarray(alloc.q_r_platform, dtype=float)
     c = d.cycle
     steer = c["steer"][0] if np.isfinite(c["steer"][0]).all() else np.zeros(4)
     tm = update_model(model, model.create_state(), base_xytheta=np.zeros(3), twist_base_b=np.zeros(3),
@@ -353,10 +354,10 @@ def platform_force_error(d: RunData) -> np.ndarray:
     B = np.array(tm.B_bar[:3, :4])
     F_t = c["F_imp"][:, [0, 1, 5]]
     v = c["wheel_vel"] * model.wheel_radius_m
-    q_u = v * v + eps if not math.isnan(eps) else np.ones_like(v)
     out = np.zeros((len(d.t), 3))
     for k in range(len(d.t)):
-        P = np.diag(q_u[k]) + B.T @ (q_r[:, None] * B)
+        q_u = input_weights(alloc, v[k])[:4]  # the controller's own diag(Q_u) of the wheels
+        P = np.diag(q_u) + B.T @ (q_r[:, None] * B)
         f = np.linalg.solve(P, B.T @ (q_r * F_t[k]))
         out[k] = B @ f - F_t[k]
     return out
@@ -580,6 +581,7 @@ def limit_phase_metrics(d: RunData, t0: float, t1: float, joint: int = 1) -> dic
     estimate), the max TCP position error (truth, m), orientation error (rad) and base
     displacement (truth, m).
     """
+    _need_truth(d, "torque-limit phase metrics")
     wb = whole_body_torques(d)
     t, c = d.t, d.cycle
     sel = _mask(t, t0, t1)
@@ -612,7 +614,7 @@ def limit_phase_metrics(d: RunData, t0: float, t1: float, joint: int = 1) -> dic
         "tau_imp_next_max": mx(np.abs(wb["tau_imp"][:, r3]), sel),
         "df_active": mx(np.linalg.norm(dF[:, :3], axis=1), act),
         "dm_active": mx(np.linalg.norm(dF[:, 3:], axis=1), act),
-        "sqrtJR_max": mx(sjr, sel), "sqrtJN_max": mx(sjn, sel),
+        "sqrtJR_max": mx(sjr, sel), "sqrtJN_max": mx(sjn, sel), "sqrtJR_active": mx(sjr, act),
         "E_trans": float(np.sum(np.sum(tw[:, :3] * dF[:, :3], axis=1)[sel]) * d.period_s),
         "E_rot": float(np.sum(np.sum(tw[:, 3:] * dF[:, 3:], axis=1)[sel]) * d.period_s),
         "tcp_err_max": mx(err, sel), "rot_err_max": mx(rot, sel), "base_max": mx(base, sel),
@@ -673,9 +675,12 @@ def evaluate_torque_limit(d: RunData, plain: RunData | None = None,
                                 p2["active_s"] > 0,
                                 f"{p2['active_s']:.2f} s in {p2['active_n']} interval(s)"))
             rel.append(Relation(
-                tag + "phase 2: the range-space error rises (max √J_R in the pull > 1; ≈ 0 while no "
-                "bound is active)", bool(p2["sqrtJR_max"] > 1.0),
-                f"{_f(p2['sqrtJR_max'])}; other bounds active: {p2['other_active']}"))
+                tag + "phase 2: the range-space error rises while the bound is active (max √J_R "
+                "over the pull's cycles at the joint-2 bound > 1; ≈ 0 while no bound is active)",
+                bool(p2["active_s"] > 0 and p2["sqrtJR_active"] > 1.0),
+                (f"{_f(p2['sqrtJR_active'])} at the bound" if p2["active_s"] > 0 else
+                 "the joint-2 bound is not reached in the pull")
+                + f"; max √J_R in the pull {_f(p2['sqrtJR_max'])}, other bounds active: {p2['other_active']}"))
         rel.append(Relation(
             tag + "stays stable and converges after the interaction: TCP error (truth) < 10 mm in "
             "the last 0.5 s", m["tcp_err_final"] < 0.01,

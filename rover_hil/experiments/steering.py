@@ -134,10 +134,11 @@ def model_metrics(model: RoverModel, steering_rad: np.ndarray, q_arm_rad: np.nda
     (``seed``): ``rank_A``, ``n``; ``AS_max`` = max |A S|; ``S_dev`` = 1 - |S_baseᵀ s_expected|;
     ``icr_b``; ``G`` (4,) rim speed per unit feasible twist (m/s); ``rim_dev``: max |rim speed -
     e_iᵀ (contact velocity)| (m/s) and ``lateral_max``: max |lateral contact velocity| (m/s) of the
-    rigid base moving with S_base; ``power_dev``: |vᵀ B u - Σ f_i rim_i - τᵀη̇| (W);
-    ``kkt_dev``: max |S v̇ - z̈_KKT| / max |z̈_KKT|, the reduced dynamics (5) against the
-    constrained ones (1)-(2) solved with the multipliers λ; ``tcp_acc_null``: |J M⁻¹ N τ| / |J M⁻¹ τ|
-    for a random τ (dynamic consistency of the projector (20)-(21) with W = M).
+    rigid base moving with S_base; ``power_dev``: |vᵀ B u - Σ f_i rim_i - τᵀη̇| (W), rim_i from the
+    base's kinematics; ``kkt_dev``: max |S v̇ - z̈_KKT| / max |z̈_KKT|, the reduced dynamics (5)
+    against the constrained ones (1)-(2) solved with the multipliers λ. (That the controller's
+    null-space torque does not accelerate the TCP is checked on a logged cycle with the
+    controller's own projector: :func:`one_cycle_check`'s ``null_tcp_acc``.)
     """
     phi = np.asarray(steering_rad, dtype=float)
     ss = steering_set(model.wheel_positions_m, phi)
@@ -164,7 +165,8 @@ def model_metrics(model: RoverModel, steering_rad: np.ndarray, q_arm_rad: np.nda
     out["lateral_max"] = float(np.abs(np.sum(lat * v_contact, axis=1)).max())
     u = rng.uniform(-20.0, 20.0, 10)
     zd = t.S @ t.v
-    rim = input_matrix_bar(model.wheel_positions_m, phi)[:N_BASE, :N_WHEELS].T @ zd[:N_BASE]
+    # rim speeds from the kinematics of the rigid base (not from B̄): e_iᵀ (contact velocity)
+    rim = np.sum(e * np.column_stack((zd[0] - zd[2] * b, zd[1] + zd[2] * a)), axis=1)
     out["power_dev"] = float(abs(t.v @ (t.B @ u) - u[:N_WHEELS] @ rim - u[N_WHEELS:] @ zd[N_BASE:]))
     # (1)-(2) with the multipliers: [M̄ Aᵀ; A 0] [z̈; -λ] = [B̄u - C̄ż - ḡ; 0] (Ȧ = 0: A is constant
     # in base-frame velocity coordinates)
@@ -179,12 +181,6 @@ def model_metrics(model: RoverModel, steering_rad: np.ndarray, q_arm_rad: np.nda
     zdd = np.linalg.solve(kkt, rhs)[:9]
     vdot = np.linalg.solve(t.M, t.B @ u - h)
     out["kkt_dev"] = float(np.abs(t.S @ vdot - zdd).max() / max(np.abs(zdd).max(), 1e-300))
-    m_inv = np.linalg.inv(t.M)
-    lam = np.linalg.inv(t.J @ m_inv @ t.J.T)
-    N = np.eye(t.n) - t.J.T @ lam @ t.J @ m_inv
-    tau = rng.uniform(-5.0, 5.0, t.n)
-    out["tcp_acc_null"] = float(np.linalg.norm(t.J @ m_inv @ N @ tau)
-                                / np.linalg.norm(t.J @ m_inv @ tau))
     return out
 
 
@@ -196,7 +192,8 @@ def _window(d: RunData, t0: float, t1: float) -> RunData:
         raise PlotError(f"{d.scenario or 'run'}: no cycles in [{t0:g}, {t1:g}) s")
     return replace(d, cycle={k: v[m] for k, v in d.cycle.items()},
                    truth={k: v[m] for k, v in d.truth.items()},
-                   base_des=None if d.base_des is None else d.base_des[m])
+                   base_des=None if d.base_des is None else d.base_des[m],
+                   derived={})  # (the parent's cache holds whole-run arrays)
 
 
 def _true_twist_b(d: RunData) -> np.ndarray:
@@ -422,10 +419,9 @@ def evaluate_steering(runs: Mapping[str, RunData],
                      f"1 − |Sᵀs| {mm['S_dev']:.1e}"),
             Relation(f"{name}: reduced dynamics (5) = constrained (1)-(2); null-space torque does not "
                      "accelerate the TCP (W = M)",
-                     bool(mm["kkt_dev"] <= DYN_TOL and mm["tcp_acc_null"] <= DYN_TOL
-                          and oc["null_tcp_acc"] <= 1e-6),
-                     f"KKT {mm['kkt_dev']:.1e}, |JM⁻¹Nτ|/|JM⁻¹τ| {mm['tcp_acc_null']:.1e}, "
-                     f"in the run {oc['null_tcp_acc']:.1e}"),
+                     bool(mm["kkt_dev"] <= DYN_TOL and oc["null_tcp_acc"] <= 1e-6),
+                     f"KKT {mm['kkt_dev']:.1e}, |J M⁻¹ τ_N| / |J M⁻¹ τ| of the controller's τ_N in the run "
+                     f"{oc['null_tcp_acc']:.1e}"),
             Relation(f"{name}: the emulator's base moves along S (lateral contact speed ≤ "
                      f"{LATERAL_TOL:.0%} of the rim speed, path ≤ {PATH_TOL_M * 1e3:.0f} mm off"
                      + (")" if icr is not None else f", yaw ≤ {YAW_TOL_RAD} rad)"),

@@ -159,14 +159,17 @@ def regenerate_one(scenario: str, out_dir: str | Path, *, duration_s: float | No
     log_path = out / f"{sc.name}.mcap"
     tmp = out / f".{sc.name}.mcap.part"
     every, size = TRUTH_EVERY[0], 0
-    for every in TRUTH_EVERY:
-        run = _record_run(cfg, sc, base.source_yaml, tmp, dur, every)
-        size = tmp.stat().st_size
-        if size < MAX_LOG_BYTES:
-            break
-        log.warning("golden log %s is %d bytes (limit %d) with truth on every %d. cycle",
-                    log_path, size, MAX_LOG_BYTES, every)
-    tmp.replace(log_path)
+    try:
+        for every in TRUTH_EVERY:
+            run = _record_run(cfg, sc, base.source_yaml, tmp, dur, every)
+            size = tmp.stat().st_size
+            if size < MAX_LOG_BYTES:
+                break
+            log.warning("golden log %s is %d bytes (limit %d) with truth on every %d. cycle",
+                        log_path, size, MAX_LOG_BYTES, every)
+        tmp.replace(log_path)
+    finally:
+        tmp.unlink(missing_ok=True)  # (a run that raised leaves no half-written log behind)
     measured = _measure(log_path, cfg.rover_id)
     sidecar = {
         "scenario": sc.name,

@@ -127,7 +127,11 @@ def test_link_cut_ttl_stops_motion_and_no_stale_command_after_reconnect(tmp_path
     rec_stage = res.summary.timing["stages"].get("record", {})
     # (how many of the 500 periods a loaded machine gives the loop is not the test: a publisher
     # that blocked would stop the loop for zenoh's timeouts, seconds; no gap comes near that)
-    times = sorted(t for t in st["cycles_at"].values() if st["t_cut"] <= t <= st["t_cut"] + 2.0)
+    # (the window's ends count: a block running past t_cut + 2 s is a gap up to the next cycle)
+    t_end = st["t_cut"] + 2.0
+    inside = sorted(t for t in st["cycles_at"].values() if st["t_cut"] <= t <= t_end)
+    after = [t for t in st["cycles_at"].values() if t > t_end]
+    times = [st["t_cut"], *inside, min(after, default=t_end)]
     gap_s = max(b - a for a, b in zip(times, times[1:], strict=False))
     assert len(part) >= 20 and gap_s < 0.5, (len(part), gap_s)
     assert rec_stage.get("max_us", 0) < 100_000, rec_stage
