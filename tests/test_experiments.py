@@ -31,6 +31,7 @@ from rover_hil.experiments.run import (
     PUSH_TCP_TOL_M,
     RunProgress,
     energy_j,
+    evaluate_platform_push,
     evaluate_tcp_regulation,
     evaluate_torque_limit,
     interaction_phases,
@@ -181,6 +182,8 @@ def test_qp_keeps_the_wrench_better_than_clipping(torque_runs: dict) -> None:
 
 def test_platform_push_keeps_the_tcp() -> None:
     d, _ = _golden("platform-push")
+    r = evaluate_platform_push(d)  # both phases: the push moves the base, the pull brings it back
+    assert r.passed and len(r.relations) == 4, [x for x in r.relations if not x.passed]
     m = push_metrics(d)
     assert m["base_max"] > 0.2  # the base is pushed away ...
     assert m["tcp_dev_max"] < PUSH_TCP_TOL_M  # ... while the TCP stays
@@ -264,6 +267,17 @@ def test_cli_experiments_writes_results_and_figures(tmp_path: Path) -> None:
     assert "cycles" not in res.output
     bad = CliRunner().invoke(main, ["experiments", "--out", str(tmp_path), "--only", "nope"])
     assert bad.exit_code == 2 and "valid" in bad.output
+
+
+def test_every_number_of_results_md_has_a_committed_log() -> None:
+    """Every run results.md evaluates is committed: a golden per QP run (logs/), a baseline log
+    per plain run (logs/baseline/), each with its truth."""
+    for sc, ctrl, _v in planned_runs(list(EXPERIMENTS), True):
+        p = LOGS / f"{sc}.mcap" if ctrl == "qp" else LOGS / "baseline" / f"{sc}-plain.mcap"
+        assert p.is_file(), p
+    for p in sorted((LOGS / "baseline").glob("*.mcap")):
+        d = load_run(p)
+        assert d.has_truth and len(d.t) == int(round(load_scenario(p.stem.removesuffix("-plain")).duration_s * 250))
 
 
 def test_planned_runs_are_the_runs_run_all_makes_each_once() -> None:

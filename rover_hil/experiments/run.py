@@ -40,7 +40,7 @@ from rover_hil.experiments.plots import (
     whole_body_torques,
 )
 from rover_hil.fileio import write_text_atomic
-from rover_hil.replay.truth_record import truth_sink
+from rover_hil.replay.truth_record import TRUTH_DIGITS, truth_sink
 from rover_hil.sim.inproc import run_inprocess
 
 __all__ = [
@@ -480,28 +480,68 @@ def push_metrics(d: RunData) -> dict[str, float]:
             "ext_max": float(np.max(np.abs(d.truth["ext_wrench"][:, 0])))}
 
 
-def evaluate_platform_push(d: RunData, plain: RunData | None = None) -> ExperimentResult:
-    """Fig. 7: a user pushes the base; the TCP stays."""
-    m = push_metrics(d)
-    header = ["run", "max base displacement [m]", "min base displacement [m]", "final base [m]",
-              "max TCP deviation [mm]", "final TCP deviation [mm]", "max |q̇_arm| [rad/s]",
-              "max |F_ext,x| [N]"]
+def push_phase_metrics(d: RunData, t0: float, t1: float) -> dict[str, float]:
+    """platform-push numbers of one interaction phase [t0, t1) s (truth): base displacement from
+    the start of the run (max, min, at the phase's end) [m]; TCP deviation (max, at the end) [m]."""
+    _need_truth(d, "platform-push phase metrics")
+    sel = _mask(d.t, t0, t1)
+    base = d.truth["base_xytheta"][:, 0] - d.truth["base_xytheta"][0, 0]
+    err = np.linalg.norm(d.truth["tcp_pos"] - d.cycle["tcp_des_pos"], axis=1)
+    idx = np.nonzero(sel)[0]
+    return {"t0": t0, "t1": t1, "base_max": float(np.max(base[sel])), "base_min": float(np.min(base[sel])),
+            "base_end": float(base[idx[-1]]), "tcp_dev_max": float(np.max(err[sel])),
+            "tcp_dev_end": float(err[idx[-1]])}
 
-    def row(name: str, m: dict[str, float]) -> list[str]:
-        return [name, _f(m["base_max"], 3), _f(m["base_min"], 3), _f(m["base_final"], 3),
-                _f(m["tcp_dev_max"] * 1e3, 1), _f(m["tcp_dev_final"] * 1e3, 1), _f(m["dq_max"], 2),
-                _f(m["ext_max"], 1)]
+
+def evaluate_platform_push(d: RunData, plain: RunData | None = None) -> ExperimentResult:
+    """Fig. 7: a user pushes the base, then pulls it back; the TCP stays. Phases from the truth's
+    external force (:func:`interaction_phases`)."""
+    m = push_metrics(d)
+    header = ["run", "phase", "window [s]", "max base displacement [m]", "min base displacement [m]",
+              "base at the phase's end [m]", "max TCP deviation [mm]", "TCP deviation at the end [mm]",
+              "max |q̇_arm| [rad/s]", "max |F_ext,x| [N]"]
+
+    def row(name: str, m: dict[str, float], run: RunData = d) -> list[str]:
+        return [name, "whole run", f"{run.t[0]:.2f}–{run.t[-1]:.2f}", _f(m["base_max"], 3), _f(m["base_min"], 3),
+                _f(m["base_final"], 3), _f(m["tcp_dev_max"] * 1e3, 1), _f(m["tcp_dev_final"] * 1e3, 1),
+                _f(m["dq_max"], 2), _f(m["ext_max"], 1)]
 
     rows = [row("QP", m)]
+    # the base rolls on after a push ends: phase 1 runs from the push to the pull, phase 2 from the
+    # pull to the end of the run (the force's own windows are interaction_phases')
+    force = {name: (a, b) for name, a, b in interaction_phases(d)}
+    end = float(d.t[-1]) + d.period_s
+    phases: dict[str, dict[str, float]] = {}
+    if "push" in force:
+        phases["push"] = push_phase_metrics(d, force["push"][0], force["pull"][0] if "pull" in force else end)
+    if "pull" in force:
+        phases["pull"] = push_phase_metrics(d, force["pull"][0], end)
+    for name, p in phases.items():
+        rows.append(["QP", name, f"{p['t0']:.2f}–{p['t1']:.2f}", _f(p["base_max"], 3), _f(p["base_min"], 3),
+                     _f(p["base_end"], 3), _f(p["tcp_dev_max"] * 1e3, 1), _f(p["tcp_dev_end"] * 1e3, 1), "", ""])
     rel = [
         Relation("the base is displaced by about 0.5 m (0.3–0.8 m)", 0.3 <= m["base_max"] <= 0.8,
                  f"{m['base_max']:.3f} m"),
         Relation(f"the TCP stays: max deviation < {PUSH_TCP_TOL_M * 1e3:.0f} mm",
                  m["tcp_dev_max"] < PUSH_TCP_TOL_M, f"{m['tcp_dev_max'] * 1e3:.1f} mm"),
     ]
+    push, pull = phases.get("push"), phases.get("pull")
+    if push is not None:
+        rel.append(Relation(f"phase 1 (push, until the pull): the base gives way (≥ 0.3 m) while the "
+                            f"TCP stays (< {PUSH_TCP_TOL_M * 1e3:.0f} mm)",
+                            push["base_max"] >= 0.3 and push["tcp_dev_max"] < PUSH_TCP_TOL_M,
+                            f"base {push['base_max']:.3f} m, TCP {push['tcp_dev_max'] * 1e3:.1f} mm"))
+    if push is not None and pull is not None:
+        rel.append(Relation("phase 2 (pull, to the end): the base comes back (at the end less than "
+                            "a quarter of its push displacement from the start) while the TCP stays "
+                            f"(< {PUSH_TCP_TOL_M * 1e3:.0f} mm) and ends on its setpoint (< 5 mm)",
+                            abs(pull["base_end"]) < 0.25 * push["base_max"]
+                            and pull["tcp_dev_max"] < PUSH_TCP_TOL_M and pull["tcp_dev_end"] < 0.005,
+                            f"base {pull['base_end']:.3f} m of {push['base_max']:.3f} m, TCP max "
+                            f"{pull['tcp_dev_max'] * 1e3:.1f} mm, at the end {pull['tcp_dev_end'] * 1e3:.1f} mm"))
     if plain is not None:
         mb = push_metrics(plain)
-        rows.append(row("plain Jᵀ, clipped", mb))
+        rows.append(row("plain Jᵀ, clipped", mb, plain))
     return ExperimentResult("platform-push", "Platform push in the null space (paper Fig. 7)",
                             header, rows, rel)
 
@@ -707,13 +747,16 @@ def _plain(qp_controller: Any) -> Any:
 def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
                  duration_s: float | None = None, scenario: Any | None = None,
                  config_path: str | Path | None = None,
-                 progress: Callable[[int], None] | None = None) -> Any:
+                 progress: Callable[[int], None] | None = None,
+                 truth_digits: int | None = TRUTH_DIGITS) -> Any:
     """Run one scenario in-process (lock-step) into ``log_path`` (MCAP with the ground truth).
 
     ``controller``: 'qp' (the daemon's own) or 'plain' (:mod:`rover_hil.experiments.baseline`);
     ``scenario``: a :class:`rover_hil.config.scenario.Scenario` to use instead of loading ``name``
     (e.g. a shortened copy); ``progress(k)``: called after every control cycle ``k`` (from 1; a
-    start-up retried from scratch counts from 1 again). Returns the daemon's run summary. The emulated drives' master-
+    start-up retried from scratch counts from 1 again); ``truth_digits``: decimals the truth's
+    floats keep (default that of the golden logs, so a fresh run's numbers equal a golden's; None:
+    full precision). Returns the daemon's run summary. The emulated drives' master-
     heartbeat watchdog is off: the run is lock-step (physics only advances on SYNC), so a wall-clock
     stall of a loaded machine must not end an experiment in a quick stop. For the same reason
     the daemon waits up to 1 s for a cycle's TPDOs and 2 s for drive heartbeats
@@ -733,7 +776,7 @@ def run_scenario(name: str, log_path: str | Path, *, controller: str = "qp",
         p.unlink()
     for attempt in range(1, STARTUP_ATTEMPTS + 1):
         rec = open_recorder(cfg, p, sc, "fast", base.source_yaml)
-        record_truth = truth_sink(rec, cfg.rover_id, cfg.rate_hz)
+        record_truth = truth_sink(rec, cfg.rover_id, cfg.rate_hz, digits=truth_digits)
         try:
             run = run_inprocess(cfg, sc, duration_s=duration_s, recorder=rec, truth_sink=record_truth,
                                 controller_factory=_plain if controller == "plain" else None,

@@ -41,16 +41,13 @@ from rover_hil.errors import ConfigError
 from rover_hil.fileio import write_text_atomic
 from rover_hil.provenance import source_revision
 from rover_hil.recorder.logtools import read_messages
-from rover_hil.replay.truth_record import truth_rate_hz, truth_sink, truth_topic
+from rover_hil.replay.truth_record import TRUTH_DIGITS, truth_rate_hz, truth_sink, truth_topic
 from rover_hil.sim.inproc import run_inprocess
 from rover_hil.telemetry.schemas import topic
 
 log = logging.getLogger(__name__)
 
 MAX_LOG_BYTES = 2 * 1024 * 1024  # every golden log must stay below this (compressed) [bytes]
-#: decimals of the truth's floats (1e-6 m, rad, N, Nm, m/s, rad/s): full-precision floats do not
-#: compress (a 10 s log: 0.63 MB of truth at full precision, 0.19 MB at 6 decimals)
-TRUTH_DIGITS = 6
 #: truth decimations tried in order (keep every n-th cycle) until the log fits in MAX_LOG_BYTES
 TRUTH_EVERY = (1, 2, 5, 10)
 

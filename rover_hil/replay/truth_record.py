@@ -24,9 +24,13 @@ from typing import Any
 from rover_hil.errors import ConfigError
 from rover_hil.telemetry import schemas
 
-__all__ = ["TRUTH_METADATA_NAME", "TRUTH_SCHEMA_NAME", "quantise", "truth_rate_hz", "truth_sink",
+__all__ = ["TRUTH_DIGITS", "TRUTH_METADATA_NAME", "TRUTH_SCHEMA_NAME", "quantise", "truth_rate_hz", "truth_sink",
            "truth_topic"]
 
+#: decimals of a committed log's truth floats (1e-6 m, rad, N, Nm, m/s, rad/s): full-precision
+#: floats do not compress (a 10 s log: 0.63 MB of truth at full precision, 0.19 MB at 6 decimals);
+#: the golden logs and the experiments' runs both keep this many
+TRUTH_DIGITS = 6
 #: JSON-schema name of the truth channel (``schemas.TRUTH_SCHEMA``'s title).
 TRUTH_SCHEMA_NAME = "rover_hil.Truth"
 #: MCAP metadata record that describes the truth channel: ``topic``, ``every_n_cycles``,
