@@ -259,12 +259,7 @@ class Scenario(_Frozen):
         Returns ``(pos_m (3,), rot_rad (3,))``: position offset in W [m] and rotation-vector
         offset in W [rad]. Missing components of a waypoint are zero.
         """
-        if self.setpoint.kind != "tcp":
-            raise ConfigError(f"scenario '{self.name}': setpoint_offset needs setpoint.kind 'tcp', "
-                              f"it is '{self.setpoint.kind}'; use platform_setpoint")
-        ts = [w.t_s for w in self.setpoint.waypoints]
-        pos = [w.pos_m or (0.0, 0.0, 0.0) for w in self.setpoint.waypoints]
-        rot = [w.rot_rad or (0.0, 0.0, 0.0) for w in self.setpoint.waypoints]
+        ts, pos, rot = self._tcp_waypoints("setpoint_offset")
         return _interp(ts, pos, t_s), _interp(ts, rot, t_s)
 
     def setpoint_rate(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -273,13 +268,18 @@ class Scenario(_Frozen):
         that ``t_s`` falls on; zero before the first and from the last knot on). The offsets are
         piecewise linear, so this is piecewise constant and the acceleration is zero inside every
         segment (a knot's velocity step is not fed forward)."""
-        if self.setpoint.kind != "tcp":
-            raise ConfigError(f"scenario '{self.name}': setpoint_rate needs setpoint.kind 'tcp', "
-                              f"it is '{self.setpoint.kind}'")
-        ts = [w.t_s for w in self.setpoint.waypoints]
-        pos = [w.pos_m or (0.0, 0.0, 0.0) for w in self.setpoint.waypoints]
-        rot = [w.rot_rad or (0.0, 0.0, 0.0) for w in self.setpoint.waypoints]
+        ts, pos, rot = self._tcp_waypoints("setpoint_rate")
         return _slope(ts, pos, t_s), _slope(ts, rot, t_s)
+
+    def _tcp_waypoints(self, caller: str) -> tuple[list[float], list[Sequence[float]], list[Sequence[float]]]:
+        """The TCP waypoints' times [s], position offsets [m] and rotation vectors [rad] (a
+        missing component zero); ``caller`` names the method in the error of a platform scenario."""
+        if self.setpoint.kind != "tcp":
+            raise ConfigError(f"scenario '{self.name}': {caller} needs setpoint.kind 'tcp', "
+                              f"it is '{self.setpoint.kind}'; use platform_setpoint")
+        wps = self.setpoint.waypoints
+        return ([w.t_s for w in wps], [w.pos_m or (0.0, 0.0, 0.0) for w in wps],
+                [w.rot_rad or (0.0, 0.0, 0.0) for w in wps])
 
     def platform_setpoint(self, t_s: float) -> np.ndarray:
         """Absolute planar base setpoint ``(x_m, y_m, theta_rad)`` in W at ``t_s`` [s], shape (3,)."""
