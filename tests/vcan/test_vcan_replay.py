@@ -17,7 +17,7 @@ from vcankit import REPO, VCAN_CONFIG, cli_env, rover_hil_argv
 
 pytestmark = pytest.mark.vcan
 
-GOLDEN = REPO / "logs" / "qr-sweep-1.mcap"  # 2 s, 500 cycles: the shortest golden log
+GOLDEN = REPO / "logs" / "slope-hold.mcap"  # 3 s, 750 cycles: the shortest golden log
 
 
 def test_replay_check_of_a_golden_log_over_socketcan(tmp_path: Path) -> None:
@@ -29,5 +29,7 @@ def test_replay_check_of_a_golden_log_over_socketcan(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     rep = json.loads(report.read_text())
     assert rep["status"] == "equal" and rep["divergences"] == 0 and rep["first_divergence"] is None
-    assert rep["cycles_replayed"] == rep["cycles_recorded"] == 500
-    assert rep["modes_compared"] == 500 and rep["config_replaced"] is True
+    n = json.loads(GOLDEN.with_suffix(".json").read_text())["cycles"]
+    assert n == 750
+    assert rep["cycles_replayed"] == rep["cycles_recorded"] == n
+    assert rep["modes_compared"] == n and rep["config_replaced"] is True
