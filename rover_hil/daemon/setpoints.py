@@ -114,41 +114,43 @@ class SetpointSource:
             return PlatformSetpoint(xytheta=self.platform(t_s))
         offset_arrays = None
         offset = None
+        rate: tuple[np.ndarray, np.ndarray] | None = None
         if (self.hold is None and getattr(self.command, "kind", "") != "tcp"
                 and self.scenario is not None and self.scenario.setpoint.kind == "tcp"):
             offset_arrays = self.scenario.setpoint_offset(t_s)
             dp, drot = offset_arrays
             offset = (*np.asarray(dp, dtype=float).tolist(), *np.asarray(drot, dtype=float).tolist())
             if self.feedforward:  # (a hold that turns into a ramp at a knot: same pose, new rate)
-                v, w = self.scenario.setpoint_rate(t_s)
-                offset += (*np.asarray(v, dtype=float).tolist(), *np.asarray(w, dtype=float).tolist())
+                rate = self.scenario.setpoint_rate(t_s)
+                offset += (*np.asarray(rate[0], dtype=float).tolist(), *np.asarray(rate[1], dtype=float).tolist())
         refs = (self.anchor_pos, self.anchor_R, self.hold, self.command)
         last = self._last_tcp
         if last is not None and last[2] == offset and all(a is b for a, b in zip(last[0], refs, strict=True)):
             return last[1]
         pos, R = self._tcp(t_s, offset_arrays)  # (the offset is computed once per cycle)
-        if self.feedforward and offset_arrays is not None:
-            vel, acc = self._trajectory_rates(t_s, np.asarray(offset_arrays[1], dtype=float))
+        if rate is not None and offset_arrays is not None:
+            vel, acc = _trajectory_rates(np.asarray(offset_arrays[1], dtype=float), *rate)
             sp = TcpSetpoint(pos_W=pos, R_WD=R, vel_W=vel, acc_W=acc)
         else:
             sp = TcpSetpoint(pos_W=pos, R_WD=R)
         self._last_tcp = (refs, sp, offset)
         return sp
 
-    def _trajectory_rates(self, t_s: float, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ẋ_des (6,) [v m/s; ω rad/s] and ẍ_des (6,) [m/s²; rad/s²] in W of the scenario's TCP
-        trajectory at ``t_s``, for the feed-forward (13)-(14). The position offset is piecewise
-        linear (v its segment's slope, a = 0); R_WD = exp(r) R_anchor with r piecewise linear, so
-        ω = J_l(r) ṙ (J_l the left Jacobian of SO(3): exp(r) · Jexp3(r)) and α = (d/dt J_l(r)) ṙ,
-        here by a central difference along the segment (J_l is smooth)."""
-        v, rdot = self.scenario.setpoint_rate(t_s)  # type: ignore[union-attr]
-        vel, acc = np.zeros(6), np.zeros(6)
-        vel[:3] = v
-        if float(np.dot(rdot, rdot)) > 0.0:
-            def omega(rr: np.ndarray) -> np.ndarray:
-                return pin.exp3(rr) @ pin.Jexp3(rr) @ rdot
 
-            h = _RATE_STEP_S
-            vel[3:] = omega(r)
-            acc[3:] = (omega(r + h * rdot) - omega(r - h * rdot)) / (2.0 * h)
-        return vel, acc
+def _trajectory_rates(r: np.ndarray, v: np.ndarray, rdot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ẋ_des (6,) [v m/s; ω rad/s] and ẍ_des (6,) [m/s²; rad/s²] in W of a scenario's TCP
+    trajectory, for the feed-forward (13)-(14), from its rotation offset ``r`` (3,) rad and the
+    rates :meth:`Scenario.setpoint_rate` gives (``v`` (3,) m/s, ``rdot`` (3,) rad/s). The position
+    offset is piecewise linear (v its segment's slope, a = 0); R_WD = exp(r) R_anchor with r
+    piecewise linear, so ω = J_l(r) ṙ (J_l the left Jacobian of SO(3): exp(r) · Jexp3(r)) and
+    α = (d/dt J_l(r)) ṙ, here by a central difference along the segment (J_l is smooth)."""
+    vel, acc = np.zeros(6), np.zeros(6)
+    vel[:3] = v
+    if float(np.dot(rdot, rdot)) > 0.0:
+        def omega(rr: np.ndarray) -> np.ndarray:
+            return pin.exp3(rr) @ pin.Jexp3(rr) @ rdot
+
+        h = _RATE_STEP_S
+        vel[3:] = omega(r)
+        acc[3:] = (omega(r + h * rdot) - omega(r - h * rdot)) / (2.0 * h)
+    return vel, acc
