@@ -80,6 +80,11 @@ STARTUP_WINDOW_NS = 100_000_000
 _HUNG_GUARD_NS = 250_000_000  # lock-step window once the peer is presumed gone
 _TPDO1_UNPACK = codec.TPDO1_STRUCT.unpack  # (statusword, position counts, torque permille)
 _TPDO2_UNPACK = codec.TPDO2_STRUCT.unpack  # (velocity counts/s, error code, mode display)
+# RPDO1 packers for values already in range: a controlword constant of cia402 and a target the
+# spec's conversion has clamped (±max_torque_permille <= I16, I32 counts) -- codec.encode_rpdo1_*
+# with nothing left to check or clamp
+_RPDO1_CST_PACK = codec.RPDO1_CST_STRUCT.pack
+_RPDO1_CSP_PACK = codec.RPDO1_CSP_STRUCT.pack
 _SYNC_TRIES = 3  # attempts to send one SYNC before the window is given up (no answer can come)
 _HB_OPERATIONAL = codec.encode_heartbeat(codec.HB_OPERATIONAL)
 _new_tuple = tuple.__new__  # a NamedTuple of the hot path from its fields in order (no keyword parsing)
@@ -581,14 +586,15 @@ class DriveBus:
             if withheld is None:
                 permille, clamped = a.joint_torque_nm_to_permille_checked(cmd.torque_nm)
                 self.clamps.count += clamped
-            return (codec.encode_rpdo1_cst(cw, permille, self.clamps),
-                    SentCommand(cw, permille, a.permille_to_joint_torque_nm(permille), withheld, clamped))
-        counts = st.position_counts
+            # (permille_to_joint_torque_nm written out: the same expression, the same bits)
+            return (_RPDO1_CST_PACK(cw, permille),
+                    _new_tuple(SentCommand, (cw, permille, permille * a.joint_nm_per_permille, withheld, clamped)))
+        counts = st.position_counts  # (a decoded I32: in range)
         if withheld is None and cmd.position_rad is not None:
             counts, clamped = a.position_command_counts(cmd.position_rad)
             self.clamps.count += clamped
-        return (codec.encode_rpdo1_csp(cw, counts, self.clamps),
-                SentCommand(cw, counts, a.counts_to_rad(counts), withheld, clamped))
+        return (_RPDO1_CSP_PACK(cw, counts),
+                _new_tuple(SentCommand, (cw, counts, counts / a.counts_per_output_rad, withheld, clamped)))
 
     def write(self, commands: Mapping[int, NodeCommand], *, armed: bool = True) -> Mapping[int, SentCommand]:
         """Encode the RPDO1 of every node for the next exchange (a node missing from

@@ -505,3 +505,24 @@ def test_the_recorders_and_the_link_are_what_the_daemon_takes(tmp_path: Path) ->
     for name in ("publish", "publish_cycle", "subscribe_commands", "subscribe_estop", "stats"):
         assert hasattr(TelemetryPublisher, name), name
     assert not isinstance(MemoryRecorder(), TelemetrySink)
+
+
+def test_record_quaternion_is_pinocchios_to_the_bit() -> None:
+    """The cycle record's quaternions (w, x, y, z) are Eigen's, bit for bit, on both branches of
+    its algorithm (trace > 0 and each largest-diagonal case), and unit norm."""
+    import pinocchio as pin
+
+    from rover_hil.daemon.output import _quat_wxyz
+
+    rng = np.random.default_rng(7)
+    rots = [pin.exp3(rng.normal(size=3) * s) for s in (1e-3, 0.5, 2.0, 3.1) for _ in range(2000)]
+    rots += [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    branches = set()
+    for R in rots:
+        q = pin.Quaternion(R)
+        got = _quat_wxyz(R)
+        assert got.tobytes() == np.array([q.w, q.x, q.y, q.z]).tobytes()
+        tr = float(np.trace(R))
+        branches.add("trace" if tr > 0 else int(np.argmax(np.diag(R))))
+        assert abs(float(got @ got) - 1.0) < 1e-12
+    assert branches == {"trace", 0, 1, 2}

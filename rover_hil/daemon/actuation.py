@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any, Literal
 
 import numpy as np
@@ -20,6 +21,7 @@ from rover_hil.config.rover import N_U, N_WHEELS, RoverConfig
 
 Role = Literal["wheel", "steer", "arm"]
 NodeCommands = dict[str, dict[int, NodeCommand]]  # bus name -> node id -> command
+_NONE: Mapping[int, Any] = MappingProxyType({})  # (a bus that sent nothing)
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,13 +86,15 @@ class Actuation:
     def _commands(self, u: np.ndarray, steer_rad: np.ndarray) -> NodeCommands:
         cmds: NodeCommands = {name: {} for name in self.table.buses}
         r = self._r
+        u_l = np.asarray(u, dtype=float).tolist()  # (plain floats: the same values as float(u[i]))
+        steer_l = np.asarray(steer_rad, dtype=float).tolist()
         for a in self.table:
             if a.role == "wheel":
-                cmds[a.bus][a.node] = NodeCommand(torque_nm=float(u[a.index]) * r)
+                cmds[a.bus][a.node] = NodeCommand(u_l[a.index] * r, None)
             elif a.role == "arm":
-                cmds[a.bus][a.node] = NodeCommand(torque_nm=float(u[N_WHEELS + a.index]))
+                cmds[a.bus][a.node] = NodeCommand(u_l[N_WHEELS + a.index], None)
             else:
-                cmds[a.bus][a.node] = NodeCommand(position_rad=float(steer_rad[a.index]))
+                cmds[a.bus][a.node] = NodeCommand(0.0, steer_l[a.index])
         return cmds
 
     def running(self, u: np.ndarray) -> NodeCommands:
@@ -107,19 +111,20 @@ class Actuation:
     def sent_as_u(self, sent: Mapping[str, Mapping[int, Any]]) -> tuple[np.ndarray, dict[str, str]]:
         """What the last write encoded (``bus -> node -> SentCommand``) in the layout and units
         of ``u`` (10,): wheel torque / r [N], arm torque [Nm]; and actuator -> withheld reason."""
-        u = np.zeros(N_U)
+        u = [0.0] * N_U
         withheld: dict[str, str] = {}
+        r = self._r
         for a in self.table:
-            s = sent.get(a.bus, {}).get(a.node)
+            s = sent.get(a.bus, _NONE).get(a.node)
             if s is None:
                 continue
             if s.withheld is not None:
                 withheld[a.name] = s.withheld
             if a.role == "wheel":
-                u[a.index] = s.value / self._r
+                u[a.index] = s.value / r
             elif a.role == "arm":
                 u[N_WHEELS + a.index] = s.value
-        return u, withheld
+        return np.array(u), withheld
 
     def safe(self, g_u: np.ndarray, M_arm: np.ndarray, dq_arm_rad_s: np.ndarray,
              steer_rad: np.ndarray) -> NodeCommands:
@@ -221,10 +226,12 @@ class WithheldCounter:
 
     def count(self, sent: Mapping[str, Mapping[int, Any]]) -> None:
         """One running cycle's write (bus -> node -> SentCommand)."""
+        run = self._run
         for a in self.table:
-            s = sent.get(a.bus, {}).get(a.node)
+            s = sent.get(a.bus, _NONE).get(a.node)
             if s is None or s.withheld is None:
-                self._run.pop(a.name, None)
+                if run:
+                    run.pop(a.name, None)
                 continue
             key = f"withheld.{a.name}.{s.withheld}"
             self.counters[key] = self.counters.get(key, 0) + 1

@@ -81,11 +81,13 @@ def is_fault(state: Any) -> bool:
 
 @dataclass
 class _LastGood:
-    q_arm: np.ndarray = field(default_factory=lambda: np.zeros(N_ARM))
-    dq_arm: np.ndarray = field(default_factory=lambda: np.zeros(N_ARM))
-    steer: np.ndarray = field(default_factory=lambda: np.zeros(N_STEER))
-    wheel: np.ndarray = field(default_factory=lambda: np.zeros(N_WHEELS))
-    tau: np.ndarray = field(default_factory=lambda: np.zeros(N_U))
+    """The last finite feedback (plain floats, the arrays' layouts)."""
+
+    q_arm: list[float] = field(default_factory=lambda: [0.0] * N_ARM)
+    dq_arm: list[float] = field(default_factory=lambda: [0.0] * N_ARM)
+    steer: list[float] = field(default_factory=lambda: [0.0] * N_STEER)
+    wheel: list[float] = field(default_factory=lambda: [0.0] * N_WHEELS)
+    tau: list[float] = field(default_factory=lambda: [0.0] * N_U)
 
 
 class FeedbackReader:
@@ -100,7 +102,8 @@ class FeedbackReader:
 
     def __init__(self, table: ActuatorTable, safety: SafetyConfig) -> None:
         self.table = table
-        self._tags = tuple((a, a.tag) for a in table)
+        # per actuator, what the loop reads of it (its fields looked up once)
+        self._rows = tuple((a.bus, a.node, a.name, a.role, a.index, a.tag) for a in table)
         self._stale_cycles = int(safety.stale_cycles)
         self._max_wheel = float(safety.max_wheel_speed_rad_s)
         self._last = _LastGood()
@@ -123,7 +126,7 @@ class FeedbackReader:
         """
         last, counters = self._last, self.counters  # (its four keys are there from the start)
         q_arm, dq_arm, steer = last.q_arm.copy(), last.dq_arm.copy(), last.steer.copy()
-        wheel, tau = last.wheel.copy(), last.tau.copy()
+        wheel, tau = last.wheel.copy(), last.tau.copy()  # (lists of floats; arrays at the end)
         stale: list[str] = []
         faults: list[str] = []
         overspeed: list[str] = []
@@ -136,37 +139,39 @@ class FeedbackReader:
         drives: dict[str, Any] = {}
         complete = True
         nodes_of = {name: snap.nodes for name, snap in snaps.items()}
-        for a, tag in self._tags:
-            nf = nodes_of[a.bus].get(a.node)
+        stale_cycles = self._stale_cycles
+        for bus, node, name, role, index, tag in self._rows:
+            nf = nodes_of[bus].get(node)
             if nf is None:
                 stale.append(tag)
                 continue
             state = nf.state  # a str enum: compares and encodes as its value
-            drives[a.name] = nf
-            if nf.fresh:
-                if a.role == "arm":
-                    q_arm[a.index] = nf.position_rad
-                    dq_arm[a.index] = nf.velocity_rad_s
-                    tau[N_WHEELS + a.index] = nf.torque_nm
-                elif a.role == "steer":
-                    steer[a.index] = nf.position_rad
+            drives[name] = nf
+            fresh = nf.fresh
+            if fresh:
+                if role == "arm":
+                    q_arm[index] = nf.position_rad
+                    dq_arm[index] = nf.velocity_rad_s
+                    tau[N_WHEELS + index] = nf.torque_nm
+                elif role == "steer":
+                    steer[index] = nf.position_rad
                 else:
-                    wheel[a.index] = nf.velocity_rad_s
-                    tau[a.index] = nf.torque_nm
+                    wheel[index] = nf.velocity_rad_s
+                    tau[index] = nf.torque_nm
             else:
                 complete = False
                 counters["stale_node_cycles"] += 1
-            if nf.stale or nf.age_cycles >= self._stale_cycles:
+            if nf.stale or nf.age_cycles >= stale_cycles:
                 stale.append(tag)
             if state in _FAULT_STATES:
                 faults.append(tag)
-            elif running and nf.fresh:
+            elif running and fresh:
                 n_off = 0 if state == "operation_enabled" else self._not_enabled.get(tag, 0) + 1
                 self._not_enabled[tag] = n_off
-                if n_off >= self._stale_cycles:
+                if n_off >= stale_cycles:
                     not_enabled.append(f"{tag} {state.value}")
-            if a.role == "wheel" and abs(nf.velocity_rad_s) > self._max_wheel:
-                overspeed.append(f"{a.name} {nf.velocity_rad_s:.1f} rad/s")
+            if role == "wheel" and abs(nf.velocity_rad_s) > self._max_wheel:
+                overspeed.append(f"{name} {nf.velocity_rad_s:.1f} rad/s")
         for bus_name, snap in snaps.items():
             complete = complete and bool(snap.complete)
             counters["dropped_frames"] += int(getattr(snap, "dropped_frames", 0))
@@ -193,13 +198,15 @@ class FeedbackReader:
                     notes.append(Note("error", "bus", f"{bus_name}: {ev.detail}"))
                 elif kind in NOTABLE_BUS_EVENTS:
                     notes.append(Note("warning", "bus", f"{bus_name}: {kind} {ev.detail}".strip()))
-        finite = math.isfinite(float(q_arm.sum() + dq_arm.sum() + steer.sum() + wheel.sum() + tau.sum()))
+        # (a NaN or inf anywhere makes the sum non-finite, as the arrays' sums did)
+        finite = math.isfinite(sum(q_arm) + sum(dq_arm) + sum(steer) + sum(wheel) + sum(tau))
         if finite:
             self._last = _LastGood(q_arm, dq_arm, steer, wheel, tau)
         if not complete:
             counters["incomplete_snapshots"] += 1
-        fb = Feedback(q_arm_rad=q_arm, dq_arm_rad_s=dq_arm, steer_rad=steer, wheel_omega_rad_s=wheel,
-                      torque_nm=tau, drives=drives, complete=complete, finite=finite)
+        fb = Feedback(q_arm_rad=np.array(q_arm), dq_arm_rad_s=np.array(dq_arm), steer_rad=np.array(steer),
+                      wheel_omega_rad_s=np.array(wheel), torque_nm=np.array(tau), drives=drives,
+                      complete=complete, finite=finite)
         facts = CycleFacts(stale_nodes=tuple(stale), fault_nodes=tuple(faults), emcy=tuple(emcy),
                            bus_off=tuple(bus_off), second_master=tuple(second_master),
                            non_finite_state=not finite,

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
-import pinocchio as pin
 
 from rover_hil.config.rover import N_ARM, N_WHEELS, WHEEL_KEYS
 from rover_hil.daemon.feedback import Note
@@ -303,8 +302,29 @@ class StopLog:
 
 
 def _quat_wxyz(R: np.ndarray) -> np.ndarray:
-    q = pin.Quaternion(np.asarray(R))
-    return np.array([q.w, q.x, q.y, q.z])
+    """Unit quaternion (w, x, y, z) of a rotation matrix R (3, 3): Eigen's algorithm (what
+    ``pinocchio.Quaternion(R)`` computes), in the same operation order, so the same bits, on
+    plain floats (no Eigen object per call)."""
+    m = R.tolist()
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+    t = m00 + (m11 + m22)  # (Eigen's trace, summed in this order)
+    if t > 0.0:
+        t = math.sqrt(t + 1.0)
+        w = 0.5 * t
+        t = 0.5 / t
+        return np.array((w, (m21 - m12) * t, (m02 - m20) * t, (m10 - m01) * t))
+    i = 1 if m11 > m00 else 0
+    if m22 > m[i][i]:
+        i = 2
+    j = (i + 1) % 3
+    k = (j + 1) % 3
+    t = math.sqrt(m[i][i] - m[j][j] - m[k][k] + 1.0)
+    xyz = [0.0, 0.0, 0.0]
+    xyz[i] = 0.5 * t
+    t = 0.5 / t
+    xyz[j] = (m[j][i] + m[i][j]) * t
+    xyz[k] = (m[k][i] + m[i][k]) * t
+    return np.array(((m[k][j] - m[j][k]) * t, *xyz))
 
 
 def cycle_record(*, k: int, t_s: float, mode: str, est: Any, fb: Any, step: ControlStep, period_us: float,
