@@ -117,6 +117,11 @@ _SEQ_MOD = 1 << 32
 _SEQ_HALF = 1 << 31
 
 _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux, not exported by Python
+#: One received frame without a Message object: (id word -- the arbitration id with the SocketCAN
+#: flags CAN_EFF_FLAG / CAN_RTR_FLAG / CAN_ERR_FLAG --, DLC, data bytes (none for a remote
+#: frame), receipt time [s, time.time], is_rx). :meth:`BurstMulticastBus.recv_frames` returns them.
+FrameRecord = tuple[int, int, bytes, float, bool]
+
 _RX_BUFFER_BYTES = 65536  # > largest UDP payload: a datagram is never truncated
 _MAX_DROPS_UNCHECKED = 1024  # dropped datagrams read in a row before the timeout is checked
 _MAX_SENDERS = 4096  # sequence state kept for at most this many senders (oldest evicted)
@@ -343,7 +348,7 @@ class BurstMulticastBus(BusABC):
 
         # receive side (one receiving thread at a time; lost counters under _stats_lock)
         self._stats_lock = threading.Lock()
-        self._rxq: collections.deque[Message] = collections.deque()
+        self._rxq: collections.deque[FrameRecord] = collections.deque()  # decoded, not handed out
         self._buf = bytearray(_RX_BUFFER_BYTES)
         self._mv = memoryview(self._buf)
         self._last_seq: dict[int, int] = {}
@@ -582,10 +587,10 @@ class BurstMulticastBus(BusABC):
         rxq = self._rxq
         if rxq and self._filters is None and len(self._pending) == 1 and not self._closed \
                 and not _BUS_LOG.isEnabledFor(BusABC.RECV_LOGGING_LEVEL):
-            msg = rxq.popleft()
+            rec = rxq.popleft()
             if self._signalled and not rxq:
                 self._clear_signal()
-            return msg
+            return message_of(rec, self._channel)
         return super().recv(timeout)
 
     def recv_all(self, timeout: float | None = None) -> list[Message]:
@@ -604,10 +609,41 @@ class BurstMulticastBus(BusABC):
         out = [first]
         if self._filters is None:
             rxq = self._rxq
-            while rxq:
-                out.append(rxq.popleft())
+            channel = self._channel
+            out.extend(message_of(rec, channel) for rec in rxq)
+            rxq.clear()
             if self._signalled:
                 self._clear_signal()
+        return out
+
+    def recv_frames(self, timeout: float | None = None) -> list[FrameRecord]:
+        """Every frame there is as a plain :data:`FrameRecord` ``(id_word, dlc, data,
+        timestamp, is_rx)``, waiting up to ``timeout`` s (None: without limit) for the first;
+        [] after the timeout. :meth:`recv_all` without a :class:`can.Message` per frame (the hook
+        ``drivers.bus.DriveCanBus.recv_frames`` uses): ``id_word`` is the datagram's id word
+        (SocketCAN flags in bits 29-31, see the module docstring), ``data`` the payload (empty
+        for a remote frame, whose requested length is ``dlc``), ``timestamp`` the receipt time
+        (:func:`time.time`, s), ``is_rx`` False for this bus's own frames. The frames and their
+        order are those :meth:`recv` would hand out; with ``can_filters`` set (or python-can's
+        receive logging on) they are :meth:`recv_all`'s, filtered, as records.
+
+        Raises:
+            can.CanOperationError: the bus is shut down, or the socket failed.
+        """
+        if self._filters is not None or _BUS_LOG.isEnabledFor(BusABC.RECV_LOGGING_LEVEL):
+            return [record_of(m) for m in self.recv_all(timeout)]
+        if self._closed:
+            raise can.CanOperationError(f"{self.channel_info}: bus is shut down")
+        if len(self._pending) > 1:  # (a sender turning to receiving: its burst goes out first)
+            with self._lock:
+                self._flush_quiet_locked()
+        rxq = self._rxq
+        if not rxq and not self._wait_queued(timeout):
+            return []
+        out = list(rxq)
+        rxq.clear()
+        if self._signalled:
+            self._clear_signal()
         return out
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
@@ -616,9 +652,14 @@ class BurstMulticastBus(BusABC):
         if len(self._pending) > 1:
             with self._lock:
                 self._flush_quiet_locked()
-        rxq = self._rxq
-        if rxq:
+        if self._rxq or self._wait_queued(timeout):
             return self._pop(), False
+        return None, False
+
+    def _wait_queued(self, timeout: float | None) -> bool:
+        """Read datagrams until a frame is queued (True) or ``timeout`` s have passed (False;
+        also when the bus is shut down meanwhile). The socket is only waited on with ``poll``."""
+        rxq = self._rxq
         deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
         recv_into = self._sock.recv_into
         buf = self._buf
@@ -630,22 +671,22 @@ class BurstMulticastBus(BusABC):
                 n = -1
             except OSError as exc:
                 if self._closed:
-                    return None, False
+                    return False
                 raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") \
                     from exc
             if n >= 0:
                 if self._closed:
-                    return None, False
+                    return False
                 self._ingest(n)
                 if rxq:
-                    return self._pop(), False
+                    return True
                 # a dropped datagram (own or malformed): read on while datagrams are queued,
                 # so recv(0) never misses a frame queued behind one; a flood of them only
                 # bounds the call by the timeout every _MAX_DROPS_UNCHECKED datagrams
                 dropped += 1
                 if dropped % _MAX_DROPS_UNCHECKED == 0 and deadline is not None \
                         and time.monotonic() >= deadline:
-                    return None, False
+                    return False
                 continue
             # nothing queued in the socket: block until readable or the deadline
             if deadline is None:
@@ -653,7 +694,7 @@ class BurstMulticastBus(BusABC):
             else:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    return None, False
+                    return False
                 ms = _poll_ms(remaining)
             poller = getattr(self._tls, "poller", None)
             if poller is None:
@@ -669,16 +710,16 @@ class BurstMulticastBus(BusABC):
                 with self._lock:
                     self._rx_waiting -= 1
             if self._closed:
-                return None, False
+                return False
             if not ready and deadline is not None and time.monotonic() >= deadline:
-                return None, False
+                return False
 
     def _pop(self) -> Message:
         rxq = self._rxq
-        msg = rxq.popleft()
+        rec = rxq.popleft()
         if self._signalled and not rxq:
             self._clear_signal()
-        return msg
+        return message_of(rec, self._channel)
 
     def _ingest(self, n: int) -> None:
         """Decode the datagram of ``n`` bytes in the receive buffer into the queue."""
@@ -693,7 +734,7 @@ class BurstMulticastBus(BusABC):
         if own and not self.receive_own_messages:
             self._own_dropped += 1
             return
-        msgs = _decode_records(self._mv[HEADER_SIZE:n], time.time(), self._channel, not own)
+        msgs = _decode_records(self._mv[HEADER_SIZE:n], time.time(), not own)
         if msgs is None:
             self._malformed += 1
             return
@@ -799,41 +840,54 @@ def _poll_ms(timeout: float | None) -> int:
     return math.ceil(timeout * 1000.0)
 
 
-def _decode_records(payload: memoryview, ts: float, channel: str,
-                    is_rx: bool) -> list[Message] | None:
-    """Frame records -> Messages (None if a record is invalid)."""
-    out: list[Message] = []
+def _decode_records(payload: memoryview, ts: float, is_rx: bool) -> list[FrameRecord] | None:
+    """Frame records of a datagram -> :data:`FrameRecord` tuples (None if one is invalid)."""
+    out: list[FrameRecord] = []
     append = out.append
-    if _FAST_MESSAGE:
-        new = Message.__new__
-        for word, dlc, data in _REC_iter_unpack(payload):
-            if dlc > 8:
-                return None
-            m = new(Message)
-            m.timestamp = ts
-            m.arbitration_id = word & CAN_ID_MASK
-            m.is_extended_id = word & CAN_EFF_FLAG != 0
-            m.is_error_frame = word & CAN_ERR_FLAG != 0
-            m.channel = channel
-            m.is_fd = False
-            m.is_rx = is_rx
-            m.bitrate_switch = False
-            m.error_state_indicator = False
-            m.dlc = dlc
-            if word & CAN_RTR_FLAG:
-                m.is_remote_frame = True
-                m.data = bytearray()
-            else:
-                m.is_remote_frame = False
-                m.data = bytearray(data if dlc == 8 else data[:dlc])
-            append(m)
-    else:  # pragma: no cover - only with a python-can whose Message has other slots
-        for word, dlc, data in _REC_iter_unpack(payload):
-            if dlc > 8:
-                return None
-            rtr = word & CAN_RTR_FLAG != 0
-            append(Message(timestamp=ts, arbitration_id=word & CAN_ID_MASK,
-                           is_extended_id=word & CAN_EFF_FLAG != 0, is_remote_frame=rtr,
-                           is_error_frame=word & CAN_ERR_FLAG != 0, channel=channel,
-                           dlc=dlc, data=None if rtr else data[:dlc], is_rx=is_rx))
+    for word, dlc, data in _REC_iter_unpack(payload):
+        if dlc > 8:
+            return None
+        if word & CAN_RTR_FLAG:
+            data = b""
+        elif dlc != 8:
+            data = data[:dlc]
+        append((word, dlc, data, ts, is_rx))
     return out
+
+
+def message_of(rec: FrameRecord, channel: str | None) -> Message:
+    """The :class:`can.Message` of a :data:`FrameRecord` (what ``recv`` hands out)."""
+    word, dlc, data, ts, is_rx = rec
+    if _FAST_MESSAGE:
+        m = Message.__new__(Message)
+        m.timestamp = ts
+        m.arbitration_id = word & CAN_ID_MASK
+        m.is_extended_id = word & CAN_EFF_FLAG != 0
+        m.is_error_frame = word & CAN_ERR_FLAG != 0
+        m.channel = channel
+        m.is_fd = False
+        m.is_rx = is_rx
+        m.bitrate_switch = False
+        m.error_state_indicator = False
+        m.dlc = dlc
+        m.is_remote_frame = word & CAN_RTR_FLAG != 0
+        m.data = bytearray(data)
+        return m
+    rtr = word & CAN_RTR_FLAG != 0  # pragma: no cover - only with a python-can whose Message has other slots
+    return Message(timestamp=ts, arbitration_id=word & CAN_ID_MASK,  # pragma: no cover
+                   is_extended_id=word & CAN_EFF_FLAG != 0, is_remote_frame=rtr,
+                   is_error_frame=word & CAN_ERR_FLAG != 0, channel=channel,
+                   dlc=dlc, data=None if rtr else data, is_rx=is_rx)
+
+
+def record_of(msg: Message) -> FrameRecord:
+    """The :data:`FrameRecord` of a classic CAN message (the inverse of what ``recv`` builds)."""
+    word = msg.arbitration_id
+    if msg.is_extended_id:
+        word |= CAN_EFF_FLAG
+    if msg.is_error_frame:
+        word |= CAN_ERR_FLAG
+    if msg.is_remote_frame:
+        return (word | CAN_RTR_FLAG, msg.dlc or 0, b"", msg.timestamp, msg.is_rx)
+    data = bytes(msg.data or b"")
+    return (word, len(data), data, msg.timestamp, msg.is_rx)

@@ -36,7 +36,7 @@ from typing import Literal
 
 import can
 
-from drivers.burst import new_message
+from drivers.burst import message_of, new_message
 from drivers.codec import Emcy
 from drivers.errors import BusOpenError
 from drivers.spec import BusSpec
@@ -58,6 +58,7 @@ _CAN_ERR_CRTL_RX_PASSIVE = 0x10
 _CAN_ERR_CRTL_TX_PASSIVE = 0x20
 
 _MAX_EVENTS = 4096
+_SFF_MAX = 0x7FF  # largest 11-bit arbitration id
 
 
 @dataclass(frozen=True)
@@ -130,7 +131,10 @@ class DriveCanBus:
         self._closed = False
         self.bus_off = False  # a bus-off error frame was seen: the controller is off the bus
         self._unread: deque[can.Message] = deque()  # taken from the interface, not yet handed out
+        # (id, data) a recv_frames caller put back: handed out first, by whichever receive
+        self._unread_frames: deque[tuple[int, bytes]] = deque()
         self._recv_all = getattr(raw, "recv_all", None)
+        self._recv_frames = getattr(raw, "recv_frames", None) if not self._tagged else None
         self._sent = self._send_failed = self._received = 0
         self._echoes = self._gaps = self._error_frames = self._overflow = 0
 
@@ -227,6 +231,9 @@ class DriveCanBus:
         An interface with the hook ``recv_all(timeout)`` (``rover_hil_burst``, the replay
         player: every frame already there at once) fills a local queue, so a frame costs a pop;
         frames are still handed out one by one (what a caller leaves stays for its next call)."""
+        if self._unread_frames:
+            self._received += 1
+            return new_message(*self._unread_frames.popleft())
         unread = self._unread
         if unread:
             self._received += 1
@@ -247,31 +254,88 @@ class DriveCanBus:
                     time.sleep(min(remaining if remaining is not None else 0.01, 0.01))
                 msgs = []
             for msg in msgs:
-                if msg is None:
-                    continue
-                if msg.is_error_frame:
-                    self._error_frames += 1
-                    kind = classify_error_frame(msg)
-                    self.record(BusEvent(kind, self.name,  # type: ignore[arg-type]
-                                         time.monotonic_ns(), arbitration_id=msg.arbitration_id,
-                                         detail=bytes(msg.data).hex()))
-                    if kind == "bus_off":
-                        self.bus_off = True
-                    continue
-                if self._tagged and not self._accept_tagged(msg):
-                    continue
-                unread.append(msg)
+                if msg is not None and self._accept(msg):
+                    unread.append(msg)
             if unread:
                 self._received += 1
                 return unread.popleft()
             if self.bus_off or self._closed or (deadline is not None and time.monotonic() >= deadline):
                 return None  # bus off: nothing more will come, let the caller see it now
 
+    def _accept(self, msg: can.Message) -> bool:
+        """Whether a received frame is a data frame for the caller: an error frame becomes an
+        event (bus off sets :attr:`bus_off`), an echo of our own (udp_multicast) is dropped."""
+        if msg.is_error_frame:
+            self._error_frames += 1
+            kind = classify_error_frame(msg)
+            self.record(BusEvent(kind, self.name,  # type: ignore[arg-type]
+                                 time.monotonic_ns(), arbitration_id=msg.arbitration_id,
+                                 detail=bytes(msg.data).hex()))
+            if kind == "bus_off":
+                self.bus_off = True
+            return False
+        return not self._tagged or self._accept_tagged(msg)
+
+    def recv_frames(self, timeout_s: float | None) -> list[tuple[int, bytes]]:
+        """:meth:`recv_batch` as ``(arbitration_id, data bytes)`` pairs: every data frame
+        already taken from the interface, in order, waiting up to ``timeout_s`` seconds for the
+        first; [] after the timeout. Over an interface with the hook ``recv_frames``
+        (``rover_hil_burst``) no :class:`can.Message` is built for an 11-bit data frame; any
+        other frame goes the way of :meth:`recv` (error frames become events). What a caller
+        does not use goes back with :meth:`unread_frames_front`."""
+        if self._unread_frames:
+            out = list(self._unread_frames)
+            self._unread_frames.clear()
+            self._received += len(out)
+            return out
+        hook = self._recv_frames
+        if hook is None or self._unread:
+            return [(m.arbitration_id, bytes(m.data)) for m in self.recv_batch(timeout_s)]
+        deadline = None if timeout_s is None else time.monotonic() + max(timeout_s, 0.0)
+        channel = self.spec.channel
+        while True:
+            remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            try:
+                recs = hook(remaining)
+            except (can.CanError, OSError, ValueError) as exc:
+                self.record(BusEvent("recv_failed", self.name, time.monotonic_ns(),
+                                     detail=repr(exc)))
+                if self._closed:
+                    return []
+                if remaining is None or remaining > 0:  # (as recv: never make a caller spin)
+                    time.sleep(min(remaining if remaining is not None else 0.01, 0.01))
+                recs = []
+            out = []
+            for rec in recs:
+                word = rec[0]
+                if word <= _SFF_MAX:  # an 11-bit data frame: no flag bit set
+                    out.append((word, rec[2]))
+                    continue
+                msg = message_of(rec, channel)
+                if self._accept(msg):
+                    out.append((msg.arbitration_id, bytes(msg.data)))
+            if out:
+                self._received += len(out)
+                return out
+            if self.bus_off or self._closed or (deadline is not None and time.monotonic() >= deadline):
+                return []
+
+    def unread_frames_front(self, frames: Sequence[tuple[int, bytes]]) -> None:
+        """Put ``(arbitration_id, data)`` pairs of a :meth:`recv_frames` back, in order, ahead
+        of everything unread (the next receive of either kind hands them out first)."""
+        self._unread_frames.extendleft(reversed(frames))
+        self._received -= len(frames)
+
     def recv_batch(self, timeout_s: float | None) -> list[can.Message]:
         """Every data frame already taken from the interface, in order, waiting up to
         ``timeout_s`` seconds (like :meth:`recv`) while there is none; [] after the timeout.
         What a caller does not use goes back with :meth:`unread_front`, so a batch changes no
         frame's order or fate, only the cost per frame."""
+        if self._unread_frames:  # (put back by a recv_frames caller: they come first)
+            out = [new_message(cob, data) for cob, data in self._unread_frames]
+            self._received += len(out)
+            self._unread_frames.clear()
+            return out
         unread = self._unread
         if not unread:
             first = self.recv(timeout_s)  # (fills the local queue with the rest of its batch)

@@ -645,21 +645,20 @@ class DriveBus:
         window = self.feedback == "previous_sync" and not self.lockstep
         now = self._now_ns()
         fixed = self._stamp_ns() if self.lockstep else None  # lock-step: simulated time of this SYNC
-        recv_batch, receive, prev = self.bus.recv_batch, self._receive, self.cycle - 1
+        recv_frames, receive, prev = self.bus.recv_frames, self._receive, self.cycle - 1
         # a flood faster than we read must not hold the SYNC back for ever: DRAIN_MAX_NS at most
         # on the wall clock; in lock-step (where the frames must not depend on machine load) the
         # hang guard of seconds
         limit_ns = self.hang_guard_ns if self.lockstep else DRAIN_MAX_NS
         t_drain_end = time.monotonic_ns() + limit_ns
         wall_ns = time.time_ns
-        while batch := recv_batch(0.0):
-            for msg in batch:
-                data = bytes(msg.data)
-                frames.append(_new_tuple(RawFrame, (fixed or wall_ns(), "rx", msg.arbitration_id, len(data), data)))
-                if receive(msg.arbitration_id, data, prev, window, events, now) is None:
+        while batch := recv_frames(0.0):
+            for cob, data in batch:
+                frames.append(_new_tuple(RawFrame, (fixed or wall_ns(), "rx", cob, len(data), data)))
+                if receive(cob, data, prev, window, events, now) is None:
                     dropped += 1
-            if time.monotonic_ns() >= t_drain_end and (rest := recv_batch(0.0)):
-                self.bus.unread_front(rest)
+            if time.monotonic_ns() >= t_drain_end and (rest := recv_frames(0.0)):
+                self.bus.unread_frames_front(rest)
                 events.append(BusEvent("overload", self.name, time.monotonic_ns(),
                                        detail=f"frames still waiting at SYNC {self.cycle} after "
                                               f"{limit_ns // 1_000_000} ms of reading: the bus carries "
@@ -810,13 +809,13 @@ class DriveBus:
         now = self._now_ns()
         fixed = self._stamp_ns() if self.lockstep else None  # lock-step: simulated time of this SYNC
         bus = self.bus
-        recv_batch, receive, mono = bus.recv_batch, self._receive, time.monotonic_ns
+        recv_frames, receive, mono = bus.recv_frames, self._receive, time.monotonic_ns
         wall_ns, bus_now = time.time_ns, self._now_ns
         want1 = {n for n, st in self._nodes.items() if st.fresh1_sync != c}
         want2 = {n for n, st in self._nodes.items() if st.fresh2_sync != c and self._tpdo2_due(st, c)}
         # frame by frame as they came (a batch only saves the receive call per frame; what is left
         # of it when the window closes goes back for the next exchange)
-        batch: list[can.Message] = []
+        batch: list[tuple[int, bytes]] = []
         i = 0
         # lock-step, once the drive side has shown it closes its answers with TIME: the window
         # closes on that TIME frame alone, never on the last TPDO -- a drive side whose TIME
@@ -835,13 +834,11 @@ class DriveBus:
                                                   f"(drive side gone or stopped?)"))
                 break
             if i == len(batch):
-                batch, i = recv_batch(remaining / 1e9), 0
+                batch, i = recv_frames(remaining / 1e9), 0
                 if not batch:
                     continue
-            msg = batch[i]
+            cob, data = batch[i]
             i += 1
-            cob = msg.arbitration_id
-            data = bytes(msg.data)
             frames.append(_new_tuple(RawFrame, (fixed or wall_ns(), "rx", cob, len(data), data)))
             kind = receive(cob, data, c, True, events, now if fixed else bus_now())
             if kind is FrameKind.TPDO1:
@@ -853,7 +850,7 @@ class DriveBus:
             elif kind is FrameKind.TIME and self.lockstep:
                 break  # the drive side closed its answer to this SYNC
         if i < len(batch):
-            bus.unread_front(batch[i:])
+            bus.unread_frames_front(batch[i:])
         # the sync whose answers this snapshot holds
         sync = c if same_sync else c - 1
         complete = self._complete(sync)

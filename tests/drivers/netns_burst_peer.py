@@ -7,7 +7,7 @@ non-zero with a traceback. Only loopback and the multicast group are ever addres
     python netns_burst_peer.py ping  --port P --cycles N   # with an `echo` process
     python netns_burst_peer.py echo  --port P --cycles N
     python netns_burst_peer.py own | burst | blocked | malformed | nonblocking | gap |
-                               roundtrip | notifier | shutdown | canbus [--port P]
+                               roundtrip | frames | notifier | shutdown | canbus [--port P]
     python netns_burst_peer.py send-until --port P --file F --needle S   # feeds can.logger
     python netns_burst_peer.py bench [--port P]                          # costs (not a test)
 
@@ -373,6 +373,57 @@ def cmd_roundtrip(a: argparse.Namespace) -> None:
     out["nothing_more"] = rx.recv(0.2) is None
     tx.shutdown()
     rx.shutdown()
+    _out(out)
+
+
+def cmd_frames(a: argparse.Namespace) -> None:
+    """recv_frames hands out, as plain records, the frames recv would (order, ids, flags, DLC,
+    data); DriveCanBus.recv_frames turns them into (id, data) pairs and error frames into
+    events, and frames put back come first for either kind of receive."""
+    from drivers.burst import message_of, record_of
+    from drivers.bus import DriveCanBus
+    from drivers.spec import BusSpec
+
+    tx = BurstMulticastBus(GROUP, a.port)
+    rx = BurstMulticastBus(GROUP, a.port)
+    msgs = [
+        can.Message(arbitration_id=0x181, data=bytes([1, 2, 3, 4, 5, 6, 7, 8]), is_extended_id=False),
+        can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False),
+        can.Message(arbitration_id=0x1FFFFFFF, data=b"\x09", is_extended_id=True),
+        can.Message(arbitration_id=0x456, is_remote_frame=True, dlc=5, is_extended_id=False),
+        can.Message(is_error_frame=True, arbitration_id=0x40, data=bytes(8)),
+    ] + [can.Message(arbitration_id=0x280 + n, data=bytes(range(n)), is_extended_id=False)
+         for n in range(9)]
+    for m in msgs:
+        tx.send(m)
+    recs: list = []
+    t_end = time.monotonic() + HANG_S
+    while len(recs) < len(msgs) and time.monotonic() < t_end:
+        recs += rx.recv_frames(1.0)
+    out: dict = {"sent": [_frame(m) for m in msgs],
+                 "records": [_frame(message_of(r, GROUP)) for r in recs],
+                 "record_of_inverts": all(record_of(message_of(r, GROUP)) == r for r in recs),
+                 "rx_flags": sorted({r[4] for r in recs}),
+                 "nothing_more": rx.recv_frames(0.05) == []}
+    rx.shutdown()
+    drx = DriveCanBus(BusSpec("wheels", "rover_hil_burst", GROUP, port=a.port),
+                      BurstMulticastBus(GROUP, a.port))
+    for m in msgs:
+        tx.send(m)
+    pairs: list = []
+    data_frames = [m for m in msgs if not m.is_error_frame]
+    t_end = time.monotonic() + HANG_S
+    while len(pairs) < len(data_frames) and time.monotonic() < t_end:
+        pairs += drx.recv_frames(1.0)
+    out["pairs"] = [[cob, data.hex(), type(data).__name__] for cob, data in pairs]
+    out["events"] = [e.kind for e in drx.drain_events()]
+    drx.unread_frames_front(pairs[3:])
+    first = drx.recv(1.0)
+    out["first_after_put_back"] = [first.arbitration_id, bytes(first.data).hex()]
+    out["rest_after_put_back"] = [[c, d.hex()] for c, d in drx.recv_frames(1.0)]
+    out["received"] = drx.stats.received
+    tx.shutdown()
+    drx.shutdown()
     _out(out)
 
 

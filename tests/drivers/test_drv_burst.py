@@ -185,12 +185,32 @@ def test_roundtrip_of_ids_flags_dlc_and_error_frames():
     assert out["nothing_more"]
 
 
+@requires_netns
+def test_recv_frames_hands_out_what_recv_would_without_messages():
+    """The hook rover_hil_burst gives DriveCanBus: the same frames, order, flags and data as
+    recv; through DriveCanBus 11-bit and other data frames as (id, bytes) pairs, the error
+    frame as an event, and frames put back first (recv and recv_frames alike)."""
+    out = _scenario("frames", "--port", "43209")
+    assert [f[:6] for f in out["records"]] == [f[:6] for f in out["sent"]]  # (channel, is_rx: the receiver's)
+    assert out["record_of_inverts"] and out["rx_flags"] == [True] and out["nothing_more"]
+    data_frames = [f for f in out["sent"] if not f[3]]  # (error frames: events, not frames)
+    assert [[p[0], p[1]] for p in out["pairs"]] == [[f[0], f[5]] for f in data_frames]
+    assert {p[2] for p in out["pairs"]} == {"bytes"}
+    assert out["events"] == ["bus_off"]  # (its class 0x40 is CAN_ERR_BUSOFF)
+    assert out["first_after_put_back"] == [data_frames[3][0], data_frames[3][5]]
+    assert out["rest_after_put_back"] == [[f[0], f[5]] for f in data_frames[4:]]
+    assert out["received"] == len(data_frames)
+
+
 def test_error_frame_as_the_emulator_injects_it_keeps_its_fields():
     """Message(is_error_frame=True, arbitration_id=0x40, data=8 bytes): bus-off injection."""
     m = can.Message(is_error_frame=True, arbitration_id=0x40, data=bytes(8))
     rec = encode_record(m)
-    got = burst._decode_records(memoryview(rec), 1.0, DEFAULT_GROUP, True)
-    assert got is not None and _f(got[0]) == _f(m) and got[0].is_error_frame
+    recs = burst._decode_records(memoryview(rec), 1.0, True)
+    assert recs is not None
+    got = burst.message_of(recs[0], DEFAULT_GROUP)
+    assert _f(got) == _f(m) and got.is_error_frame
+    assert burst.record_of(got) == recs[0]
 
 
 @requires_netns

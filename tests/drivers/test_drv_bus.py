@@ -52,6 +52,31 @@ def test_a_batch_keeps_order_and_what_is_put_back_comes_first(spec):
         assert b.stats.received == 6
 
 
+def test_frames_as_pairs_keep_order_and_what_is_put_back_comes_first(spec):
+    """recv_frames (an interface without the hook: from recv_batch) hands out (id, bytes)
+    pairs in order; unread_frames_front puts the rest back ahead of everything, for recv,
+    recv_batch and recv_frames alike."""
+    with open_bus(spec) as a, open_bus(spec) as b:
+        assert b.recv_frames(0.0) == []
+        for i in range(5):
+            assert a.send_frame(0x181 + i, bytes([i, 0xAA]))
+        got: list[tuple[int, bytes]] = []
+        while len(got) < 5:
+            got += b.recv_frames(1.0)
+        assert got == [(0x181 + i, bytes([i, 0xAA])) for i in range(5)]
+        assert {type(d) for _, d in got} == {bytes} and b.stats.received == 5
+        b.unread_frames_front(got[1:])
+        assert b.stats.received == 1
+        assert a.send_frame(0x190, b"\x01")
+        m = b.recv(1.0)
+        assert (m.arbitration_id, bytes(m.data)) == got[1]  # put back: first, also for recv
+        assert [(x.arbitration_id, bytes(x.data)) for x in b.recv_batch(1.0)] == got[2:]
+        rest = b.recv_frames(1.0)
+        while not rest:
+            rest = b.recv_frames(1.0)
+        assert rest == [(0x190, b"\x01")] and b.stats.received == 6
+
+
 def test_env_and_canrc_are_ignored(spec, monkeypatch, tmp_path):
     monkeypatch.setenv("CAN_INTERFACE", "udp_multicast")
     monkeypatch.setenv("CAN_CHANNEL", "239.0.0.1")
