@@ -13,6 +13,8 @@
 =====================  ==========================================
 
 Every subcommand's failures leave through :mod:`rover_hil.cli.boundary` (one line, one exit code).
+A subcommand's module is imported only when that command runs (or for ``--help``):
+:data:`COMMANDS`.
 """
 
 from __future__ import annotations
@@ -20,12 +22,27 @@ from __future__ import annotations
 import click
 
 from rover_hil import __version__
-from rover_hil.cli import bench, check, emulator, experiments, log, monitor, replay, run, sim
 from rover_hil.cli.boundary import BoundaryGroup, raise_on_sigterm
 from rover_hil.cli.common import setup_logging
 
+#: command name -> (module, attribute) of its click command
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("rover_hil.cli.run", "run"),
+    "sim": ("rover_hil.cli.sim", "sim"),
+    "emulator": ("rover_hil.cli.emulator", "emulator"),
+    "monitor": ("rover_hil.cli.monitor", "monitor"),
+    "check-config": ("rover_hil.cli.check", "check_config"),
+    "bench": ("rover_hil.cli.bench", "bench"),
+    "log": ("rover_hil.cli.log", "log_group"),
+    "replay": ("rover_hil.cli.replay", "replay"),
+    "golden": ("rover_hil.cli.replay", "golden"),
+    "plot": ("rover_hil.cli.experiments", "plot_cmd"),
+    "experiments": ("rover_hil.cli.experiments", "experiments_cmd"),
+}
 
-@click.group(cls=BoundaryGroup, context_settings={"help_option_names": ["-h", "--help"]})
+
+@click.group(cls=BoundaryGroup, lazy_commands=COMMANDS,
+             context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="rover-hil")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
 def main(verbose: int) -> None:
@@ -38,10 +55,6 @@ def main(verbose: int) -> None:
     setup_logging(verbose)
     raise_on_sigterm()
 
-
-for _cmd in (run.run, sim.sim, emulator.emulator, monitor.monitor, check.check_config, bench.bench,
-             log.log_group, replay.replay, replay.golden, experiments.plot_cmd, experiments.experiments_cmd):
-    main.add_command(_cmd)
 
 if __name__ == "__main__":
     main()

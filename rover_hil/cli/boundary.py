@@ -21,11 +21,12 @@ anything else                   1     a bug: one line, and the traceback with ``
 
 from __future__ import annotations
 
+import importlib
 import logging
+from collections.abc import Mapping
 from typing import Any
 
 import click
-from rich.markup import escape
 
 from rover_hil.errors import (
     EXIT_FAILURE,
@@ -88,17 +89,41 @@ def raise_on_sigterm() -> None:
 
 
 class BoundaryGroup(click.Group):
-    """A click group whose subcommands' exceptions end as one line and an exit code."""
+    """A click group whose subcommands' exceptions end as one line and an exit code.
+
+    ``lazy_commands``: command name -> ``(module, attribute)`` of subcommands that are imported
+    only when they are looked up (to run one, or for ``--help``): a command does not pay for
+    importing every other command's module."""
+
+    def __init__(self, *args: Any, lazy_commands: Mapping[str, tuple[str, str]] | None = None,
+                 **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.lazy_commands = dict(lazy_commands or {})
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        """Every command name, the lazy ones included (sorted, as click lists them)."""
+        return sorted({*super().list_commands(ctx), *self.lazy_commands})
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        """The command ``cmd_name``; a lazy one's module is imported the first time."""
+        cmd = super().get_command(ctx, cmd_name)
+        if cmd is None and cmd_name in self.lazy_commands:
+            module, attr = self.lazy_commands[cmd_name]
+            cmd = getattr(importlib.import_module(module), attr)
+            self.add_command(cmd, cmd_name)
+        return cmd
 
     def invoke(self, ctx: click.Context) -> Any:
         """Run the subcommand; map what it raises (click's own usage errors pass through)."""
-        from rover_hil.cli.common import err_console
-
         try:
             return super().invoke(ctx)
         except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort):
             raise
         except (Exception, KeyboardInterrupt, Interrupted) as err:  # noqa: BLE001 - this is the boundary
+            from rich.markup import escape
+
+            from rover_hil.cli.common import err_console
+
             if not isinstance(err, (RoverHilError, OSError, KeyboardInterrupt, Interrupted)):
                 log.debug("traceback of the internal error", exc_info=err)
             err_console.print(f"[bold red]{escape(one_line(err))}[/]")

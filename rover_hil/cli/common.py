@@ -3,7 +3,10 @@
 The CLI is the only part of rover_hil that prints. Exit codes (DESIGN.md section 5): 0 ok,
 1 runtime failure, 2 bad usage or bad config (the message names the field and the allowed
 values), 3 safety stop. Subcommand modules import heavy parts of rover_hil inside the command
-(``rover-hil --help`` and the emulator child start without loading the control stack).
+(``rover-hil --help`` and the emulator child start without loading the control stack). The rich
+consoles :data:`console` and :data:`err_console` are made on first use (a module attribute
+looked up by name: ``from rover_hil.cli.common import console`` makes them): a command that
+prints plain lines, like ``replay``, does not import rich.
 """
 
 from __future__ import annotations
@@ -17,15 +20,36 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, overload
 
 import click
-from rich.console import Console
 
 if TYPE_CHECKING:  # (the CLI imports heavy parts inside the commands)
+    from rich.console import Console
+
     from rover_hil.config.scenario import Scenario
 
-console = Console(stderr=False, highlight=False)
-err_console = Console(stderr=True, highlight=False, soft_wrap=True)  # (one message, one line)
+    console: Console
+    err_console: Console
+
 #: runs with at least this many cycles get a progress bar (on a terminal)
 PROGRESS_MIN_CYCLES = 1000
+
+
+def _console(name: str) -> Console:
+    """The rich console ``name``: ``console`` (stdout) or ``err_console`` (stderr, one message on
+    one line); both are made on the first call."""
+    made = globals()
+    if "console" not in made:
+        from rich.console import Console
+
+        made["console"] = Console(stderr=False, highlight=False)
+        made["err_console"] = Console(stderr=True, highlight=False, soft_wrap=True)
+    return made[name]
+
+
+def __getattr__(name: str) -> Any:
+    """``console`` / ``err_console``: made on first use (:func:`_console`)."""
+    if name in ("console", "err_console"):
+        return _console(name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class Positive(click.ParamType):
@@ -125,13 +149,17 @@ def setup_logging(verbose: int) -> None:
 def cycle_progress(label: str, total: int) -> Iterator[Callable[[int], None] | None]:
     """A progress bar over ``total`` cycles while the block runs, as a ``progress(k)`` callback
     (None when the output is not a terminal or the run is short)."""
-    if total < PROGRESS_MIN_CYCLES or not console.is_terminal:
+    if total < PROGRESS_MIN_CYCLES:
+        yield None
+        return
+    out = _console("console")
+    if not out.is_terminal:
         yield None
         return
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     with Progress(TextColumn(f"[bold]{label}"), BarColumn(), TextColumn("{task.completed}/{task.total} cycles"),
-                  TimeRemainingColumn(), console=console, transient=True) as bar:
+                  TimeRemainingColumn(), console=out, transient=True) as bar:
         task = bar.add_task(label, total=total)
         yield lambda k: bar.update(task, completed=k) if k % 25 == 0 else None
 
@@ -140,6 +168,7 @@ def print_summary(res: Any, title: str) -> None:
     """The run summary table of ``run`` / ``sim`` (or the failure in one line)."""
     from rich.table import Table
 
+    console, err_console = _console("console"), _console("err_console")
     s = res.summary
     if s is None:
         err_console.print(f"[bold red]{title} failed:[/] {res.message}")

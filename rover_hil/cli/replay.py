@@ -2,22 +2,17 @@
 
 from __future__ import annotations
 
+import gc
 import json
+import os
 import sys
-from collections.abc import Callable
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
 
 import click
 
-from rover_hil.cli.common import (
-    OUT_DIR,
-    OUT_FILE,
-    SECONDS,
-    console,
-    cycle_progress,
-    err_console,
-)
+from rover_hil.cli.common import OUT_DIR, OUT_FILE, SECONDS, cycle_progress
 from rover_hil.errors import EXIT_FAILURE, EXIT_OK
 from rover_hil.fileio import write_text_atomic
 
@@ -38,39 +33,60 @@ def replay(log: str, check: bool, config: str | None, report_path: str | None, o
 
     Ctrl-C or SIGTERM stops the replay after the current cycle (exit 130, nothing compared, no
     report; ``--out`` keeps the cycles replayed)."""
+    from rover_hil.cli import skip_teardown_at_exit
     from rover_hil.daemon.session import StopFlag
     from rover_hil.errors import Interrupted
     from rover_hil.replay.compare import summary_lines
     from rover_hil.replay.input import load_replay_input
+    from rover_hil.replay.run import replay_log
 
-    inp = load_replay_input(log, config_path=config)
-    stop = StopFlag()
-    stop.install()
-    try:
-        rep = _run_replay_with_progress(log, inp, transport, out_path, stop)
-    finally:
-        stop.restore()
+    skip_teardown_at_exit()  # (all that is left at exit is freeing memory)
+    with _modules_frozen():
+        inp = load_replay_input(log, config_path=config)
+        stop = StopFlag()
+        stop.install()
+        try:
+            with cycle_progress("replay", inp.cycles) as progress:
+                rep = replay_log(log, inp=inp, transport=transport, out_path=out_path, progress=progress,
+                                 should_stop=stop)[0]
+        finally:
+            stop.restore()
     if stop():
         kept = f"; {out_path} holds the cycles replayed" if out_path else ""
         raise Interrupted(f"replay of {log} interrupted by {stop.signal_name or 'a stop request'}: "
                           f"nothing compared, no report written{kept}")
     for line in summary_lines(rep, max_channels=None if check else 0):
-        console.print(line, markup=False)
+        _echo(line)
     if report_path:
         write_text_atomic(Path(report_path), json.dumps(rep.as_dict(), indent=2) + "\n")
-        console.print(f"wrote {report_path}")
+        _echo(f"wrote {report_path}")
     if check:
         sys.exit(rep.exit_code)
     sys.exit(EXIT_FAILURE if any(n.startswith("player:") for n in rep.notes) else EXIT_OK)
 
 
-def _run_replay_with_progress(log: str, inp: Any, transport: str, out_path: str | None,
-                              should_stop: Callable[[], bool]) -> Any:
-    from rover_hil.replay.run import replay_log
+def _echo(line: str) -> None:
+    """Print one plain line (rich's console would cut it at the terminal's width, or at 80
+    columns in a pipe); a reader that went away (``| head``) ends the command with exit 1 and
+    nothing more said, as rich's console does."""
+    try:
+        click.echo(line)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(EXIT_FAILURE)
 
-    with cycle_progress("replay", inp.cycles) as progress:
-        return replay_log(log, inp=inp, transport=transport, out_path=out_path, progress=progress,
-                          should_stop=should_stop)[0]
+
+@contextmanager
+def _modules_frozen() -> Iterator[None]:
+    """While the block runs, the garbage collector leaves alone every object that exists now
+    (:func:`gc.freeze`: the modules the command imported, which live as long as the process);
+    its collections during the replay (the daemon's before its loop among them) scan only what
+    the replay makes. Afterwards they are collected as usual again (:func:`gc.unfreeze`)."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 @click.command()
@@ -82,6 +98,7 @@ def _run_replay_with_progress(log: str, inp: Any, transport: str, out_path: str 
 def golden(out_dir: str, duration: float | None, scenarios: tuple[str, ...]) -> None:
     """Regenerate the golden logs (one lock-step run of each shipped scenario, with its ground
     truth) and their sidecars."""
+    from rover_hil.cli.common import console, err_console
     from rover_hil.replay.golden import MAX_LOG_BYTES, regenerate
 
     results = regenerate(out_dir, duration, scenarios=scenarios or None,

@@ -9,9 +9,10 @@ from __future__ import annotations
 import json
 import threading
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from rover_hil.recorder.writer import RecorderStats
+if TYPE_CHECKING:  # (the MCAP writer's module: imported only when the counters are asked for)
+    from rover_hil.recorder.writer import RecorderStats
 
 
 class MemoryRecorder:
@@ -67,6 +68,8 @@ class MemoryRecorder:
     def stats(self) -> RecorderStats:
         """The counters of a recorder that drops nothing: every kept message is recorded and
         written."""
+        from rover_hil.recorder.writer import RecorderStats
+
         n = len(self.messages)
         return RecorderStats(recorded=n, written=n)
 

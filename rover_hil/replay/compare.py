@@ -16,7 +16,6 @@ from enum import Enum
 from typing import Any
 
 from drivers import codec
-from rover_hil.recorder.logtools import RAW_CAN_TOPIC_RE
 from rover_hil.recorder.memory import as_dict
 from rover_hil.replay.input import COMPARED_EVENTS, ReplayInput
 from rover_hil.telemetry.records import CycleRecord, RawCanRecord
@@ -139,16 +138,36 @@ def _raw_frames(m: Any) -> tuple[int, list[tuple[str, int, bytes]]]:
     return int(d["cycle"]), [(f["dir"], int(f["id"]), bytes.fromhex(f["data"])) for f in d["frames"]]
 
 
+def _rpdos_of(m: Any) -> tuple[int, dict[int, bytes]]:
+    """(cycle, {node: data}) of the tx RPDO1 frames of a raw-CAN message."""
+    if isinstance(m, RawCanRecord):  # (the usual case: only the tx RPDO1 frames are looked at)
+        return int(m.cycle), {int(f[2]) - codec.COB_RPDO1: bytes(f[4]) for f in m.frames
+                              if f[1] == "tx" and codec.COB_RPDO1 < int(f[2]) < codec.COB_RPDO1 + 0x80}
+    k, frames = _raw_frames(m)
+    return k, {cid - codec.COB_RPDO1: data for d, cid, data in frames
+               if d == "tx" and codec.COB_RPDO1 < cid < codec.COB_RPDO1 + 0x80}
+
+
+def _raw_bus(tp: str, rover_id: str) -> str | None:
+    """The bus of a raw-CAN topic ``/rover/<rover_id>/raw/can/<bus>``, else None."""
+    prefix = f"/rover/{rover_id}/raw/can/"
+    if "/" in rover_id or not tp.startswith(prefix):
+        return None
+    bus = tp[len(prefix):]
+    return bus if bus and "/" not in bus else None
+
+
 def _replayed_rpdos(run: ReplayRun, rover_id: str) -> dict[str, dict[int, dict[int, bytes]]]:
+    """The replay's RPDO1 frames as bus -> cycle -> node -> data (a later record of the same
+    cycle replaces an earlier one)."""
     out: dict[str, dict[int, dict[int, bytes]]] = {}
+    buses: dict[str, str | None] = {}  # topic -> bus (None: no raw-CAN topic of this rover)
     for tp, _lt, m in run.recorder.messages:
-        mt = RAW_CAN_TOPIC_RE.match(tp)
-        if mt is None or mt.group(1) != rover_id:
+        bus = buses[tp] if tp in buses else buses.setdefault(tp, _raw_bus(tp, rover_id))
+        if bus is None:
             continue
-        per = out.setdefault(mt.group(2), {})
-        k, frames = _raw_frames(m)
-        per[k] = {cid - codec.COB_RPDO1: data for d, cid, data in frames
-                  if d == "tx" and codec.COB_RPDO1 < cid < codec.COB_RPDO1 + 0x80}
+        k, rp = _rpdos_of(m)
+        out.setdefault(bus, {})[k] = rp
     return out
 
 
@@ -184,16 +203,25 @@ def compare(inp: ReplayInput, run: ReplayRun) -> ReplayReport:
     replayed = _replayed_rpdos(run, rid)
     acts = {(a.bus, a.node): a for a in cfg.actuators}
     channels: dict[str, ChannelSummary] = {}
+    by_field: dict[tuple[str, int, str], ChannelSummary] = {}  # (bus, node, field) -> channels[...]
+    same_frame: dict[tuple[str, int, int], list[ChannelSummary]] = {}  # (bus, node, length) -> its fields
     divs: list[Divergence] = []
     tol = {"torque_permille": TORQUE_TOLERANCE_PERMILLE, "position_counts": POSITION_TOLERANCE_COUNTS,
            "controlword": 0}
+
+    def channel(bus: str, node: int, name: str, fld: str) -> ChannelSummary:
+        ch = by_field.get((bus, node, fld))
+        if ch is None:
+            ch = by_field[(bus, node, fld)] = channels.setdefault(f"{bus}:{node} {name}.{fld}", ChannelSummary())
+        return ch
+
     for bus in sorted(inp.buses):
         rec_bus = inp.buses[bus].rpdo
         rep_bus = replayed.get(bus, {})
         for k in sorted(rec_bus):
             rec_k = rec_bus[k]
             rep_k = rep_bus.get(k, {})
-            for node in sorted(set(rec_k) | set(rep_k)):
+            for node in sorted(rec_k.keys() | rep_k.keys()):
                 a = acts.get((bus, node))
                 name = a.name if a is not None else "?"
                 mode = a.mode if a is not None else "cst"
@@ -201,15 +229,23 @@ def compare(inp: ReplayInput, run: ReplayRun) -> ReplayReport:
                     divs.append(Divergence(k, "frame", "rpdo1", "present" if node in rec_k else "missing",
                                            "present" if node in rep_k else "missing", bus, node, name))
                     continue
-                r, p = _decode(mode, rec_k[node]), _decode(mode, rep_k[node])
+                rd, pd = rec_k[node], rep_k[node]
+                if rd == pd:  # (the usual case) the same frame: every field equal, deviation 0
+                    # (whether an RPDO1 decodes, and into which fields, depends on its length alone)
+                    chs = same_frame.get((bus, node, len(rd)))
+                    if chs is None:
+                        chs = same_frame[(bus, node, len(rd))] = [
+                            channel(bus, node, name, fld) for fld in _decode(mode, rd) or ()]
+                    for ch in chs:
+                        ch.cycles_compared += 1
+                    continue
+                r, p = _decode(mode, rd), _decode(mode, pd)
                 if r is None or p is None:
-                    if rec_k[node] != rep_k[node]:
-                        divs.append(Divergence(k, "frame", "rpdo1", rec_k[node].hex(), rep_k[node].hex(),
-                                               bus, node, name))
+                    divs.append(Divergence(k, "frame", "rpdo1", rd.hex(), pd.hex(), bus, node, name))
                     continue
                 for fld, rv in r.items():
                     pv = p[fld]
-                    ch = channels.setdefault(f"{bus}:{node} {name}.{fld}", ChannelSummary())
+                    ch = channel(bus, node, name, fld)
                     ch.cycles_compared += 1
                     dev = abs(int(pv) - int(rv)) if fld != "controlword" else int(pv != rv)
                     ch.max_abs_dev = max(ch.max_abs_dev, dev)
@@ -223,6 +259,8 @@ def compare(inp: ReplayInput, run: ReplayRun) -> ReplayReport:
     cyc_topic = topic(rid, "tlm", "cycle")
     evt = {topic(rid, "evt", n): n for n in COMPARED_EVENTS}
     for tp, _lt, m in run.recorder.messages:
+        if tp != cyc_topic and tp not in evt:
+            continue
         if tp == cyc_topic:
             if isinstance(m, CycleRecord):
                 rep_modes[int(m.cycle)] = str(m.mode)

@@ -29,7 +29,7 @@ from __future__ import annotations
 import collections
 import logging
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import can
@@ -70,7 +70,9 @@ class RecordedDrives:
         self._fb0: dict[str, dict[int, DriveFeedback]] = {}
         self._sync_no: dict[str, int] = {}
         self._startup_syncs: dict[str, int] = {}
-        self._last_rpdo: dict[str, dict[int, can.Message]] = {name: {} for name in cfg.buses}
+        # per bus and node, the daemon's latest frame in playback (a burst's RPDO1 kept as
+        # (COB-ID, data): it becomes a message only if the log ends before the daemon does)
+        self._last_rpdo: dict[str, dict[int, can.Message | tuple[int, bytes]]] = {name: {} for name in cfg.buses}
         self._answers: dict[str, dict[int, list[can.Message]]] = {}
         for name in cfg.buses:
             acts = [a for a in cfg.actuators if a.bus == name]
@@ -124,15 +126,35 @@ class RecordedDrives:
     def _answers_of(self, bus: str) -> dict[int, list[can.Message]]:
         """Per playback SYNC ``j``: the recorded frames after it, a TIME frame closing the
         answer (a recorded TIME is re-stamped with this run's SYNC number: the recording's
-        start-up may have had another length), then those found queued at the start of j + 1."""
+        start-up may have had another length), then those found queued at the start of j + 1.
+
+        Equal recorded frames (COB-ID and data) share one message object (the master only reads
+        the frames it receives; a heartbeat or an unchanged TPDO is one object, not one per
+        cycle)."""
         rec = self.records[bus]
+        shared: dict[tuple[int, bytes], can.Message] = {}
+
+        def add(msgs: list[can.Message], frames: Iterable[tuple[int, bytes]], closing: can.Message) -> bool:
+            """Append ``frames`` as messages (a TIME frame as ``closing``); whether one was TIME."""
+            closed = False
+            for fr in frames:
+                if fr[0] == codec.COB_TIME:
+                    msgs.append(closing)
+                    closed = True
+                    continue
+                m = shared.get(fr)
+                if m is None:
+                    m = shared[fr] = _msg(fr[0], fr[1])
+                msgs.append(m)
+            return closed
+
         out: dict[int, list[can.Message]] = {}
         for j, post in rec.post.items():
             closing = _time(self._startup_syncs[bus] + j, self.period_ns)
-            msgs = [closing if cid == codec.COB_TIME else _msg(cid, data) for cid, data in post]
-            if not any(cid == codec.COB_TIME for cid, _ in post):
+            msgs: list[can.Message] = []
+            if not add(msgs, post, closing):
                 msgs.append(closing)
-            msgs += [closing if cid == codec.COB_TIME else _msg(cid, data) for cid, data in rec.pre.get(j + 1, [])]
+            add(msgs, rec.pre.get(j + 1, ()), closing)
             out[j] = msgs
         return out
 
@@ -146,7 +168,7 @@ class RecordedDrives:
             if cob == codec.COB_SYNC:
                 out += self._play_sync(bus)
             elif codec.COB_RPDO1 < cob < codec.COB_RPDO1 + 0x80:
-                last[cob - codec.COB_RPDO1] = _msg(cob, data)  # for the live answers after the log
+                last[cob - codec.COB_RPDO1] = (cob, bytes(data))  # for the live answers after the log
         return out
 
     def on_frame(self, bus: str, msg: can.Message) -> list[can.Message]:
@@ -204,7 +226,7 @@ class RecordedDrives:
             for nid, n in self._nodes[bus].items():
                 last = self._last_rpdo[bus].pop(nid, None)
                 if last is not None:
-                    n.handle(last, now)
+                    n.handle(last if isinstance(last, can.Message) else _msg(*last), now)
                 out += n.on_sync(fb[nid], now)
             out.append(_time(self._startup_syncs[bus] + j, self.period_ns))
             return out
