@@ -131,3 +131,21 @@ def test_a_realtime_run_that_did_not_hold_its_rate_says_so() -> None:
                                   "nominal_period_us": 4000.0})
     msg = holding_the_rate(bad)
     assert "4.0 ms" in msg and "20.0 %" in msg and "7 deadline misses (longest run 3)" in msg
+
+
+def test_loop_timing_figures_are_numpys_percentiles_to_the_bit() -> None:
+    """RingStat's median and p99 equal ``np.percentile`` (linear) on the window, bit for bit,
+    for windows short and full, with the oldest replaced once full."""
+    from rover_hil.daemon.timing import RingStat
+
+    rng = np.random.default_rng(11)
+    for window in (1, 2, 7, 100, 1000):
+        rs = RingStat(window)
+        values = rng.exponential(250.0, size=window + 37)
+        for k, v in enumerate(values, start=1):
+            rs.add(float(v))
+            if k % 13 == 0 or k in (1, window, window + 37):
+                w = values[max(0, k - window):k]
+                fig = rs.figures()
+                assert (fig.median_us, fig.p99_us) == (float(np.percentile(w, 50.0)), float(np.percentile(w, 99.0)))
+                assert fig.max_us == float(values[:k].max())

@@ -18,7 +18,6 @@ import numpy as np
 
 from rover_hil.config.rover import N_ARM, N_WHEELS, WHEEL_KEYS
 from rover_hil.daemon.feedback import Note
-from rover_hil.recorder.writer import register_rover_topics
 from rover_hil.telemetry import schemas, tree
 from rover_hil.telemetry.records import (
     CycleRecord,
@@ -146,6 +145,9 @@ class CycleOutput:
         if self._registered or self.recorder is None:
             self._registered = True
             return
+        # (the MCAP writer is imported only where there is a recorder)
+        from rover_hil.recorder.writer import register_rover_topics
+
         topics = register_rover_topics(self.recorder, self.rover_id, buses=self.buses, events=EVENT_NAMES,
                                        robot_description=self.urdf_path is not None)
         self._registered = True

@@ -7,6 +7,7 @@ since the start of the run.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -61,9 +62,22 @@ class RingStat:
         """Median and p99 over the window, the maximum since the start [µs]; zeros if empty."""
         if self._n == 0:
             return StageFigures(0.0, 0.0, 0.0)
-        w = np.asarray(self._buf[: self._n] if self._n < self._size else self._buf, dtype=float)
-        med, p99 = np.percentile(w, [50.0, 99.0])
-        return StageFigures(float(med), float(p99), float(self.max_us))
+        w = np.sort(np.asarray(self._buf[: self._n] if self._n < self._size else self._buf, dtype=float))
+        return StageFigures(_percentile_sorted(w, 50.0), _percentile_sorted(w, 99.0), float(self.max_us))
+
+
+def _percentile_sorted(w: np.ndarray, q: float) -> float:
+    """``np.percentile(w, q)`` (its default, linear method) of a sorted, non-empty ``w``, with
+    numpy's interpolation written out -- ``a + (b - a) t``, from above when t >= 0.5 -- so the
+    same bits, without the import of ``numpy.ma`` that ``np.percentile`` costs a short process."""
+    pos = (w.size - 1) * (q / 100.0)
+    i = math.floor(pos)
+    t = pos - i
+    a = float(w[i])
+    if t == 0.0:
+        return a
+    b = float(w[i + 1])
+    return b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t
 
 
 class LoopTiming:
