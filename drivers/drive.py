@@ -66,7 +66,7 @@ from drivers.cia402 import QUICK_STOP_OPTIONS_STAY, STATUSWORD_OF, Cia402State, 
 from drivers.codec import FrameKind
 from drivers.eds import object_dictionary
 from drivers.errors import SpecError
-from drivers.spec import I16_MAX, I16_MIN, I32_MAX, I32_MIN, ActuatorSpec, round_clamp_int
+from drivers.spec import I16_MAX, I16_MIN, I32_MAX, I32_MIN, ActuatorSpec
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +83,14 @@ _NS_PER_MS = 1_000_000
 RAMP_STOPPED_RAD_S = 0.02
 #: the state machine is a pure function of few inputs: evaluated once per distinct input
 _next_state = functools.lru_cache(maxsize=1024)(next_state)
+#: heartbeat data of each NMT state (codec.encode_heartbeat's, once)
+_HB_DATA = {s: codec.encode_heartbeat(s) for s in codec.HB_STATES}
+_TPDO1_pack = codec.TPDO1_STRUCT.pack
+_TPDO2_pack = codec.TPDO2_STRUCT.pack
+_OPERATION_ENABLED = Cia402State.OPERATION_ENABLED
+_QUICK_STOP_ACTIVE = Cia402State.QUICK_STOP_ACTIVE
+_FAULT = Cia402State.FAULT
+_FAULT_REACTION_ACTIVE = Cia402State.FAULT_REACTION_ACTIVE
 
 
 class DriveFeedback(NamedTuple):
@@ -159,6 +167,13 @@ class DriveNode:
         self.spec = spec
         self.node_id = spec.node_id
         self.watchdog = watchdog
+        # per-node constants of the frames handled every cycle (the spec is frozen)
+        self._cst = spec.mode == "cst"
+        self._target_key = (0x6071, 0) if self._cst else (0x607A, 0)
+        self._cpr = spec.counts_per_output_rad
+        self._nm_per_permille = spec.joint_nm_per_permille
+        self._hb_cob = codec.cob_id(FrameKind.HEARTBEAT, self.node_id)
+        self._emcy_cob = codec.cob_id(FrameKind.EMCY, self.node_id)
         self.od = object_dictionary(eds_path, spec.node_id)
         self.object_dictionary = self.od  # (what canopen's SdoServer reads of its node)
         self._wire = _SdoWire()
@@ -225,8 +240,12 @@ class DriveNode:
         self._ramp_target = 0.0
         self._command_key: tuple | None = None
         self._command_clamped = 0
+        self._command: DriveCommand | None = None  # built from _command_fields when read
+        self._command_fields: tuple = ()
+        self._hold_key: tuple | None = None
+        self._hold_nm = (0.0, 0.0)
         self.state = next_state(self.state, 0, 0)  # automatic: -> switch on disabled
-        self._command = self._compute_command()
+        self._update_command()
         self._update_status()
 
     def _reset_communication(self) -> None:
@@ -239,7 +258,18 @@ class DriveNode:
     @property
     def command(self) -> DriveCommand:
         """What the physics must apply now (updated when a SYNC is applied)."""
-        return self._command
+        c = self._command
+        if c is None:
+            c = self._command = DriveCommand(*self._command_fields)
+        return c
+
+    @property
+    def command_fields(self) -> tuple[bool, float, float | None, bool, bool, str, str, float, float]:
+        """:attr:`command` as the tuple of its fields in declaration order (``enabled``,
+        ``torque_nm``, ``position_rad``, ``quick_stop``, ``fault``, ``reaction``, ``hold``,
+        ``ramp_velocity_rad_s``, ``hold_torque_nm``), without building the object: what the
+        emulator reads for every node every cycle."""
+        return self._command_fields  # type: ignore[return-value]
 
     @property
     def statusword(self) -> int:
@@ -258,44 +288,53 @@ class DriveNode:
     def _hold_limits(self) -> tuple[float, float]:
         """(drive torque limit, holding brake torque) at the output [Nm]."""
         s = self.spec
-        brake = self._store.get((0x2110, 0), s.brake_torque_permille)  # (an older EDS: the spec's)
-        return (s.permille_to_joint_torque_nm(min(self.get(0x6072, 0), 0x7FFF)),
-                s.permille_to_joint_torque_nm(brake))
+        store = self._store
+        limit = self.get(0x6072, 0)
+        brake = store.get((0x2110, 0), s.brake_torque_permille)  # (an older EDS: the spec's)
+        key = (limit, brake)
+        if key != self._hold_key:  # (a pure function of the two objects: once per change)
+            self._hold_key = key
+            self._hold_nm = (s.permille_to_joint_torque_nm(min(limit, 0x7FFF)),
+                             s.permille_to_joint_torque_nm(brake))
+        return self._hold_nm
 
-    def _compute_command(self) -> DriveCommand:
-        key = (self.state, self._target, self._reaction, self._ramp is not None, self._ramp_target,
-               self._store.get((0x6072, 0)), self._store.get((0x2110, 0)))
+    def _update_command(self) -> None:
+        """:attr:`command` from the state now (its fields; the object is built when read)."""
+        store = self._store
+        state = self.state
+        key = (state, self._target, self._reaction, self._ramp is not None, self._ramp_target,
+               store.get((0x6072, 0)), store.get((0x2110, 0)))
         if key == self._command_key:  # the same inputs: the same command (and its clamp count)
             self.clamped += self._command_clamped
-            return self._command
+            return
         self._command_key = key
         self._command_clamped = 0
-        enabled = self.state is Cia402State.OPERATION_ENABLED
-        fault = self.state in (Cia402State.FAULT, Cia402State.FAULT_REACTION_ACTIVE)
-        qs = self.state is Cia402State.QUICK_STOP_ACTIVE or self._reaction == "quick_stop"
-        drive_lim, brake_lim = self._hold_limits()
-        if enabled:
-            hold, hold_torque = "none", 0.0
-        elif self._ramp is not None:
-            hold, hold_torque = "ramp", drive_lim
-        else:
-            hold, hold_torque = "brake", brake_lim
+        enabled = state is _OPERATION_ENABLED
+        fault = state is _FAULT or state is _FAULT_REACTION_ACTIVE
+        qs = state is _QUICK_STOP_ACTIVE or self._reaction == "quick_stop"
         torque = 0.0
         position = None
+        ramp_velocity = 0.0
         if enabled:
-            if self.spec.mode == "cst":
+            hold, hold_torque = "none", 0.0
+            if self._cst:
                 limit = min(self.get(0x6072, 0), 0x7FFF)
                 permille = max(-limit, min(limit, self._target))
                 if permille != self._target:
                     self.clamped += 1
                     self._command_clamped = 1
-                torque = self.spec.permille_to_joint_torque_nm(permille)
+                torque = permille * self._nm_per_permille  # (spec.permille_to_joint_torque_nm)
             else:
-                position = self.spec.counts_to_rad(self._target)
-        return DriveCommand(enabled=enabled, torque_nm=torque, position_rad=position,
-                            quick_stop=qs, fault=fault, reaction=self._reaction, hold=hold,
-                            ramp_velocity_rad_s=self._ramp_target if hold == "ramp" else 0.0,
-                            hold_torque_nm=hold_torque)
+                position = self._target / self._cpr  # (spec.counts_to_rad)
+        else:
+            drive_lim, brake_lim = self._hold_limits()
+            if self._ramp is not None:
+                hold, hold_torque, ramp_velocity = "ramp", drive_lim, self._ramp_target
+            else:
+                hold, hold_torque = "brake", brake_lim
+        self._command_fields = (enabled, torque, position, qs, fault, self._reaction, hold,
+                                ramp_velocity, hold_torque)
+        self._command = None
 
     def _start_ramp(self, now_ns: int) -> None:
         """The quick-stop ramp (0x6085) from the velocity the joint has now."""
@@ -321,27 +360,32 @@ class DriveNode:
 
     def _apply_latched(self, now_ns: int) -> None:
         """Apply the latched RPDO1 (controlword + target) to the state machine at ``now_ns``."""
-        if self._pending is not None:
-            self._cw, self._target = self._pending
-            self._set(0x6040, 0, self._cw)
-            self._set(0x6071 if self.spec.mode == "cst" else 0x607A, 0, self._target)
+        store = self._store
+        pending = self._pending
+        if pending is not None:
+            self._cw, self._target = pending
+            if (0x6040, 0) in store:
+                store[(0x6040, 0)] = self._cw
+            if self._target_key in store:
+                store[self._target_key] = self._target
         before = self.state
-        was_fault = before is Cia402State.FAULT
-        was_qs = before is Cia402State.QUICK_STOP_ACTIVE
-        self.state = _next_state(before, self._cw, self._prev_cw, self.get(0x605A, 0))
-        self._prev_cw = self._cw
-        if self.state is Cia402State.QUICK_STOP_ACTIVE and not was_qs:
-            self._start_ramp(now_ns)
-        elif self.state is not Cia402State.QUICK_STOP_ACTIVE and self._ramp is not None \
-                and self.state is not Cia402State.FAULT_REACTION_ACTIVE:
+        cw = self._cw
+        qs_option = store[(0x605A, 0)] if (0x605A, 0) in store else self.get(0x605A, 0)
+        self.state = state = _next_state(before, cw, self._prev_cw, qs_option)
+        self._prev_cw = cw
+        if state is _QUICK_STOP_ACTIVE:
+            if before is not _QUICK_STOP_ACTIVE:
+                self._start_ramp(now_ns)
+        elif self._ramp is not None and state is not _FAULT_REACTION_ACTIVE:
             self._ramp = None  # left quick stop (e.g. disable voltage): the brake takes over
-        if was_fault and self.state is not Cia402State.FAULT:
+        was_fault = before is _FAULT
+        if was_fault and state is not _FAULT:
             self._reaction = "none"
             self._set(0x603F, 0, 0)
             self._set(0x1001, 0, 0)
             self._fault_emcy_pending = True  # error-reset EMCY goes out with the next answer
-        self._command = self._compute_command()
-        if self.state is not before or was_fault:
+        self._update_command()
+        if state is not before or was_fault:
             self._update_status()
 
     # --- frame handling -----------------------------------------------------------------------
@@ -356,9 +400,7 @@ class DriveNode:
         if kind is FrameKind.SYNC:
             return self.sync(now_ns)
         if kind is FrameKind.HEARTBEAT:
-            consumer = self.get(0x1016, 1)
-            if node == (consumer >> 16) & 0x7F and len(data) == 1:
-                self._last_master_hb_ns = now_ns
+            self._on_heartbeat(node, len(data), now_ns)
             return []
         if node != self.node_id:
             return []
@@ -367,19 +409,23 @@ class DriveNode:
                 return []
             return self._on_sdo(data)
         if kind is FrameKind.RPDO1:
-            if not self.operational:
-                return []
-            try:
-                if self.spec.mode == "cst":
-                    rec = codec.decode_rpdo1_cst(data)
-                    self._pending = (rec.controlword, rec.target_torque_permille)
-                else:
-                    rec2 = codec.decode_rpdo1_csp(data)
-                    self._pending = (rec2.controlword, rec2.target_position_counts)
-            except codec.FrameError:
-                self.bad_frames += 1
-            return []
+            self._on_rpdo1(data)
         return []
+
+    def _on_rpdo1(self, data: bytes) -> None:
+        """Latch an RPDO1 (controlword, target) of this node; applied at the next SYNC."""
+        if self.nmt_state != codec.HB_OPERATIONAL:
+            return
+        try:  # (the record is a (controlword, target) tuple)
+            self._pending = codec.decode_rpdo1_cst(data) if self._cst else codec.decode_rpdo1_csp(data)
+        except codec.FrameError:
+            self.bad_frames += 1
+
+    def _on_heartbeat(self, sender: int, dlc: int, now_ns: int) -> None:
+        """A heartbeat of node ``sender`` with ``dlc`` data bytes: the master's re-arms the
+        watchdog (0x1016:1 names the master)."""
+        if sender == (self.get(0x1016, 1) >> 16) & 0x7F and dlc == 1:
+            self._last_master_hb_ns = now_ns
 
     def sync(self, now_ns: int) -> list[can.Message]:
         """A SYNC arrived: an operational node applies its latched RPDO now; returns frames to
@@ -388,7 +434,7 @@ class DriveNode:
             return []
         self._apply_latched(now_ns)
         self._sync_applied = True
-        return self._drain_reset_emcy()
+        return self._drain_reset_emcy() if self._fault_emcy_pending else []
 
     def _drain_reset_emcy(self) -> list[can.Message]:
         if not self._fault_emcy_pending:
@@ -533,28 +579,44 @@ class DriveNode:
         if not self._sync_applied:
             self._apply_latched(now_ns)
         self._sync_applied = False
-        self.observe(feedback, now_ns)
+        velocity_rad_s = feedback.velocity_rad_s
+        self._velocity_rad_s = float(velocity_rad_s)  # (observe, inlined)
+        if self._ramp is not None:
+            self._advance_ramp(now_ns)
+            self._update_command()
         out: list[tuple[int, bytes]] = []
         if self._fault_emcy_pending:
             out += [(m.arbitration_id, bytes(m.data)) for m in self._drain_reset_emcy()]
-        s = self.spec
-        cpr = s.counts_per_output_rad  # (the spec's rad_to_counts / rad_s_to_counts_s /
-        # joint_torque_nm_to_actual_permille, inlined: this runs for every node every cycle)
-        pos = round_clamp_int(feedback.position_rad * cpr, I32_MIN, I32_MAX)[0]
-        vel = round_clamp_int(feedback.velocity_rad_s * cpr, I32_MIN, I32_MAX)[0]
-        tq = round_clamp_int(feedback.torque_nm / s.joint_nm_per_permille, I16_MIN, I16_MAX)[0]
+        # the spec's rad_to_counts / rad_s_to_counts_s / joint_torque_nm_to_actual_permille, that
+        # is round_clamp_int of each, inlined (this runs for every node every cycle): NaN -> 0,
+        # at or beyond a bound -> the bound, else the nearest int (then within the bounds)
+        cpr = self._cpr
+        x = feedback.position_rad * cpr
+        pos = 0 if x != x else I32_MAX if x >= I32_MAX else I32_MIN if x <= I32_MIN else round(x)
+        x = velocity_rad_s * cpr
+        vel = 0 if x != x else I32_MAX if x >= I32_MAX else I32_MIN if x <= I32_MIN else round(x)
+        x = feedback.torque_nm / self._nm_per_permille
+        tq = 0 if x != x else I16_MAX if x >= I16_MAX else I16_MIN if x <= I16_MIN else round(x)
         store = self._store
-        self._set(0x6064, 0, pos)
-        self._set(0x606C, 0, vel)
-        self._set(0x6077, 0, tq)
+        if (0x6064, 0) in store:
+            store[(0x6064, 0)] = pos
+        if (0x606C, 0) in store:
+            store[(0x606C, 0)] = vel
+        if (0x6077, 0) in store:
+            store[(0x6077, 0)] = tq
+        # TPDO layouts packed directly: codec.encode_tpdo1 / encode_tpdo2 would only check and
+        # clamp what is in range here already (statusword of a state, clamped pos / vel / tq)
         cob1 = store[(0x1800, 1)]
         if not cob1 & 0x80000000:
-            out.append((cob1 & 0x7FF, codec.encode_tpdo1(STATUSWORD_OF[self.state], pos, tq)))
+            out.append((cob1 & 0x7FF, _TPDO1_pack(STATUSWORD_OF[self.state], pos, tq)))
         every = store[(0x1801, 2)]
         cob2 = store[(0x1801, 1)]
         if 1 <= every <= 240 and not cob2 & 0x80000000 and self._sync_count % every == 0:
-            out.append((cob2 & 0x7FF, codec.encode_tpdo2(
-                vel, self.get(0x603F, 0), self.get(0x6061, 0))))
+            error_code, mode = self.get(0x603F, 0), self.get(0x6061, 0)
+            if 0 <= error_code <= 0xFFFF and -128 <= mode <= 127:
+                out.append((cob2 & 0x7FF, _TPDO2_pack(vel, error_code, mode)))
+            else:  # (what the codec says of a value out of its field)
+                out.append((cob2 & 0x7FF, codec.encode_tpdo2(vel, error_code, mode)))
         self._sync_count += 1
         return out
 
@@ -564,26 +626,31 @@ class DriveNode:
         self._velocity_rad_s = float(feedback.velocity_rad_s)
         if self._ramp is not None:
             self._advance_ramp(now_ns)
-            self._command = self._compute_command()
+            self._update_command()
 
     def tick(self, now_ns: int) -> list[can.Message]:
         """Heartbeat producer (0x1017 ms) and master-heartbeat watchdog (0x1016:1)."""
-        out: list[can.Message] = []
+        return [_msg(aid, data) for aid, data in self.tick_frames(now_ns)]
+
+    def tick_frames(self, now_ns: int) -> list[tuple[int, bytes]]:
+        """:meth:`tick` as ``(arbitration_id, data)`` pairs (no :class:`can.Message`)."""
+        out: list[tuple[int, bytes]] = []
         period_ms = self.get(0x1017, 0)
-        if period_ms and (self._last_hb_tx_ns is None
-                          or now_ns - self._last_hb_tx_ns >= period_ms * _NS_PER_MS):
+        last_tx = self._last_hb_tx_ns
+        if period_ms and (last_tx is None or now_ns - last_tx >= period_ms * _NS_PER_MS):
             self._last_hb_tx_ns = now_ns
-            out.append(_msg(codec.cob_id(FrameKind.HEARTBEAT, self.node_id),
-                            codec.encode_heartbeat(self.nmt_state)))
+            state = self.nmt_state
+            out.append((self._hb_cob, _HB_DATA[state] if state in _HB_DATA
+                        else codec.encode_heartbeat(state)))
         consumer_ms = self.get(0x1016, 1) & 0xFFFF
         last = self._last_master_hb_ns
-        if (self.watchdog != "off" and consumer_ms and last is not None
+        if (consumer_ms and last is not None and self.watchdog != "off"
                 and now_ns - last > consumer_ms * _NS_PER_MS):
             self._last_master_hb_ns = None  # one trip per loss; re-armed by the next heartbeat
             log.warning("node %d: master heartbeat lost for > %d ms, reaction %s",
                         self.node_id, consumer_ms, self.watchdog)
-            out += self._enter_fault(EMCY_HEARTBEAT_ERROR, ERR_REG_GENERIC | ERR_REG_COMMUNICATION,
-                                     self.watchdog, now_ns)
+            out += [(m.arbitration_id, bytes(m.data)) for m in self._enter_fault(
+                EMCY_HEARTBEAT_ERROR, ERR_REG_GENERIC | ERR_REG_COMMUNICATION, self.watchdog, now_ns)]
         return out
 
     def _enter_fault(self, error_code: int, error_register: int, reaction: str, now_ns: int
@@ -600,7 +667,7 @@ class DriveNode:
         self._fault_emcy_pending = False
         self._set(0x603F, 0, error_code)
         self._set(0x1001, 0, error_register)
-        self._command = self._compute_command()
+        self._update_command()
         self._update_status()
         if self.nmt_state == codec.HB_STOPPED:
             return []
@@ -640,6 +707,15 @@ class DriveServer:
         for m in msgs:
             self.bus.send(m)
 
+    def _send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        """Send ``(arbitration_id, data)`` frames in order: in one call where the bus takes a
+        list (``send_frames``), else frame by frame."""
+        send_frames = getattr(self.bus, "send_frames", None)
+        if send_frames is not None:
+            send_frames(frames)
+        else:
+            self._send_all([_msg(aid, data) for aid, data in frames])
+
     def boot(self, now_ns: int) -> None:
         """Send the boot-up frames of all nodes (done by the first ``poll`` automatically)."""
         self._booted = True
@@ -653,20 +729,39 @@ class DriveServer:
 
     def tick(self, now_ns: int) -> None:
         """Heartbeat producer and master-heartbeat watchdog of every node at ``now_ns`` (the
-        caller's clock: wall time, or the simulated time of a SYNC in lock-step)."""
+        caller's clock: wall time, or the simulated time of a SYNC in lock-step); the frames of
+        all nodes in one send, in node order."""
+        frames: list[tuple[int, bytes]] = []
         for n in self.nodes.values():
-            self._send_all(n.tick(now_ns))
+            out = n.tick_frames(now_ns)
+            if out:
+                frames += out
+        if frames:
+            self._send_frames(frames)
 
     def handle(self, msg: can.Message, now_ns: int) -> SyncEvent | None:
         """Route one received frame to its node(s) and send their replies; a SYNC returns its
         :class:`SyncEvent` (the nodes applied their latched RPDOs), anything else None."""
         kind, node = codec.classify(msg.arbitration_id)
-        if kind is FrameKind.SYNC and not (msg.is_error_frame or msg.is_remote_frame):
+        plain = not (msg.is_error_frame or msg.is_remote_frame)
+        if kind is FrameKind.RPDO1:  # (what DriveNode.handle does with one, without its routing)
+            target = self.nodes.get(node)
+            if target is None:
+                self.foreign_frames += 1
+            elif plain:
+                target._on_rpdo1(bytes(msg.data))
+            return None
+        if kind is FrameKind.SYNC and plain:
             for n in self.nodes.values():
                 out = n.sync(now_ns)
                 if out:
                     self._send_all(out)
             return SyncEvent(now_ns)
+        if kind is FrameKind.HEARTBEAT and plain:  # (likewise)
+            dlc = len(msg.data)
+            for n in self.nodes.values():
+                n._on_heartbeat(node, dlc, now_ns)
+            return None
         if kind in (FrameKind.NMT, FrameKind.SYNC, FrameKind.HEARTBEAT):
             for n in self.nodes.values():
                 self._send_all(n.handle(msg, now_ns))
@@ -711,25 +806,35 @@ class DriveServer:
                 self._tick(t)
                 return ev
 
-    def answer_sync(self, feedback: Mapping[int, DriveFeedback], now_ns: int) -> None:
+    def answer_sync(self, feedback: Mapping[int, DriveFeedback], now_ns: int, *,
+                    close_ns: int | None = None) -> None:
         """``on_sync`` for every node with its feedback (missing: node stays silent), send
-        (all frames in one call where the bus takes a list: ``send_frames``)."""
+        (all frames in one call where the bus takes a list: ``send_frames``). With ``close_ns``
+        the answer ends as :meth:`close_answer` ends it (the TIME frame of ``close_ns`` in the
+        same send, then the burst on the wire)."""
         frames: list[tuple[int, bytes]] = []
         for node_id, n in self.nodes.items():
             fb = feedback.get(node_id)
             if fb is not None:
                 frames += n.on_sync_frames(fb, now_ns)
+        if close_ns is not None:
+            frames.append(self._time_frame(close_ns))
         if frames:
-            send_frames = getattr(self.bus, "send_frames", None)
-            if send_frames is not None:
-                send_frames(frames)
-            else:
-                self._send_all([_msg(aid, data) for aid, data in frames])
+            self._send_frames(frames)
+        if close_ns is not None:
+            self._flush()
+
+    @staticmethod
+    def _time_frame(sim_time_ns: int) -> tuple[int, bytes]:
+        return codec.COB_TIME, codec.encode_time(sim_time_ns // 1_000_000)
+
+    def _flush(self) -> None:
+        flush = getattr(self.bus, "flush", None)
+        if flush is not None:
+            flush()
 
     def close_answer(self, sim_time_ns: int) -> None:
         """Lock-step: end the answer to a SYNC with a TIME frame carrying the simulated time of
         that SYNC (ms since 1984-01-01), then put the burst on the wire."""
-        self.bus.send(_msg(codec.COB_TIME, codec.encode_time(sim_time_ns // 1_000_000)))
-        flush = getattr(self.bus, "flush", None)
-        if flush is not None:
-            flush()
+        self.bus.send(_msg(*self._time_frame(sim_time_ns)))
+        self._flush()
