@@ -36,6 +36,7 @@ origin sits ``base_height_m`` above the ground. Wheels in paper order 1 fl, 2 fr
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -215,6 +216,13 @@ class RoverSim:
                          if pb.getJointInfo(r, j, physicsClientId=c)[2] != pb.JOINT_FIXED]
         # Mass-matrix columns of the arm joints (floating base: 6 base DoF first).
         self._arm_cols = [6 + self._movable.index(j) for j in self._arm]
+        # The movable joints' states after the last step (pybullet's getJointStates of
+        # _movable; None: read them anew), and where the actuated joints are in that list
+        self._states: tuple | None = None
+        self._arm_in_states = [self._movable.index(j) for j in self._arm]
+        self._wheels_in_states = [self._movable.index(j) for j in self._wheels]
+        self._actuated_in_states = [self._movable.index(j)
+                                    for j in self._wheels + self._steers + self._arm]
         for j in [-1, *range(pb.getNumJoints(r, physicsClientId=c))]:
             pb.changeDynamics(r, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
                               physicsClientId=c)
@@ -238,14 +246,22 @@ class RoverSim:
         self._lim_l = self._wheel_lim_l + self._arm_lim_l
         self._friction_l = [p.wheel_friction_nm] * 4 + [p.arm_friction_nm] * 6
         n_cols = 6 + len(self._movable)
+        self._n_cols = n_cols
         self._arm_unit = np.zeros((n_cols, 6))
         self._arm_unit[self._arm_cols, range(6)] = 1.0
         self._eye6 = np.eye(6)
-        self._steer_target = np.asarray(self.initial.steering_rad, dtype=float)
-        self._wheel_tau = np.zeros(4)
-        self._arm_tau = np.zeros(6)
-        self._brake = np.zeros(10, dtype=bool)
-        self._ext: dict[str, np.ndarray] = {"tcp": np.zeros(6), "base": np.zeros(6)}
+        # arm damping per brake pattern of the arm joints: (d, diag(d)), never written
+        self._damping: dict[tuple[bool, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._steer_forces = [p.steer_torque_limit_nm] * 4
+        self._steer_kp = [p.steer_position_gain] * 4
+        self._steer_kd = [p.steer_velocity_gain] * 4
+        self._steer_target = [float(v) for v in self.initial.steering_rad]  # rad (4,)
+        self._wheel_tau = [0.0] * 4  # Nm, as applied in the last step (braked: 0)
+        self._arm_tau = [0.0] * 6
+        self._brake = [False] * 10
+        # the wrench sum of a step without wrenches (never written: a step with any makes its own)
+        self._no_ext: dict[str, np.ndarray] = {"tcp": np.zeros(6), "base": np.zeros(6)}
+        self._ext: dict[str, np.ndarray] = self._no_ext
         self._wheel_mu = [1.0] * 4
         self._qd_arm_prev = np.zeros(6)  # arm velocity before the last sub-step, rad/s
         self._tau_prev_total = np.zeros(6)  # arm torque (drive + damping) of the last sub-step, Nm
@@ -289,37 +305,49 @@ class RoverSim:
         hold_v = [0.0] * 10 if hold_velocity_rad_s is None else _finite("hold_velocity_rad_s", hold_velocity_rad_s, 10)
         hold_f = self._lim_l if hold_torque_nm is None else _finite("hold_torque_nm", hold_torque_nm, 10)
         if steer_target_rad is not None:
-            self._steer_target = np.asarray(_finite("steer_target_rad", steer_target_rad, 4))
+            self._steer_target = _finite("steer_target_rad", steer_target_rad, 4)
         for i in range(4):
             if brk[i]:
                 wt[i] = 0.0
         for i in range(6):
             if brk[4 + i]:
                 at[i] = 0.0
-        self._wheel_tau, self._arm_tau, self._brake = np.asarray(wt), np.asarray(at), np.asarray(brk)
-        ext_sum = {"tcp": np.zeros(6), "base": np.zeros(6)}
-        for w in ext:
-            if w.body not in ext_sum:
-                raise SimError(f"external wrench body must be 'tcp' or 'base', got {w.body!r}")
-            ext_sum[w.body][:3] += w.force_n
-            ext_sum[w.body][3:] += w.torque_nm
+        self._wheel_tau, self._arm_tau, self._brake = wt, at, brk
+        if ext:
+            ext_sum = {"tcp": np.zeros(6), "base": np.zeros(6)}
+            for w in ext:
+                if w.body not in ext_sum:
+                    raise SimError(f"external wrench body must be 'tcp' or 'base', got {w.body!r}")
+                ext_sum[w.body][:3] += w.force_n
+                ext_sum[w.body][3:] += w.torque_nm
+            tcp_f, base_f = ext_sum["tcp"], ext_sum["base"]
+            tcp_force = tcp_f[:3].tolist() if tcp_f[:3].any() else None
+            tcp_torque = tcp_f[3:].tolist() if tcp_f[3:].any() else None
+            base_force = base_f[:3].tolist() if base_f[:3].any() else None
+            base_torque = base_f[3:].tolist() if base_f[3:].any() else None
+        else:  # (the sum of no wrench: zeros, nothing applied)
+            ext_sum = self._no_ext
+            tcp_force = tcp_torque = base_force = base_torque = None
         self._ext = ext_sum
         self._update_wheel_friction()
         # implicit arm damping gain for this period: A = arm block of M^-1 (solve, no inverse)
-        q_all = [s[0] for s in pb.getJointStates(r, self._movable, physicsClientId=c)]
-        mass = np.asarray(pb.calculateMassMatrix(r, q_all, physicsClientId=c))
+        states = self._joint_states()
+        q_all = [s[0] for s in states]
+        n = self._n_cols
+        mass = np.fromiter(itertools.chain.from_iterable(
+            pb.calculateMassMatrix(r, q_all, physicsClientId=c)), float, n * n).reshape(n, n)
         a_arm = _solve_spd(mass, self._arm_unit)[self._arm_cols]
-        d = np.array([0.0 if brk[4 + i] else p.arm_damping_nms_rad for i in range(6)])
-        gain = _solve(self._eye6 + self.dt_s * (d[:, None] * a_arm), np.diag(d))
+        brk_arm = tuple(brk[4:])
+        damping = self._damping.get(brk_arm)
+        if damping is None:
+            d = np.array([0.0 if brk_arm[i] else p.arm_damping_nms_rad for i in range(6)])
+            damping = self._damping[brk_arm] = (d, np.diag(d))
+        d, d_diag = damping
+        gain = _solve(self._eye6 + self.dt_s * (d[:, None] * a_arm), d_diag)
         joints = self._wheels + self._arm
         fric = self._friction_l
         motor_force_l = [max(hold_f[i], fric[i]) if brk[i] else fric[i] for i in range(10)]
         target_v = [hold_v[i] if brk[i] else 0.0 for i in range(10)]
-        tcp_f, base_f = ext_sum["tcp"], ext_sum["base"]
-        tcp_force = tcp_f[:3].tolist() if tcp_f[:3].any() else None
-        tcp_torque = tcp_f[3:].tolist() if tcp_f[3:].any() else None
-        base_force = base_f[:3].tolist() if base_f[:3].any() else None
-        base_torque = base_f[3:].tolist() if base_f[3:].any() else None
         at_v = np.asarray(at)
         tau_prev_total = self._tau_prev_total
         dt = self.dt_s
@@ -327,12 +355,16 @@ class RoverSim:
         pb.setJointMotorControlArray(r, joints, pb.VELOCITY_CONTROL, targetVelocities=target_v,
                                      forces=motor_force_l, physicsClientId=c)
         pb.setJointMotorControlArray(r, self._steers, pb.POSITION_CONTROL,
-                                     targetPositions=self._steer_target.tolist(),
-                                     forces=[p.steer_torque_limit_nm] * 4,
-                                     positionGains=[p.steer_position_gain] * 4,
-                                     velocityGains=[p.steer_velocity_gain] * 4, physicsClientId=c)
-        for _ in range(self.substeps):
-            qd_arm = np.array([s[1] for s in pb.getJointStates(r, self._arm, physicsClientId=c)])
+                                     targetPositions=self._steer_target,
+                                     forces=self._steer_forces,
+                                     positionGains=self._steer_kp,
+                                     velocityGains=self._steer_kd, physicsClientId=c)
+        self._states = None  # (the state changes from here on)
+        for sub in range(self.substeps):
+            if sub == 0:  # the arm's velocities now: those of the joint states read above
+                qd_arm = np.array([states[k][1] for k in self._arm_in_states])
+            else:
+                qd_arm = np.array([s[1] for s in pb.getJointStates(r, self._arm, physicsClientId=c)])
             a0 = (qd_arm - self._qd_arm_prev) / dt + a_arm @ (at_v - tau_prev_total)
             tau_total_arm = at_v - gain @ (qd_arm + dt * a0)
             pb.setJointMotorControlArray(r, joints, pb.TORQUE_CONTROL,
@@ -352,9 +384,27 @@ class RoverSim:
             tau_prev_total = tau_total_arm
         self._tau_prev_total = tau_prev_total
         self._time_s += self.period_s
+        # the joint states the period ends with: the next step's, the feedback's, the truth's
+        self._states = pb.getJointStates(r, self._movable, physicsClientId=c)
+
+    def _joint_states(self) -> tuple:
+        """The movable joints' states from pybullet now (those read after the last step,
+        or read now)."""
+        states = self._states
+        if states is None:
+            states = self._states = pb.getJointStates(self._robot, self._movable,
+                                                      physicsClientId=self._cid)
+        return states
 
     def _update_wheel_friction(self) -> None:
         c, r = self._cid, self._robot
+        if not self.terrain.patches:  # the same friction everywhere: no wheel positions needed
+            mu = float(self.terrain.default_friction)
+            for i, j in enumerate(self._wheels):
+                if mu != self._wheel_mu[i]:
+                    pb.changeDynamics(r, j, lateralFriction=mu, physicsClientId=c)
+                    self._wheel_mu[i] = mu
+            return
         states = pb.getLinkStates(r, self._wheels, physicsClientId=c)
         for i, (j, s) in enumerate(zip(self._wheels, states, strict=True)):
             mu = float(self.terrain.friction_at(s[4][0], s[4][1]))
@@ -366,7 +416,7 @@ class RoverSim:
     @property
     def steer_target_rad(self) -> np.ndarray:
         """The steering targets in force, rad, (4,) (a copy)."""
-        return self._steer_target.copy()
+        return np.array(self._steer_target)
 
     @property
     def time_s(self) -> float:
@@ -387,9 +437,9 @@ class RoverSim:
 
     def joint_feedback_list(self) -> list[tuple[float, float, float]]:
         """:meth:`joint_feedback` as a list in :meth:`joint_names` order."""
-        states = pb.getJointStates(self._robot, self._wheels + self._steers + self._arm,
-                                   physicsClientId=self._cid)
-        wt, at, brk = self._wheel_tau.tolist(), self._arm_tau.tolist(), self._brake.tolist()
+        all_states = self._joint_states()
+        states = [all_states[k] for k in self._actuated_in_states]
+        wt, at, brk = self._wheel_tau, self._arm_tau, self._brake
         cmd = wt + [0.0] * 4 + at
         held = brk[:4] + [True] * 4 + brk[4:]
         return [(s[0], s[1], s[3] if h else tau) for s, tau, h in zip(states, cmd, held, strict=True)]
@@ -409,17 +459,20 @@ class RoverSim:
         tcp = pb.getLinkState(r, self._tcp, computeForwardKinematics=True, physicsClientId=c)
         wl = pb.getLinkStates(r, self._wheels, computeLinkVelocity=1, computeForwardKinematics=True,
                               physicsClientId=c)
-        ws = pb.getJointStates(r, self._wheels, physicsClientId=c)
+        all_states = self._joint_states()
+        contacts = pb.getContactPoints(r, self._plane, physicsClientId=c)
         omega, force, slip, normal = [], [], [], []
         radius = self.wheel_radius_m
-        for j, ls, js in zip(self._wheels, wl, ws, strict=True):
+        for j, ls, k in zip(self._wheels, wl, self._wheels_in_states, strict=True):
             fx, fy = _rolling_direction(ls[5])
             v_ground = ls[6][0] * fx + ls[6][1] * fy
-            om = js[1]
+            om = all_states[k][1]
             omega.append(om)
             slip.append(om * radius - v_ground)
             f_long, f_n = 0.0, 0.0
-            for cp in pb.getContactPoints(r, self._plane, linkIndexA=j, physicsClientId=c):
+            for cp in contacts:  # (the wheel's, in pybullet's order: linkIndexA=j's answer)
+                if cp[3] != j:
+                    continue
                 f1, d1, f2, d2 = cp[10], cp[11], cp[12], cp[13]
                 f_long += (f1 * d1[0] + f2 * d2[0]) * fx + (f1 * d1[1] + f2 * d2[1]) * fy
                 f_n += cp[9]
@@ -433,7 +486,7 @@ class RoverSim:
             "tcp_pos": list(tcp[4]),
             "tcp_quat": [tq[3], tq[0], tq[1], tq[2]],
             "wheel_omega": omega,
-            "wheel_torque": self._wheel_tau.tolist(),
+            "wheel_torque": list(self._wheel_tau),
             "wheel_force": force,
             "wheel_slip": slip,
             "wheel_normal": normal,
@@ -473,6 +526,7 @@ class RoverSim:
                 raise SimError(f"no joint {name!r}; joints: {sorted(self._joint_index)}")
             pb.resetJointState(self._robot, self._joint_index[name], float(q), 0.0,
                                physicsClientId=self._cid)
+            self._states = None
 
     def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Base position (3,) m and quaternion (x, y, z, w) in W."""
