@@ -152,6 +152,10 @@ class FaultyBus:
     def __getattr__(self, item: str) -> Any:  # recv, fileno, stats, drain_events, ...
         return getattr(self.bus, item)
 
+    def flush(self) -> bool:
+        """Put the frames the bus holds back on the wire now (:meth:`DriveCanBus.flush`)."""
+        return self.bus.flush()
+
     def _raw_send(self, msg: can.Message) -> bool:
         ok = self.bus.send(msg)
         self.sent += int(ok)
@@ -213,6 +217,8 @@ class FaultyBus:
         """Advance the fault clock to ``cycle``; release due delayed frames; send the bus-off
         error frame when its time has come."""
         self.cycle = cycle
+        if not self._delayed and self._bus_off_t is None:
+            return  # (nothing delayed, no bus-off: nothing to do)
         if self._bus_off_t is not None and self.t_s >= self._bus_off_t and not self._bus_off_sent:
             self._bus_off_sent = True
             err = can.Message(arbitration_id=CAN_ERR_BUSOFF_ID, is_error_frame=True, dlc=8,
@@ -301,6 +307,9 @@ class Emulator:
         self._wheels = [(a.bus, a.node, a.joint) for a in cfg.wheels()]
         self._steers = [(a.bus, a.node, a.joint) for a in cfg.steers()]
         self._arm = [(a.bus, a.node, a.joint) for a in cfg.arm()]
+        # the drives of the physics inputs, in their order: wheels then arm (torque), steering
+        self._torque_nodes = [self.nodes[b][n] for b, n, _ in self._wheels + self._arm]
+        self._steer_nodes = [self.nodes[b][n] for b, n, _ in self._steers]
         self._joint_of = {(a.bus, a.node): a.joint for a in cfg.actuators}
         self._drive_faults: dict[str, list[tuple[float, int, Any]]] = {
             n: sorted(((f.t_s, i, f) for i, f in enumerate(scenario.faults)
@@ -321,31 +330,36 @@ class Emulator:
         self._fb: dict[str, dict[int, DriveFeedback]] | None = None  # sensors at the next SYNC
 
     # --- one cycle ------------------------------------------------------------------------
-    def _physics_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray,
-                                       np.ndarray, np.ndarray]:
-        """(wheel torques, arm torques, steering targets, held, hold velocities, hold torques):
-        an operation-enabled drive applies its torque; any other one holds its joint by its
-        quick-stop ramp or, at rest and whenever it is not enabled, by its holding brake."""
-        tau = np.zeros(10)
-        held = np.zeros(10, dtype=bool)
-        hold_v = np.zeros(10)
-        hold_f = np.zeros(10)
-        for i, (bus, node, _) in enumerate(self._wheels + self._arm):
-            c = self.nodes[bus][node].command
-            if c.hold == "none":
-                tau[i] = c.torque_nm
+    def _physics_inputs(self) -> tuple[list[float], list[float], list[float], list[bool],
+                                       list[float], list[float]]:
+        """(wheel torques [Nm] (4,), arm torques [Nm] (6,), steering targets [rad] (4,), held
+        (10,), hold velocities [rad/s] (10,), hold torques [Nm] (10,)): an operation-enabled
+        drive applies its torque; any other one holds its joint by its quick-stop ramp or, at
+        rest and whenever it is not enabled, by its holding brake."""
+        tau = [0.0] * 10
+        held = [False] * 10
+        hold_v = [0.0] * 10
+        hold_f = [0.0] * 10
+        for i, node in enumerate(self._torque_nodes):
+            # (DriveCommand's fields: enabled, torque_nm, position_rad, quick_stop, fault,
+            # reaction, hold, ramp_velocity_rad_s, hold_torque_nm)
+            _en, torque, _pos, _qs, _fault, _reaction, hold, ramp_v, hold_torque = node.command_fields
+            if hold == "none":
+                tau[i] = torque
             else:
                 held[i] = True
-                hold_v[i] = c.ramp_velocity_rad_s
-                hold_f[i] = c.hold_torque_nm
-        steer = self.sim.steer_target_rad
-        for i, (bus, node, _) in enumerate(self._steers):
-            c = self.nodes[bus][node].command
-            if c.enabled and c.position_rad is not None and not c.quick_stop:
-                steer[i] = c.position_rad
+                hold_v[i] = ramp_v
+                hold_f[i] = hold_torque
+        steer = self.sim.steer_target_rad.tolist()
+        for i, node in enumerate(self._steer_nodes):
+            enabled, _tq, position, quick_stop = node.command_fields[:4]
+            if enabled and position is not None and not quick_stop:
+                steer[i] = position
         return tau[:4], tau[4:], steer, held, hold_v, hold_f
 
     def _external(self, t_s: float) -> list[ExternalWrench]:
+        if not any(w.t_s[0] <= t_s < w.t_s[1] for w in self.scenario.wrenches):
+            return []  # (no wrench acts now: what the sum below finds, without it)
         out = []
         for body, w in self.scenario.wrenches_at(t_s).items():
             if np.any(w):
@@ -378,11 +392,11 @@ class Emulator:
         """Bus ``name`` at its SYNC of this cycle: its fault clock, its due drive faults, its
         drives' timers (each bus only at its own SYNC, so what a bus sends never depends on
         when another bus's frames came)."""
-        t_s = self.cycle * self.period_ns * 1e-9
         now = self.now_ns()
         fbus = self._faulty[name]
         fbus.start_cycle(self.cycle)  # fault clock; frames delayed to this cycle go out first
         due = self._drive_faults[name]
+        t_s = self.cycle * self.period_ns * 1e-9 if due else 0.0
         while due and due[0][0] <= t_s:
             _, _, f = due.pop(0)
             for m in self.nodes[name][f.node].inject_fault(f.error_code, now):
@@ -399,10 +413,10 @@ class Emulator:
         if self._fb is None:
             self._fb = self._feedback()
         now = self.now_ns()
-        self.servers[name].answer_sync(self._fb[name], now)
-        if self.clock == "sync":
-            self.servers[name].close_answer(now)
+        if self.clock == "sync":  # the answer closed by its TIME frame (close_answer), one send
+            self.servers[name].answer_sync(self._fb[name], now, close_ns=now)
         else:
+            self.servers[name].answer_sync(self._fb[name], now)
             self._faulty[name].flush()
 
     def _step_physics(self) -> None:
@@ -530,14 +544,16 @@ class Emulator:
 
     def _pump(self, name: str, backlog: deque[can.Message]) -> bool:
         """Handle the frames of bus ``name`` that are there (backlog first); True at its SYNC."""
-        srv = self.servers[name]
-        bus = self.buses[name]
+        handle = self.servers[name].handle
+        recv = self.buses[name].recv
+        sync_clock = self.clock == "sync"
+        now = self.now_ns()  # (lock-step: the cycle's, constant while it pumps)
         got_sync = False
         while not got_sync:
-            msg = backlog.popleft() if backlog else bus.recv(0.0)
+            msg = backlog.popleft() if backlog else recv(0.0)
             if msg is None:
                 break
-            got_sync = srv.handle(msg, self.now_ns()) is not None
+            got_sync = handle(msg, now if sync_clock else self.now_ns()) is not None
         self._faulty[name].flush()  # SDO answers, boot-up: out now (lock-step TPDOs go in step)
         return got_sync
 
