@@ -371,7 +371,7 @@ class Emulator:
         fb = self.sim.joint_feedback_list()
         out: dict[str, dict[int, DriveFeedback]] = {n: {} for n in self.nodes}
         for bus, node, i in self._feedback_index:
-            out[bus][node] = DriveFeedback(*fb[i])
+            out[bus][node] = DriveFeedback._make(fb[i])
         return out
 
     def now_ns(self) -> int:

@@ -119,7 +119,7 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _finite(name: str, values: Sequence[float] | np.ndarray, n: int) -> list[float]:
     """``values`` as a list of ``n`` finite floats, or SimError naming ``name``."""
     out = [float(v) for v in values]
-    if len(out) != n or not all(math.isfinite(v) for v in out):
+    if len(out) != n or not all(map(math.isfinite, out)):
         raise SimError(f"{name} needs {n} finite entries, got {list(values)!r}")
     return out
 
@@ -223,6 +223,7 @@ class RoverSim:
         self._wheels_in_states = [self._movable.index(j) for j in self._wheels]
         self._actuated_in_states = [self._movable.index(j)
                                     for j in self._wheels + self._steers + self._arm]
+        self._tcp_and_wheels = [self._tcp, *self._wheels]
         for j in [-1, *range(pb.getNumJoints(r, physicsClientId=c))]:
             pb.changeDynamics(r, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
                               physicsClientId=c)
@@ -456,9 +457,9 @@ class RoverSim:
         """
         c, r = self._cid, self._robot
         pos, orn = pb.getBasePositionAndOrientation(r, physicsClientId=c)
-        tcp = pb.getLinkState(r, self._tcp, computeForwardKinematics=True, physicsClientId=c)
-        wl = pb.getLinkStates(r, self._wheels, computeLinkVelocity=1, computeForwardKinematics=True,
-                              physicsClientId=c)
+        # the TCP and the wheels in one query (one forward kinematics; the TCP's velocity unused)
+        tcp, *wl = pb.getLinkStates(r, self._tcp_and_wheels, computeLinkVelocity=1,
+                                    computeForwardKinematics=True, physicsClientId=c)
         all_states = self._joint_states()
         contacts = pb.getContactPoints(r, self._plane, physicsClientId=c)
         omega, force, slip, normal = [], [], [], []
