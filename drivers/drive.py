@@ -173,7 +173,6 @@ class DriveNode:
         self._cpr = spec.counts_per_output_rad
         self._nm_per_permille = spec.joint_nm_per_permille
         self._hb_cob = codec.cob_id(FrameKind.HEARTBEAT, self.node_id)
-        self._emcy_cob = codec.cob_id(FrameKind.EMCY, self.node_id)
         self.od = object_dictionary(eds_path, spec.node_id)
         self.object_dictionary = self.od  # (what canopen's SdoServer reads of its node)
         self._wire = _SdoWire()
@@ -269,7 +268,7 @@ class DriveNode:
         ``torque_nm``, ``position_rad``, ``quick_stop``, ``fault``, ``reaction``, ``hold``,
         ``ramp_velocity_rad_s``, ``hold_torque_nm``), without building the object: what the
         emulator reads for every node every cycle."""
-        return self._command_fields  # type: ignore[return-value]
+        return self._command_fields
 
     @property
     def statusword(self) -> int:
