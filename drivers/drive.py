@@ -91,6 +91,9 @@ _OPERATION_ENABLED = Cia402State.OPERATION_ENABLED
 _QUICK_STOP_ACTIVE = Cia402State.QUICK_STOP_ACTIVE
 _FAULT = Cia402State.FAULT
 _FAULT_REACTION_ACTIVE = Cia402State.FAULT_REACTION_ACTIVE
+_RPDO1, _SYNC, _HEARTBEAT = FrameKind.RPDO1, FrameKind.SYNC, FrameKind.HEARTBEAT
+_I32_MIN_F, _I32_MAX_F = float(I32_MIN), float(I32_MAX)
+_I16_MIN_F, _I16_MAX_F = float(I16_MIN), float(I16_MAX)
 
 
 class DriveFeedback(NamedTuple):
@@ -589,13 +592,14 @@ class DriveNode:
         # the spec's rad_to_counts / rad_s_to_counts_s / joint_torque_nm_to_actual_permille, that
         # is round_clamp_int of each, inlined (this runs for every node every cycle): NaN -> 0,
         # at or beyond a bound -> the bound, else the nearest int (then within the bounds)
+        # (the bounds compared as the floats they are exactly: the same outcome as the ints)
         cpr = self._cpr
         x = feedback.position_rad * cpr
-        pos = 0 if x != x else I32_MAX if x >= I32_MAX else I32_MIN if x <= I32_MIN else round(x)
+        pos = 0 if x != x else I32_MAX if x >= _I32_MAX_F else I32_MIN if x <= _I32_MIN_F else round(x)
         x = velocity_rad_s * cpr
-        vel = 0 if x != x else I32_MAX if x >= I32_MAX else I32_MIN if x <= I32_MIN else round(x)
+        vel = 0 if x != x else I32_MAX if x >= _I32_MAX_F else I32_MIN if x <= _I32_MIN_F else round(x)
         x = feedback.torque_nm / self._nm_per_permille
-        tq = 0 if x != x else I16_MAX if x >= I16_MAX else I16_MIN if x <= I16_MIN else round(x)
+        tq = 0 if x != x else I16_MAX if x >= _I16_MAX_F else I16_MIN if x <= _I16_MIN_F else round(x)
         store = self._store
         if (0x6064, 0) in store:
             store[(0x6064, 0)] = pos
@@ -611,7 +615,10 @@ class DriveNode:
         every = store[(0x1801, 2)]
         cob2 = store[(0x1801, 1)]
         if 1 <= every <= 240 and not cob2 & 0x80000000 and self._sync_count % every == 0:
-            error_code, mode = self.get(0x603F, 0), self.get(0x6061, 0)
+            try:
+                error_code, mode = store[(0x603F, 0)], store[(0x6061, 0)]
+            except KeyError:  # (get's error, naming the object)
+                error_code, mode = self.get(0x603F, 0), self.get(0x6061, 0)
             if 0 <= error_code <= 0xFFFF and -128 <= mode <= 127:
                 out.append((cob2 & 0x7FF, _TPDO2_pack(vel, error_code, mode)))
             else:  # (what the codec says of a value out of its field)
@@ -634,14 +641,18 @@ class DriveNode:
     def tick_frames(self, now_ns: int) -> list[tuple[int, bytes]]:
         """:meth:`tick` as ``(arbitration_id, data)`` pairs (no :class:`can.Message`)."""
         out: list[tuple[int, bytes]] = []
-        period_ms = self.get(0x1017, 0)
+        store = self._store
+        try:
+            period_ms, consumer = store[(0x1017, 0)], store[(0x1016, 1)]
+        except KeyError:  # (get's error, naming the object)
+            period_ms, consumer = self.get(0x1017, 0), self.get(0x1016, 1)
         last_tx = self._last_hb_tx_ns
         if period_ms and (last_tx is None or now_ns - last_tx >= period_ms * _NS_PER_MS):
             self._last_hb_tx_ns = now_ns
             state = self.nmt_state
             out.append((self._hb_cob, _HB_DATA[state] if state in _HB_DATA
                         else codec.encode_heartbeat(state)))
-        consumer_ms = self.get(0x1016, 1) & 0xFFFF
+        consumer_ms = consumer & 0xFFFF
         last = self._last_master_hb_ns
         if (consumer_ms and last is not None and self.watchdog != "off"
                 and now_ns - last > consumer_ms * _NS_PER_MS):
@@ -743,20 +754,20 @@ class DriveServer:
         :class:`SyncEvent` (the nodes applied their latched RPDOs), anything else None."""
         kind, node = codec.classify(msg.arbitration_id)
         plain = not (msg.is_error_frame or msg.is_remote_frame)
-        if kind is FrameKind.RPDO1:  # (what DriveNode.handle does with one, without its routing)
+        if kind is _RPDO1:  # (what DriveNode.handle does with one, without its routing)
             target = self.nodes.get(node)
             if target is None:
                 self.foreign_frames += 1
             elif plain:
                 target._on_rpdo1(bytes(msg.data))
             return None
-        if kind is FrameKind.SYNC and plain:
+        if kind is _SYNC and plain:
             for n in self.nodes.values():
                 out = n.sync(now_ns)
                 if out:
                     self._send_all(out)
             return SyncEvent(now_ns)
-        if kind is FrameKind.HEARTBEAT and plain:  # (likewise)
+        if kind is _HEARTBEAT and plain:  # (likewise)
             dlc = len(msg.data)
             for n in self.nodes.values():
                 n._on_heartbeat(node, dlc, now_ns)

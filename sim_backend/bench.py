@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from typing import Any
 
@@ -109,9 +110,9 @@ def measure_drives(cycles: int = 2500) -> dict[str, Any]:
 
     def rpdo1(a: Any, cw: int, k: int, i: int) -> can.Message:
         if a.mode == "cst":
-            data = codec.encode_rpdo1_cst(cw, int(200 * np.sin(0.05 * k + i)))
+            data = codec.encode_rpdo1_cst(cw, int(200 * math.sin(0.05 * k + i)))
         else:
-            data = codec.encode_rpdo1_csp(cw, int(500 * np.sin(0.03 * k + i)))
+            data = codec.encode_rpdo1_csp(cw, int(500 * math.sin(0.03 * k + i)))
         return _frame(codec.cob_id(codec.FrameKind.RPDO1, a.node), data)
 
     costs: list[float] = []
@@ -119,8 +120,8 @@ def measure_drives(cycles: int = 2500) -> dict[str, Any]:
         cw = 0x0006 if k < 1 else 0x0007 if k < 2 else 0x000F  # shutdown, switch on, enable
         frames = {name: [heartbeat, *(rpdo1(a, cw, k, i) for i, a in enumerate(acts[name])), sync]
                   for name in servers}
-        feedback = {name: {a.node: DriveFeedback(0.3 * np.sin(0.01 * k + i), 2.0 * np.sin(0.02 * k + i),
-                                                 1.5 * np.sin(0.07 * k + i))
+        feedback = {name: {a.node: DriveFeedback(0.3 * math.sin(0.01 * k + i), 2.0 * math.sin(0.02 * k + i),
+                                                 1.5 * math.sin(0.07 * k + i))  # (floats, as pybullet's)
                            for i, a in enumerate(acts[name])} for name in servers}
         now = k * period_ns
         t0 = time.perf_counter_ns()
