@@ -588,33 +588,18 @@ class BurstMulticastBus(BusABC):
         if rxq and self._filters is None and len(self._pending) == 1 and not self._closed \
                 and not _BUS_LOG.isEnabledFor(BusABC.RECV_LOGGING_LEVEL):
             rec = rxq.popleft()
-            if self._signalled and not rxq:
-                self._clear_signal()
+            self._signal_queued()
             return message_of(rec, self._channel)
         return super().recv(timeout)
 
     def recv_all(self, timeout: float | None = None) -> list[Message]:
         """Every frame there is, waiting up to ``timeout`` s for the first (like :meth:`recv`;
         the hook ``drivers.bus.DriveCanBus`` uses): a whole datagram for one call."""
-        rxq = self._rxq
-        if not rxq and timeout is not None and self._filters is None \
-                and not _BUS_LOG.isEnabledFor(BusABC.RECV_LOGGING_LEVEL):
-            # what BusABC.recv does without filters: _recv_internal returns a frame, or None
-            # once the timeout has passed (never a filtered-out frame)
-            first, _filtered = self._recv_internal(timeout)
-        else:
-            first = self.recv(timeout)
-        if first is None:
-            return []
-        out = [first]
-        if self._filters is None:
-            rxq = self._rxq
+        if self._filters is None and not _BUS_LOG.isEnabledFor(BusABC.RECV_LOGGING_LEVEL):
             channel = self._channel
-            out.extend(message_of(rec, channel) for rec in rxq)
-            rxq.clear()
-            if self._signalled:
-                self._clear_signal()
-        return out
+            return [message_of(rec, channel) for rec in self._take_all(timeout)]
+        first = self.recv(timeout)  # (python-can's filters and receive logging, frame by frame)
+        return [] if first is None else [first]
 
     def recv_frames(self, timeout: float | None = None) -> list[FrameRecord]:
         """Every frame there is as a plain :data:`FrameRecord` ``(id_word, dlc, data,
@@ -632,6 +617,10 @@ class BurstMulticastBus(BusABC):
         """
         if self._filters is not None or _BUS_LOG.isEnabledFor(BusABC.RECV_LOGGING_LEVEL):
             return [record_of(m) for m in self.recv_all(timeout)]
+        return self._take_all(timeout)
+
+    def _take_all(self, timeout: float | None) -> list[FrameRecord]:
+        """Every queued frame record, waiting up to ``timeout`` s for the first (no filters)."""
         if self._closed:
             raise can.CanOperationError(f"{self.channel_info}: bus is shut down")
         if len(self._pending) > 1:  # (a sender turning to receiving: its burst goes out first)
@@ -717,9 +706,17 @@ class BurstMulticastBus(BusABC):
     def _pop(self) -> Message:
         rxq = self._rxq
         rec = rxq.popleft()
-        if self._signalled and not rxq:
-            self._clear_signal()
+        self._signal_queued()
         return message_of(rec, self._channel)
+
+    def _signal_queued(self) -> None:
+        """After a receive took some of the queued frames: the eventfd of :meth:`fileno` is
+        set while frames are left queued, clear once none are (no syscall when it already is)."""
+        if self._rxq:
+            if not self._signalled and self._epoll is not None:
+                self._set_signal()
+        elif self._signalled:
+            self._clear_signal()
 
     def _ingest(self, n: int) -> None:
         """Decode the datagram of ``n`` bytes in the receive buffer into the queue."""
@@ -756,9 +753,7 @@ class BurstMulticastBus(BusABC):
                 self._out_of_order += 1
         self._datagrams_received += 1
         self._frames_received += len(msgs)
-        self._rxq.extend(msgs)
-        if self._epoll is not None and len(self._rxq) > 1 and not self._signalled:
-            self._set_signal()
+        self._rxq.extend(msgs)  # (the eventfd: set by the receive that leaves frames queued)
 
     # --- readiness for select()/asyncio users --------------------------------------------------
     def fileno(self) -> int:
@@ -766,8 +761,9 @@ class BurstMulticastBus(BusABC):
 
         It is an epoll descriptor over the socket and an eventfd that is set while decoded
         frames are queued (one datagram holds many frames, so the socket alone would not stay
-        readable). Created on the first call; costs two extra syscalls per multi-frame
-        datagram from then on.
+        readable). Created on the first call; from then on a ``recv`` that leaves frames of a
+        datagram queued costs an eventfd write, and the one that takes the last an eventfd
+        read (``recv_all`` and ``recv_frames`` take them all and cost neither).
 
         Returns:
             The descriptor (valid until :meth:`shutdown`).
