@@ -152,12 +152,15 @@ class BurstStats:
         datagrams_received: valid datagrams accepted (own ones only with
             ``receive_own_messages=True``).
         frames_received: frames decoded from those datagrams.
-        own_dropped: own datagrams dropped unread (``receive_own_messages=False``).
+        own_dropped: own datagrams dropped unread in this process (``receive_own_messages=False``;
+            with :attr:`own_filter` on, the kernel drops them before: not counted).
         malformed_dropped: datagrams dropped for a wrong size, magic, version or DLC.
         datagrams_lost: datagrams missing from sequence gaps, summed over all senders.
         out_of_order: datagrams older than (or equal to) one already seen of their sender;
             still delivered.
         senders: distinct senders whose datagrams were accepted.
+        own_filter: own datagrams are dropped in the kernel (a socket filter on the sender
+            id), never read.
     """
 
     datagrams_sent: int
@@ -171,6 +174,7 @@ class BurstStats:
     datagrams_lost: int
     out_of_order: int
     senders: int
+    own_filter: bool = False
 
 
 def encode_record(msg: Message) -> bytes:
@@ -281,6 +285,10 @@ class BurstMulticastBus(BusABC):
             (loopback by default).
         fd: must be False: CAN FD is not supported.
         can_filters: python-can filters (applied in software by ``recv``).
+        own_filter: with ``receive_own_messages=False``, have the kernel drop this instance's
+            own datagrams (a classic BPF socket filter on the header's sender id, Linux; where
+            it cannot be attached they are dropped after reading, as with False). They never
+            wake a receiver or cost a read.
         **kwargs: other python-can keywords (``bitrate``, ``data_bitrate``, ``timing``,
             ``single_handle``, ...) are accepted and ignored.
 
@@ -299,6 +307,7 @@ class BurstMulticastBus(BusABC):
         receive_own_messages: bool = False,
         max_burst_frames: int = DEFAULT_MAX_BURST_FRAMES,
         rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES,
+        own_filter: bool = True,
         if_address: str = "127.0.0.1",
         fd: bool = False,
         can_filters: can.typechecking.CanFilters | None = None,
@@ -365,6 +374,8 @@ class BurstMulticastBus(BusABC):
 
         self._sock = self._open_socket(if_address, int(rcvbuf_bytes))
         self._fd = self._sock.fileno()
+        self._own_filter = bool(own_filter) and not self.receive_own_messages and \
+            _attach_own_filter(self._sock, self._sender_id)
         try:
             super().__init__(channel=group, can_filters=can_filters, **kwargs)
         except BaseException:
@@ -435,7 +446,7 @@ class BurstMulticastBus(BusABC):
             datagrams_received=self._datagrams_received,
             frames_received=self._frames_received, own_dropped=self._own_dropped,
             malformed_dropped=self._malformed, datagrams_lost=self._lost_total,
-            out_of_order=self._out_of_order, senders=len(self._last_seq))
+            out_of_order=self._out_of_order, senders=len(self._last_seq), own_filter=self._own_filter)
 
     def take_lost(self) -> int:
         """Datagrams lost (sequence gaps) since the previous call; resets that count.
@@ -825,6 +836,43 @@ class BurstMulticastBus(BusABC):
     def _detect_available_configs() -> Sequence[can.typechecking.AutoDetectedConfig]:
         return [{"interface": INTERFACE_NAME, "channel": DEFAULT_GROUP,  # type: ignore[typeddict-unknown-key]
                  "port": DEFAULT_PORT}]  # (python-can's TypedDict has no port; its udp_multicast adds one too)
+
+
+_SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)  # Linux
+_UDP_HEADER = 8  # a UDP socket's filter sees the UDP header, then the datagram
+
+
+def own_filter_program(sender_id: int) -> list[tuple[int, int, int, int]]:
+    """The classic BPF program (``(code, jt, jf, k)`` instructions) that drops a datagram whose
+    header carries ``sender_id`` and accepts everything else (a datagram too short to hold a
+    sender id as well: the receiver counts it as malformed)."""
+    b = sender_id.to_bytes(8, "little")  # (BPF loads words big-endian)
+    hi, lo = int.from_bytes(b[:4], "big"), int.from_bytes(b[4:], "big")
+    ld_len, ld_abs, jge, jeq, ret = 0x80, 0x20, 0x35, 0x15, 0x06
+    return [
+        (ld_len, 0, 0, 0),
+        (jge, 0, 5, _UDP_HEADER + 12),  # long enough for magic, version, flags, sender id?
+        (ld_abs, 0, 0, _UDP_HEADER + 4),  # sender id, bytes 0-3
+        (jeq, 0, 3, hi),
+        (ld_abs, 0, 0, _UDP_HEADER + 8),  # sender id, bytes 4-7
+        (jeq, 0, 1, lo),
+        (ret, 0, 0, 0),  # drop: our own
+        (ret, 0, 0, 0xFFFFFFFF),  # accept
+    ]
+
+
+def _attach_own_filter(sock: socket.socket, sender_id: int) -> bool:
+    """Attach :func:`own_filter_program` to ``sock``; False where the system refuses it."""
+    import ctypes
+
+    ins = own_filter_program(sender_id)
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *i) for i in ins))
+    try:  # (struct sock_fprog: the count, then a pointer to the instructions)
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, struct.pack("HL", len(ins), ctypes.addressof(code)))
+    except (OSError, AttributeError) as exc:
+        log.debug("no kernel filter for own datagrams (%s): they are dropped after reading", exc)
+        return False
+    return True
 
 
 def _poll_ms(timeout: float | None) -> int:

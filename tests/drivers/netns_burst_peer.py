@@ -159,9 +159,11 @@ def cmd_ping(a: argparse.Namespace) -> None:
 
 # --- single-process scenarios ---------------------------------------------------------------
 def cmd_own(a: argparse.Namespace) -> None:
-    """receive_own_messages=False drops own datagrams; True delivers own frames in order."""
+    """receive_own_messages=False drops own datagrams (after reading them with
+    own_filter=False, in the kernel by default); True delivers own frames in order."""
     mine = BurstMulticastBus(GROUP, a.port, burst=True, receive_own_messages=True)
-    other = BurstMulticastBus(GROUP, a.port)
+    other = BurstMulticastBus(GROUP, a.port, own_filter=False)
+    filtered = BurstMulticastBus(GROUP, a.port)
     sent = [can.Message(arbitration_id=0x181 + i, data=bytes([i] * 3), is_extended_id=False)
             for i in range(5)]
     for m in sent:
@@ -175,11 +177,19 @@ def cmd_own(a: argparse.Namespace) -> None:
     # the kernel queues a multicast datagram at every member socket in one pass: once `mine`
     # has read other's 3 datagrams, other's own copies are queued too; recv() drops them
     other_echo = other.recv(0.2)
+    filtered_got = [_frame(_recv(filtered)) for _ in range(len(sent) + 3)]  # (mine's and other's)
+    for i in range(2):
+        filtered.send(can.Message(arbitration_id=0x381 + i, data=b"\x03", is_extended_id=False))
+    mine_got_filtered = [_frame(_recv(mine)) for _ in range(2)]
+    filtered_echo = filtered.recv(0.2)
     out = {"sent": [_frame(m) for m in sent], "own_got": own_got, "other_got": other_got,
            "mine_got": mine_got, "other_echo": None if other_echo is None else _frame(other_echo),
-           "mine": _stats(mine), "other": _stats(other)}
+           "filtered_got": filtered_got, "mine_got_filtered": mine_got_filtered,
+           "filtered_echo": None if filtered_echo is None else _frame(filtered_echo),
+           "mine": _stats(mine), "other": _stats(other), "filtered": _stats(filtered)}
     mine.shutdown()
     other.shutdown()
+    filtered.shutdown()
     _out(out)
 
 
@@ -285,7 +295,7 @@ def cmd_malformed(a: argparse.Namespace) -> None:
 
 def cmd_nonblocking(a: argparse.Namespace) -> None:
     """recv(0) returns a frame queued behind dropped (own, malformed) datagrams."""
-    bus = BurstMulticastBus(GROUP, a.port, burst=True)
+    bus = BurstMulticastBus(GROUP, a.port, burst=True, own_filter=False)  # (dropped after reading)
     foreign = BurstMulticastBus(GROUP, a.port)
     witness = BurstMulticastBus(GROUP, a.port)
     raw = _raw_sender()

@@ -144,7 +144,8 @@ def test_two_processes_exchange_bursts_in_order(tmp_path):
     assert ping["received"] == cycles * BURST
     assert ping["stats"]["datagrams_sent"] == cycles  # one datagram per burst
     assert ping["stats"]["frames_sent"] == cycles * BURST
-    assert ping["stats"]["own_dropped"] == cycles  # its own bursts came back and were dropped
+    # its own bursts: dropped by the kernel's socket filter, never read
+    assert ping["stats"]["own_filter"] and ping["stats"]["own_dropped"] == 0
     assert echo["stats"]["datagrams_received"] == cycles
     assert echo["stats"]["frames_received"] == cycles * BURST
     # echo: its READY announcements plus exactly one datagram per echoed burst
@@ -164,7 +165,15 @@ def test_own_frames_dropped_unless_receive_own_messages():
     assert [x[0] for x in out["mine_got"]] == [0x281, 0x282, 0x283]
     assert out["other_echo"] is None
     assert out["other"]["own_dropped"] == 3 and out["other"]["datagrams_sent"] == 3
-    assert out["mine"]["own_dropped"] == 0 and out["mine"]["datagrams_received"] == 4
+    assert not out["other"]["own_filter"]
+    # own_filter (the default): the others' frames arrive, its own never do, none is read
+    assert [x[0] for x in out["filtered_got"]] == [*range(0x181, 0x186), 0x281, 0x282, 0x283]
+    assert [x[0] for x in out["mine_got_filtered"]] == [0x381, 0x382]
+    assert out["filtered_echo"] is None
+    assert out["filtered"]["own_filter"] and out["filtered"]["own_dropped"] == 0
+    assert out["filtered"]["datagrams_sent"] == 2
+    assert out["mine"]["own_dropped"] == 0 and out["mine"]["datagrams_received"] == 6
+    assert not out["mine"]["own_filter"]  # (receive_own_messages: nothing to filter)
 
 
 @requires_netns
