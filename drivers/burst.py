@@ -3,7 +3,8 @@
 python-can's ``udp_multicast`` sends one msgpack datagram per frame and echoes a bus's own
 frames back to it (45-70 us a frame on the CI machine). This interface packs a whole burst of
 frames (e.g. all frames a control cycle sends) into ONE datagram, drops a bus's own
-datagrams before decoding them and numbers every datagram, so receivers can count losses.
+datagrams before decoding them (in the kernel, by a socket filter on the sender id, where Linux
+allows it) and numbers every datagram, so receivers can count losses.
 Any python-can program can join once the entry point is registered::
 
     bus = can.Bus(interface="rover_hil_burst", channel="239.74.163.2", port=43113)
