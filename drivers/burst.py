@@ -224,25 +224,10 @@ def encode_record(msg: Message) -> bytes:
 
 def new_message(arbitration_id: int, data: bytes, timestamp: float = 0.0, channel: str | None = None,
                 is_rx: bool = True) -> Message:
-    """A classic 11/29-bit data frame as a :class:`can.Message`, built fast (by its slots) where
-    python-can's Message has the known layout, else with the constructor."""
-    if _FAST_MESSAGE:
-        m = Message.__new__(Message)
-        m.timestamp = timestamp
-        m.arbitration_id = arbitration_id
-        m.is_extended_id = arbitration_id > _SFF_MAX
-        m.is_error_frame = False
-        m.channel = channel
-        m.is_fd = False
-        m.is_rx = is_rx
-        m.bitrate_switch = False
-        m.error_state_indicator = False
-        m.dlc = len(data)
-        m.is_remote_frame = False
-        m.data = bytearray(data)
-        return m
-    return Message(timestamp=timestamp, arbitration_id=arbitration_id,  # pragma: no cover
-                   is_extended_id=arbitration_id > _SFF_MAX, data=data, channel=channel, is_rx=is_rx)
+    """A classic 11/29-bit data frame as a :class:`can.Message` (29-bit above 0x7FF), built fast
+    (by :func:`message_of`)."""
+    word = arbitration_id | CAN_EFF_FLAG if arbitration_id > _SFF_MAX else arbitration_id
+    return message_of((word, len(data), data, timestamp, is_rx), channel)
 
 
 def build_datagram(sender_id: int, seq: int, messages: Iterable[Message]) -> bytes:

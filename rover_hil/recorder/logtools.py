@@ -413,13 +413,19 @@ def read_messages(
 
 def _decode(path: Path, topic: str, msg: Message) -> dict[str, Any]:
     """The JSON object of ``msg``, else :class:`LogError` naming the file, topic and time."""
+    return json_object(path, topic, msg.log_time, msg.data)
+
+
+def json_object(path: Path, topic: str, log_time_ns: int, data: bytes) -> dict[str, Any]:
+    """The JSON object a message's ``data`` holds, else :class:`LogError` naming the file,
+    topic and log time [ns] (the one decoding of a rover_hil message, shared with replay)."""
     try:
-        value = json.loads(msg.data)
+        value = json.loads(data)
     except (ValueError, RecursionError) as err:
-        raise LogError(f"{path}: the message on {topic} at log time {msg.log_time} ns is not "
+        raise LogError(f"{path}: the message on {topic} at log time {log_time_ns} ns is not "
                        f"JSON ({type(err).__name__}); is this a rover_hil log?") from None
     if not isinstance(value, dict):
-        raise LogError(f"{path}: the message on {topic} at log time {msg.log_time} ns is a JSON "
+        raise LogError(f"{path}: the message on {topic} at log time {log_time_ns} ns is a JSON "
                        f"{type(value).__name__}, not an object; is this a rover_hil log?")
     return value
 

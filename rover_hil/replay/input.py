@@ -139,15 +139,12 @@ def _read_log(path: Path) -> _Log:
 def _json_object(path: Path, tp: str, log_time: int, data: bytes) -> dict[str, Any]:
     """The JSON object of a message, else :class:`ReplayError` naming file, topic and time (the
     words of :func:`rover_hil.recorder.logtools.read_messages`)."""
+    from rover_hil.recorder.logtools import json_object
+
     try:
-        value = json.loads(data)
-    except (ValueError, RecursionError) as err:
-        raise ReplayError(f"cannot replay: {path}: the message on {tp} at log time {log_time} ns is "
-                          f"not JSON ({type(err).__name__}); is this a rover_hil log?") from None
-    if not isinstance(value, dict):
-        raise ReplayError(f"cannot replay: {path}: the message on {tp} at log time {log_time} ns is "
-                          f"a JSON {type(value).__name__}, not an object; is this a rover_hil log?")
-    return value
+        return json_object(path, tp, log_time, data)
+    except LogError as err:
+        raise ReplayError(f"cannot replay: {err}") from None
 
 
 #: attachment name -> the file name replay gives it in its folder (fixed: nothing read from the
