@@ -829,21 +829,27 @@ _UDP_HEADER = 8  # a UDP socket's filter sees the UDP header, then the datagram
 
 
 def own_filter_program(sender_id: int) -> list[tuple[int, int, int, int]]:
-    """The classic BPF program (``(code, jt, jf, k)`` instructions) that drops a datagram whose
-    header carries ``sender_id`` and accepts everything else (a datagram too short to hold a
-    sender id as well: the receiver counts it as malformed)."""
+    """The classic BPF program (``(code, jt, jf, k)`` instructions) that drops a version-1
+    datagram of this interface whose header carries ``sender_id`` and accepts everything else:
+    anything shorter than a header (the receiver counts it as malformed), another magic or
+    version, another sender."""
     b = sender_id.to_bytes(8, "little")  # (BPF loads words big-endian)
     hi, lo = int.from_bytes(b[:4], "big"), int.from_bytes(b[4:], "big")
-    ld_len, ld_abs, jge, jeq, ret = 0x80, 0x20, 0x35, 0x15, 0x06
+    ld_len, ld_w, ld_h, ld_b, jge, jeq, ret = 0x80, 0x20, 0x28, 0x30, 0x35, 0x15, 0x06
+    accept = 11  # (jump offsets count from the next instruction: target - (index + 1))
     return [
         (ld_len, 0, 0, 0),
-        (jge, 0, 5, _UDP_HEADER + 12),  # long enough for magic, version, flags, sender id?
-        (ld_abs, 0, 0, _UDP_HEADER + 4),  # sender id, bytes 0-3
-        (jeq, 0, 3, hi),
-        (ld_abs, 0, 0, _UDP_HEADER + 8),  # sender id, bytes 4-7
-        (jeq, 0, 1, lo),
-        (ret, 0, 0, 0),  # drop: our own
-        (ret, 0, 0, 0xFFFFFFFF),  # accept
+        (jge, 0, accept - 2, _UDP_HEADER + HEADER_SIZE),  # 1: a whole header?
+        (ld_h, 0, 0, _UDP_HEADER),  # 2: the magic
+        (jeq, 0, accept - 4, int.from_bytes(MAGIC, "big")),
+        (ld_b, 0, 0, _UDP_HEADER + 2),  # 4: the version
+        (jeq, 0, accept - 6, VERSION),
+        (ld_w, 0, 0, _UDP_HEADER + 4),  # 6: sender id, bytes 0-3
+        (jeq, 0, accept - 8, hi),
+        (ld_w, 0, 0, _UDP_HEADER + 8),  # 8: sender id, bytes 4-7
+        (jeq, 0, accept - 10, lo),
+        (ret, 0, 0, 0),  # 10: drop, our own
+        (ret, 0, 0, 0xFFFFFFFF),  # 11: accept
     ]
 
 

@@ -233,7 +233,7 @@ class DriveCanBus:
         frames are still handed out one by one (what a caller leaves stays for its next call)."""
         if self._unread_frames:
             self._received += 1
-            return new_message(*self._unread_frames.popleft())
+            return self._message_of_pair(self._unread_frames.popleft())
         unread = self._unread
         if unread:
             self._received += 1
@@ -322,9 +322,15 @@ class DriveCanBus:
 
     def unread_frames_front(self, frames: Sequence[tuple[int, bytes]]) -> None:
         """Put ``(arbitration_id, data)`` pairs of a :meth:`recv_frames` back, in order, ahead
-        of everything unread (the next receive of either kind hands them out first)."""
+        of everything unread (the next receive of either kind hands them out first; to
+        :meth:`recv` / :meth:`recv_batch` as data frames -- 29-bit above 0x7FF -- stamped when
+        handed out: a caller that needs a frame's flags or receipt time puts back Messages
+        with :meth:`unread_front`)."""
         self._unread_frames.extendleft(reversed(frames))
         self._received -= len(frames)
+
+    def _message_of_pair(self, pair: tuple[int, bytes]) -> can.Message:
+        return new_message(pair[0], pair[1], time.time(), self.spec.channel)
 
     def recv_batch(self, timeout_s: float | None) -> list[can.Message]:
         """Every data frame already taken from the interface, in order, waiting up to
@@ -332,7 +338,7 @@ class DriveCanBus:
         What a caller does not use goes back with :meth:`unread_front`, so a batch changes no
         frame's order or fate, only the cost per frame."""
         if self._unread_frames:  # (put back by a recv_frames caller: they come first)
-            out = [new_message(cob, data) for cob, data in self._unread_frames]
+            out = [self._message_of_pair(p) for p in self._unread_frames]
             self._received += len(out)
             self._unread_frames.clear()
             return out
@@ -351,7 +357,10 @@ class DriveCanBus:
 
     def unread_front(self, msgs: Sequence[can.Message]) -> None:
         """Put frames of a :meth:`recv_batch` back, in order, ahead of everything unread."""
-        self._unread.extendleft(reversed(msgs))
+        if self._unread_frames:  # (pairs are handed out first: these go ahead of them)
+            self._unread_frames.extendleft((m.arbitration_id, bytes(m.data)) for m in reversed(msgs))
+        else:
+            self._unread.extendleft(reversed(msgs))
         self._received -= len(msgs)
 
     def _accept_tagged(self, msg: can.Message) -> bool:

@@ -118,7 +118,12 @@ def replay_log(log_path: str | Path, *, config_path: str | Path | None = None,
     try:
         if out_path is not None:
             forward = open_recorder(inp.cfg, Path(out_path), inp.scenario, "fast", inp.cfg.source_yaml)
-        run = run_replay(inp, transport=transport, progress=progress, forward=forward, should_stop=should_stop)
+        try:
+            run = run_replay(inp, transport=transport, progress=progress, forward=forward, should_stop=should_stop)
+        except BaseException:
+            if forward is not None:  # (run_replay closes it once its run started; not before)
+                forward.close()
+            raise
         return compare(inp, run), run
     finally:
         shutil.rmtree(inp.workdir, ignore_errors=True)

@@ -344,3 +344,43 @@ def test_can_logger_joins_as_a_foreign_tool(entry_point_path, tmp_path):
     sent = next(json.loads(x) for x in r.stdout.splitlines() if x.startswith("{"))
     assert sent["seen"], r.stdout + r.stderr
     assert "Connected to BurstMulticastBus: rover_hil_burst 239.74.163.2:43211" in r.stdout
+
+
+def _run_bpf(prog: list[tuple[int, int, int, int]], packet: bytes) -> int:
+    """A classic BPF interpreter for the opcodes of own_filter_program (ld len / abs w, h, b;
+    jge, jeq with k; ret k); an out-of-bounds load returns 0, as the kernel does."""
+    a, pc = 0, 0
+    while True:
+        code, jt, jf, k = prog[pc]
+        pc += 1
+        if code == 0x80:
+            a = len(packet)
+        elif code in (0x20, 0x28, 0x30):
+            n = {0x20: 4, 0x28: 2, 0x30: 1}[code]
+            if k + n > len(packet):
+                return 0
+            a = int.from_bytes(packet[k:k + n], "big")
+        elif code in (0x35, 0x15):
+            pc += jt if (a >= k if code == 0x35 else a == k) else jf
+        elif code == 0x06:
+            return k
+        else:
+            raise AssertionError(f"opcode 0x{code:02X}")
+
+
+def test_own_filter_drops_only_own_datagrams_of_this_interface():
+    """The kernel filter's program: a datagram of ours (magic, version 1, our sender id) is
+    dropped; another sender, another magic or version, or anything shorter than a header (the
+    receiver counts those as malformed) is accepted. The packet starts with the UDP header."""
+    me = 0x0123456789ABCDEF
+    prog = burst.own_filter_program(me)
+    udp = bytes(8)
+    ours = build_datagram(me, 7, [can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)])
+    assert _run_bpf(prog, udp + ours) == 0
+    assert _run_bpf(prog, udp + build_datagram(me, 0, [])) == 0  # (a header alone: ours)
+    assert _run_bpf(prog, udp + build_datagram(me ^ 1, 7, [])) != 0
+    assert _run_bpf(prog, udp + build_datagram(me ^ (1 << 63), 7, [])) != 0
+    assert _run_bpf(prog, udp + b"XB" + ours[2:]) != 0  # another magic
+    assert _run_bpf(prog, udp + ours[:2] + b"\x02" + ours[3:]) != 0  # another version
+    assert _run_bpf(prog, udp + ours[:HEADER_SIZE - 1]) != 0  # short: the receiver counts it
+    assert _run_bpf(prog, udp + b"garbage") != 0 and _run_bpf(prog, udp) != 0

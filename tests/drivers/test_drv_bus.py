@@ -150,3 +150,19 @@ def test_drivers_never_import_rover_hil_or_sim_backend():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        check=False)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_a_message_put_back_over_pairs_keeps_its_place(spec):
+    """recv() of a pair that was put back, then unread_front of that message: it comes first
+    again, ahead of the pairs still unread (one order, whichever receive a caller uses)."""
+    with open_bus(spec) as a, open_bus(spec) as b:
+        for i in range(3):
+            assert a.send_frame(0x181 + i, bytes([i]))
+        got: list[tuple[int, bytes]] = []
+        while len(got) < 3:
+            got += b.recv_frames(1.0)
+        b.unread_frames_front(got)
+        m = b.recv(1.0)
+        assert (m.arbitration_id, bytes(m.data)) == got[0] and m.channel == spec.channel
+        b.unread_front([m])
+        assert b.recv_frames(1.0) == got
