@@ -10,7 +10,7 @@ ordered by cycle number and record sequence, never by wall clock. The outcome is
 from __future__ import annotations
 
 import struct
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
@@ -140,11 +140,12 @@ def _raw_frames(m: Any) -> tuple[int, list[tuple[str, int, bytes]]]:
 
 def _rpdos_of(m: Any) -> tuple[int, dict[int, bytes]]:
     """(cycle, {node: data}) of the tx RPDO1 frames of a raw-CAN message."""
+    frames: Iterable[tuple[str, int, bytes]]
     if isinstance(m, RawCanRecord):  # (the usual case: only the tx RPDO1 frames are looked at)
-        return int(m.cycle), {int(f[2]) - codec.COB_RPDO1: bytes(f[4]) for f in m.frames
-                              if f[1] == "tx" and codec.COB_RPDO1 < int(f[2]) < codec.COB_RPDO1 + 0x80}
-    k, frames = _raw_frames(m)
-    return k, {cid - codec.COB_RPDO1: data for d, cid, data in frames
+        k, frames = int(m.cycle), ((f[1], int(f[2]), f[4]) for f in m.frames)
+    else:
+        k, frames = _raw_frames(m)
+    return k, {cid - codec.COB_RPDO1: bytes(data) for d, cid, data in frames
                if d == "tx" and codec.COB_RPDO1 < cid < codec.COB_RPDO1 + 0x80}
 
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 import atexit
 import json
 import logging
-import os
 import re
 import shutil
 import tempfile
@@ -154,16 +153,12 @@ _MODEL_FILES = {"urdf": "model/rover.urdf", "eds.cst": "model/cia402_cst.eds",
 _PLAIN_FILE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]{0,127}")
 
 
-def _materialise_config(yaml_text: str, attachments: Mapping[str, bytes], workdir: Path, *,
-                        private: bool = False) -> Any:
+def _materialise_config(yaml_text: str, attachments: Mapping[str, bytes], workdir: Path) -> Any:
     """The base config from its YAML text, its URDF and EDS files taken from the log's attachments.
 
     Nothing read from the log chooses a path: the attachment named by each of the config's
     ``urdf``, ``eds.cst`` and ``eds.csp`` (by its plain file name) is written into ``workdir``
-    under the name replay picks (:data:`_MODEL_FILES`) and the config is pointed at it.
-    ``private``: ``workdir`` is replay's own new temporary folder (:func:`_private_workdir`):
-    the files are created there (never replacing anything) without the flush to disk of an
-    atomic write, since nobody else reads that folder and it is removed at exit."""
+    under the name replay picks (:data:`_MODEL_FILES`) and the config is pointed at it."""
     base = parse_config(yaml_text, base_dir=workdir, source="log metadata 'config'")
     refs = {"urdf": base.urdf, "eds.cst": base.eds.cst, "eds.csp": base.eds.csp}
     (workdir / "model").mkdir(parents=True, exist_ok=True)
@@ -175,19 +170,8 @@ def _materialise_config(yaml_text: str, attachments: Mapping[str, bytes], workdi
         if name not in attachments:
             raise ReplayError(f"the log has no attachment '{name}' (the config's {key} '{rel[:80]}'); "
                               f"attachments: {sorted(attachments)}")
-        if private:
-            _create_file(workdir / _MODEL_FILES[key], attachments[name])
-        else:
-            write_bytes_atomic(workdir / _MODEL_FILES[key], attachments[name])
+        write_bytes_atomic(workdir / _MODEL_FILES[key], attachments[name])
     return base.with_overrides(_MODEL_FILES)
-
-
-def _create_file(path: Path, data: bytes) -> None:
-    """Write ``data`` to the new file ``path`` (mode 0600; ``OSError`` if anything, a link
-    included, is already there)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
 
 
 @dataclass
@@ -331,7 +315,7 @@ def load_replay_input(log_path: str | Path, *, config_path: str | Path | None = 
     if config_path is not None:
         base = load_config(config_path)
     else:
-        base = _materialise_config(md["config"]["yaml"], att, wd, private=workdir is None)
+        base = _materialise_config(md["config"]["yaml"], att, wd)
     sc_yaml = md.get("scenario", {}).get("yaml", "")
     scenario = parse_scenario(sc_yaml, source="log metadata 'scenario'") if sc_yaml.strip() else None
     cfg = scenario.apply(base) if scenario is not None else base
